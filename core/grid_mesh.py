@@ -1,0 +1,213 @@
+"""Triangle mesh and robust normals from an organised range grid.
+
+The digitizer's grid is organised: pixel ``(v, u)`` neighbours ``(v, u+1)`` and
+``(v+1, u)``.  Triangles join neighbouring valid pixels, except across a depth
+jump (an edge much longer than the grid's angular pitch allows at that range).
+Normals come from a plane fitted to each pixel's neighbourhood, restricted to
+neighbours on the same surface, which averages range noise out.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class GridMesh:
+    """A triangle mesh built from a range grid.
+
+    Attributes
+    ----------
+    vertices_mm : (N, 3) float64
+    faces : (M, 3) int64, indices into ``vertices_mm``, counter-clockwise as
+        seen from the viewpoint.
+    pixel_of_vertex : (N, 2) int64, ``[v, u]`` of each vertex.
+    vertex_of_pixel : (H, W) int64, vertex index or -1.
+    """
+
+    vertices_mm: np.ndarray
+    faces: np.ndarray
+    pixel_of_vertex: np.ndarray
+    vertex_of_pixel: np.ndarray
+
+
+def angular_pitch(points_mm: np.ndarray, viewpoint_mm: np.ndarray, valid: np.ndarray) -> float:
+    """Median angle (radians) between horizontally neighbouring pixels, seen from E.
+
+    The grid's angular resolution: neighbour spacing divided by range.
+    """
+    p = points_mm.astype(np.float64)
+    ok = valid[:, 1:] & valid[:, :-1]
+    d = np.linalg.norm(p[:, 1:] - p[:, :-1], axis=2)[ok]
+    rng = np.linalg.norm(p[:, :-1] - viewpoint_mm, axis=2)[ok]
+    if d.size == 0:
+        ok = valid[1:, :] & valid[:-1, :]
+        d = np.linalg.norm(p[1:] - p[:-1], axis=2)[ok]
+        rng = np.linalg.norm(p[:-1] - viewpoint_mm, axis=2)[ok]
+    if d.size == 0:
+        return float("nan")
+    return float(np.median(d / np.maximum(rng, 1e-9)))
+
+
+def _edge_ok(pa, pb, va, vb, eye, pitch, jump_ratio):
+    ok = va & vb
+    with np.errstate(invalid="ignore"):
+        length = np.linalg.norm(pa - pb, axis=-1)
+        rng = np.linalg.norm(0.5 * (pa + pb) - eye, axis=-1)
+        ok &= length <= jump_ratio * pitch * rng
+    return ok
+
+
+def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_ratio: float = 10.0) -> GridMesh:
+    """Triangulate the valid pixels of a range grid.
+
+    Parameters
+    ----------
+    points_mm : (H, W, 3) array
+    valid : (H, W) bool
+    viewpoint_mm : (3,) array
+        The viewpoint E, used to scale the depth-jump test with range.
+    jump_ratio : float
+        An edge longer than ``jump_ratio`` grid pitches at its range is a
+        depth jump and gets no triangle (10 keeps surfaces up to about 84
+        degrees from facing the digitizer).
+
+    Returns
+    -------
+    GridMesh
+    """
+    eye = np.asarray(viewpoint_mm, dtype=np.float64)
+    p = points_mm.astype(np.float64)
+    h, w = valid.shape
+    pitch = angular_pitch(points_mm, eye, valid)
+    vertex_of_pixel = np.full((h, w), -1, dtype=np.int64)
+    vv, uu = np.nonzero(valid)
+    vertex_of_pixel[vv, uu] = np.arange(vv.size)
+    vertices = p[vv, uu]
+    if not np.isfinite(pitch) or vv.size < 3:
+        return GridMesh(vertices, np.zeros((0, 3), np.int64), np.stack([vv, uu], 1), vertex_of_pixel)
+
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    va, vb, vc, vd = valid[:-1, :-1], valid[:-1, 1:], valid[1:, :-1], valid[1:, 1:]
+    ab = _edge_ok(a, b, va, vb, eye, pitch, jump_ratio)
+    ac = _edge_ok(a, c, va, vc, eye, pitch, jump_ratio)
+    bd = _edge_ok(b, d, vb, vd, eye, pitch, jump_ratio)
+    cd = _edge_ok(c, d, vc, vd, eye, pitch, jump_ratio)
+    bc = _edge_ok(b, c, vb, vc, eye, pitch, jump_ratio)
+    ad = _edge_ok(a, d, va, vd, eye, pitch, jump_ratio)
+    ia, ib = vertex_of_pixel[:-1, :-1], vertex_of_pixel[:-1, 1:]
+    ic, id_ = vertex_of_pixel[1:, :-1], vertex_of_pixel[1:, 1:]
+    # Split each quad along b-c when both its triangles survive that way,
+    # otherwise along a-d, so that a quad with one bad corner keeps a triangle.
+    t1 = ab & ac & bc          # a, c, b
+    t2 = bc & bd & cd          # b, c, d
+    t3 = ab & bd & ad          # a, d, b
+    t4 = ac & cd & ad          # a, c, d
+    use_bc = t1 | t2
+    use_ad = ~use_bc & (t3 | t4)
+    # Image rows grow downwards, so (a, c, b) is counter-clockwise as seen
+    # from a viewpoint in front of the grid.
+    faces = [
+        np.stack([ia[t1], ic[t1], ib[t1]], 1),
+        np.stack([ib[t2], ic[t2], id_[t2]], 1),
+        np.stack([ia[use_ad & t3], id_[use_ad & t3], ib[use_ad & t3]], 1),
+        np.stack([ia[use_ad & t4], ic[use_ad & t4], id_[use_ad & t4]], 1),
+    ]
+    faces = np.concatenate(faces, 0).astype(np.int64)
+    return GridMesh(vertices, faces, np.stack([vv, uu], 1).astype(np.int64), vertex_of_pixel)
+
+
+@dataclass
+class GridNormals:
+    """Per-pixel normals of a range grid.
+
+    Attributes
+    ----------
+    normals : (H, W, 3) float64, unit, facing the viewpoint; NaN where unknown.
+    plane_rms_mm : (H, W) float64, RMS distance of the neighbourhood from its plane.
+    neighbour_count : (H, W) int, neighbours used (including the pixel).
+    reliable : (H, W) bool, enough same-surface neighbours on every side for an
+        unbiased normal (away from depth jumps and holes).
+    """
+
+    normals: np.ndarray
+    plane_rms_mm: np.ndarray
+    neighbour_count: np.ndarray
+    reliable: np.ndarray
+
+
+def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, radius_px: int = 3,
+                      jump_ratio: float = 10.0) -> GridNormals:
+    """Normals robust to range noise, by a plane fit over a (2r+1)^2 window.
+
+    Only neighbours on the same surface count: a neighbour is used if it is
+    valid and within ``jump_ratio`` grid pitches per pixel of offset from the
+    centre (at the centre's range), so windows never straddle a depth jump.
+
+    Parameters
+    ----------
+    points_mm : (H, W, 3)
+    valid : (H, W) bool
+    viewpoint_mm : (3,)
+    radius_px : int
+        Window half-size in pixels; 3 (7x7) suits range noise of a few
+        hundredths of a millimetre at a 0.3-1 mm pitch.
+    jump_ratio : float
+
+    Returns
+    -------
+    GridNormals
+    """
+    eye = np.asarray(viewpoint_mm, dtype=np.float64)
+    p = np.where(valid[..., None], points_mm.astype(np.float64), 0.0)
+    h, w = valid.shape
+    pitch = angular_pitch(points_mm, eye, valid)
+    rng = np.linalg.norm(p - eye, axis=2)
+    n = np.zeros((h, w))
+    s1 = np.zeros((h, w, 3))
+    s2 = np.zeros((h, w, 3, 3))
+    side = np.zeros((h, w, 4), dtype=np.int32)  # neighbours left, right, up, down
+    r = int(radius_px)
+    pad = r
+    pp = np.pad(p, ((pad, pad), (pad, pad), (0, 0)))
+    vp = np.pad(valid, ((pad, pad), (pad, pad)))
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            q = pp[pad + dv:pad + dv + h, pad + du:pad + du + w]
+            qv = vp[pad + dv:pad + dv + h, pad + du:pad + du + w] & valid
+            d = q - p
+            limit = jump_ratio * pitch * rng * max(abs(dv), abs(du), 1)
+            use = qv & (np.linalg.norm(d, axis=2) <= limit)
+            du_ = np.where(use[..., None], d, 0.0)
+            n += use
+            s1 += du_
+            s2 += du_[..., :, None] * du_[..., None, :]
+            if du < 0:
+                side[..., 0] += use
+            if du > 0:
+                side[..., 1] += use
+            if dv < 0:
+                side[..., 2] += use
+            if dv > 0:
+                side[..., 3] += use
+    normals = np.full((h, w, 3), np.nan)
+    rms = np.full((h, w), np.nan)
+    ok = valid & (n >= 3)
+    cnt = n[ok][:, None, None]
+    mean = s1[ok] / cnt[:, :, 0]
+    cov = s2[ok] / cnt - mean[:, :, None] * mean[:, None, :]
+    evals, evecs = np.linalg.eigh(cov)
+    nrm = evecs[:, :, 0]
+    to_eye = eye - p[ok]
+    flip = np.einsum("ij,ij->i", nrm, to_eye) < 0
+    nrm[flip] *= -1
+    normals[ok] = nrm
+    rms[ok] = np.sqrt(np.maximum(evals[:, 0], 0.0))
+    full = (2 * r + 1) ** 2
+    reliable = ok & (n >= 0.6 * full) & (side.min(axis=2) >= 0.6 * r * (2 * r + 1))
+    # A pixel of a degenerate (collinear) neighbourhood has no defined plane.
+    deg = np.zeros((h, w), dtype=bool)
+    deg[ok] = evals[:, 1] <= 1e-12
+    reliable &= ~deg
+    return GridNormals(normals, rms, n.astype(np.int64), reliable)

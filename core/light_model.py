@@ -1,0 +1,132 @@
+"""The point light: position P and colour/falloff L(r) (``light.json``).
+
+    L(r) = 1 / (kq r^2 + kl r + kc),   r in mm, per RGB channel.
+
+``light.json`` (format ``"reflectlab.light"``, version 1) is written by
+``reflectlab light-position`` and extended by ``reflectlab light-color``;
+see ``docs/formats.md``.  Unknown keys are kept when a file is extended.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+import numpy as np
+
+from .errors import FormatError
+from .jsonio import atomic_write_json, float_vector, read_document, require
+
+LIGHT_FORMAT = "reflectlab.light"
+LIGHT_VERSION = 1
+PathLike = Union[str, os.PathLike]
+
+
+@dataclass
+class Attenuation:
+    """kq, kl, kc per RGB channel (1/mm^2, 1/mm, 1).
+
+    Attributes
+    ----------
+    kq, kl, kc : (3,) float arrays
+    """
+
+    kq: np.ndarray
+    kl: np.ndarray
+    kc: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.kq = np.asarray(self.kq, dtype=np.float64).reshape(3)
+        self.kl = np.asarray(self.kl, dtype=np.float64).reshape(3)
+        self.kc = np.asarray(self.kc, dtype=np.float64).reshape(3)
+
+    def inverse(self, r_mm) -> np.ndarray:
+        """1 / L(r) = kq r^2 + kl r + kc, shape (..., 3)."""
+        r = np.asarray(r_mm, dtype=np.float64)[..., None]
+        return self.kq * r * r + self.kl * r + self.kc
+
+    def L(self, r_mm) -> np.ndarray:
+        """L(r), the light's colour at distance ``r_mm``, shape (..., 3)."""
+        return 1.0 / self.inverse(r_mm)
+
+    def to_dict(self) -> dict:
+        return {"kq": self.kq.tolist(), "kl": self.kl.tolist(), "kc": self.kc.tolist()}
+
+
+@dataclass
+class Light:
+    """A calibrated point light.
+
+    Attributes
+    ----------
+    position_mm : (3,) array
+    position_covariance_mm2 : (3, 3) array or None
+    attenuation : Attenuation or None (not yet calibrated)
+    document : dict
+        The whole JSON document (details such as per-cylinder fits and
+        residuals), kept so that extending a file loses nothing.
+    """
+
+    position_mm: np.ndarray
+    position_covariance_mm2: Optional[np.ndarray] = None
+    attenuation: Optional[Attenuation] = None
+    document: dict = field(default_factory=dict)
+
+    @property
+    def position_uncertainty_mm(self) -> Optional[np.ndarray]:
+        """1-sigma uncertainty per axis, mm."""
+        if self.position_covariance_mm2 is None:
+            return None
+        return np.sqrt(np.maximum(np.diag(self.position_covariance_mm2), 0.0))
+
+    def require_attenuation(self, path: str = "the light file") -> Attenuation:
+        """The attenuation, or a clear error saying how to get one."""
+        if self.attenuation is None:
+            raise FormatError(
+                f"{path} has a light position but no attenuation: run "
+                "'reflectlab light-color --light LIGHT.json PLATE_SCAN ...' first"
+            )
+        return self.attenuation
+
+    def to_dict(self) -> dict:
+        doc = dict(self.document)
+        doc["format"] = LIGHT_FORMAT
+        doc["version"] = LIGHT_VERSION
+        doc["position_mm"] = np.asarray(self.position_mm, float).tolist()
+        if self.position_covariance_mm2 is not None:
+            doc["position_covariance_mm2"] = np.asarray(self.position_covariance_mm2, float).tolist()
+            doc["position_uncertainty_mm"] = self.position_uncertainty_mm.tolist()
+        if self.attenuation is not None:
+            att = dict(doc.get("attenuation") or {})
+            att.update(self.attenuation.to_dict())
+            doc["attenuation"] = att
+        return doc
+
+    def save(self, path: PathLike) -> None:
+        """Write ``light.json`` atomically."""
+        atomic_write_json(path, self.to_dict())
+
+
+def load_light(path: PathLike) -> Light:
+    """Read ``light.json``.
+
+    Raises
+    ------
+    FormatError
+        For a missing, malformed or newer file.
+    """
+    doc = read_document(path, LIGHT_FORMAT, LIGHT_VERSION, "light file")
+    pos = float_vector(require(doc, "position_mm", path, "light file"), 3, "position_mm", path)
+    cov = doc.get("position_covariance_mm2")
+    if cov is not None:
+        cov = np.asarray(cov, dtype=float)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+            raise FormatError(f"{path}: position_covariance_mm2 must be a 3x3 matrix of numbers")
+    att = None
+    if doc.get("attenuation") is not None:
+        a = doc["attenuation"]
+        if not isinstance(a, dict):
+            raise FormatError(f"{path}: 'attenuation' must be an object with kq, kl, kc")
+        att = Attenuation(*(float_vector(require(a, k, path, "light file attenuation"), 3, f"attenuation.{k}", path)
+                            for k in ("kq", "kl", "kc")))
+    return Light(pos, cov, att, doc)

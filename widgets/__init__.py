@@ -1,0 +1,1 @@
+"""Reusable Qt/VTK views of ReflectLab models (they listen, models emit)."""
