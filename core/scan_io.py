@@ -49,10 +49,17 @@ def load_npy(path: PathLike, what: str) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{what} {path} does not exist")
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic != b"\x93NUMPY":
+        raise FormatError(f"{what} {path} is not a readable .npy file (no NumPy header); save it with numpy.save")
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
-        raise FormatError(f"{what} {path} is not a plain numeric .npy array ({exc})") from None
+        if "pickle" in str(exc).lower():
+            raise FormatError(f"{what} {path} is not a plain numeric .npy array: it holds pickled objects, "
+                              "which ReflectLab never loads; save it with numpy.save from a float array") from None
+        raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
     except (OSError, EOFError) as exc:
         raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
 
