@@ -1,0 +1,164 @@
+"""``reflectlab render``: render a scan's own surface with measured materials (METHOD §6)."""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FormatError
+from ..grid_mesh import mesh_from_grid, normals_from_grid
+from ..imageio import encode_intensity, read_mask, write_png
+from ..jsonio import atomic_write_bytes
+from ..light_model import load_light
+from ..material import load_material
+from ..phong import unit
+from ..render import render_points, render_scene_from_grid
+from ..scan_io import load_scan, npy_bytes
+from .terminal import TerminalProgress
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "render",
+        help="render a scan's surface with materials, direct light and interreflection",
+        description="Render the scan's own mesh seen from its viewpoint with the given materials and light: "
+        "direct light by eq. (1) with shadows plus interreflection (physical reading of METHOD section 6, "
+        "or the paper's eq. (7)). A material with a mask applies to that mask's pixels, one without a mask "
+        "to all remaining pixels; pixels with no material render black.",
+    )
+    p.add_argument("scan", metavar="SCAN", help="scan folder")
+    p.add_argument("--material", action="append", required=True, metavar="MATERIAL.json[:MASK.png]",
+                   help="a material file, optionally with the mask of the pixels it covers (repeatable)")
+    p.add_argument("--light", required=True, metavar="LIGHT.json", help="light file with position and attenuation")
+    p.add_argument("--bounces", type=int, default=1, help="orders of interreflection (default 1)")
+    p.add_argument("--samples", type=int, default=32, help="Monte Carlo samples per pixel (default 32)")
+    p.add_argument("--mode", choices=("physical", "paper"), default="physical",
+                   help="physical reading of METHOD section 6 (default) or the paper's eq. (7)")
+    p.add_argument("--k", type=float, help="eq. (7)'s coefficient k, 1/mm^2 (only with --mode paper; "
+                   "without it the geometric factor cos/(pi d^2) is used)")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("-o", "--output", required=True, metavar="RENDER.png",
+                   help="rendered image, encoded like the scan (encoding, exposure, bit depth)")
+    p.add_argument("--linear-out", metavar="RENDER.npy",
+                   help="also write the linear total intensity as an H x W x 3 float32 .npy")
+    p.set_defaults(func=run)
+
+
+def _split_spec(spec: str):
+    """``material.json[:mask.png]`` -> (material path, mask path or None)."""
+    cut = spec.lower().find(".json:")
+    if cut < 0:
+        return Path(spec), None
+    return Path(spec[:cut + 5]), Path(spec[cut + 6:])
+
+
+def pixel_materials(specs, shape):
+    """Materials and the (H, W) index map they cover, from ``--material`` specs."""
+    materials = []
+    index = np.full(shape, -1, dtype=np.int64)
+    owner = {}
+    unmasked = None
+    for spec in specs:
+        mat_path, mask_path = _split_spec(spec)
+        material = load_material(mat_path)
+        if not material.name:
+            material.name = mat_path.stem
+        i = len(materials)
+        materials.append(material)
+        if mask_path is None:
+            if unmasked is not None:
+                raise FormatError(f"materials {unmasked} and {mat_path} both have no mask; only one material "
+                                  "may cover the remaining pixels: give the others a mask (MATERIAL.json:MASK.png)")
+            unmasked = (i, mat_path)
+            continue
+        mask = read_mask(mask_path, shape, "material mask")
+        clash = mask & (index >= 0)
+        if clash.any():
+            other = owner[int(index[clash][0])]
+            raise FormatError(f"the masks of {other} and {mask_path} overlap in {int(clash.sum())} pixels; "
+                              "a pixel can have only one material")
+        index[mask] = i
+        owner[i] = mask_path
+    if unmasked is not None:
+        index[index < 0] = unmasked[0]
+    return materials, index
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.bounces < 0:
+        raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
+    if args.samples < 1:
+        raise FormatError(f"--samples must be 1 or more, found {args.samples}")
+    if args.k is not None and args.mode != "paper":
+        raise FormatError("--k is the coefficient of the paper's eq. (7): use it with --mode paper")
+    if args.mode == "paper" and args.bounces > 1:
+        raise FormatError("--mode paper is the paper's single-bounce eq. (7): use --bounces 0 or 1, "
+                          "or --mode physical for more bounces")
+    if not str(args.output).lower().endswith(".png"):
+        raise FormatError(f"the output {args.output} must be a .png file")
+    scan = load_scan(args.scan)
+    light = load_light(args.light)
+    attenuation = light.require_attenuation(args.light)
+    materials, index = pixel_materials(args.material, scan.shape)
+
+    t0 = time.perf_counter()
+    valid = scan.valid()
+    eye = scan.viewpoint_mm
+    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    gn = normals_from_grid(scan.points_mm, valid, eye)
+    if len(mesh.faces) == 0:
+        raise FormatError(f"scan {args.scan} has no surface to render (no neighbouring measured pixels)")
+    pv = mesh.pixel_of_vertex
+    vn = gn.normals[pv[:, 0], pv[:, 1]]
+    missing = ~np.isfinite(vn).all(axis=1)
+    if missing.any():
+        # Pixels without a plane fit take the mean of their faces' normals, facing E.
+        tri = mesh.vertices_mm[mesh.faces]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        acc = np.zeros_like(mesh.vertices_mm)
+        for c in range(3):
+            np.add.at(acc, mesh.faces[:, c], fn)
+        acc = unit(acc)
+        flip = np.einsum("ij,ij->i", acc, eye - mesh.vertices_mm) < 0
+        acc[flip] *= -1
+        vn[missing] = acc[missing]
+    has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
+    vertex_material = index[pv[:, 0], pv[:, 1]]
+    vertex_material[~has_normal] = -1
+    face_material = vertex_material[mesh.faces[:, 0]]
+    rms = gn.plane_rms_mm[valid]
+    rms = rms[np.isfinite(rms)]
+    lift = 3.0 * float(np.median(rms)) if rms.size else 0.0
+    extent = float(np.max(np.ptp(mesh.vertices_mm, axis=0)))
+    epsilon = max(1e-3, 2e-5 * extent, lift)
+    scene = render_scene_from_grid(mesh, vn, face_material, materials, light.position_mm, attenuation, epsilon)
+    with TerminalProgress("render") as bar:
+        res = render_points(scene, mesh.vertices_mm, vn, vertex_material, eye, bounces=args.bounces,
+                            samples=args.samples, mode=args.mode, k=args.k, seed=args.seed, progress=bar)
+    h, w = scan.shape
+    total = np.zeros((h, w, 3))
+    total[pv[:, 0], pv[:, 1]] = res.total
+    codes = encode_intensity(total * scan.meta.exposure, scan.max_code, scan.meta.encoding)
+    write_png(args.output, codes)
+    if args.linear_out:
+        atomic_write_bytes(args.linear_out, npy_bytes(total.astype(np.float32)))
+    seconds = time.perf_counter() - t0
+    rendered = vertex_material >= 0
+    print(f"rendered {args.output}: {w}x{h} px, {int(rendered.sum())} pixels shaded, mode {args.mode}, "
+          f"{args.bounces} bounce(s) x {args.samples} samples, {seconds:.1f} s "
+          f"({res.rays_cast / max(res.seconds, 1e-9) / 1e6:.2f} M rays/s)")
+    for i, m in enumerate(materials):
+        sel = vertex_material == i
+        if sel.any():
+            d = res.direct[sel].mean(axis=0)
+            ind = res.indirect[sel].mean(axis=0)
+            print(f"  {m.name or i}: {int(sel.sum())} px, mean direct {np.round(d, 4).tolist()}, "
+                  f"mean indirect {np.round(ind, 4).tolist()}")
+        else:
+            print(f"  {m.name or i}: no measured pixels")
+    black = int(valid.sum() - rendered.sum())
+    if black:
+        print(f"  {black} measured pixels have no material (or no normal) and render black")
+    return 0

@@ -1,0 +1,63 @@
+"""``reflectlab synth``: synthesise a digitizer scan from a virtual-lab scene file."""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..resources import scene_path
+from ..scene import load_scene
+from ..synth import save_synth, synthesize
+from .terminal import TerminalProgress
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="synthesise a digitizer scan from a virtual-lab scene file",
+        description="Render a virtual-lab scene as the digitizer would deliver it: the organised point grid "
+        "with range noise and the colour image with direct light, interreflection, sensor noise, "
+        "saturation and quantisation. Writes a scan folder plus the ground truth (labels.png, truth.json, "
+        "direct.npy, indirect.npy).",
+    )
+    p.add_argument("scene", metavar="SCENE", help="scene file (.json) or the name of a shipped scene, e.g. paper_pair")
+    p.add_argument("-o", "--output", required=True, metavar="SCAN_DIR", help="scan folder to write")
+    p.add_argument("--bounces", type=int, help="orders of interreflection (default: the scene's, usually 3)")
+    p.add_argument("--samples", type=int, help="Monte Carlo samples per pixel (default: the scene's)")
+    p.add_argument("--seed", type=int, help="noise and Monte Carlo seed (default: the scene's)")
+    p.set_defaults(func=run)
+
+
+def _resolve(name: str) -> Path:
+    path = Path(name)
+    if path.suffix == ".json" or path.exists() or "/" in name:
+        return path
+    return scene_path(name)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import FormatError
+
+    if args.bounces is not None and args.bounces < 0:
+        raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
+    if args.samples is not None and args.samples < 1:
+        raise FormatError(f"--samples must be 1 or more, found {args.samples}")
+    if args.seed is not None and args.seed < 0:
+        raise FormatError(f"--seed must be a non-negative integer, found {args.seed}")
+    scene = load_scene(_resolve(args.scene))
+    t0 = time.perf_counter()
+    with TerminalProgress("synth") as bar:
+        result = synthesize(scene, bounces=args.bounces, samples=args.samples, seed=args.seed, progress=bar)
+    save_synth(result, args.output)
+    seconds = time.perf_counter() - t0
+    h, w = result.labels.shape
+    print(f"wrote scan {args.output}: {w}x{h} px, {int(result.scan.valid().sum())} measured points, "
+          f"{int(result.scan.saturated().sum())} saturated pixels, {result.truth['bounces']} bounces x "
+          f"{result.truth['samples']} samples, {seconds:.1f} s")
+    for obj in result.truth["objects"]:
+        ratio = np.asarray([np.nan if v is None else v for v in obj["indirect_over_direct"]], float)
+        print(f"  {obj['label']}: {obj['name']:<16} {obj['pixels']:7d} px  indirect/direct = "
+              + ", ".join(f"{100 * r:.1f}%" for r in ratio))
+    return 0

@@ -1,0 +1,664 @@
+"""Rendering with interreflection (METHOD §6): one renderer for scans and the virtual lab.
+
+The renderer shades arbitrary surface points (a camera's first hits, or the
+pixels of a scan) of a triangle mesh lit by one point light.
+
+Direct light
+    Eq. (1) exactly, ``I = L(r) (Rd cos(alpha) + Rs cos(beta)^n)``, with a
+    shadow ray to the light: a point that cannot see P gets no direct light,
+    a term whose cosine is <= 0 is zero.  Noise-free.
+
+Interreflection, physical reading (``mode="physical"``, the default)
+    The BRDF ``f(wi, wo) = (Rd + Rs cos(beta)^n / cos(theta_in)) / pi``
+    reproduces eq. (1) for the point light (whose irradiance is
+    ``pi L(r) cos(alpha)``).  The light reflected at a receiver v0 towards its
+    eye is gathered by Monte Carlo: ``samples`` stratified cosine-weighted
+    directions per receiver (a Fibonacci rank-1 lattice with a per-receiver
+    random rotation: deterministic for a seed), each traced to its first hit
+    x_i.  The radiance leaving x_i towards v0 is eq. (1) at x_i with v0 as the
+    eye, shadow-tested: METHOD §6's ``I_dir(i -> v0)``.  For a
+    cosine-sampled direction the receiver's weight is
+    ``pi f cos(theta_in) / pdf = Rd + Rs cos(beta)^n / cos(theta_in)``
+    (beta from the half-vector of the sampled and the outgoing direction).
+    More bounces continue each path from x_i with one further
+    cosine-sampled direction (path tracing with next-event estimation: every
+    vertex of a path adds its shadow-tested eq. (1) towards the previous
+    vertex), so ``bounce_terms[k]`` is exactly the (k+1)-th order of
+    interreflection.  A hit on the back side of a surface (as oriented by its
+    vertex normals) emits nothing towards the receiver, and so does a face
+    without material (index -1), which still blocks light.
+
+    Light visibility at secondary hits (``secondary_shadows``):
+    ``"exact"`` casts a shadow ray from every secondary hit; ``"vertex"``
+    (the default) casts one shadow ray per mesh vertex once and interpolates
+    that 0/1 visibility barycentrically over each face, which halves the rays
+    of a gather and is exact away from shadow boundaries (within one triangle
+    of them it blurs the edge; on a scan mesh a triangle is one pixel).
+
+Interreflection, the paper's eq. (7) (``mode="paper"``, one bounce)
+    ``I_v0 = k sum_i A_i H_i0 L(r_i)(Rd_i cos a_i + Rs_i cos^n b_i)(Rd_0 cos a_0 + Rs_0 cos^n b_0)``
+    over X = ``samples`` surface points per receiver drawn uniformly by area
+    over the faces that have a material (so ``A_i = 1/D_i = total area / X``);
+    ``H_i0`` is the segment visibility, also zero when the segment leaves
+    either surface from its back side.  With a number ``k`` this is the paper
+    literally (k in 1/mm^2 replaces ``cos(theta'_i) / (pi d_i0^2)``); with
+    ``k=None`` the factor ``cos(theta'_i) / (pi d_i0^2)`` is used per pair,
+    which makes eq. (7) the physical one-bounce term written as an area
+    integral (same expectation as ``mode="physical", bounces=1``, sampled over
+    area instead of over directions).
+
+:class:`RenderResult` summary (``to_dict``)::
+
+    {"points": N, "mode": "physical", "bounces": 1, "samples": 32, "k": null,
+     "secondary_shadows": "vertex", "rays_cast": 12345678, "seconds": 4.2,
+     "rays_per_second": 2.9e6, "mean_direct": [r, g, b], "mean_indirect": [r, g, b]}
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from .errors import Cancelled, GeometryError, ReflectLabError
+from .light_model import Attenuation
+from .material import Material
+from .phong import unit
+from .progress import CancelToken, ProgressFn, check, report, sub_progress
+from .raycast import CHUNK_RAYS, RayCaster
+
+MODES = ("physical", "paper")
+SECONDARY_SHADOWS = ("vertex", "exact")
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+# -- the scene ------------------------------------------------------------
+@dataclass
+class RenderScene:
+    """What the renderer needs: a lit triangle mesh with materials.
+
+    Attributes
+    ----------
+    vertices_mm : (V, 3) float64
+    faces : (F, 3) int64
+    vertex_normals : (V, 3) unit normals for smooth shading (outward / towards
+        the viewer); they also orient each face (its front side).
+    face_material : (F,) int, index into ``materials``; -1 = no material
+        (renders black, emits nothing, still blocks light).
+    materials : list of :class:`~reflectlab.core.material.Material`
+    light_pos : (3,) the point light P, mm.
+    attenuation : :class:`~reflectlab.core.light_model.Attenuation`
+    epsilon_mm : float, optional, self-hit offset of the ray caster.
+    """
+
+    vertices_mm: np.ndarray
+    faces: np.ndarray
+    vertex_normals: np.ndarray
+    face_material: np.ndarray
+    materials: Sequence[Material]
+    light_pos: np.ndarray
+    attenuation: Attenuation
+    epsilon_mm: Optional[float] = None
+    _caster: Optional[RayCaster] = field(default=None, init=False, repr=False)
+    _vertex_vis: Optional[np.ndarray] = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.vertices_mm = np.asarray(self.vertices_mm, dtype=np.float64)
+        self.faces = np.asarray(self.faces, dtype=np.int64)
+        self.vertex_normals = unit(np.nan_to_num(np.asarray(self.vertex_normals, dtype=np.float64)))
+        self.face_material = np.asarray(self.face_material, dtype=np.int64).reshape(-1)
+        self.light_pos = np.asarray(self.light_pos, dtype=np.float64).reshape(3)
+        self.materials = list(self.materials)
+        if self.vertex_normals.shape != self.vertices_mm.shape:
+            raise GeometryError("the render scene needs one normal per vertex")
+        if self.face_material.shape != (len(self.faces),):
+            raise GeometryError("the render scene needs one material index per face")
+        if self.face_material.size and (self.face_material.max() >= len(self.materials)
+                                        or self.face_material.min() < -1):
+            raise GeometryError("a face refers to a material that the render scene does not have")
+        tri = self.vertices_mm[self.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        self.face_area_mm2 = 0.5 * np.linalg.norm(cross, axis=1)
+        fn = unit(cross)
+        # Orient each face by its vertex normals, whatever its winding.
+        flip = np.einsum("ij,ij->i", fn, self.vertex_normals[self.faces].sum(axis=1)) < 0
+        fn[flip] *= -1
+        self.face_normals = fn
+        nm = len(self.materials)
+        # Row nm is the "no material" row: all zeros.
+        self._rd = np.vstack([np.array([m.Rd for m in self.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        self._rs = np.vstack([np.array([m.Rs for m in self.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        self._n = np.append(np.array([m.n for m in self.materials], dtype=np.float64), 0.0)
+
+    @property
+    def caster(self) -> RayCaster:
+        """The :class:`RayCaster` of the mesh (built on first use)."""
+        if self._caster is None:
+            self._caster = RayCaster(self.vertices_mm, self.faces, self.epsilon_mm)
+        return self._caster
+
+    def material_rows(self, material_index: np.ndarray):
+        """Rd (N,3), Rs (N,3), n (N,) for material indices (-1 gives zeros)."""
+        mi = np.asarray(material_index, dtype=np.int64)
+        row = np.where(mi < 0, len(self.materials), mi)
+        return self._rd[row], self._rs[row], self._n[row]
+
+    def shading_normals(self, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Interpolated unit vertex normals at barycentric (u, v) of faces."""
+        vn = self.vertex_normals[self.faces[face]]
+        n = (1.0 - u - v)[:, None] * vn[:, 0] + u[:, None] * vn[:, 1] + v[:, None] * vn[:, 2]
+        n = unit(n)
+        # A degenerate interpolation (opposite vertex normals) falls back to the face normal.
+        bad = ~np.isfinite(n).all(axis=1) | (np.linalg.norm(n, axis=1) < 0.5)
+        if bad.any():
+            n[bad] = self.face_normals[face[bad]]
+        return n
+
+    def vertex_light_visibility(self, progress: Optional[ProgressFn] = None,
+                                cancel: Optional[CancelToken] = None) -> np.ndarray:
+        """(V,) float: 1 where a vertex sees the light, else 0 (cached)."""
+        if self._vertex_vis is None:
+            blocked = self.caster.occluded(self.vertices_mm, self.light_pos, self.vertex_normals,
+                                           progress=progress, cancel=cancel)
+            self._vertex_vis = (~blocked).astype(np.float64)
+        return self._vertex_vis
+
+
+def render_scene_from_grid(grid_mesh, vertex_normals: np.ndarray, face_material: np.ndarray,
+                           materials: Sequence[Material], light_pos, attenuation: Attenuation,
+                           epsilon_mm: Optional[float] = None) -> RenderScene:
+    """A :class:`RenderScene` from a scan's :class:`~reflectlab.core.grid_mesh.GridMesh`.
+
+    Parameters
+    ----------
+    grid_mesh : GridMesh
+    vertex_normals : (V, 3) per-vertex normals (e.g. ``normals_from_grid(...).normals``
+        at ``grid_mesh.pixel_of_vertex``) or (H, W, 3) per-pixel normals.
+    face_material : (F,) material index per face (-1 = none).
+    materials, light_pos, attenuation, epsilon_mm : see :class:`RenderScene`.
+    """
+    vn = np.asarray(vertex_normals, dtype=np.float64)
+    if vn.ndim == 3:
+        pv = grid_mesh.pixel_of_vertex
+        vn = vn[pv[:, 0], pv[:, 1]]
+    return RenderScene(grid_mesh.vertices_mm, grid_mesh.faces, vn, face_material, materials,
+                       light_pos, attenuation, epsilon_mm)
+
+
+# -- results --------------------------------------------------------------
+@dataclass
+class RenderResult:
+    """Per shading point: direct, indirect and total linear intensity.
+
+    Attributes
+    ----------
+    direct, indirect, total : (N, 3) float64
+    bounce_terms : list of (N, 3), the k-th entry is the (k+1)-th order of
+        interreflection (sum = ``indirect``).
+    samples : int, directions (physical) or surface points (paper) per receiver.
+    rays_cast : int, rays traced (first-hit and shadow).
+    seconds : float, wall-clock time.
+    mode, bounces, k, secondary_shadows : the settings used.
+    """
+
+    direct: np.ndarray
+    indirect: np.ndarray
+    total: np.ndarray
+    bounce_terms: list
+    samples: int
+    rays_cast: int
+    seconds: float
+    mode: str = "physical"
+    bounces: int = 1
+    k: Optional[float] = None
+    secondary_shadows: str = "vertex"
+
+    def to_dict(self) -> dict:
+        """JSON summary (no per-point arrays)."""
+        return {
+            "points": int(len(self.total)), "mode": self.mode, "bounces": int(self.bounces),
+            "samples": int(self.samples), "k": self.k, "secondary_shadows": self.secondary_shadows,
+            "rays_cast": int(self.rays_cast), "seconds": float(self.seconds),
+            "rays_per_second": float(self.rays_cast / self.seconds) if self.seconds > 0 else None,
+            "mean_direct": self.direct.mean(axis=0).tolist() if len(self.direct) else [0, 0, 0],
+            "mean_indirect": self.indirect.mean(axis=0).tolist() if len(self.indirect) else [0, 0, 0],
+        }
+
+
+# -- shading helpers -------------------------------------------------------
+def _lobe(cos_beta: np.ndarray, n: np.ndarray) -> np.ndarray:
+    return np.clip(cos_beta, 0.0, 1.0) ** n
+
+
+def _eq1(points, normals, light, eyes, rd, rs, n, attenuation: Attenuation) -> np.ndarray:
+    """Eq. (1) with per-point materials, (N, 3); zero where cos(alpha) <= 0."""
+    to_light = light - points
+    r = np.linalg.norm(to_light, axis=1)
+    l = to_light / r[:, None]
+    v = unit(eyes - points)
+    h = unit(l + v)
+    ca = np.einsum("ij,ij->i", normals, l)
+    cb = np.einsum("ij,ij->i", normals, h)
+    f = rd * np.maximum(ca, 0.0)[:, None] + rs * _lobe(cb, n)[:, None]
+    f[ca <= 0] = 0.0
+    return attenuation.L(r) * f
+
+
+def _frame(n: np.ndarray):
+    """Two unit tangents completing each normal to an orthonormal frame."""
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t = unit(np.cross(n, a))
+    b = np.cross(n, t)
+    return t, b
+
+
+def _local_dirs(n: np.ndarray, cos_t: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    t, b = _frame(n)
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    return (sin_t * np.cos(phi))[:, None] * t + (sin_t * np.sin(phi))[:, None] * b + cos_t[:, None] * n
+
+
+def _lobe_probability(rd: np.ndarray, rs: np.ndarray) -> np.ndarray:
+    """Probability of sampling the specular lobe rather than the cosine, per point."""
+    s = rs.mean(axis=1)
+    d = rd.mean(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = np.where(s > 0, s / (s + d), 0.0)
+    return np.clip(q, 0.0, 0.9)
+
+
+def _sample_brdf(n, wo, rd, rs, ne, u1, u2):
+    """Sample incoming directions for the Phong BRDF; return (wi, weight).
+
+    A one-sample mixture of two strategies, chosen by ``u1`` (so a stratified
+    ``u1`` stays stratified): with probability 1 - q a cosine-weighted
+    direction, with probability q a direction mirrored about a half-vector
+    drawn from ``(n + 1)/(2 pi) cos(beta)^n``.  The weight is the exact
+    estimator ``f cos(theta_in) / p_mix`` times pi, i.e.
+    ``(Rd cos(theta_in) + Rs cos(beta)^n) / (pi p_mix)``; with q = 0 it is
+    ``Rd + Rs cos(beta)^n / cos(theta_in)``.  Sampling the lobe keeps the
+    grazing spikes of ``Rs cos^n / cos(theta_in)`` from turning into
+    fireflies on glossy surfaces (e.g. between touching cylinders).
+    """
+    q = _lobe_probability(rd, rs)
+    use_lobe = u1 < q
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ul = np.where(use_lobe, u1 / np.where(q > 0, q, 1.0), 0.0)
+        uc = np.where(use_lobe, 0.0, (u1 - q) / np.where(q < 1, 1.0 - q, 1.0))
+    phi = 2.0 * np.pi * u2
+    wi = _local_dirs(n, np.sqrt(np.clip(1.0 - uc, 0.0, 1.0)), phi)
+    if use_lobe.any():
+        li = np.flatnonzero(use_lobe)
+        cos_h = np.clip(ul[li], 1e-300, 1.0) ** (1.0 / (ne[li] + 1.0))
+        h = _local_dirs(n[li], cos_h, phi[li])
+        wi[li] = 2.0 * np.einsum("ij,ij->i", wo[li], h)[:, None] * h - wo[li]
+    cos_in = np.einsum("ij,ij->i", n, wi)
+    h = unit(wi + wo)
+    cb = np.clip(np.einsum("ij,ij->i", n, h), 0.0, 1.0)
+    oh = np.abs(np.einsum("ij,ij->i", wo, h))
+    lobe = cb ** ne
+    # cos(beta_h) = u^(1/(n+1)) has the solid-angle density (n+1)/(2 pi) cos^n(beta_h);
+    # mirroring about h maps it to wi with the Jacobian 1 / (4 |wo . h|).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p_lobe = np.where(oh > 0, (ne + 1.0) / (2.0 * np.pi) * lobe / (4.0 * np.where(oh > 0, oh, 1.0)), 0.0)
+    p_mix = (1.0 - q) * np.maximum(cos_in, 0.0) / np.pi + q * p_lobe
+    ok = (cos_in > 0) & (p_mix > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        weight = (rd * np.maximum(cos_in, 0.0)[:, None] + rs * lobe[:, None]) / (np.pi * np.where(ok, p_mix, 1.0))[:, None]
+    weight[~ok] = 0.0
+    return wi, weight
+
+
+def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
+    out = np.zeros((size, 3))
+    for c in range(3):
+        out[:, c] = np.bincount(index, weights=values[:, c], minlength=size)
+    return out
+
+
+# -- the renderer -----------------------------------------------------------
+def render_points(scene: RenderScene, points_mm: np.ndarray, normals: np.ndarray, material_index: np.ndarray,
+                  eye_mm, *, bounces: int = 1, samples: int = 32, mode: str = "physical",
+                  k: Optional[float] = None, seed: int = 0, secondary_shadows: str = "vertex",
+                  threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
+                  cancel: Optional[CancelToken] = None) -> RenderResult:
+    """Render shading points of ``scene`` seen from ``eye_mm``.
+
+    Parameters
+    ----------
+    scene : RenderScene
+    points_mm : (N, 3) surface points (on the scene's mesh).
+    normals : (N, 3) unit normals at the points (towards the eye's side).
+    material_index : (N,) int, index into ``scene.materials``; -1 renders black.
+    eye_mm : (3,) the viewpoint (or (N, 3), one per point).
+    bounces : int >= 0, orders of interreflection (``mode="paper"``: 0 or 1).
+    samples : int >= 1, directions (physical) or surface points (paper) per receiver.
+    mode : ``"physical"`` or ``"paper"`` (see the module docstring).
+    k : float, optional, eq. (7)'s coefficient (paper mode only); None = the
+        geometric factor ``cos(theta'_i) / (pi d^2)``.
+    seed : int, makes the Monte Carlo deterministic.
+    secondary_shadows : ``"vertex"`` or ``"exact"`` (see the module docstring).
+    threads : int, optional, worker threads (Embree releases the GIL); default
+        ``min(2, cpu_count)``.  The result does not depend on it.
+    progress, cancel : see :mod:`reflectlab.core.progress`.
+
+    Returns
+    -------
+    RenderResult
+    """
+    t0 = time.perf_counter()
+    if mode not in MODES:
+        raise ReflectLabError(f"unknown render mode {mode!r}: use physical or paper")
+    if secondary_shadows not in SECONDARY_SHADOWS:
+        raise ReflectLabError(f"unknown secondary_shadows {secondary_shadows!r}: use vertex or exact")
+    bounces = int(bounces)
+    samples = int(samples)
+    if bounces < 0:
+        raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
+    if samples < 1:
+        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+    if mode == "paper" and bounces > 1:
+        raise ReflectLabError("the paper's eq. (7) is a single bounce: use --bounces 1 with --mode paper, "
+                              "or --mode physical for more bounces")
+    if k is not None and mode != "paper":
+        raise ReflectLabError("k is the coefficient of the paper's eq. (7): it needs mode paper")
+    if k is not None and not (np.isfinite(k) and k >= 0):
+        raise ReflectLabError(f"k must be a non-negative number, found {k!r}")
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    nrm = unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    mi = np.asarray(material_index, dtype=np.int64).reshape(-1)
+    npts = len(pts)
+    if nrm.shape != pts.shape or mi.shape != (npts,):
+        raise GeometryError("render_points needs one normal and one material index per point")
+    eye = np.broadcast_to(np.asarray(eye_mm, dtype=np.float64), pts.shape)
+    caster = scene.caster
+    rays_before = caster.rays_cast
+    light = scene.light_pos
+    rd0, rs0, n0 = scene.material_rows(mi)
+    active = (mi >= 0) & np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1) \
+        & (np.linalg.norm(nrm, axis=1) > 0.5)
+
+    # Direct light: eq. (1) with a shadow ray.
+    direct = np.zeros((npts, 3))
+    if active.any():
+        ia = np.flatnonzero(active)
+        d = _eq1(pts[ia], nrm[ia], light, eye[ia], rd0[ia], rs0[ia], n0[ia], scene.attenuation)
+        lit = d.any(axis=1)
+        blocked = caster.occluded(pts[ia[lit]], light, nrm[ia[lit]], cancel=cancel)
+        d[np.flatnonzero(lit)[blocked]] = 0.0
+        direct[ia] = d
+    report(progress, 0.02, "direct light")
+
+    terms = [np.zeros((npts, 3)) for _ in range(bounces)]
+    emits = (scene.face_material >= 0)
+    receivers = np.flatnonzero(active & ((rd0 > 0) | (rs0 > 0)).any(axis=1))
+    if bounces > 0 and receivers.size and emits.any():
+        vis = None
+        if secondary_shadows == "vertex":
+            vis = scene.vertex_light_visibility(cancel=cancel)
+        per_chunk = max(1, CHUNK_RAYS // samples)
+        chunks = [receivers[s:s + per_chunk] for s in range(0, receivers.size, per_chunk)]
+        ctx = _GatherContext(scene, pts, nrm, eye, rd0, rs0, n0, bounces, samples, seed, vis, k, cancel)
+        job: Callable = ctx.paper_chunk if mode == "paper" else ctx.physical_chunk
+        workers = threads if threads is not None else min(2, os.cpu_count() or 1)
+        done = 0
+        with ThreadPoolExecutor(max_workers=max(1, int(workers))) as pool:
+            futures = [pool.submit(job, ci, idx) for ci, idx in enumerate(chunks)]
+            try:
+                for ci, fut in enumerate(futures):
+                    chunk_terms = fut.result()
+                    for b, tb in enumerate(chunk_terms):
+                        terms[b][chunks[ci]] = tb
+                    done += len(chunks[ci])
+                    check(cancel)
+                    report(progress, 0.02 + 0.98 * done / receivers.size,
+                           f"interreflection {done}/{receivers.size}")
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                ctx.abort = True
+                raise
+    indirect = np.sum(terms, axis=0) if terms else np.zeros((npts, 3))
+    report(progress, 1.0, "rendered")
+    return RenderResult(direct, indirect, direct + indirect, terms, samples,
+                        caster.rays_cast - rays_before, time.perf_counter() - t0,
+                        mode, bounces, None if k is None else float(k), secondary_shadows)
+
+
+class _GatherContext:
+    """Shared state of the per-chunk gathers (run in worker threads)."""
+
+    def __init__(self, scene, pts, nrm, eye, rd0, rs0, n0, bounces, samples, seed, vis, k, cancel):
+        self.scene = scene
+        self.caster = scene.caster
+        self.pts, self.nrm, self.eye = pts, nrm, eye
+        self.rd0, self.rs0, self.n0 = rd0, rs0, n0
+        self.bounces, self.samples, self.seed = bounces, samples, int(seed)
+        self.vis, self.k, self.cancel = vis, k, cancel
+        self.abort = False
+
+    def _check(self) -> None:
+        if self.abort:
+            raise Cancelled("cancelled")
+        check(self.cancel)
+
+    def _light_visibility(self, face, u, v, x, n):
+        """Visibility of the light at secondary points, (N,) float."""
+        if self.vis is not None:
+            fv = self.vis[self.scene.faces[face]]
+            return (1.0 - u - v) * fv[:, 0] + u * fv[:, 1] + v * fv[:, 2]
+        to_light = self.scene.light_pos - x
+        lit = np.einsum("ij,ij->i", n, to_light) > 0
+        out = np.zeros(len(x))
+        if lit.any():
+            out[lit] = ~self.caster.occluded(x[lit], self.scene.light_pos, n[lit])
+        return out
+
+    def physical_chunk(self, ci: int, idx: np.ndarray):
+        self._check()
+        sc = self.scene
+        S = self.samples
+        M = len(idx)
+        rng = np.random.default_rng([self.seed, 1, ci])
+        # Stratified cosine-weighted directions: a Fibonacci rank-1 lattice,
+        # rotated by a random shift per receiver (Cranley-Patterson).
+        i = np.arange(S)
+        base = np.stack([(i + 0.5) / S, np.mod(i * _GOLDEN, 1.0)], axis=1)
+        uv = np.mod(base[None, :, :] + rng.random((M, 1, 2)), 1.0).reshape(-1, 2)
+        recv = np.repeat(np.arange(M), S)
+        p0 = self.pts[idx][recv]
+        nr = self.nrm[idx][recv]
+        wo = unit(self.eye[idx][recv] - p0)
+        wi, throughput = _sample_brdf(nr, wo, self.rd0[idx][recv], self.rs0[idx][recv], self.n0[idx][recv],
+                                      uv[:, 0], uv[:, 1])
+        origin = self.caster.lift(p0, nr, wi)
+        prev = p0
+        out = [np.zeros((M, 3)) for _ in range(self.bounces)]
+        for b in range(self.bounces):
+            self._check()
+            hits = self.caster.first_hit(origin, wi)
+            sel = np.flatnonzero(hits.hit)
+            f = hits.face[sel]
+            front = np.einsum("ij,ij->i", sc.face_normals[f], wi[sel]) < 0
+            sel, f = sel[front], f[front]
+            has_mat = sc.face_material[f] >= 0
+            sel, f = sel[has_mat], f[has_mat]
+            if sel.size == 0:
+                break
+            u, v = hits.u[sel], hits.v[sel]
+            x = hits.points[sel]
+            n = sc.shading_normals(f, u, v)
+            rd, rs, ne = sc.material_rows(sc.face_material[f])
+            light_vis = self._light_visibility(f, u, v, x, n)
+            idir = _eq1(x, n, sc.light_pos, prev[sel], rd, rs, ne, sc.attenuation) * light_vis[:, None]
+            out[b] = _sum_by(recv[sel], throughput[sel] * idir, M) / S
+            if b + 1 == self.bounces:
+                break
+            wo_x = -wi[sel]
+            wi_new, w_new = _sample_brdf(n, wo_x, rd, rs, ne, *rng.random((2, sel.size)))
+            throughput = throughput[sel] * w_new
+            keep = throughput.any(axis=1)
+            origin = self.caster.lift(x[keep], n[keep], wi_new[keep])
+            prev, wi, recv, throughput = x[keep], wi_new[keep], recv[sel][keep], throughput[keep]
+            if not keep.any():
+                break
+        return out
+
+    def paper_chunk(self, ci: int, idx: np.ndarray):
+        self._check()
+        sc = self.scene
+        S = self.samples
+        M = len(idx)
+        rng = np.random.default_rng([self.seed, 2, ci])
+        emit = np.flatnonzero(sc.face_material >= 0)
+        area = sc.face_area_mm2[emit]
+        total_area = float(area.sum())
+        cdf = np.cumsum(area) / total_area
+        # Stratified over the area CDF: one sample per stratum of 1/S, jittered.
+        strata = (np.arange(S)[None, :] + rng.random((M, S))) / S
+        f = emit[np.minimum(np.searchsorted(cdf, strata.reshape(-1)), emit.size - 1)]
+        r1, r2 = rng.random((2, M * S))
+        su = np.sqrt(r1)
+        u, v = su * (1.0 - r2), su * r2
+        tri = sc.vertices_mm[sc.faces[f]]
+        x = (1.0 - u - v)[:, None] * tri[:, 0] + u[:, None] * tri[:, 1] + v[:, None] * tri[:, 2]
+        n = sc.shading_normals(f, u, v)
+        recv = np.repeat(np.arange(M), S)
+        p0 = self.pts[idx][recv]
+        n0 = self.nrm[idx][recv]
+        seg = x - p0
+        dist = np.linalg.norm(seg, axis=1)
+        w = seg / np.maximum(dist, 1e-12)[:, None]
+        cos0 = np.einsum("ij,ij->i", n0, w)
+        cosp = -np.einsum("ij,ij->i", n, w)
+        ok = (cos0 > 0) & (np.einsum("ij,ij->i", sc.face_normals[f], w) < 0) & (dist > 3 * self.caster.epsilon_mm)
+        sel = np.flatnonzero(ok)
+        out = np.zeros((M, 3))
+        if sel.size:
+            origin = self.caster.lift(p0[sel], n0[sel], w[sel])
+            target = self.caster.lift(x[sel], n[sel], -w[sel])
+            blocked = self.caster.occluded(origin, target, None)
+            sel = sel[~blocked]
+        if sel.size:
+            rd, rs, ne = sc.material_rows(sc.face_material[f[sel]])
+            light_vis = self._light_visibility(f[sel], u[sel], v[sel], x[sel], n[sel])
+            idir = _eq1(x[sel], n[sel], sc.light_pos, p0[sel], rd, rs, ne, sc.attenuation) * light_vis[:, None]
+            ri = recv[sel]
+            wo = unit(self.eye[idx][ri] - p0[sel])
+            cb0 = np.einsum("ij,ij->i", n0[sel], unit(w[sel] + wo))
+            rcv = self.rd0[idx][ri] * cos0[sel, None] + self.rs0[idx][ri] * _lobe(cb0, self.n0[idx][ri])[:, None]
+            if self.k is None:
+                factor = np.maximum(cosp[sel], 0.0) / (np.pi * dist[sel] ** 2)
+            else:
+                factor = np.full(sel.size, float(self.k))
+            contrib = (total_area / S) * factor[:, None] * rcv * idir
+            out = _sum_by(ri, contrib, M)
+        return [out]
+
+
+# -- views -------------------------------------------------------------------
+@dataclass
+class PinholeCamera:
+    """A pinhole digitizer camera.
+
+    Pixel (u, v) (column, row; rows grow downwards) looks through its centre
+    ``(u + 0.5, v + 0.5)``; the image's up direction is ``up`` projected
+    perpendicular to the viewing direction.
+    """
+
+    eye_mm: np.ndarray
+    look_at_mm: np.ndarray
+    up: np.ndarray
+    width_px: int
+    height_px: int
+    fov_y_deg: float
+
+    def __post_init__(self) -> None:
+        self.eye_mm = np.asarray(self.eye_mm, dtype=np.float64).reshape(3)
+        self.look_at_mm = np.asarray(self.look_at_mm, dtype=np.float64).reshape(3)
+        self.up = np.asarray(self.up, dtype=np.float64).reshape(3)
+
+    @property
+    def focal_px(self) -> float:
+        """Focal length in pixels."""
+        return 0.5 * self.height_px / math.tan(math.radians(self.fov_y_deg) / 2.0)
+
+    def directions(self) -> np.ndarray:
+        """(H, W, 3) unit ray directions of the pixels."""
+        fwd = unit(self.look_at_mm - self.eye_mm)
+        right = unit(np.cross(fwd, self.up))
+        if not np.all(np.isfinite(right)) or np.linalg.norm(right) < 0.5:
+            raise GeometryError("the camera's up vector is parallel to its viewing direction")
+        up = np.cross(right, fwd)
+        f = self.focal_px
+        uu = (np.arange(self.width_px) + 0.5 - 0.5 * self.width_px) / f
+        vv = (np.arange(self.height_px) + 0.5 - 0.5 * self.height_px) / f
+        d = fwd[None, None, :] + uu[None, :, None] * right[None, None, :] - vv[:, None, None] * up[None, None, :]
+        return unit(d)
+
+
+@dataclass
+class ViewRender:
+    """A rendered view.
+
+    Attributes
+    ----------
+    total, direct, indirect : (H, W, 3) float64 linear images (0 where nothing is hit).
+    bounce_images : list of (H, W, 3), one per order of interreflection.
+    hit : (H, W) bool; face : (H, W) int (-1 = miss); t_mm : (H, W) distance along the ray.
+    points_mm, normals : (H, W, 3) exact hit points and shading normals (NaN on a miss).
+    result : the :class:`RenderResult` of the hit pixels.
+    """
+
+    total: np.ndarray
+    direct: np.ndarray
+    indirect: np.ndarray
+    bounce_images: list
+    hit: np.ndarray
+    face: np.ndarray
+    t_mm: np.ndarray
+    points_mm: np.ndarray
+    normals: np.ndarray
+    result: RenderResult
+
+
+def render_view(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 32,
+                mode: str = "physical", k: Optional[float] = None, seed: int = 0,
+                secondary_shadows: str = "vertex", threads: Optional[int] = None,
+                progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> ViewRender:
+    """Render the camera's view of ``scene``: (H, W, 3) total, direct and indirect images.
+
+    The camera's first hits are the shading points (their normals the
+    interpolated vertex normals, flipped to face the camera where it sees a
+    back face).  Other parameters as :func:`render_points`.
+    """
+    h, w = camera.height_px, camera.width_px
+    dirs = camera.directions().reshape(-1, 3)
+    origins = np.broadcast_to(camera.eye_mm, dirs.shape)
+    check(cancel)
+    hits = scene.caster.first_hit(origins, dirs, cancel=cancel)
+    report(progress, 0.02, "camera rays")
+    sel = np.flatnonzero(hits.hit)
+    normals = np.full((h * w, 3), np.nan)
+    n = scene.shading_normals(hits.face[sel], hits.u[sel], hits.v[sel])
+    back = np.einsum("ij,ij->i", n, dirs[sel]) > 0
+    n[back] *= -1
+    normals[sel] = n
+    res = render_points(scene, hits.points[sel], n, scene.face_material[hits.face[sel]], camera.eye_mm,
+                        bounces=bounces, samples=samples, mode=mode, k=k, seed=seed,
+                        secondary_shadows=secondary_shadows, threads=threads,
+                        progress=sub_progress(progress, 0.02, 1.0), cancel=cancel)
+    res.rays_cast += h * w
+
+    def image(values):
+        img = np.zeros((h * w, 3))
+        img[sel] = values
+        return img.reshape(h, w, 3)
+
+    return ViewRender(image(res.total), image(res.direct), image(res.indirect),
+                      [image(t) for t in res.bounce_terms], hits.hit.reshape(h, w), hits.face.reshape(h, w),
+                      hits.t.reshape(h, w), hits.points.reshape(h, w, 3), normals.reshape(h, w, 3), res)
