@@ -1,0 +1,65 @@
+"""``reflectlab light-color``: fit the light's attenuation from white-plate scans (METHOD §4)."""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from ..errors import FormatError
+from ..imageio import read_mask
+from ..light_color import fit_attenuation
+from ..light_model import load_light
+from ..scan_io import load_scan
+from .terminal import TerminalProgress
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "light-color",
+        help="fit the light's colour and attenuation kq, kl, kc from white-plate scans",
+        description="Fit 1/L(r) = kq r^2 + kl r + kc per channel from scans of the white plate (Rd = 1) taken at "
+        "three or more distances from the lamp, and add it to the light file as \"attenuation\" "
+        "(everything already in the light file is kept).",
+    )
+    p.add_argument("--light", required=True, metavar="LIGHT.json", help="light file with the light position")
+    p.add_argument("scans", nargs="+", metavar="PLATE_SCAN", help="scan folders of the white plate")
+    p.add_argument("--region", action="append", metavar="MASK.png",
+                   help="plate region mask: once for every scan, or once per scan in order "
+                        "(default: the dominant plane of each scan)")
+    p.add_argument("--beta-threshold", type=float, default=20.0, metavar="DEG",
+                   help="pixels with beta <= DEG are highlight and excluded (default 20)")
+    p.add_argument("-o", "--output", required=True, metavar="LIGHT.json",
+                   help="light file to write (may be the --light file)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    light = load_light(args.light)
+    scans = [load_scan(s) for s in args.scans]
+    regions = None
+    if args.region:
+        if len(args.region) not in (1, len(scans)):
+            raise FormatError(f"{len(args.region)} --region masks for {len(scans)} plate scans: "
+                              "give one mask for all scans or one per scan")
+        paths = args.region * len(scans) if len(args.region) == 1 else args.region
+        regions = [read_mask(pth, scan.shape, "plate region mask") for pth, scan in zip(paths, scans)]
+    with TerminalProgress("light-color") as bar:
+        fit = fit_attenuation(scans, light.position_mm, regions, beta_t_deg=args.beta_threshold, progress=bar)
+    light.attenuation = fit.attenuation
+    light.document["attenuation"] = fit.to_dict()
+    light.save(args.output)
+    unc = fit.uncertainty
+    print(f"attenuation from {len(scans)} plate scans, {fit.used} pixels, r = {fit.range_mm[0]:.0f}-"
+          f"{fit.range_mm[1]:.0f} mm, {fit.bins} bins of {fit.bin_width_mm:g} mm")
+    print(f"{'':4} {'kq (1/mm^2)':>22} {'kl (1/mm)':>22} {'kc':>20} {'resid %':>8} {'sigma_L %':>9}")
+    for k, name in enumerate("RGB"):
+        a = fit.attenuation
+        print(f"{name:4} {a.kq[k]:11.4e} ±{unc[k, 0]:9.2e} {a.kl[k]:11.4e} ±{unc[k, 1]:9.2e} "
+              f"{a.kc[k]:9.5f} ±{unc[k, 2]:8.2e} {100 * fit.residual_rms_relative[k]:8.3f} "
+              f"{100 * fit.L_relative_uncertainty_max[k]:9.3f}")
+    for i, c in enumerate(fit.per_scan):
+        print(f"  scan {i + 1}: {c['used']} used of {c['region']} (highlight {c['highlight']}, saturated "
+              f"{c['saturated']}, grazing {c['grazing']}, off plane {c['off_plane']}, outliers {c['outlier']}), "
+              f"r = {c['r_range_mm'][0]:.0f}-{c['r_range_mm'][1]:.0f} mm")
+    print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,442 @@
+"""Light-colour calibration from white-plate scans (METHOD §4).
+
+The white plate is the reflectance reference (Rd = (1, 1, 1) by definition).
+Away from its highlight, eq. (1) reduces to ``L(r) = I / cos(alpha)``, so each
+plate scan gives L at the distances r of its pixels; fitting
+
+    1 / L(r) = kq r^2 + kl r + kc        (per RGB channel)
+
+over all scans gives the light's attenuation coefficients.
+
+Steps, per scan
+---------------
+1. The plate region (the given mask, else every measured pixel) is fitted with
+   a plane: RANSAC on a subsample, then least squares on the inliers; the
+   inlier band is 4 robust sigmas of the point-to-plane distances (at least
+   0.05 mm), so the plate's stand, the wall behind and mixed pixels at its rim
+   drop out.  The plate normal is the plane's normal (not per-pixel normals,
+   which carry the range noise), and every point is projected onto the plane.
+2. Pixels are excluded when they are highlight (beta <= beta_t, the same
+   threshold semantics as the reflectance fit), saturated in any channel, or
+   grazing (cos alpha < ``min_cos_alpha``, where a small normal error is a
+   large relative error of cos alpha).
+
+Weighting (and why)
+-------------------
+Sensor noise is roughly constant in intensity (sigma_I), so a pixel's relative
+error of L is sigma_I / I: dark pixels (far, grazing) are noisy, and the fit is
+done in *relative* error of L (equivalently of 1/L), not in absolute 1/L, which
+would let the far, dim pixels (large 1/L) dominate.  Pixels are pooled into
+bins of ``bin_width_mm`` in r (pooling all scans); each bin gives
+``L_b = sum(I cos a) / sum(cos^2 a)`` (the least-squares L of ``I = L cos a``
+within the bin: unbiased, no division by a noisy I) at the matching weighted
+mean distance.  A bin's relative variance is
+``sigma_I^2 / (L_b^2 sum cos^2 a) + floor^2`` with ``floor`` =
+``relative_floor`` (0.2 %): the plate's non-uniformity and the residual model
+and geometry errors do not average out with more pixels, and without the floor a
+bin of thousands of pixels would weigh thousands of times a sparse one, so one
+big, near scan would dominate the curve.  With the floor each populated interval
+of r counts about equally, i.e. the fit is balanced over the distances covered.
+sigma_I is estimated from the per-pixel residuals (1.4826 MAD) after a first
+fit; pixels beyond 5 sigma_I in any channel (dust, shadows of the stand) are
+dropped and the fit repeated.  The covariance is the weighted least-squares
+covariance scaled by the reduced chi-square.
+
+Refusals
+--------
+:class:`~reflectlab.core.errors.CalibrationError` when the data cannot
+determine three coefficients: a scan without usable plate pixels, r_max/r_min
+below ``min_range_ratio`` (1.5), fewer than three distinct plate distances
+(per-scan median r more than 5 % apart), an ill-conditioned normal matrix or an
+L(r) uncertainty above 2 % anywhere in the covered range.  The message says what
+to scan next.
+
+Schema of :meth:`AttenuationFit.to_dict` (the ``"attenuation"`` object of
+``light.json``)::
+
+    {"kq": [r, g, b], "kl": [...], "kc": [...],           # 1/mm^2, 1/mm, 1
+     "uncertainty": {"kq": [...], "kl": [...], "kc": [...]},   # 1 sigma
+     "covariance": [C_r, C_g, C_b],        # 3x3 each, order (kq, kl, kc)
+     "residual_rms_relative": [r, g, b],   # RMS of (L_bin - L_fit)/L_fit
+     "pixel_residual_rms_relative": [...], # the same over single pixels
+     "L_relative_uncertainty_max": [...],  # max over range_mm of sigma_L/L
+     "noise_sigma": [...],                 # sigma_I, linear intensity units
+     "range_mm": [r_min, r_max],
+     "counts": {"used": N, "bins": B, "per_scan": [{...}, ...]},
+     "beta_threshold_deg": 20.0, "bin_width_mm": 5.0,
+     "relative_floor": 0.002, "weighting": "..."}
+
+Each ``per_scan`` entry holds ``region``, ``off_plane``, ``grazing``,
+``highlight``, ``saturated``, ``outlier``, ``used`` (pixel counts; every region
+pixel is in exactly one of the six), ``median_r_mm``, ``r_range_mm``,
+``plane_normal``, ``plane_rms_mm`` and ``scan_id``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .errors import CalibrationError
+from .light_model import Attenuation
+from .phong import shading_geometry, unit
+from .progress import check, report
+from .scan import Scan
+
+WEIGHTING = (
+    "relative error of L per 5 mm bin of r: bin variance sigma_I^2/(L^2 sum cos^2 alpha) "
+    "+ floor^2 (floor 0.2 %), so every covered interval of r counts about equally and no single "
+    "scan dominates; sigma_I (constant sensor noise) from the pixel residuals"
+)
+
+
+@dataclass
+class PlaneFit:
+    """A plane ``normal . x = offset`` (normal towards the viewpoint)."""
+
+    normal: np.ndarray
+    offset_mm: float
+    rms_mm: float
+    inliers: np.ndarray  # bool over the points given
+
+
+@dataclass
+class AttenuationFit:
+    """Result of :func:`fit_attenuation`.
+
+    Attributes
+    ----------
+    attenuation : Attenuation
+        kq, kl, kc per channel.
+    covariance : (3, 3, 3) array
+        Per channel, covariance of (kq, kl, kc).
+    residual_rms_relative : (3,) RMS relative residual of the binned L.
+    pixel_residual_rms_relative : (3,) RMS relative residual over used pixels.
+    L_relative_uncertainty_max : (3,) largest 1-sigma relative error of the
+        fitted L over the covered range.
+    noise_sigma : (3,) sigma_I estimated from the pixel residuals.
+    range_mm : (2,) r covered by used pixels.
+    per_scan : list of dict, counts and plane per scan (see module docstring).
+    used : int, pixels used over all scans.
+    bins : int, r bins used.
+    r_bins_mm, L_bins : bin distances (B,) and L per bin (B, 3), for plots.
+    """
+
+    attenuation: Attenuation
+    covariance: np.ndarray
+    residual_rms_relative: np.ndarray
+    pixel_residual_rms_relative: np.ndarray
+    L_relative_uncertainty_max: np.ndarray
+    noise_sigma: np.ndarray
+    range_mm: np.ndarray
+    per_scan: list
+    used: int
+    bins: int
+    beta_threshold_deg: float
+    bin_width_mm: float
+    relative_floor: float
+    r_bins_mm: np.ndarray = field(repr=False, default=None)
+    L_bins: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def uncertainty(self) -> np.ndarray:
+        """(3 channels, 3 coefficients) 1-sigma of (kq, kl, kc)."""
+        return np.sqrt(np.maximum(np.diagonal(self.covariance, axis1=1, axis2=2), 0.0))
+
+    def to_dict(self) -> dict:
+        unc = self.uncertainty
+        return {
+            **self.attenuation.to_dict(),
+            "uncertainty": {"kq": unc[:, 0].tolist(), "kl": unc[:, 1].tolist(), "kc": unc[:, 2].tolist()},
+            "covariance": self.covariance.tolist(),
+            "residual_rms_relative": self.residual_rms_relative.tolist(),
+            "pixel_residual_rms_relative": self.pixel_residual_rms_relative.tolist(),
+            "L_relative_uncertainty_max": self.L_relative_uncertainty_max.tolist(),
+            "noise_sigma": self.noise_sigma.tolist(),
+            "range_mm": self.range_mm.tolist(),
+            "counts": {"used": int(self.used), "bins": int(self.bins), "per_scan": self.per_scan},
+            "beta_threshold_deg": float(self.beta_threshold_deg),
+            "bin_width_mm": float(self.bin_width_mm),
+            "relative_floor": float(self.relative_floor),
+            "weighting": WEIGHTING,
+        }
+
+
+def fit_plane(points_mm: np.ndarray, viewpoint_mm, tolerance_mm: Optional[float] = None,
+              iterations: int = 200, seed: int = 0) -> PlaneFit:
+    """Robust plane through ``points_mm`` (N, 3): RANSAC, then least squares.
+
+    Parameters
+    ----------
+    tolerance_mm : float, optional
+        RANSAC inlier distance; default 1 % of the points' extent, at least 0.5 mm.
+        The final inlier band is 4 robust sigmas of the residuals (>= 0.05 mm).
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than 3 points or collinear points.
+    """
+    p = np.asarray(points_mm, dtype=np.float64)
+    if p.shape[0] < 3:
+        raise CalibrationError("fewer than 3 plate points: the plate region is empty")
+    rng = np.random.default_rng(seed)
+    sub = p if p.shape[0] <= 3000 else p[rng.choice(p.shape[0], 3000, replace=False)]
+    extent = float(np.linalg.norm(np.ptp(sub, axis=0)))
+    tol = tolerance_mm if tolerance_mm is not None else max(0.5, 0.01 * extent)
+    tri = rng.integers(0, sub.shape[0], size=(iterations, 3))
+    a, b, c = sub[tri[:, 0]], sub[tri[:, 1]], sub[tri[:, 2]]
+    nrm = np.cross(b - a, c - a)
+    ln = np.linalg.norm(nrm, axis=1)
+    good = ln > 1e-9 * max(extent, 1.0) ** 2
+    nrm = nrm[good] / ln[good, None]
+    a = a[good]
+    if nrm.shape[0] == 0:
+        raise CalibrationError("the plate points are collinear: the plate region holds no surface")
+    dist = np.abs(nrm @ sub.T - np.einsum("kj,kj->k", nrm, a)[:, None])
+    counts = (dist <= tol).sum(axis=1)
+    k = int(np.argmax(counts))
+    best_n, best_c = nrm[k], a[k]
+    inl = np.abs((p - best_c) @ best_n) <= tol
+    for _ in range(3):
+        q = p[inl]
+        if q.shape[0] < 3:
+            break
+        ctr = q.mean(axis=0)
+        _, s, vt = np.linalg.svd(q - ctr, full_matrices=False)
+        best_n, best_c = vt[2], ctr
+        res = (p - best_c) @ best_n
+        sigma = 1.4826 * np.median(np.abs(res[inl] - np.median(res[inl])))
+        inl = np.abs(res) <= max(4.0 * sigma, 0.05)
+    n = unit(best_n)
+    if n @ (np.asarray(viewpoint_mm, float) - best_c) < 0:
+        n = -n
+    res = (p - best_c) @ n
+    rms = float(np.sqrt(np.mean(res[inl] ** 2))) if inl.any() else float("nan")
+    return PlaneFit(n, float(n @ best_c), rms, inl)
+
+
+def _round_mm(x: float, step: float = 50.0) -> int:
+    return int(max(step, step * round(x / step)))
+
+
+def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, beta_t_deg: float,
+                 min_cos_alpha: float, index: int):
+    """Usable plate pixels of one scan: (r, cos_a, I) and the counts."""
+    valid = scan.valid()
+    if region is not None:
+        region = np.asarray(region, dtype=bool)
+        if region.shape != valid.shape:
+            raise CalibrationError(
+                f"plate scan {index + 1}: the region mask is {region.shape[1]}x{region.shape[0]} but the scan is "
+                f"{valid.shape[1]}x{valid.shape[0]}: masks must match the scan pixel for pixel")
+        sel = region & valid
+    else:
+        sel = valid
+    counts = {"scan_id": scan.meta.scan_id, "region": int(sel.sum())}
+    if counts["region"] < 3:
+        raise CalibrationError(
+            f"plate scan {index + 1} has no measured plate pixels in its region: "
+            "select the plate (or rescan it so that the digitizer measures it)")
+    pts = scan.points_mm[sel].astype(np.float64)
+    plane = fit_plane(pts, scan.viewpoint_mm)
+    on = plane.inliers
+    # Project onto the plane: the plane carries the shape, the pixel only its place.
+    proj = pts - ((pts @ plane.normal) - plane.offset_mm)[:, None] * plane.normal
+    geo = shading_geometry(proj, np.broadcast_to(plane.normal, proj.shape), light, scan.viewpoint_mm)
+    cos_t = np.cos(np.radians(beta_t_deg))
+    grazing = on & (geo.cos_alpha < min_cos_alpha)
+    highlight = on & ~grazing & (geo.cos_beta >= cos_t)
+    sat = scan.saturated()[sel]
+    saturated = on & ~grazing & ~highlight & sat
+    use = on & ~grazing & ~highlight & ~sat
+    counts.update(off_plane=int((~on).sum()), grazing=int(grazing.sum()), highlight=int(highlight.sum()),
+                  saturated=int(saturated.sum()))
+    if not use.any():
+        worst = max(("grazing", "highlight", "saturated", "off_plane"), key=lambda k: counts[k])
+        remedy = {
+            "grazing": "turn the plate to face the lamp",
+            "highlight": "turn the plate so that the highlight covers only part of it",
+            "saturated": "lower the exposure (or the lamp power) and rescan",
+            "off_plane": "select the plate region (--region) so that the plate is the dominant plane",
+        }[worst]
+        raise CalibrationError(
+            f"plate scan {index + 1} has no usable plate pixels ({counts['region']} in the region: "
+            f"{counts['highlight']} highlight, {counts['saturated']} saturated, {counts['grazing']} grazing, "
+            f"{counts['off_plane']} off the plate plane): {remedy}")
+    intensity = scan.intensity()[sel][use]
+    step = 1.0 / (scan.max_code * float(scan.meta.exposure))
+    counts.update(plane_normal=plane.normal.tolist(), plane_rms_mm=plane.rms_mm)
+    return geo.r_mm[use], geo.cos_alpha[use], intensity, counts, step
+
+
+def _bin_fit(r, ca, intensity, sigma_i, bin_width_mm, floor, r_ref):
+    """Bin pixels by r and fit 1/L = kq r^2 + kl r + kc per channel (relative WLS)."""
+    edges_idx = np.floor((r - r.min()) / bin_width_mm).astype(np.int64)
+    uniq, inv = np.unique(edges_idx, return_inverse=True)
+    nb = uniq.size
+    c2 = ca * ca
+    s_c2 = np.bincount(inv, weights=c2, minlength=nb)
+    r_b = np.bincount(inv, weights=c2 * r, minlength=nb) / s_c2
+    L_b = np.stack([np.bincount(inv, weights=intensity[:, k] * ca, minlength=nb) for k in range(3)], 1) / s_c2[:, None]
+    x = r_b / r_ref
+    A = np.stack([x * x, x, np.ones_like(x)], 1)  # scaled design (kq r_ref^2, kl r_ref, kc)
+    coef = np.zeros((3, 3))
+    cov = np.zeros((3, 3, 3))
+    res_rel = np.zeros(3)
+    cond = 0.0
+    for k in range(3):
+        Lk = np.maximum(L_b[:, k], 1e-300)
+        rel_var = sigma_i[k] ** 2 / (Lk ** 2 * s_c2) + floor ** 2
+        y = 1.0 / Lk
+        q = y.copy()
+        for _ in range(3):
+            # sigma of 1/L is (1/L) * relative sigma; use the model's 1/L once known.
+            w = 1.0 / (np.maximum(q, 1e-300) ** 2 * rel_var)
+            sw = np.sqrt(w)
+            Aw = A * sw[:, None]
+            sol, *_ = np.linalg.lstsq(Aw, y * sw, rcond=None)
+            q = A @ sol
+            if np.any(q <= 0):
+                q = np.where(q > 0, q, y)
+        N = Aw.T @ Aw
+        cond = max(cond, float(np.linalg.cond(N / np.sqrt(np.outer(np.diag(N), np.diag(N))))))
+        resid = (y - q) * sw
+        dof = max(nb - 3, 1)
+        chi2 = float(resid @ resid) / dof
+        covk = np.linalg.pinv(N) * chi2
+        scale = np.array([1.0 / r_ref ** 2, 1.0 / r_ref, 1.0])
+        coef[k] = sol * scale
+        cov[k] = covk * np.outer(scale, scale)
+        res_rel[k] = float(np.sqrt(np.mean(((1.0 / q) - Lk) ** 2 * q ** 2)))
+    return coef, cov, res_rel, r_b, L_b, cond
+
+
+def fit_attenuation(plate_scans: Sequence[Scan], light_position_mm, regions: Optional[Sequence] = None,
+                    beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2, bin_width_mm: float = 5.0,
+                    relative_floor: float = 0.002, min_range_ratio: float = 1.5,
+                    progress=None, cancel=None) -> AttenuationFit:
+    """Fit kq, kl, kc per channel from white-plate scans (METHOD §4).
+
+    Parameters
+    ----------
+    plate_scans : sequence of Scan
+        Scans of the white plate (Rd = 1) at several distances from the lamp.
+    light_position_mm : (3,)
+        The light position P (from ``reflectlab light-position``).
+    regions : sequence of (H, W) bool or None, optional
+        Plate region per scan; ``None`` (or a ``None`` entry) uses every
+        measured pixel and lets the plane fit find the plate.
+    beta_t_deg : float
+        Highlight threshold: pixels with beta <= beta_t are excluded.
+    min_cos_alpha : float
+        Pixels lit more obliquely than this are excluded.
+    bin_width_mm, relative_floor : float
+        Binning and weighting (see the module docstring).
+    min_range_ratio : float
+        Required r_max / r_min over all used pixels.
+
+    Returns
+    -------
+    AttenuationFit
+
+    Raises
+    ------
+    CalibrationError
+        Data that cannot determine three coefficients, with what to scan next.
+    """
+    scans = list(plate_scans)
+    if not scans:
+        raise CalibrationError("no plate scans given: scan the white plate at three or more distances from the lamp")
+    if regions is None:
+        regions = [None] * len(scans)
+    regions = list(regions)
+    if len(regions) != len(scans):
+        raise CalibrationError(f"{len(regions)} plate regions for {len(scans)} plate scans: give one region per scan")
+    if not (0.0 < beta_t_deg < 90.0):
+        raise CalibrationError(f"the highlight threshold must be between 0 and 90 degrees, got {beta_t_deg}")
+    light = np.asarray(light_position_mm, dtype=np.float64).reshape(3)
+    rs, cas, ints, per_scan, steps, medians = [], [], [], [], [], []
+    for i, (scan, reg) in enumerate(zip(scans, regions)):
+        check(cancel)
+        report(progress, 0.8 * i / len(scans), f"plate scan {i + 1}/{len(scans)}")
+        r, ca, inten, counts, step = _scan_pixels(scan, reg, light, beta_t_deg, min_cos_alpha, i)
+        rs.append(r)
+        cas.append(ca)
+        ints.append(inten)
+        per_scan.append(counts)
+        steps.append(step)
+        medians.append(float(np.median(r)))
+    r = np.concatenate(rs)
+    ca = np.concatenate(cas)
+    inten = np.concatenate(ints)
+    scan_of = np.concatenate([np.full(x.size, i) for i, x in enumerate(rs)])
+    r_min, r_max = float(r.min()), float(r.max())
+
+    if r_max / r_min < min_range_ratio:
+        raise CalibrationError(
+            f"the plate scans cover r = {r_min:.0f}-{r_max:.0f} mm only: scan the plate nearer to the lamp "
+            f"(about {_round_mm(0.6 * r_min)} mm) and farther (about {_round_mm(1.6 * r_max)} mm)")
+    distinct = []
+    for m in sorted(medians):
+        if not distinct or m > 1.05 * distinct[-1]:
+            distinct.append(m)
+    if len(distinct) < 3:
+        gaps = np.diff(distinct) if len(distinct) > 1 else np.array([0.0])
+        j = int(np.argmax(gaps))
+        if len(distinct) > 1:
+            mid = np.sqrt(distinct[j] * distinct[j + 1])
+            hint = f"add a scan with the plate about {_round_mm(mid)} mm from the lamp"
+        else:
+            hint = (f"add scans with the plate about {_round_mm(0.6 * r_min)} mm and "
+                    f"{_round_mm(1.6 * r_max)} mm from the lamp")
+        where = ", ".join(f"{d:.0f}" for d in distinct)
+        raise CalibrationError(
+            f"the plate scans show only {len(distinct)} distinct distance(s) from the lamp (r about {where} mm); "
+            f"three coefficients need at least three: {hint}")
+
+    check(cancel)
+    report(progress, 0.85, "fitting the attenuation")
+    r_ref = float(np.median(r))
+    keep = np.ones(r.size, dtype=bool)
+    sigma_i = np.full(3, max(steps) / np.sqrt(12.0))
+    for _ in range(3):
+        coef, cov, res_rel, r_b, L_b, cond = _bin_fit(r[keep], ca[keep], inten[keep], sigma_i, bin_width_mm,
+                                                       relative_floor, r_ref)
+        att = Attenuation(coef[:, 0], coef[:, 1], coef[:, 2])
+        pred = att.L(r) * ca[:, None]
+        e = inten - pred
+        med = np.median(e[keep], axis=0)
+        sigma_i = np.maximum(1.4826 * np.median(np.abs(e[keep] - med), axis=0), max(steps) / np.sqrt(12.0))
+        new_keep = (np.abs(e) <= 5.0 * sigma_i).all(axis=1)
+        if np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    if cond > 1e10:
+        raise CalibrationError(
+            f"the plate scans cannot separate kq, kl and kc (condition number {cond:.1e}): "
+            f"scan the plate at more distances spread over r = {_round_mm(0.6 * r_min)}-{_round_mm(1.6 * r_max)} mm")
+    # Relative uncertainty of L over the covered range: var(1/L) = g^T C g, g = (r^2, r, 1).
+    grid = np.linspace(r_min, r_max, 64)
+    G = np.stack([grid ** 2, grid, np.ones_like(grid)], 1)
+    inv = att.inverse(grid)
+    rel_unc = np.array([np.max(np.sqrt(np.einsum("ij,jk,ik->i", G, cov[k], G)) / inv[:, k]) for k in range(3)])
+    if np.any(~np.isfinite(rel_unc)) or np.any(rel_unc > 0.02):
+        raise CalibrationError(
+            f"the plate scans determine L(r) only to {100 * np.nanmax(rel_unc):.1f} % over r = {r_min:.0f}-"
+            f"{r_max:.0f} mm: add plate scans at more distances in that range, with less noise (higher exposure)")
+    pix_rel = np.sqrt(np.mean((e[keep] / np.maximum(pred[keep], 1e-300)) ** 2 * (ca[keep, None] ** 2), axis=0)
+                      / np.mean(ca[keep] ** 2))
+    for i, counts in enumerate(per_scan):
+        mine = scan_of == i
+        counts["outlier"] = int((mine & ~keep).sum())
+        counts["used"] = int((mine & keep).sum())
+        counts["median_r_mm"] = medians[i]
+        counts["r_range_mm"] = [float(r[mine].min()), float(r[mine].max())]
+    report(progress, 1.0, "attenuation fitted")
+    return AttenuationFit(
+        attenuation=att, covariance=cov, residual_rms_relative=res_rel, pixel_residual_rms_relative=pix_rel,
+        L_relative_uncertainty_max=rel_unc, noise_sigma=sigma_i, range_mm=np.array([r_min, r_max]),
+        per_scan=per_scan, used=int(keep.sum()), bins=int(r_b.size), beta_threshold_deg=float(beta_t_deg),
+        bin_width_mm=float(bin_width_mm), relative_floor=float(relative_floor), r_bins_mm=r_b, L_bins=L_b)
