@@ -1,0 +1,593 @@
+"""The digitizer driver: the host side of the link, over any pyserial URL.
+
+:class:`DigitizerDriver` opens a device path, a pty path, ``socket://host:port``,
+``fault://...`` (see :mod:`.faults`) or any other pyserial URL, speaks the
+protocol of :mod:`.messages`, and fetches scans with the windowed transfer of
+:mod:`.transfer`.  It is synchronous and thread-free: the GUI runs it in a
+worker thread and shows :attr:`DigitizerDriver.state`, which every change
+announces to the listeners as ``listener(state, detail)`` (called from the
+thread running the driver).
+
+Every read has a deadline; every request is retried a bounded number of
+times (with the same request id, so a device that did answer only repeats
+its reply); long operations take ``progress`` and ``cancel``.  When the link
+goes away during a transfer (a read or write fails, or nothing arrives for
+``(retries + 1) * silence_s``), the state becomes ``DISCONNECTED`` at once;
+with ``reconnect_timeout_s > 0`` the driver keeps reopening the port, and
+once the device answers again the transfer resumes with only the byte
+ranges still missing.  The partial transfer is also kept when the caller
+gives up, so a later :meth:`DigitizerDriver.fetch_scan` resumes it.
+
+Example
+-------
+>>> with DigitizerDriver("socket://127.0.0.1:5000") as dz:   # doctest: +SKIP
+...     dz.set_settings({"exposure": 2.0})
+...     scan = dz.acquire(progress=print)
+"""
+from __future__ import annotations
+
+import enum
+import time
+from typing import Callable, Dict, List, Mapping, Optional, Union
+
+import serial
+
+from ..progress import CancelToken, check, report, sub_progress
+from ..scan import Scan
+from .errors import ChecksumError, DeviceError, Disconnected, LinkError, LinkTimeout, NoDeviceError, ProtocolError
+from .messages import (SETTINGS_BY_NAME, Abort, AbortReply, Data, DeviceInfo, DeviceState,
+                       ErrorCode, ErrorReply, GetSettings, Identify, MessageError, Read, ReadDone, SetSettings,
+                       SetSettingsReply, SettingsReply, StartScan, StartScanReply, Status, StatusReply,
+                       decode_message, encode_message)
+from .payload import payload_to_scan
+from .protocol import PROTOCOL_VERSION, Frame, FrameDecoder
+from .transfer import DATA_OVERHEAD, BulkReceiver, TransferStats
+
+#: The device status as STATUS reports it.
+DeviceStatus = StatusReply
+
+
+class LinkState(str, enum.Enum):
+    """What the GUI shows for the link."""
+
+    DISCONNECTED = "disconnected"
+    CONNECTING = "connecting"
+    IDLE = "idle"
+    SCANNING = "scanning"
+    TRANSFERRING = "transferring"
+    ERROR = "error"
+
+
+Listener = Callable[[LinkState, str], None]
+_LINK_ERRORS = (serial.SerialException, OSError)
+
+
+class DigitizerDriver:
+    """Host driver of the digitizer.
+
+    Parameters
+    ----------
+    url : str
+        pyserial port name or URL.
+    baudrate : int
+        Line rate (ignored by ``socket://``); also sets how long a silent line
+        may last before it counts as a stall.
+    timeout_s : float
+        Reply deadline of one request attempt.
+    retries : int
+        Extra attempts per request, and silent periods tolerated in a
+        transfer, before giving up.
+    listener : callable, optional
+        ``listener(state, detail)`` on every state change.
+    chunk : int, optional
+        Fixed DATA chunk length; default adapts to the line's loss rate.
+    max_chunk : int
+        Upper bound of the chunk length (the device's own limit also applies).
+    window_bytes : int
+        Most payload bytes requested and not yet received.
+    silence_s : float, optional
+        Silence that counts as a lost burst; default ``max(0.25, 4 frame times)``.
+    reconnect_timeout_s : float
+        How long a transfer keeps trying to reopen a vanished port (0: give up at once).
+    opener : callable, optional
+        ``opener(url) -> serial-like`` instead of :func:`serial.serial_for_url` (tests).
+    """
+
+    def __init__(self, url: str, *, baudrate: int = 921600, timeout_s: float = 0.5, retries: int = 3,
+                 listener: Optional[Listener] = None, chunk: Optional[int] = None, max_chunk: int = 2048,
+                 window_bytes: int = 65536, silence_s: Optional[float] = None, reconnect_timeout_s: float = 10.0,
+                 opener: Optional[Callable[[str], object]] = None) -> None:
+        self.url = url
+        self.baudrate = int(baudrate)
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.chunk = chunk
+        self.max_chunk = int(max_chunk)
+        self.window_bytes = int(window_bytes)
+        frame_s = (self.max_chunk + DATA_OVERHEAD) * 10.0 / self.baudrate
+        self.silence_s = float(silence_s) if silence_s is not None else max(0.25, 4.0 * frame_s)
+        self.reconnect_timeout_s = float(reconnect_timeout_s)
+        self.poll_s = 0.02
+        self._opener = opener
+        self._listeners: List[Listener] = [listener] if listener else []
+        self._port = None
+        self._decoder = FrameDecoder()
+        self._next_id = 0
+        self._state = LinkState.DISCONNECTED
+        self.device_info: Optional[DeviceInfo] = None
+        self.partial: Optional[BulkReceiver] = None
+        self.last_stats: Optional[TransferStats] = None
+        self.stale_frames = 0
+
+    # -- state --------------------------------------------------------------
+    @property
+    def state(self) -> LinkState:
+        return self._state
+
+    def add_listener(self, listener: Listener) -> None:
+        """Call ``listener(state, detail)`` on every state change."""
+        self._listeners.append(listener)
+
+    def remove_listener(self, listener: Listener) -> None:
+        self._listeners.remove(listener)
+
+    def _set_state(self, state: LinkState, detail: str = "") -> None:
+        if state is self._state:
+            return
+        self._state = state
+        for fn in list(self._listeners):
+            fn(state, detail)
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    # -- port ---------------------------------------------------------------
+    def _open_port(self) -> None:
+        try:
+            if self._opener is not None:
+                port = self._opener(self.url)
+            else:
+                port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.poll_s,
+                                             write_timeout=max(1.0, self.timeout_s))
+        except (ValueError, *_LINK_ERRORS) as exc:
+            raise NoDeviceError(f"cannot open the digitizer port {self.url}: {exc}; check the cable and the "
+                                "port name ('reflectlab ports' lists candidates)") from None
+        try:
+            port.reset_input_buffer()
+        except _LINK_ERRORS:
+            pass
+        self._port = port
+        self._decoder.reset()
+
+    def _close_port(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except _LINK_ERRORS:
+                pass
+
+    def _lost(self, why: str) -> Disconnected:
+        self._close_port()
+        self._set_state(LinkState.DISCONNECTED, why)
+        return Disconnected(f"digitizer at {self.url} disconnected: {why}")
+
+    def _write(self, data: bytes) -> None:
+        if self._port is None:
+            raise self._lost("the port is not open")
+        try:
+            self._port.write(data)
+        except _LINK_ERRORS as exc:
+            raise self._lost(f"write failed ({exc})") from None
+
+    def _read_frames(self, timeout_s: float) -> List[Frame]:
+        """Frames arriving within ``timeout_s`` (returns as soon as one is complete)."""
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            if self._port is None:
+                raise self._lost("the port is not open")
+            try:
+                data = self._port.read(self._port.in_waiting or 1)
+            except _LINK_ERRORS as exc:
+                raise self._lost(f"read failed ({exc})") from None
+            if data:
+                frames = self._decoder.feed(data)
+                if frames:
+                    return frames
+            if time.monotonic() >= deadline:
+                return []
+
+    def _new_id(self) -> int:
+        self._next_id = self._next_id % 0xFFFF + 1
+        return self._next_id
+
+    def _transact(self, message, expect, timeout_s: Optional[float] = None, retries: Optional[int] = None):
+        """Send ``message``, return its reply of class ``expect``; retry with the same id."""
+        rid = self._new_id()
+        wire = encode_message(message, rid)
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        attempts = 1 + (self.retries if retries is None else retries)
+        for _ in range(attempts):
+            self._write(wire)
+            deadline = time.monotonic() + timeout_s
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                for frame in self._read_frames(left):
+                    if frame.request_id != rid:
+                        self.stale_frames += 1
+                        continue
+                    try:
+                        reply = decode_message(frame)
+                    except MessageError as exc:
+                        raise ProtocolError(f"digitizer at {self.url} sent a malformed reply: {exc}") from None
+                    if isinstance(reply, ErrorReply):
+                        raise _device_error(reply, type(message).__name__)
+                    if isinstance(reply, expect):
+                        return reply
+                    self.stale_frames += 1
+        name = type(message).__name__.upper()
+        raise LinkTimeout(f"digitizer at {self.url} did not answer {name} ({attempts} attempts, "
+                          f"{timeout_s:g} s each)")
+
+    # -- connection ---------------------------------------------------------
+    def connect(self) -> DeviceInfo:
+        """Open the port and do the versioned handshake; return the device's identity.
+
+        Raises
+        ------
+        NoDeviceError
+            If the port cannot be opened or nothing answers IDENTIFY.
+        ProtocolError
+            If the device speaks another protocol version.
+        """
+        self._set_state(LinkState.CONNECTING, self.url)
+        try:
+            if self._port is None:
+                self._open_port()
+            info = self._handshake()
+        except LinkTimeout:
+            self._close_port()
+            self._set_state(LinkState.DISCONNECTED, "no answer")
+            raise NoDeviceError(f"no digitizer answering at {self.url}: IDENTIFY got no reply in "
+                                f"{self.retries + 1} attempts of {self.timeout_s:g} s; check that the device is "
+                                "on, the port and the baud rate") from None
+        except NoDeviceError:
+            self._set_state(LinkState.DISCONNECTED, "cannot open the port")
+            raise
+        except (ProtocolError, DeviceError) as exc:
+            self._close_port()
+            self._set_state(LinkState.ERROR, str(exc))
+            raise
+        return info
+
+    def _handshake(self) -> DeviceInfo:
+        info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo)
+        if info.protocol_version != PROTOCOL_VERSION:
+            raise ProtocolError(f"digitizer at {self.url} speaks protocol {info.protocol_version}; this driver "
+                                f"speaks {PROTOCOL_VERSION}; update the driver or the device firmware")
+        self.device_info = info
+        status = self._transact(Status(), StatusReply)
+        self._set_state(LinkState.SCANNING if status.state is DeviceState.SCANNING else
+                        LinkState.ERROR if status.state is DeviceState.ERROR else LinkState.IDLE,
+                        status.state.name.lower())
+        return info
+
+    def close(self) -> None:
+        """Close the port (a partial transfer is kept for a later resume)."""
+        self._close_port()
+        self._set_state(LinkState.DISCONNECTED, "closed")
+
+    def __enter__(self) -> "DigitizerDriver":
+        self.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def reconnect(self, timeout_s: Optional[float] = None, cancel: Optional[CancelToken] = None) -> DeviceInfo:
+        """Reopen the port until the device answers again (or ``timeout_s`` passes).
+
+        Raises
+        ------
+        Disconnected
+            If the device did not come back in time.
+        """
+        timeout_s = self.reconnect_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        last = "no attempt"
+        while True:
+            check(cancel)
+            self._close_port()
+            self._set_state(LinkState.CONNECTING, f"reconnecting to {self.url}")
+            try:
+                self._open_port()
+                info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo, timeout_s=min(self.timeout_s, 0.3),
+                                      retries=0)
+                self.device_info = info
+                self._set_state(LinkState.IDLE, "reconnected")
+                return info
+            except (NoDeviceError, LinkTimeout, Disconnected) as exc:
+                last = str(exc)
+                self._close_port()
+                self._set_state(LinkState.DISCONNECTED, "waiting for the device")
+            if time.monotonic() >= deadline:
+                raise Disconnected(f"digitizer at {self.url} did not come back within {timeout_s:g} s ({last})")
+            time.sleep(0.2)
+
+    def _require_open(self) -> None:
+        if self._port is None:
+            raise LinkError(f"the digitizer at {self.url} is not connected; call connect() first")
+
+    # -- commands -----------------------------------------------------------
+    def identify(self) -> DeviceInfo:
+        """IDENTIFY: model, serial number, firmware, protocol version, capabilities."""
+        self._require_open()
+        self.device_info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo)
+        return self.device_info
+
+    def get_settings(self) -> Dict[str, float]:
+        """GET_SETTINGS: every setting by name (values as the device holds them, float32)."""
+        self._require_open()
+        return self._transact(GetSettings(), SettingsReply).named()
+
+    def set_settings(self, settings: Mapping[str, Union[float, str]]) -> Dict[str, float]:
+        """SET_SETTINGS: change some settings; return all of them after the change.
+
+        Values may be numbers or, for choice settings, names (``scan_mode="fast"``).
+        Raises :class:`DeviceError` if the device refuses (busy, out of range).
+        """
+        self._require_open()
+        values = encode_settings(settings)
+        return self._transact(SetSettings(values), SetSettingsReply).named()
+
+    def status(self) -> DeviceStatus:
+        """STATUS: device state, scan progress, the buffered scan's number/size/SHA-256, last error."""
+        self._require_open()
+        return self._transact(Status(), StatusReply)
+
+    def start_scan(self) -> StartScanReply:
+        """START_SCAN: begin a scan; the device is busy for ``duration_ms``."""
+        self._require_open()
+        reply = self._transact(StartScan(), StartScanReply)
+        self._set_state(LinkState.SCANNING, f"scan {reply.scan_number}")
+        return reply
+
+    def abort(self) -> DeviceState:
+        """ABORT: stop a running scan and drop queued reads (a finished scan stays)."""
+        self._require_open()
+        state = self._transact(Abort(), AbortReply).state
+        self._drain()
+        self._set_state(LinkState.IDLE, "aborted")
+        return state
+
+    def _drain(self, quiet_s: float = 0.05) -> None:
+        """Discard frames still in flight until the line is quiet."""
+        while self._read_frames(quiet_s):
+            self.stale_frames += 1
+
+    def wait_for_scan(self, progress=None, cancel: Optional[CancelToken] = None,
+                      timeout_s: float = 600.0) -> DeviceStatus:
+        """Poll STATUS until the scan is READY; return that status.
+
+        Cancelling aborts the scan on the device.  Raises :class:`DeviceError`
+        if the scan failed, :class:`LinkError` if it was aborted.
+        """
+        self._require_open()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if cancel is not None and cancel.cancelled:
+                self._abort_quietly()
+                check(cancel)
+            st = self._transact(Status(), StatusReply)
+            if st.state is DeviceState.READY:
+                report(progress, 1.0, "scan ready")
+                self._set_state(LinkState.IDLE, "scan ready")
+                return st
+            if st.state is DeviceState.ERROR:
+                self._set_state(LinkState.ERROR, st.error_text)
+                raise DeviceError(f"the digitizer reports a failed scan: {st.error_text} "
+                                  f"(code {st.error_code} {_code_name(st.error_code)})",
+                                  st.error_code, _code_name(st.error_code), st.error_text)
+            if st.state is DeviceState.IDLE:
+                self._set_state(LinkState.IDLE, "no scan")
+                raise LinkError("the digitizer is idle: the scan was aborted on the device; start it again")
+            self._set_state(LinkState.SCANNING, f"{st.progress_pct}%")
+            report(progress, st.progress_pct / 100.0, f"scanning {st.progress_pct}%")
+            if time.monotonic() > deadline:
+                raise LinkTimeout(f"the scan did not finish within {timeout_s:g} s")
+            time.sleep(0.1)
+
+    def _abort_quietly(self) -> None:
+        try:
+            self.abort()
+        except LinkError:
+            pass
+
+    # -- bulk transfer ------------------------------------------------------
+    def fetch_scan(self, progress=None, cancel: Optional[CancelToken] = None) -> Scan:
+        """Read the scan in the device's buffer; resume a kept partial transfer of it.
+
+        Raises
+        ------
+        DeviceError
+            If the device holds no scan (``NO_SCAN``) or refuses a read.
+        ChecksumError
+            If the whole-scan SHA-256 fails ``retries + 1`` times.
+        Disconnected
+            If the link went away and did not come back within ``reconnect_timeout_s``.
+        Cancelled
+            Through ``cancel``; the partial transfer is kept.
+        """
+        self._require_open()
+        st = self._transact(Status(), StatusReply)
+        if st.state is not DeviceState.READY or st.scan_size == 0:
+            raise DeviceError(f"the digitizer holds no finished scan (state {st.state.name.lower()}); "
+                              "start a scan first", int(ErrorCode.NO_SCAN), "NO_SCAN", "no scan in the buffer")
+        rx = self.partial
+        if rx is None or not rx.matches(st.scan_number, st.scan_size, st.scan_sha256):
+            info = self.device_info
+            rx = BulkReceiver(st.scan_number, st.scan_size, st.scan_sha256,
+                              max_chunk=min(self.max_chunk, info.max_chunk if info else self.max_chunk),
+                              max_queue=info.max_queue if info else 4, chunk=self.chunk,
+                              window_bytes=self.window_bytes)
+            self.partial = rx
+        self.last_stats = rx.stats
+        payload = self._run_transfer(rx, progress, cancel)
+        self.partial = None
+        self._set_state(LinkState.IDLE, "scan received")
+        return payload_to_scan(payload)
+
+    def _run_transfer(self, rx: BulkReceiver, progress, cancel) -> bytes:
+        self._set_state(LinkState.TRANSFERRING, f"scan {rx.scan_number}: {rx.size} bytes")
+        t0 = time.monotonic()
+        last_rx = last_ask = time.monotonic()
+        checksum_attempts = 0
+        last_report = -1.0
+        while True:
+            if cancel is not None and cancel.cancelled:
+                self._abort_quietly()
+                check(cancel)
+            try:
+                for offset, length, chunk in rx.plan():
+                    rid = self._new_id()
+                    self._write(encode_message(Read(rx.scan_number, offset, length, chunk), rid))
+                    rx.sent(rid, offset, length, chunk)
+                frames = self._read_frames(self.poll_s)
+            except Disconnected:
+                self._resume_after_loss(rx, cancel)
+                last_rx = last_ask = time.monotonic()
+                continue
+            now = time.monotonic()
+            if frames:
+                last_rx = last_ask = now
+            for frame in frames:
+                self._on_transfer_frame(rx, frame)
+            quiet = now - last_rx
+            if not frames and quiet > (self.retries + 1) * self.silence_s:
+                try:
+                    raise self._lost(f"no data for {quiet:.1f} s")
+                except Disconnected:
+                    self._resume_after_loss(rx, cancel)
+                    last_rx = last_ask = time.monotonic()
+                    continue
+            # What is outstanding should stream in at the line rate; if nothing came for
+            # twice that long (a lost request, a lost tail), ask again; a long silence
+            # repeats this every silence_s until the link counts as lost.
+            if not frames and rx.outstanding:
+                due = 2.0 * rx.in_flight_wire_bytes() * 10.0 / self.baudrate + 0.05
+                if now - last_ask > min(due, self.silence_s):
+                    last_ask = now
+                    rx.on_silence()
+            if rx.fraction - last_report >= 0.002 or rx.complete:
+                last_report = rx.fraction
+                report(progress, rx.fraction, f"{rx.received.total}/{rx.size} bytes")
+            if rx.complete:
+                if rx.verify():
+                    rx.stats.elapsed_s = time.monotonic() - t0
+                    return bytes(rx.buffer)
+                checksum_attempts += 1
+                if checksum_attempts > self.retries:
+                    self._set_state(LinkState.ERROR, "checksum failure")
+                    self.partial = None
+                    raise ChecksumError(f"scan {rx.scan_number} from {self.url} failed its SHA-256 check "
+                                        f"{checksum_attempts} times; the device's scan memory or the link is "
+                                        "faulty: rescan, and check the cable")
+                self._drain()
+                rx.restart()
+
+    def _on_transfer_frame(self, rx: BulkReceiver, frame: Frame) -> None:
+        try:
+            msg = decode_message(frame)
+        except MessageError:
+            self.stale_frames += 1
+            return
+        if isinstance(msg, Data):
+            rx.on_data(frame.request_id, msg.offset, msg.data)
+        elif isinstance(msg, ReadDone):
+            rx.on_done(frame.request_id, msg.end_offset)
+        elif isinstance(msg, ErrorReply):
+            if msg.code in (ErrorCode.QUEUE_FULL, ErrorCode.BUSY):
+                rx.on_rejected(frame.request_id)
+            else:
+                self.partial = None if msg.code in (ErrorCode.NO_SCAN, ErrorCode.STALE_SCAN) else self.partial
+                self._set_state(LinkState.ERROR, msg.text)
+                raise _device_error(msg, "READ")
+        else:
+            self.stale_frames += 1
+
+    def _resume_after_loss(self, rx: BulkReceiver, cancel) -> None:
+        """The link is gone (state already DISCONNECTED): reopen, check the scan, continue."""
+        if self.reconnect_timeout_s <= 0:
+            raise Disconnected(f"digitizer at {self.url} disconnected during the transfer; "
+                               f"{rx.received.total} of {rx.size} bytes are kept, fetch again to resume")
+        try:
+            self.reconnect(cancel=cancel)
+        except Disconnected as exc:
+            raise Disconnected(f"{exc}; {rx.received.total} of {rx.size} bytes are kept, fetch again to "
+                               "resume") from None
+        st = self._transact(Status(), StatusReply)
+        if not rx.matches(st.scan_number, st.scan_size, st.scan_sha256) or st.state is not DeviceState.READY:
+            self.partial = None
+            raise LinkError(f"after reconnecting, the digitizer no longer holds scan {rx.scan_number}; "
+                            "start a new scan")
+        # flush reads the device may still have queued from before (a finished scan stays)
+        self._transact(Abort(), AbortReply)
+        self._drain()
+        rx.new_link()
+        self._set_state(LinkState.TRANSFERRING, f"resuming at {rx.received.total}/{rx.size} bytes")
+
+    def acquire(self, settings: Optional[Mapping[str, Union[float, str]]] = None, progress=None,
+                cancel: Optional[CancelToken] = None, scan_timeout_s: float = 600.0) -> Scan:
+        """Connect if needed, apply ``settings``, scan, wait and fetch: one scan.
+
+        Progress: 0..0.1 scanning, 0.1..1 transfer.
+        """
+        if self._port is None:
+            self.connect()
+        if settings:
+            self.set_settings(settings)
+        self.start_scan()
+        self.wait_for_scan(progress=sub_progress(progress, 0.0, 0.1), cancel=cancel, timeout_s=scan_timeout_s)
+        return self.fetch_scan(progress=sub_progress(progress, 0.1, 1.0), cancel=cancel)
+
+
+def encode_settings(settings: Mapping[str, Union[float, str]]) -> Dict[int, float]:
+    """Setting names and values -> wire ids and float32 values; checks them first.
+
+    Raises
+    ------
+    LinkError
+        Naming an unknown setting or a value out of range.
+    """
+    out: Dict[int, float] = {}
+    for name, value in settings.items():
+        spec = SETTINGS_BY_NAME.get(name)
+        if spec is None:
+            raise LinkError(f"unknown digitizer setting {name!r}; known: {', '.join(SETTINGS_BY_NAME)}")
+        try:
+            v = spec.parse(value) if isinstance(value, str) else float(value)
+        except ValueError as exc:
+            raise LinkError(str(exc)) from None
+        why = spec.check(v)
+        if why:
+            raise LinkError(f"digitizer setting {why}")
+        out[spec.id] = v
+    return out
+
+
+def _code_name(code: int) -> str:
+    try:
+        return ErrorCode(code).name
+    except ValueError:
+        return f"code {code}"
+
+
+def _device_error(reply: ErrorReply, what: str) -> DeviceError:
+    return DeviceError(f"the digitizer refused {what.upper()}: {reply.text} (error {reply.code} {reply.code_name})",
+                       reply.code, reply.code_name, reply.text)
+
+
+__all__ = ["DigitizerDriver", "LinkState", "DeviceStatus", "encode_settings"]

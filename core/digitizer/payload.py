@@ -1,0 +1,128 @@
+"""The scan payload: how a :class:`~reflectlab.core.scan.Scan` travels over the link.
+
+The payload is one byte string, read by offset with READ and checked as a
+whole with its SHA-256 (reported by STATUS).  It is deterministic: the same
+scan always gives the same bytes, and decoding gives arrays bit-identical to
+the ones encoded (NaN bit patterns included)::
+
+    offset  size  field
+    0       8     magic  b"RLSCAN\\x00\\x01" (format name, NUL, payload version 1)
+    8       4     header_len  u32le
+    12      H     header: UTF-8 JSON, keys sorted, no spaces
+    12+H    ...   sections in the order the header lists them
+
+    header = {"height": H, "width": W, "image_dtype": "uint8"|"uint16",
+              "viewpoint_mm": [x, y, z], "meta": {ScanMeta fields},
+              "sections": [["points", offset, length], ["image", ...], ["mask", ...]]}
+
+    points  H*W*3 float32 little endian, row-major [v, u, xyz], mm, NaN = not measured
+    image   H*W*3 uint8, or uint16 little endian, row-major [v, u, rgb]
+    mask    H*W uint8 0/1 (only when the scan has a mask)
+
+Section offsets count from the start of the payload.  Floats in the JSON
+header are written with Python's shortest round-trip repr, so the float64
+viewpoint and exposure come back exactly.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import struct
+from typing import Tuple
+
+import numpy as np
+
+from ..errors import FormatError
+from ..jsonio import to_jsonable
+from ..scan import Scan, ScanMeta
+
+MAGIC = b"RLSCAN\x00\x01"
+_LEN = struct.Struct("<I")
+
+
+def scan_to_payload(scan: Scan) -> bytes:
+    """Serialise ``scan`` to the link's payload bytes."""
+    h, w = scan.shape
+    points = np.ascontiguousarray(scan.points_mm, dtype="<f4").tobytes()
+    dtype = "uint8" if scan.image.dtype == np.uint8 else "uint16"
+    image = np.ascontiguousarray(scan.image, dtype="u1" if dtype == "uint8" else "<u2").tobytes()
+    sections = [("points", points), ("image", image)]
+    if scan.mask is not None:
+        sections.append(("mask", np.ascontiguousarray(scan.mask, dtype=np.uint8).tobytes()))
+    m = scan.meta
+    meta = {"device": m.device, "serial_number": m.serial_number, "acquired_utc": m.acquired_utc,
+            "encoding": m.encoding, "saturation_level": int(m.saturation_level), "exposure": float(m.exposure),
+            "scan_id": m.scan_id, "extra": to_jsonable(m.extra)}
+    # The header holds the section offsets, which depend on the header's own
+    # length: lay the sections out relative to the header end first, then fix up.
+    rel, pos = [], 0
+    for name, data in sections:
+        rel.append([name, pos, len(data)])
+        pos += len(data)
+    header = b""
+    for _ in range(4):
+        base = len(MAGIC) + _LEN.size + len(header)
+        doc = {"height": h, "width": w, "image_dtype": dtype, "viewpoint_mm": [float(x) for x in scan.viewpoint_mm],
+               "meta": meta, "sections": [[n, base + o, L] for n, o, L in rel]}
+        new = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False).encode("utf-8")
+        settled = len(new) == len(header)
+        header = new
+        if settled:
+            break
+    return b"".join([MAGIC, _LEN.pack(len(header)), header] + [data for _, data in sections])
+
+
+def payload_sha256(payload: bytes) -> bytes:
+    """The 32-byte SHA-256 digest the device reports for ``payload``."""
+    return hashlib.sha256(payload).digest()
+
+
+def payload_to_scan(payload: bytes) -> Scan:
+    """Rebuild the :class:`Scan` from payload bytes.
+
+    Raises
+    ------
+    FormatError
+        If the bytes are not a scan payload of a known version.
+    """
+    header, sections = _split(payload)
+    try:
+        h, w = int(header["height"]), int(header["width"])
+        dtype = {"uint8": np.dtype("u1"), "uint16": np.dtype("<u2")}[header["image_dtype"]]
+        meta_doc = header["meta"]
+        points = np.frombuffer(sections["points"], dtype="<f4").reshape(h, w, 3).astype(np.float32)
+        image = np.frombuffer(sections["image"], dtype=dtype).reshape(h, w, 3)
+        image = image.astype(np.uint8 if dtype.itemsize == 1 else np.uint16)
+        mask = None
+        if "mask" in sections:
+            mask = np.frombuffer(sections["mask"], dtype=np.uint8).reshape(h, w).astype(bool)
+        meta = ScanMeta(device=str(meta_doc["device"]), serial_number=str(meta_doc["serial_number"]),
+                        acquired_utc=str(meta_doc["acquired_utc"]), encoding=str(meta_doc["encoding"]),
+                        saturation_level=int(meta_doc["saturation_level"]), exposure=float(meta_doc["exposure"]),
+                        scan_id=str(meta_doc["scan_id"]), extra=dict(meta_doc.get("extra") or {}))
+        viewpoint = np.asarray(header["viewpoint_mm"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"scan payload header is inconsistent with its sections ({exc})") from None
+    return Scan(points_mm=points, image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+
+
+def _split(payload: bytes) -> Tuple[dict, dict]:
+    if payload[:len(MAGIC)] != MAGIC:
+        raise FormatError("the received data is not a scan payload (bad magic); the device may speak "
+                          "another payload version")
+    if len(payload) < len(MAGIC) + _LEN.size:
+        raise FormatError("scan payload is truncated before its header")
+    (n,) = _LEN.unpack_from(payload, len(MAGIC))
+    start = len(MAGIC) + _LEN.size
+    if start + n > len(payload):
+        raise FormatError("scan payload is truncated inside its header")
+    try:
+        header = json.loads(payload[start:start + n].decode("utf-8"))
+        sections = {}
+        for name, offset, length in header["sections"]:
+            if offset < start + n or offset + length > len(payload):
+                raise ValueError(f"section {name} at {offset}+{length} is outside the payload")
+            sections[str(name)] = payload[offset:offset + length]
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"scan payload header is malformed ({exc})") from None
+    return header, sections
