@@ -1,0 +1,77 @@
+"""Benchmark: the reflectance fit of a 1e5-pixel region of a 640x480 scan.
+
+Target (issue 2): under 0.5 s for the whole fit (normals, shadow test,
+separation, detection, Rd, n, Rs).  The time is printed beside a baseline
+measured in the same run on the same pixels (one plain numpy pass: I / (L cos
+alpha) from precomputed arrays, repeated 10 times), so that a loaded machine
+shows up as a larger baseline rather than as a false regression.
+
+Run: ``python benchmarks/bench_fit.py``
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from analytic_lab import Cyl, Lab, render  # noqa: E402
+
+from reflectlab.core.light_model import Attenuation, Light  # noqa: E402
+from reflectlab.core.reflectance import FitSettings, fit_prepared, fit_reflectance  # noqa: E402
+from reflectlab.core.separation import prepare_region  # noqa: E402
+
+TARGET_S = 0.5
+
+
+def scene():
+    lab = Lab(width=640, height=480, fov_y_deg=20.0,
+              objects=[Cyl((0, -110, -600), (0, 1, 0), 80, 220, Rd=(0.81, 0.84, 0.88),
+                           Rs=(0.084, 0.192, 0.112), n=103)],
+              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=1)
+    scan, labels, _, _ = render(lab)
+    v, u = np.nonzero(labels == 1)
+    region = np.zeros(labels.shape, bool)
+    region[v[:100_000], u[:100_000]] = True
+    light = Light(np.array(lab.light), None, Attenuation(lab.kq, lab.kl, lab.kc))
+    return scan, region, light
+
+
+def best_of(fn, repeats=3):
+    times = []
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def main() -> int:
+    scan, region, light = scene()
+    n_pix = int(region.sum())
+    t_full, fit = best_of(lambda: fit_reflectance(scan, region, light, FitSettings()))
+    prep = prepare_region(scan, region, light.position_mm, light.attenuation)
+    t_refit, _ = best_of(lambda: fit_prepared(prep, FitSettings(beta_threshold_deg=15.0)))
+    I, L, c = prep.intensity, prep.L, prep.cos_alpha
+
+    def baseline():
+        for _ in range(10):
+            (I / (L * c[:, None])).mean(axis=0)
+
+    t_base, _ = best_of(baseline)
+    print(f"region: {n_pix} pixels of a {scan.shape[1]}x{scan.shape[0]} scan; counts {fit.counts}")
+    print(f"full fit (normals, shadows, separation, detection, Rd, n, Rs): {t_full:.3f} s "
+          f"(target < {TARGET_S} s: {'PASS' if t_full < TARGET_S else 'FAIL'})")
+    print(f"refit on a prepared region (new beta_t): {t_refit:.3f} s")
+    print(f"baseline (10 numpy passes of I/(L cos a) over the same pixels): {t_base:.4f} s; "
+          f"full fit = {t_full / t_base:.0f} x baseline")
+    print(f"Rd {np.round(fit.Rd, 4)}  Rs {np.round(fit.Rs, 4)}  n {fit.n:.1f}")
+    return 0 if t_full < TARGET_S else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
