@@ -280,11 +280,11 @@ SCENE = Path(__file__).resolve().parents[1] / "resources" / "scenes" / "calib_cy
 
 
 def test_virtual_lab_calibration_scene():
-    pytest.importorskip("reflectlab.core.synth")
+    # Full resolution: the acceptance figure is for the digitizer's 640x480 grid.
     from reflectlab.core.scene import load_scene
     from reflectlab.core.synth import synthesize
     assert SCENE.exists()
-    res = synthesize(load_scene(SCENE, {"digitizer": {"width_px": 320, "height_px": 240}}), bounces=0)
+    res = synthesize(load_scene(SCENE), bounces=0)
     P = np.asarray(res.truth["light"]["position_mm"], float)
     masks = [res.labels == i + 1 for i in range(len(res.object_names))]
     out = estimate_light_position(res.scan, masks)
