@@ -110,15 +110,18 @@ class ByteFaults:
     def __init__(self, corrupt: float, drop: float, rng: np.random.Generator) -> None:
         self.corrupt_p = float(corrupt)
         self.drop_p = float(drop)
-        self._rng = rng
-        self._to_corrupt = self._gap(self.corrupt_p)
-        self._to_drop = self._gap(self.drop_p)
+        # one stream of random numbers per kind of draw, so that the outcome does
+        # not depend on how the byte stream is cut into calls
+        streams = rng.bit_generator.seed_seq.spawn(3) if hasattr(rng.bit_generator, "seed_seq") else None
+        self._rngs = {k: np.random.default_rng(s) for k, s in zip(("_to_corrupt", "_to_drop", "value"), streams)}
+        self._to_corrupt = self._gap(self.corrupt_p, "_to_corrupt")
+        self._to_drop = self._gap(self.drop_p, "_to_drop")
         self.corrupted = 0
         self.dropped = 0
         self.bytes_seen = 0
 
-    def _gap(self, p: float) -> int:
-        return int(self._rng.geometric(p)) if p > 0 else -1
+    def _gap(self, p: float, kind: str) -> int:
+        return int(self._rngs[kind].geometric(p)) if p > 0 else -1
 
     def _events(self, attr: str, p: float, n: int) -> list:
         """Indices in ``range(n)`` where the next events of this kind fall."""
@@ -130,7 +133,7 @@ class ByteFaults:
         while pos + left <= n:
             pos += left
             out.append(pos - 1)
-            left = self._gap(p)
+            left = self._gap(p, attr)
         setattr(self, attr, left - (n - pos))
         return out
 
@@ -146,7 +149,7 @@ class ByteFaults:
             return data
         out = bytearray(data)
         for i in hits:
-            out[i] ^= int(self._rng.integers(1, 256))
+            out[i] ^= int(self._rngs["value"].integers(1, 256))
         self.corrupted += len(hits)
         if drops:
             for i in reversed(drops):
