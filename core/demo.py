@@ -284,7 +284,7 @@ def format_report(rep: DemoReport) -> str:
         f"interreflection {c['interreflection']}, saturated {c['saturated']}, unusable {c['unusable']}")
     add("  (paper: 1448 -> 652 diffuse-only, 796 highlight, 302 interreflection)")
     nb = rep.no_bounce.counts
-    cand = nb["diffuse_only"] + nb["interreflection"]
+    cand = nb["diffuse_only"]  # counts flagged pixels too (see core/reflectance.py)
     add(f"Without interreflection (0 bounces): {nb['interreflection']} of {cand} diffuse pixels flagged "
         f"({100 * nb['interreflection'] / max(cand, 1):.2f}%)")
     add("")
