@@ -161,7 +161,8 @@ class DecoderMachine(RuleBasedStateMachine):
     @rule(junk=st.binary(max_size=300))
     def garbage(self, junk):
         self._check(self.dec.feed(junk))
-        self.stream_clean = junk.endswith(b"\x00") or not junk
+        if junk:
+            self.stream_clean = junk.endswith(b"\x00")
 
     @rule(rid=st.integers(0, 0xFFFF), payload=st.binary(min_size=1, max_size=300), data=st.data())
     def corrupted(self, rid, payload, data):

@@ -111,6 +111,7 @@ class DigitizerDriver:
         self._opener = opener
         self._listeners: List[Listener] = [listener] if listener else []
         self._port = None
+        self._spare = None  # the closed port object, reopened on reconnect
         self._decoder = FrameDecoder()
         self._next_id = 0
         self._state = LinkState.DISCONNECTED
@@ -147,6 +148,12 @@ class DigitizerDriver:
         try:
             if self._opener is not None:
                 port = self._opener(self.url)
+            elif self._spare is not None:
+                # reopen the same port object: a handler's state (the fault:// "cable")
+                # belongs to the port, as a physical line's does
+                port = self._spare
+                port.open()  # if this fails the object stays the spare for the next attempt
+                self._spare = None
             else:
                 port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=self.poll_s,
                                              write_timeout=max(1.0, self.timeout_s))
@@ -167,6 +174,8 @@ class DigitizerDriver:
                 port.close()
             except _LINK_ERRORS:
                 pass
+            if self._opener is None:
+                self._spare = port
 
     def _lost(self, why: str) -> Disconnected:
         self._close_port()
@@ -188,7 +197,12 @@ class DigitizerDriver:
             if self._port is None:
                 raise self._lost("the port is not open")
             try:
-                data = self._port.read(self._port.in_waiting or 1)
+                waiting = self._port.in_waiting
+                data = self._port.read(waiting or 1)
+                if data and waiting <= 1:
+                    # some handlers (socket://) report only 0 or 1 as in_waiting: take the rest
+                    # of what has arrived without waiting
+                    data += self._read_nowait()
             except _LINK_ERRORS as exc:
                 raise self._lost(f"read failed ({exc})") from None
             if data:
@@ -197,6 +211,15 @@ class DigitizerDriver:
                     return frames
             if time.monotonic() >= deadline:
                 return []
+
+    def _read_nowait(self) -> bytes:
+        port = self._port
+        old = port.timeout
+        port.timeout = 0
+        try:
+            return port.read(1 << 16)
+        finally:
+            port.timeout = old
 
     def _new_id(self) -> int:
         self._next_id = self._next_id % 0xFFFF + 1

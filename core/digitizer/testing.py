@@ -64,7 +64,8 @@ class ScriptedSerial:
 
     def read(self, size: int = 1) -> bytes:
         if not self._readable:
-            time.sleep(self.timeout)
+            if self.timeout:
+                time.sleep(self.timeout)
             return b""
         out = bytes(self._readable[:size])
         del self._readable[:size]

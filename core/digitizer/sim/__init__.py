@@ -1,0 +1,9 @@
+"""The virtual digitizer: a deterministic device state machine (``device``), the virtual
+lab bench in front of it (``lab``), and its pty/TCP server with the simulator-only
+lab-control channel (``server``)."""
+from .device import VirtualDigitizer
+from .lab import VirtualLab, synth_scan_source
+from .server import DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, lab_control
+
+__all__ = ["VirtualDigitizer", "VirtualLab", "synth_scan_source", "DigitizerSimulator", "LabControlServer",
+           "PtyTransport", "TcpTransport", "lab_control"]

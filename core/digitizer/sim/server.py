@@ -1,0 +1,571 @@
+"""Serving the virtual digitizer on a pseudo-terminal or TCP, paced to the baud rate.
+
+:class:`DigitizerSimulator` owns one :class:`~.device.VirtualDigitizer`, a
+transport (:class:`PtyTransport` or :class:`TcpTransport`) and one I/O
+thread that reads requests, steps the device and writes its frames no faster
+than the line rate (a pty does not enforce the baud rate, so the simulator
+paces itself: frame after frame, ``len * 10 / baud`` seconds each, as 8N1
+would take).  Optional seeded faults (:mod:`..faults`) act on the wire bytes.
+
+The **lab-control channel** is separate and simulator-only: a line-based
+text service on its own TCP port (:class:`LabControlServer`) through which a
+test or the GUI says what a person would do by hand in the lab.  It never
+shares the device's wire.  Commands (one per line, reply ``ok ...`` or
+``error ...``)::
+
+    place SCENE        put a shipped scene (or scene file) in front of the digitizer
+    cylinders          = place calib_cylinders
+    plate K            = place plate_K (the white plate at distance K)
+    object NAME        = place NAME
+    clear              take everything away
+    scene              the current placement
+    wait-rendered [S]  block until the current placement is rendered (default 600 s)
+    unplug [S]         pull the cable (for S seconds, or until 'plug')
+    plug               put it back
+    fault SPEC         change the injected faults (see faults.py); 'fault' alone clears them
+    status             one line of JSON: device state, scene, cached scenes, counters
+"""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import select
+import socket
+import threading
+import time
+import tty
+from collections import deque
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Deque, Optional, Tuple
+
+from ..faults import FaultSpec, LinkFaults, parse_fault_spec
+from ..protocol import FrameDecoder
+from .device import VirtualDigitizer
+from .lab import VirtualLab
+
+#: If the host reads nothing for this long, bytes queued for it are dropped, as a
+#: UART would send them into the void.
+_STUCK_S = 1.0
+#: Lateness of the I/O loop that the pacing may make good (the transmit FIFO's worth).
+_FIFO_S = 0.004
+
+
+class PtyTransport:
+    """A pseudo-terminal: the simulator holds the master, the host opens the slave path.
+
+    Parameters
+    ----------
+    link : path, optional
+        A symlink kept pointing at the current slave, so that the host can
+        reopen the same name after an unplug (a new pty has a new number,
+        like a USB adapter that re-enumerates).
+    """
+
+    kind = "pty"
+
+    def __init__(self, link: Optional[os.PathLike] = None) -> None:
+        self.link = Path(link) if link else None
+        self.master: Optional[int] = None
+        self.slave: Optional[int] = None
+        self.path: Optional[str] = None
+
+    def plug(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line editing, no CR/LF translation, no signals
+        os.set_blocking(master, False)
+        self.master, self.slave = master, slave
+        self.path = os.ttyname(slave)
+        if self.link is not None:
+            tmp = self.link.with_name(self.link.name + ".new")
+            try:
+                tmp.unlink()
+            except FileNotFoundError:
+                pass
+            os.symlink(self.path, tmp)
+            os.replace(tmp, self.link)
+
+    def unplug(self) -> None:
+        for fd in (self.master, self.slave):
+            if fd is not None:
+                os.close(fd)
+        self.master = self.slave = None
+        if self.link is not None:
+            try:
+                self.link.unlink()
+            except FileNotFoundError:
+                pass
+
+    @property
+    def address(self) -> str:
+        return str(self.link) if self.link is not None else (self.path or "")
+
+    def fds(self) -> list:
+        return [self.master] if self.master is not None else []
+
+    def on_readable(self, fd: int) -> Tuple[bytes, bool]:
+        """Bytes from the host and whether a new host connection began."""
+        try:
+            return os.read(self.master, 65536), False
+        except BlockingIOError:
+            return b"", False
+        except OSError as exc:  # EIO: no process has the slave open (we always do)
+            if exc.errno == errno.EIO:
+                return b"", False
+            raise
+
+    def write(self, data: bytes) -> int:
+        if self.master is None:
+            return 0
+        try:
+            return os.write(self.master, data)
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            if exc.errno in (errno.EIO, errno.EAGAIN):
+                return 0
+            raise
+
+    def close(self) -> None:
+        self.unplug()
+
+
+class TcpTransport:
+    """A TCP listener on ``host:port``; one host at a time (``socket://host:port``)."""
+
+    kind = "tcp"
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.host = host
+        self.port = int(port)
+        self.listener: Optional[socket.socket] = None
+        self.conn: Optional[socket.socket] = None
+
+    def plug(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        s.listen(1)
+        s.setblocking(False)
+        self.port = s.getsockname()[1]
+        self.listener = s
+
+    def unplug(self) -> None:
+        self._drop_conn()
+        if self.listener is not None:
+            self.listener.close()
+            self.listener = None
+
+    def _drop_conn(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            finally:
+                self.conn = None
+
+    @property
+    def address(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    def fds(self) -> list:
+        out = []
+        if self.listener is not None:
+            out.append(self.listener.fileno())
+        if self.conn is not None:
+            out.append(self.conn.fileno())
+        return out
+
+    def on_readable(self, fd: int) -> Tuple[bytes, bool]:
+        if self.listener is not None and fd == self.listener.fileno():
+            try:
+                conn, _ = self.listener.accept()
+            except BlockingIOError:
+                return b"", False
+            self._drop_conn()  # a new host replaces the old one, as a re-opened port would
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.conn = conn
+            return b"", True
+        if self.conn is None:
+            return b"", False
+        try:
+            data = self.conn.recv(65536)
+        except BlockingIOError:
+            return b"", False
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_conn()
+        return data, False
+
+    def write(self, data: bytes) -> int:
+        if self.conn is None:
+            return len(data)  # nobody listening: the bytes go into the void
+        try:
+            return self.conn.send(data)
+        except BlockingIOError:
+            return 0
+        except OSError:
+            self._drop_conn()
+            return len(data)
+
+    def close(self) -> None:
+        self.unplug()
+
+
+class DigitizerSimulator:
+    """The virtual digitizer served on a transport, with faults and a lab-control API.
+
+    Parameters
+    ----------
+    transport : PtyTransport or TcpTransport
+    lab : VirtualLab
+    baud : int
+        Line rate the writes are paced to (8N1: 10 bits per byte).
+    fault : str or FaultSpec, optional
+        Seeded faults on the wire (``tx`` = device -> host).
+    device_kwargs :
+        Passed to :class:`VirtualDigitizer` (scan times, chunk and queue limits).
+    clock : callable
+        Monotonic time source.
+    """
+
+    def __init__(self, transport, lab: VirtualLab, baud: int = 921600, fault=None,
+                 clock: Callable[[], float] = time.monotonic, **device_kwargs) -> None:
+        self.transport = transport
+        self.lab = lab
+        self.device = VirtualDigitizer(lab, **device_kwargs)
+        self.baud = int(baud)
+        self.clock = clock
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: Optional[threading.Thread] = None
+        self._replies: Deque[bytes] = deque()
+        self._out = bytearray()
+        self._next: Optional[bytes] = None  # the frame on the line, written when its time is up
+        self._out_since = 0.0
+        self._t_free = 0.0
+        self._decoder = FrameDecoder()
+        self._plugged = False
+        self._replug_at: Optional[float] = None
+        self._tx_bytes = 0
+        self._dead_until: Optional[float] = None
+        self._dead_done = False
+        self.connections = 0
+        self.events: list = []  # (time, event, device data_frames so far)
+        self.set_fault(fault)
+        self._wake_r, self._wake_w = os.pipe()
+
+    # -- lifecycle ----------------------------------------------------------
+    def start(self) -> "DigitizerSimulator":
+        with self._lock:
+            self.transport.plug()
+            self._plugged = True
+            self._note("plug")
+        self._thread = threading.Thread(target=self._run, name="digitizer-sim", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the I/O thread, close the transport and the lab's render threads."""
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        with self._lock:
+            self.transport.close()
+            self._plugged = False
+        self.lab.close()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._wake_r = self._wake_w = -1
+
+    def __enter__(self) -> "DigitizerSimulator":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def address(self) -> str:
+        """What the host opens: the pty path (or its stable link) or ``socket://host:port``."""
+        return self.transport.address
+
+    # -- lab control (simulator only) ---------------------------------------
+    def set_fault(self, fault) -> None:
+        spec = fault if isinstance(fault, FaultSpec) else parse_fault_spec(fault)
+        with self._lock:
+            self.fault = spec
+            self._faults = LinkFaults(spec, rx_name="rx", tx_name="tx")
+            self._dead_done = False
+            self._tx_bytes = 0
+
+    def unplug(self, seconds: Optional[float] = None) -> None:
+        """Pull the cable: the host's port fails; the device keeps its scan."""
+        with self._lock:
+            if self._plugged:
+                self.transport.unplug()
+                self._plugged = False
+                self.device.link_reset()
+                self._reset_link()
+                self._note("unplug")
+            self._replug_at = self.clock() + seconds if seconds is not None else None
+        self._wake()
+
+    def plug(self) -> None:
+        """Put the cable back (a pty gets a new number; its link is updated)."""
+        with self._lock:
+            self._replug_at = None
+            if not self._plugged:
+                self.transport.plug()
+                self._plugged = True
+                self._note("plug")
+        self._wake()
+
+    def control(self, line: str) -> str:
+        """Execute one lab-control command; return the reply line."""
+        parts = line.strip().split(None, 1)
+        if not parts:
+            return "error empty command"
+        cmd, arg = parts[0].lower(), (parts[1].strip() if len(parts) > 1 else "")
+        try:
+            if cmd in ("place", "object"):
+                if not arg:
+                    return f"error usage: {cmd} SCENE"
+                self.lab.place(arg)
+                return f"ok placed {arg}"
+            if cmd == "cylinders":
+                self.lab.place("calib_cylinders")
+                return "ok placed calib_cylinders"
+            if cmd == "plate":
+                if not arg.isdigit():
+                    return "error usage: plate K (K = distance index, e.g. plate 3)"
+                self.lab.place(f"plate_{int(arg)}")
+                return f"ok placed plate_{int(arg)}"
+            if cmd == "clear":
+                self.lab.clear()
+                return "ok cleared"
+            if cmd == "scene":
+                return f"ok {self.lab.scene or '-'}"
+            if cmd == "wait-rendered":
+                job = self.lab.job()
+                if job is None:
+                    return "error nothing is placed"
+                if not job.join(float(arg) if arg else 600.0):
+                    return "error still rendering"
+                return f"ok rendered {job.scene}" if job.result is not None else f"error {job.error}"
+            if cmd == "unplug":
+                self.unplug(float(arg) if arg else None)
+                return "ok unplugged"
+            if cmd == "plug":
+                self.plug()
+                return f"ok plugged {self.address}"
+            if cmd == "fault":
+                self.set_fault(arg or None)
+                return f"ok fault {arg or 'none'}"
+            if cmd == "status":
+                with self._lock:
+                    doc = {"device_state": self.device.state.name.lower(), "scene": self.lab.scene,
+                           "cached": self.lab.cached(), "plugged": self._plugged, "address": self.address,
+                           "connections": self.connections, "counters": asdict(self.device.counters)}
+                return "ok " + json.dumps(doc, sort_keys=True)
+            return f"error unknown command {cmd!r}"
+        except Exception as exc:  # a bad command must not kill the channel
+            return f"error {exc}"
+
+    # -- the I/O loop -------------------------------------------------------
+    def _note(self, event: str) -> None:
+        self.events.append((self.clock(), event, self.device.counters.data_frames))
+
+    def _wake(self) -> None:
+        if self._wake_w >= 0:
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
+
+    def _reset_link(self) -> None:
+        self._decoder.reset()
+        self._replies.clear()
+        self._out.clear()
+        self._next = None
+
+    def _rate(self) -> float:
+        return self.baud / 10.0 * self.fault.slow
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                now = self.clock()
+                if not self._plugged and self._replug_at is not None and now >= self._replug_at:
+                    self.plug()
+                self.device.step(now)
+                fds = self.transport.fds() if self._plugged else []
+                timeout = self._timeout(now)
+            readable, writable, _ = select.select(fds + [self._wake_r], [fds[-1]] if (self._out and fds) else [],
+                                                  [], timeout)
+            if self._wake_r in readable:
+                try:
+                    os.read(self._wake_r, 4096)
+                except OSError:
+                    pass
+            with self._lock:
+                if not self._plugged:
+                    continue
+                now = self.clock()
+                for fd in readable:
+                    if fd == self._wake_r:
+                        continue
+                    data, new_conn = self.transport.on_readable(fd)
+                    if new_conn:
+                        self.connections += 1
+                        self.device.link_reset()
+                        self._reset_link()
+                        self._note("connect")
+                    if data:
+                        self._on_bytes(data, now)
+                self._pump(now)
+
+    def _timeout(self, now: float) -> float:
+        if self._out:
+            return 0.01
+        if self._next is not None or self._replies or self.device.streaming:
+            return max(0.0, min(0.05, self._t_free - now))
+        return 0.05
+
+    def _dead(self, now: float) -> bool:
+        if self._dead_until is None:
+            return False
+        if now < self._dead_until:
+            return True
+        self._dead_until = None
+        return False
+
+    def _on_bytes(self, data: bytes, now: float) -> None:
+        data = self._faults.rx.apply(data)
+        if self._dead(now):
+            return
+        for frame in self._decoder.feed(data):
+            self._replies.extend(self.device.receive(frame, now))
+
+    def _pump(self, now: float) -> None:
+        # bytes the host has not taken yet
+        if self._out:
+            n = self.transport.write(bytes(self._out))
+            if n:
+                del self._out[:n]
+                self._out_since = now
+            elif now - self._out_since > _STUCK_S:
+                self._out.clear()
+            if self._out:
+                return
+        # Frames go out when their last byte would have left the UART: a frame is
+        # taken when the line frees, and written once its transmission time is over.
+        while True:
+            if self._next is None:
+                if self._dead(now):
+                    return
+                frame = self._replies.popleft() if self._replies else self.device.next_output(now)
+                if frame is None:
+                    return
+                # A UART with a FIFO keeps the line busy while this loop is a little late
+                # waking up; up to _FIFO_S of such lateness is made good, never more, so over
+                # any span longer than that the rate stays at or below the line rate.
+                start = max(self._t_free, now - _FIFO_S) + self._faults.stall_s()
+                self._t_free = start + len(frame) / self._rate()
+                self._next = frame
+            if now < self._t_free:
+                return
+            frame, self._next = self._next, None
+            self._tx_bytes += len(frame)
+            dead = self.fault.dead
+            if dead and not self._dead_done and self._tx_bytes >= dead[0]:
+                self._dead_done = True
+                self._dead_until = now + dead[1]
+            wire = self._faults.tx.apply(frame)
+            n = self.transport.write(wire)
+            if n < len(wire):
+                self._out += wire[n:]
+                self._out_since = now
+                return
+
+
+class LabControlServer:
+    """The simulator-only lab-control channel: line commands on 127.0.0.1:PORT.
+
+    Not part of the device protocol; a real digitizer has no such port.
+    """
+
+    def __init__(self, simulator: DigitizerSimulator, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.simulator = simulator
+        self._sock = socket.create_server((host, port))
+        self._sock.settimeout(0.2)
+        self.host, self.port = self._sock.getsockname()[:2]
+        self._stop = threading.Event()
+        self._threads: list = []
+        self._accept_thread = threading.Thread(target=self._accept, name="lab-control", daemon=True)
+        self._accept_thread.start()
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    def _accept(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            t = threading.Thread(target=self._serve, args=(conn,), name="lab-control-client", daemon=True)
+            self._threads.append(t)
+            t.start()
+
+    def _serve(self, conn: socket.socket) -> None:
+        conn.settimeout(0.2)
+        buf = b""
+        with conn:
+            while not self._stop.is_set():
+                try:
+                    data = conn.recv(4096)
+                except socket.timeout:
+                    continue
+                except OSError:
+                    return
+                if not data:
+                    return
+                buf += data
+                while b"\n" in buf:
+                    line, buf = buf.split(b"\n", 1)
+                    reply = self.simulator.control(line.decode("utf-8", "replace"))
+                    try:
+                        conn.sendall(reply.encode("utf-8") + b"\n")
+                    except OSError:
+                        return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._sock.close()
+        self._accept_thread.join(2.0)
+        for t in self._threads:
+            t.join(2.0)
+
+
+def lab_control(address: str, command: str, timeout_s: float = 630.0) -> str:
+    """Send one command to a simulator's lab-control channel (``host:port``); return the reply."""
+    host, _, port = address.rpartition(":")
+    with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s) as s:
+        s.sendall(command.strip().encode("utf-8") + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            buf += chunk
+    return buf.decode("utf-8").strip()
