@@ -1,0 +1,86 @@
+"""``reflectlab digitizer-sim``: serve the virtual digitizer on a pseudo-terminal or TCP."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from ..digitizer.faults import parse_fault_spec
+from ..digitizer.sim import DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, VirtualLab
+from ..errors import FormatError
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "digitizer-sim",
+        help="serve the virtual digitizer on a pseudo-terminal or TCP",
+        description="Run the virtual digitizer: it speaks the device protocol (docs/protocol.md) on a "
+        "pseudo-terminal (--pty, prints its path) or on TCP (--tcp HOST:PORT, reached as socket://HOST:PORT), "
+        "paced to the baud rate, busy about 2.5 s per scan, and scans the virtual lab. What a person does by "
+        "hand (placing the cylinders, moving the white plate, placing the object) goes over a separate, "
+        "simulator-only lab-control port (printed; commands: place SCENE, cylinders, plate K, object NAME, "
+        "clear, unplug [S], plug, fault SPEC, status). Stop with Ctrl-C.",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (the default)")
+    where.add_argument("--tcp", metavar="HOST:PORT", help="serve on TCP, e.g. 127.0.0.1:5000")
+    p.add_argument("--link", metavar="PATH", help="with --pty: keep a symlink PATH pointing at the current pty "
+                   "(a replugged pty gets a new number)")
+    p.add_argument("--scene", default="lab", help="scene in front of the digitizer at start (default: lab)")
+    p.add_argument("--baud", type=int, default=921600, help="line rate the output is paced to (default 921600)")
+    p.add_argument("--fault", metavar="SPEC", help="seeded faults, e.g. corrupt=1e-4,drop=1e-3,seed=7 "
+                   "(keys: seed corrupt drop dir stall dead slow)")
+    p.add_argument("--control", default="127.0.0.1:0", metavar="HOST:PORT",
+                   help="lab-control port (default 127.0.0.1 and a free port)")
+    p.add_argument("--scan-seconds", type=float, default=2.5, metavar="S", help="busy time of a fine scan (default 2.5)")
+    p.set_defaults(func=run)
+
+
+def _host_port(text: str, what: str):
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise FormatError(f"{what} must be HOST:PORT, e.g. 127.0.0.1:5000; got {text!r}")
+    return host or "127.0.0.1", int(port)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.baud <= 0:
+        raise FormatError(f"--baud must be positive, found {args.baud}")
+    if args.scan_seconds < 0:
+        raise FormatError(f"--scan-seconds must be 0 or more, found {args.scan_seconds}")
+    fault = parse_fault_spec(args.fault)
+    if fault.unplug:
+        raise FormatError("--fault unplug=... is for the fault:// URL handler; pull the simulator's cable with "
+                          "the lab-control command 'unplug [S]'")
+    control_host, control_port = _host_port(args.control, "--control")
+    if args.tcp:
+        host, port = _host_port(args.tcp, "--tcp")
+        transport = TcpTransport(host, port)
+    else:
+        transport = PtyTransport(link=args.link)
+    lab = VirtualLab(scene=args.scene)
+    sim = DigitizerSimulator(transport, lab, baud=args.baud, fault=fault, fine_scan_s=args.scan_seconds)
+    try:
+        sim.start()
+    except OSError as exc:
+        lab.close()
+        raise FormatError(f"cannot serve on {args.tcp or 'a pseudo-terminal'}: {exc}") from None
+    control = LabControlServer(sim, control_host, control_port)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        kind = "PTY" if transport.kind == "pty" else "TCP"
+        print(f"digitizer-sim: serving on {kind} {sim.address} at {args.baud} baud", flush=True)
+        print(f"digitizer-sim: lab control (simulator only) on {control.address}", flush=True)
+        print(f"digitizer-sim: scene {args.scene} placed (rendering in the background)"
+              + (f"; faults {args.fault}" if args.fault else ""), flush=True)
+        while not stop.wait(0.2):
+            pass
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        control.close()
+        sim.stop()
+        print("digitizer-sim: stopped", file=sys.stderr, flush=True)
+    return 0
