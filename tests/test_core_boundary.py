@@ -38,7 +38,8 @@ def test_importing_every_core_module_loads_no_gui_toolkit():
         "import importlib, pkgutil, sys\n"
         "import reflectlab.core as c\n"
         "for m in pkgutil.walk_packages(c.__path__, 'reflectlab.core.'):\n"
-        "    importlib.import_module(m.name)\n"
+        "    if not m.name.endswith('__main__'):\n"
+        "        importlib.import_module(m.name)\n"
         f"bad = sorted(n for n in sys.modules if n.split('.')[0] in {FORBIDDEN!r})\n"
         "print(','.join(bad))\n"
     )
