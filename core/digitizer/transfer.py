@@ -36,6 +36,7 @@ from typing import Deque, Dict, List, Optional, Tuple
 
 #: Frame bytes beyond a DATA chunk: offset 4, header 3, CRC 4, COBS code 1, delimiter 1.
 DATA_OVERHEAD = 13
+INITIAL_CHUNK = 256
 CHUNK_CANDIDATES = (64, 96, 128, 160, 192, 256, 320, 384, 512, 768, 1024, 1536, 2048, 3072, 4096)
 
 
@@ -147,7 +148,10 @@ class BulkReceiver:
         self.max_chunk = max(16, int(max_chunk))
         self.max_queue = max(1, int(max_queue))
         self.adaptive = chunk is None
-        self.chunk = min(self.max_chunk, int(chunk)) if chunk else self.max_chunk
+        # Adaptive transfers start short: until the loss rate is known, a window of long
+        # chunks on a noisy line would be mostly lost; on a clean line the first dozen
+        # short chunks cost a few milliseconds before the chunk grows to max_chunk.
+        self.chunk = min(self.max_chunk, int(chunk)) if chunk else min(self.max_chunk, INITIAL_CHUNK)
         self.window_bytes = int(window_bytes)
         self.chunks_per_request = int(chunks_per_request)
         self.buffer = bytearray(self.size)
