@@ -335,7 +335,9 @@ def test_pty_unplug_and_replug_through_a_stable_link(tmp_path):
         dz.wait_for_scan()
         got = dz.fetch_scan(progress=progress)
         dz.close()
-        assert os.path.realpath(link) != first or True  # a new pty (the number may be reused)
+        # replugged: the stable link points at the new pty (whose number the kernel may reuse)
+        assert os.path.realpath(link).startswith("/dev/pts/") and first.startswith("/dev/pts/")
+        assert [e for _, e, _ in sim.events].count("plug") == 2
     assert sha(got.points_mm) == sha(scan.points_mm)
     t_disc = next(t for t, s in events if s is LinkState.DISCONNECTED and t >= cut["t"])
     assert t_disc - cut["t"] < 2.0
