@@ -16,9 +16,12 @@ module                    holds
 ``highlight_streak``      detection of the highlight streak on a cylinder
 ``light_position``        METHOD §3: the three-plane construction and beyond
 ``light_color``           METHOD §4: kq, kl, kc from white-plate scans
-``reflectance``           METHOD §5: separation, detection, Rd, n, Rs
+``separation``            METHOD §5.1: region geometry, classes, interreflection detection
+``reflectance``           METHOD §5.2-5.4: Rd, n, Rs (paper and default estimators)
 ``raycast``, ``render``   METHOD §6: rendering with interreflection
 ``scene``, ``synth``      the virtual lab and its digitizer synthesiser
+``digitizer``             the serial link: protocol, driver, virtual digitizer
+``demo``                  the whole method on the virtual lab, beside the truth
 ``cli``                   the headless ``reflectlab`` command
 ========================  ====================================================
 
