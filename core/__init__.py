@@ -4,9 +4,9 @@ Pure numpy / scipy / trimesh / embreex / pyserial code; no Qt and no VTK (a
 test enforces this).  One module per step of the method in
 ``shared/paper/METHOD.md``:
 
-========================  ====================================================
+========================  ==============================================================
 module                    holds
-========================  ====================================================
+========================  ==============================================================
 ``scan``, ``scan_io``     the digitizer scan and its on-disk folder format
 ``grid_mesh``             triangle mesh and robust normals from the range grid
 ``phong``                 the reflection model, eq. (1), and its angles
@@ -23,7 +23,7 @@ module                    holds
 ``digitizer``             the serial link: protocol, driver, virtual digitizer
 ``demo``                  the whole method on the virtual lab, beside the truth
 ``cli``                   the headless ``reflectlab`` command
-========================  ====================================================
+========================  ==============================================================
 
 Long operations take ``progress`` (a callable ``progress(fraction, message)``)
 and ``cancel`` (a :class:`~reflectlab.core.progress.CancelToken`).
