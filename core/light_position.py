@@ -163,6 +163,19 @@ def check_layout(normals: np.ndarray, names: Sequence[str], axes: Sequence[np.nd
                     best = (d, a, b)
         d, a, b = best
         listed = ", ".join(names[:-1]) + " and " + names[-1]
+        if d >= 15.0:
+            # Not parallel axes: the planes all (nearly) contain one line, along ``shared`` (in practice
+            # the line from the cylinders toward the lamp: each axis must be orthogonal to the half-vector
+            # to show a streak, so with a lamp far compared with the cylinders' spread the axes end up
+            # nearly coplanar and the depth along that line is poorly fixed).
+            shared = np.linalg.svd(n)[2][-1]
+            remedy = ("spread the cylinders farther apart (sideways and in depth) or bring the lamp closer, so "
+                      "that the directions from the cylinders to the lamp differ more")
+            raise GeometryError(
+                f"the light planes of {listed} nearly share the direction [{shared[0]:.2f}, {shared[1]:.2f}, "
+                f"{shared[2]:.2f}] (condition number {cond:.0f}), so they meet in a line, not a point, although "
+                f"the cylinders' axes are at least {d:.0f} degrees apart: {remedy}"
+            )
         raise GeometryError(
             f"the light planes of {listed} nearly share one direction (condition number {cond:.0f}), so they "
             f"meet in a line, not a point: turn {names[b]} so that its axis is not parallel to {names[a]}'s "

@@ -21,9 +21,25 @@ detection and differ in the formulas:
     I_s = L Rs cos^n beta on the unsaturated highlight pixels: linear in Rs given
     n, so a 1-D search over log n (grid, then bounded refinement) of the profiled
     residual; uncertainties from the Gauss-Newton covariance of (Rs, n).
+    The lobe's tail on the diffuse-only side of beta_t (large for a broad lobe:
+    cos^20 of 20 degrees is 0.29) is subtracted from those pixels with the
+    current (Rs, n) before the interreflection detection and Rd, and the steps
+    alternate until the flags and n settle (at most 6 rounds).  Without this a
+    broad lobe biases Rd high (2.5 % for n = 50, Rd = 0.1, Rs = 0.3 at beta_t =
+    20) and n and Rs by 10-20 % (n = 20), and is flagged as interreflection.
+    n is refused (:class:`FitError`) when the highlight cannot determine it: n
+    at an end of its search range, or a relative 1-sigma of n or of Rs above
+    ``MAX_LOBE_RELATIVE_SIGMA`` (10 %).  (:func:`joint_fit`, all of eq. (1) over
+    both classes at once, is kept as a tool; on scenes with interreflection its
+    free Rd trades against the lobe, so the fit does not use it.)
     The paper's ratios of neighbours amplify noise where I_s is small (at the
     rim of the highlight), and eq. (6) divides by cos^n beta, which is tiny
     there; the least-squares fit weights each pixel by its actual information.
+
+``residuals.lobe_share_at_beta_t`` is Rs cos^n(beta_t) / (Rd cos alpha) (median
+cos alpha of the diffuse pixels): the highlight's share of the signal at the
+threshold; above a few percent, the paper's separation leaves highlight in
+the diffuse-only pixels and --beta-threshold should be raised.
 
 Counts (``ReflectanceFit.counts``; every region pixel is in exactly one of
 ``unusable``, ``diffuse_only``, ``highlight``, as in the paper's
@@ -63,7 +79,7 @@ Counts (``ReflectanceFit.counts``; every region pixel is in exactly one of
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional, Union
 
@@ -276,6 +292,85 @@ def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
     return n, rs, float(sig[3]), sig[:3], rms
 
 
+def joint_fit(I: np.ndarray, L: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.ndarray):
+    """Least-squares Rd, Rs (per channel) and n (one) of eq. (1), I = L (Rd cos a + Rs cos^n b).
+
+    Over diffuse-only and highlight pixels together, residuals in intensity
+    (constant sensor noise).  Given n the model is linear in (Rd, Rs) per
+    channel (2x2 normal equations), so the residual is profiled over log n
+    (grid, then bounded refinement).  Uncertainties from the Gauss-Newton
+    covariance of the 7 parameters.  Returns (Rd, Rs, n, Rd_sigma, Rs_sigma, n_sigma).
+    """
+    cb = np.clip(cos_beta, 1e-12, 1.0)
+    cl = np.log(cb)
+    a1 = L * cos_alpha[:, None]                    # (M, 3)
+    s11 = (a1 * a1).sum(axis=0)
+    b1 = (a1 * I).sum(axis=0)
+    LL = L * L
+    LI = L * I
+    c0 = (I * I).sum(axis=0)
+
+    def solve(logn):
+        F = np.exp(np.exp(np.atleast_1d(np.asarray(logn, dtype=np.float64)))[:, None] * cl[None, :])  # (G, M)
+        s12 = F @ (a1 * L)
+        s22 = (F * F) @ LL
+        b2 = F @ LI
+        det = s11 * s22 - s12 * s12
+        det = np.where(np.abs(det) > 1e-300, det, 1e-300)
+        rd = (s22 * b1 - s12 * b2) / det
+        rs = (s11 * b2 - s12 * b1) / det
+        sse = c0 - rd * b1 - rs * b2
+        return sse.sum(axis=1), rd, rs
+
+    grid = np.linspace(np.log(N_RANGE[0]), np.log(N_RANGE[1]), 80)
+    vals = solve(grid)[0]
+    j = int(np.argmin(vals))
+    lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, grid.size - 1)]
+    opt = minimize_scalar(lambda g: float(solve(g)[0][0]), bounds=(lo, hi), method="bounded",
+                          options={"xatol": 1e-6})
+    logn = float(opt.x) if opt.fun <= vals[j] else float(grid[j])
+    n = float(np.exp(logn))
+    sse, rd, rs = solve(logn)
+    rd, rs = rd[0], rs[0]
+    f = cb ** n
+    m = I.shape[0]
+    # Gauss-Newton covariance of (Rd_rgb, Rs_rgb, n).
+    J = np.zeros((7, 7))
+    dn = f * cl
+    for ch in range(3):
+        cols = {ch: a1[:, ch], 3 + ch: L[:, ch] * f}
+        cols[6] = L[:, ch] * rs[ch] * dn
+        for i_, ci in cols.items():
+            for k_, ck in cols.items():
+                J[i_, k_] += (ci * ck).sum()
+    s2 = max(float(sse[0]), 0.0) / max(3 * m - 7, 1)
+    try:
+        sig = np.sqrt(np.maximum(np.diag(np.linalg.inv(J)) * s2, 0.0))
+    except np.linalg.LinAlgError:
+        sig = np.full(7, np.inf)
+    return rd, rs, n, sig[:3], sig[3:6], float(sig[6])
+
+
+#: n (and Rs) are refused when the relative 1-sigma uncertainty of n, or of Rs in any channel, exceeds this.
+MAX_LOBE_RELATIVE_SIGMA = 0.10
+
+
+def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: int, beta_t: float) -> None:
+    """Refuse a lobe the highlight cannot determine (n at the search bounds, or n or Rs too uncertain)."""
+    at_bound = n <= 1.02 * N_RANGE[0] or n >= 0.98 * N_RANGE[1]
+    rel = n_sigma / n if np.isfinite(n_sigma) and n > 0 else np.inf
+    rs, rs_sigma = np.asarray(rs, float), np.asarray(rs_sigma, float)
+    rel_rs = float(np.max(np.where(rs > 0, rs_sigma / np.maximum(rs, 1e-300), np.inf)))
+    if at_bound or not rel <= MAX_LOBE_RELATIVE_SIGMA or not rel_rs <= MAX_LOBE_RELATIVE_SIGMA:
+        why = (f"n reached the end of its search range {N_RANGE[0]:g}-{N_RANGE[1]:g}" if at_bound
+               else f"n = {n:.0f} +- {n_sigma:.0f} ({100 * rel:.0f} %), Rs known to {100 * rel_rs:.0f} %")
+        raise FitError(
+            f"the highlight does not determine the sharpness n and Rs ({why}, from {used} unsaturated highlight pixels, "
+            f"{saturated} saturated): the highlight is too small, too faint or clipped for this region; scan "
+            "closer or at a higher resolution so that the highlight covers more pixels, lower the exposure if it "
+            f"is clipped, or adjust --beta-threshold (now {beta_t:g} deg) to the size of the highlight")
+
+
 # --------------------------------------------------------------------------- the fit
 def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None) -> ReflectanceFit:
     """Classify, detect interreflection and fit Rd, n, Rs on a prepared region.
@@ -309,78 +404,112 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
             f"{n_region} pixels ({int((cls == UNUSABLE).sum())} unusable, {int(high_all.sum())} highlight, "
             f"{int((cls == SATURATED).sum())} saturated); at least {st.min_diffuse} are needed: "
             "enlarge the region beyond the highlight, or lower --beta-threshold")
-    flagged = np.zeros(prep.size, dtype=bool)
-    dark = np.zeros(prep.size, dtype=bool)
-    sigma = np.full(3, np.nan)
-    det = detect_interreflection(prep, cand, st.tolerance_sigma,
-                                 st.scales_px if st.interreflection_detection else (), cancel=cancel)
-    dark[np.nonzero(cand)[0][det.dark]] = True
-    sigma = det.sigma
-    if st.interreflection_detection:
-        flagged[np.nonzero(cand)[0][det.flagged]] = True
-    cls[dark] = UNUSABLE
-    cand = cand & ~dark
-    diff_all &= ~dark
-    kept = cand & ~flagged
-    if kept.sum() < st.min_diffuse:
-        raise FitError(
-            f"interreflection detection flagged {int(flagged.sum())} of {int(cand.sum())} diffuse-only pixels, "
-            f"leaving {int(kept.sum())} (at least {st.min_diffuse} needed): interreflection affects nearly the whole "
-            "region; select a part of the object farther from its neighbours, or move the neighbouring object")
-    cls[flagged] = INTERREFLECTION
-    I, L, ca = prep.intensity[kept], prep.L[kept], prep.cos_alpha[kept]
-    if st.estimator == "paper":
-        rd = paper_rd(I, L, ca)
-        ratio = I / (L * ca[:, None])
-        rd_sigma = ratio.std(axis=0, ddof=1) / np.sqrt(ratio.shape[0])
-    else:
-        rd = wls_rd(I, L, ca)
-        a = L * ca[:, None]
-        e = I - rd * a
-        rd_sigma = np.sqrt((e * e).sum(axis=0) / max(I.shape[0] - 1, 1) / np.maximum((a * a).sum(axis=0), 1e-300))
+    cand0 = cand.copy()
+    diff0 = diff_all.copy()
+    cls0 = cls.copy()
+    lobe_tail = np.zeros((prep.size, 3))
+    rounds = 6 if st.estimator == "default" else 1
+    prev = None
+    for rnd in range(rounds):
+        cls = cls0.copy()
+        cand = cand0.copy()
+        diff_all = diff0.copy()
+        # The default estimator models eq. (1) whole: the specular lobe's tail, which a broad lobe
+        # (small n) leaves on the diffuse-only side of beta_t, is subtracted there before the cosine
+        # curve is examined (it would otherwise bias Rd high and be flagged as interreflection).
+        pd = prep if not lobe_tail.any() else replace(prep, intensity=prep.intensity - lobe_tail)
+        flagged = np.zeros(prep.size, dtype=bool)
+        dark = np.zeros(prep.size, dtype=bool)
+        det = detect_interreflection(pd, cand, st.tolerance_sigma,
+                                     st.scales_px if st.interreflection_detection else (), cancel=cancel)
+        dark[np.nonzero(cand)[0][det.dark]] = True
+        sigma = det.sigma
+        if st.interreflection_detection:
+            flagged[np.nonzero(cand)[0][det.flagged]] = True
+        cls[dark] = UNUSABLE
+        cand = cand & ~dark
+        diff_all &= ~dark
+        kept = cand & ~flagged
+        if kept.sum() < st.min_diffuse:
+            raise FitError(
+                f"interreflection detection flagged {int(flagged.sum())} of {int(cand.sum())} diffuse-only "
+                f"pixels, leaving {int(kept.sum())} (at least {st.min_diffuse} needed): interreflection affects "
+                "nearly the whole region; select a part of the object farther from its neighbours, or move the "
+                "neighbouring object")
+        cls[flagged] = INTERREFLECTION
+        I, L, ca = pd.intensity[kept], prep.L[kept], prep.cos_alpha[kept]
+        if st.estimator == "paper":
+            rd = paper_rd(I, L, ca)
+            ratio = I / (L * ca[:, None])
+            rd_sigma = ratio.std(axis=0, ddof=1) / np.sqrt(ratio.shape[0])
+        else:
+            rd = wls_rd(I, L, ca)
+            a = L * ca[:, None]
+            e = I - rd * a
+            rd_sigma = np.sqrt((e * e).sum(axis=0) / max(I.shape[0] - 1, 1)
+                               / np.maximum((a * a).sum(axis=0), 1e-300))
+        if not np.all(np.isfinite(sigma)):
+            sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
+
+        # highlight: I = L (Rd cos a + Rs cos^n b) is never below the diffuse part, so a pixel far
+        # below it (z < -6) misses light the model does not know about (a shadow the mesh missed).
+        hl = cls == HIGHLIGHT
+        z_h = (prep.intensity[hl] - prep.L[hl] * rd * prep.cos_alpha[hl][:, None]) / np.maximum(sigma,
+                                                                                                prep.noise_floor)
+        dark_h = np.zeros(prep.size, dtype=bool)
+        dark_h[np.nonzero(hl)[0][(z_h < -6.0).any(axis=1)]] = True
+        cls[dark_h] = UNUSABLE
+        high_all &= ~dark_h
+        dark |= dark_h
+        hl = cls == HIGHLIGHT
+        n_high_sat = int((high_all & prep.saturated).sum())
+        if hl.sum() == 0:
+            if high_all.sum() == 0:
+                raise FitError(
+                    f"the region shows no highlight (no usable pixel with beta <= {beta_t:g} deg): n and Rs cannot "
+                    "be fitted; include the highlight in the region (or raise --beta-threshold)")
+            raise FitError(
+                f"all {n_high_sat} highlight pixels of the region are saturated: n and Rs cannot be fitted; "
+                "lower the exposure (or the lamp power) and rescan, so that the highlight is not clipped")
+        Ih, Lh, cah, cbh = prep.intensity[hl], prep.L[hl], prep.cos_alpha[hl], prep.cos_beta[hl]
+        s = (Ih - Lh * rd * cah[:, None]) / Lh
+        if hl.sum() < st.min_highlight or not (s.sum(axis=1) > 0).any():
+            raise FitError(
+                f"only {int(hl.sum())} unsaturated highlight pixels ({n_high_sat} saturated); at least "
+                f"{st.min_highlight} with a visible highlight are needed to fit n and Rs: lower the exposure so "
+                "that the highlight is not clipped, or include more of the highlight in the region")
+        check(cancel)
+        if st.estimator == "paper":
+            n, rs = paper_highlight(s, cbh)
+            f = np.clip(cbh, 0, 1) ** n
+            resid = s - rs * f[:, None]
+            # statistical spread of eq. (6)'s terms; n has no error model in the paper
+            terms = s / np.maximum(f, 1e-300)[:, None]
+            rs_sigma = (terms.std(axis=0, ddof=1) / np.sqrt(max(terms.shape[0], 1)) if terms.shape[0] > 1
+                        else np.full(3, np.nan))
+            n_sigma = float("nan")
+            hl_rms = np.sqrt(np.mean(resid ** 2, axis=0))
+            break
+        # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
+        # highlight pixels; alternate until the tail, the flags and n settle.
+        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh)
+        lobe_tail = np.where(cand0[:, None], prep.L * rs * (np.clip(prep.cos_beta, 0, 1) ** n)[:, None], 0.0)
+        state = (flagged.copy(), dark.copy(), n)
+        if prev is not None and np.array_equal(prev[0], state[0]) and np.array_equal(prev[1], state[1]) \
+                and abs(prev[2] / n - 1) < 1e-4:
+            break
+        prev = state
+    I, L, ca = prep.intensity[kept] - lobe_tail[kept], prep.L[kept], prep.cos_alpha[kept]
     y = I / L
     cos_rms = np.sqrt(np.mean((y - rd * ca[:, None]) ** 2, axis=0))
-    if not np.all(np.isfinite(sigma)):
-        sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
+    # the lobe's share of the signal at beta_t, where the separation puts the diffuse-only pixels
+    ca_t = float(np.median(prep.cos_alpha[kept]))
+    tail_share = np.asarray(rs) * np.cos(np.radians(beta_t)) ** n / np.maximum(np.asarray(rd) * ca_t, 1e-300)
 
-    # highlight: I = L (Rd cos a + Rs cos^n b) is never below the diffuse part, so a pixel far
-    # below it (z < -6) misses light the model does not know about (a shadow the mesh missed).
-    hl = cls == HIGHLIGHT
-    z_h = (prep.intensity[hl] - prep.L[hl] * rd * prep.cos_alpha[hl][:, None]) / np.maximum(sigma, prep.noise_floor)
-    dark_h = np.zeros(prep.size, dtype=bool)
-    dark_h[np.nonzero(hl)[0][(z_h < -6.0).any(axis=1)]] = True
-    cls[dark_h] = UNUSABLE
-    high_all &= ~dark_h
-    dark |= dark_h
-    hl = cls == HIGHLIGHT
-    n_high_sat = int((high_all & prep.saturated).sum())
-    if hl.sum() == 0:
-        if high_all.sum() == 0:
-            raise FitError(
-                f"the region shows no highlight (no usable pixel with beta <= {beta_t:g} deg): n and Rs cannot "
-                "be fitted; include the highlight in the region (or raise --beta-threshold)")
-        raise FitError(
-            f"all {n_high_sat} highlight pixels of the region are saturated: n and Rs cannot be fitted; "
-            "lower the exposure (or the lamp power) and rescan, so that the highlight is not clipped")
-    Ih, Lh, cah, cbh = prep.intensity[hl], prep.L[hl], prep.cos_alpha[hl], prep.cos_beta[hl]
-    s = (Ih - Lh * rd * cah[:, None]) / Lh
-    if hl.sum() < st.min_highlight or not (s.sum(axis=1) > 0).any():
-        raise FitError(
-            f"only {int(hl.sum())} unsaturated highlight pixels ({n_high_sat} saturated); at least "
-            f"{st.min_highlight} with a visible highlight are needed to fit n and Rs: lower the exposure so "
-            "that the highlight is not clipped, or include more of the highlight in the region")
-    check(cancel)
-    if st.estimator == "paper":
-        n, rs = paper_highlight(s, cbh)
-        f = np.clip(cbh, 0, 1) ** n
-        resid = s - rs * f[:, None]
-        # statistical spread of eq. (6)'s terms; n has no error model in the paper
-        terms = s / np.maximum(f, 1e-300)[:, None]
-        rs_sigma = terms.std(axis=0, ddof=1) / np.sqrt(max(terms.shape[0], 1)) if terms.shape[0] > 1 else np.full(3, np.nan)
-        n_sigma = float("nan")
-        hl_rms = np.sqrt(np.mean(resid ** 2, axis=0))
-    else:
-        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh)
+    if st.estimator == "default":
+        # The paper's estimator has no error model for n; it is returned as the paper defines it
+        # (``n_at_search_bound`` in the residuals tells when eq. (5) ran to the end of its range).
+        _check_lobe(n, n_sigma, rs, rs_sigma, int(hl.sum()), n_high_sat, beta_t)
 
     # class map and plot arrays
     h, w = prep.shape
@@ -404,7 +533,8 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
         "highlight_used": int(hl.sum()),
     }
     residuals = {"cosine_fit_rms": cos_rms, "cosine_fit_rms_relative": cos_rms / np.maximum(np.abs(rd), 1e-300),
-                 "highlight_fit_rms": hl_rms, "noise_sigma": sigma}
+                 "highlight_fit_rms": hl_rms, "noise_sigma": sigma, "lobe_share_at_beta_t": tail_share,
+                 "n_at_search_bound": bool(n <= 1.02 * N_RANGE[0] or n >= 0.98 * N_RANGE[1])}
     return ReflectanceFit(rd, rs, float(n), rd_sigma, np.asarray(rs_sigma), float(n_sigma), counts, residuals, st,
                           cmap, pixels, np.array([prep.r_mm[used].min(), prep.r_mm[used].max()]), prep.scan_id,
                           None)

@@ -53,6 +53,8 @@ class Lab:
     bits: int = 8
     seed: int = 0
     objects: list = field(default_factory=list)
+    up: tuple = (0.0, 1.0, 0.0)        # camera "up" hint (any direction not along the view)
+    encoding: str = "linear"           # how codes store intensity: linear | srgb | gamma:G
 
     def L(self, r):
         r = np.asarray(r, float)[..., None]
@@ -66,7 +68,7 @@ def _norm(v):
 def camera_rays(lab: Lab):
     eye = np.asarray(lab.eye, float)
     fwd = _norm(np.asarray(lab.look_at, float) - eye)
-    up0 = np.array([0.0, 1.0, 0.0])
+    up0 = _norm(np.asarray(lab.up, float))
     right = _norm(np.cross(fwd, up0))
     up = np.cross(right, fwd)
     f = 0.5 * lab.height / np.tan(np.radians(lab.fov_y_deg) / 2)
@@ -111,6 +113,33 @@ def _hit_plane(eye, d, p: Plane):
     facing = np.where((d @ nrm)[..., None] < 0, nrm, -nrm)
     n = np.broadcast_to(facing, x.shape)
     return t, n
+
+
+def encode(linear, encoding: str = "linear"):
+    """Linear intensity 0..1 -> normalised code value 0..1 (written here, not taken from the core)."""
+    x = np.clip(np.asarray(linear, float), 0.0, 1.0)
+    if encoding == "linear":
+        return x
+    if encoding == "srgb":
+        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    if encoding.startswith("gamma:"):
+        return np.power(x, 1.0 / float(encoding.split(":", 1)[1]))
+    raise ValueError(encoding)
+
+
+def rigid(R, t):
+    """x -> R x + t, for moving a whole lab (points, eye, light) into another digitizer frame."""
+    R = np.asarray(R, float)
+    t = np.asarray(t, float)
+    return lambda x: np.asarray(x, float) @ R.T + t
+
+
+def rotation(axis, angle_deg):
+    """Rotation matrix about ``axis`` by ``angle_deg`` (Rodrigues)."""
+    k = _norm(np.asarray(axis, float))
+    a = np.radians(angle_deg)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
 
 
 @np.errstate(invalid="ignore", divide="ignore")
@@ -160,11 +189,13 @@ def render(lab: Lab, extra=None):
     if lab.intensity_noise:
         meas = meas + rng.normal(0, lab.intensity_noise, meas.shape)
     max_code = 255 if lab.bits == 8 else 65535
-    codes = np.clip(np.rint(np.clip(meas, 0, 1) * max_code), 0, max_code).astype(np.uint8 if lab.bits == 8 else np.uint16)
+    codes = np.clip(np.rint(encode(np.clip(meas, 0, 1), lab.encoding) * max_code), 0,
+                    max_code).astype(np.uint8 if lab.bits == 8 else np.uint16)
     pts = x.copy()
     if lab.range_noise_mm:
         pts = pts + rng.normal(0, lab.range_noise_mm, (H, W))[..., None] * d
     pts[~hit] = np.nan
     scan = Scan(pts.astype(np.float32), codes, np.asarray(lab.eye, float),
-                ScanMeta(device="analytic-test", saturation_level=max_code, exposure=lab.exposure))
+                ScanMeta(device="analytic-test", saturation_level=max_code, exposure=lab.exposure,
+                         encoding=lab.encoding))
     return scan, labels, normals, img
