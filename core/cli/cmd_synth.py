@@ -27,6 +27,11 @@ def register(sub) -> None:
     p.add_argument("--bounces", type=int, help="orders of interreflection (default: the scene's, usually 3)")
     p.add_argument("--samples", type=int, help="Monte Carlo samples per pixel (default: the scene's)")
     p.add_argument("--seed", type=int, help="noise and Monte Carlo seed (default: the scene's)")
+    p.add_argument("--object-masks", metavar="DIR",
+                   help="also write one mask PNG per object, DIR/<name>.png (the regions a user would brush; "
+                        "simulator truth, not part of the scan)")
+    p.add_argument("--erode", type=int, default=0, metavar="PX",
+                   help="erode the object masks by PX pixels, keeping them off the silhouettes (default 0)")
     p.set_defaults(func=run)
 
 
@@ -46,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
         raise FormatError(f"--samples must be 1 or more, found {args.samples}")
     if args.seed is not None and args.seed < 0:
         raise FormatError(f"--seed must be a non-negative integer, found {args.seed}")
+    if args.erode < 0:
+        raise FormatError(f"--erode must be 0 or more pixels, found {args.erode}")
     scene = load_scene(_resolve(args.scene))
     t0 = time.perf_counter()
     with TerminalProgress("synth") as bar:
@@ -60,4 +67,19 @@ def run(args: argparse.Namespace) -> int:
         ratio = np.asarray([np.nan if v is None else v for v in obj["indirect_over_direct"]], float)
         print(f"  {obj['label']}: {obj['name']:<16} {obj['pixels']:7d} px  indirect/direct = "
               + ", ".join(f"{100 * r:.1f}%" for r in ratio))
+    if args.object_masks:
+        _write_object_masks(result, Path(args.object_masks), args.erode)
     return 0
+
+
+def _write_object_masks(result, folder: Path, erode_px: int) -> None:
+    from scipy import ndimage
+
+    from ..imageio import write_mask
+
+    for obj in result.truth["objects"]:
+        mask = result.labels == int(obj["label"])
+        if erode_px:
+            mask = ndimage.binary_erosion(mask, iterations=erode_px)
+        write_mask(folder / f"{obj['name']}.png", mask)
+    print(f"  object masks in {folder}/: " + ", ".join(f"{o['name']}.png" for o in result.truth["objects"]))
