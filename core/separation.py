@@ -35,7 +35,10 @@ channel most, so channels are not averaged), either
   0.3-0.6 % to 1.6-2 %), the mean
   relative excess ``e / (Rd L cos alpha)`` over the kept diffuse pixels of the
   window around it is above the clean level by more than
-  ``max(k * sigma_s, min_relative_excess)``.  The clean level and sigma_s of
+  ``max(k * sigma_s, min_relative_excess, tan(alpha) * normal_tolerance)``
+  (a normal off by d_theta changes cos(alpha) by the fraction tan(alpha) d_theta,
+  so the model is least certain towards grazing light; ``normal_tolerance`` is
+  0.25 degrees).  The clean level and sigma_s of
   each scale come from the lowest quarter of the window means (contamination
   only raises windows, so the lowest quarter is clean; this holds even while
   Rd is still biased high by weak contamination, which would shift every
@@ -471,7 +474,8 @@ def _clean_level(x: np.ndarray):
 
 def detect_interreflection(prep: PreparedRegion, candidates: np.ndarray, tolerance_sigma: float = 3.0,
                            scales_px=(8,), min_relative_excess: float = 0.005, dark_sigma: float = 6.0,
-                           max_iterations: int = 30, cancel=None) -> Detection:
+                           normal_tolerance_deg: float = 0.25, max_iterations: int = 30,
+                           cancel=None) -> Detection:
     """Flag diffuse-only pixels that leave the cosine curve upwards (see module docstring).
 
     Parameters
@@ -482,6 +486,10 @@ def detect_interreflection(prep: PreparedRegion, candidates: np.ndarray, toleran
     scales_px : window radii of the spatial test; empty for the pixel test only.
     min_relative_excess : the spatial test flags a window only if its mean excess
         over the cosine curve is also above this fraction of Rd L cos(alpha).
+    normal_tolerance_deg : systematic uncertainty of the normals; a normal off by
+        d_theta changes cos(alpha) by a fraction tan(alpha) d_theta, so the spatial
+        test's tolerance at a pixel is at least ``tan(alpha) * d_theta`` (it grows
+        towards grazing light, where the model itself is least certain).
     """
     idx = np.nonzero(candidates)[0]
     I, L, c = prep.intensity[idx], prep.L[idx], prep.cos_alpha[idx]
@@ -495,6 +503,8 @@ def detect_interreflection(prep: PreparedRegion, candidates: np.ndarray, toleran
     gh, gw = int(v.max()) - v0 + 1, int(u.max()) - u0 + 1
     lv, lu = v - v0, u - u0
     k = float(tolerance_sigma)
+    tan_a = np.sqrt(np.maximum(1.0 - c * c, 0.0)) / np.maximum(c, 1e-6)
+    model_tol = np.maximum(min_relative_excess, tan_a * np.radians(float(normal_tolerance_deg)))
     sigma = np.full(3, prep.noise_floor)
     rd = wls_rd(I, L, c)
     it = 0
@@ -529,7 +539,7 @@ def detect_interreflection(prep: PreparedRegion, candidates: np.ndarray, toleran
                     continue
                 for ch in range(3):
                     centre, spread = _clean_level(excess[ref, ch])
-                    new |= enough & (excess[:, ch] > centre + max(k * spread, min_relative_excess))
+                    new |= enough & (excess[:, ch] > centre + np.maximum(k * spread, model_tol))
         new &= ~dark
         grown = new & ~flagged
         flagged |= new

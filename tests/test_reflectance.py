@@ -300,3 +300,28 @@ def test_cli_fit_errors(cli_files, capsys, case, message):
     assert err.startswith("reflectlab: error: ")
     assert re.search(message, err), err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("case", [
+    ((-131.8, -41.4, -112.8), 35, (0.81, 0.84, 0.88), 0.002),
+    ((300.0, 0.0, -200.0), 30, (0.5, 0.4, 0.3), 0.004),
+    ((-400.0, -100.0, 0.0), 25, (0.9, 0.9, 0.9), 0.01),
+])
+def test_clean_cylinders_are_rarely_flagged_even_on_their_dim_side(case):
+    # Normal errors change cos(alpha) by tan(alpha) d_theta: the detection's
+    # model tolerance must grow towards grazing light, or the dim side of a
+    # clean cylinder is flagged (3.5 % of its diffuse pixels before that rule).
+    from scipy import ndimage
+
+    from analytic_lab import Cyl, Lab, render
+    from reflectlab.core.light_model import Attenuation, Light
+
+    light, radius, rd, noise = case
+    lab = Lab(width=640, height=480, fov_y_deg=20, light=light, exposure=2.5, range_noise_mm=0.05,
+              intensity_noise=noise, seed=3, objects=[Cyl((0, -80, -620), (0, 1, 0), radius, 160, Rd=rd,
+                                                          Rs=(0.1, 0.1, 0.1), n=100)])
+    scan, labels, _, _ = render(lab)
+    fit = fit_reflectance(scan, ndimage.binary_erosion(labels == 1, iterations=3),
+                          Light(np.array(light), None, Attenuation(lab.kq, lab.kl, lab.kc)), FitSettings())
+    assert fit.counts["interreflection"] < 0.02 * fit.counts["diffuse_only"]
+    assert np.all(np.abs(fit.Rd / np.array(rd) - 1) < 0.005)
