@@ -350,15 +350,21 @@ FIT_CASES = [
 
 
 @pytest.mark.parametrize("name,case,mat,radius,opts", FIT_CASES, ids=[c[0] for c in FIT_CASES])
-def test_fit_recovers_the_material(name, case, mat, radius, opts, tmp_path):
+def test_fit_recovers_the_material(name, case, mat, radius, opts, tmp_path, capsys):
     light = truth_light(case, tmp_path / "truth.json")
+    opts = dict(opts)
     clipped = opts.pop("clipped", False)
-    doc, text, scan = run_fit(case, tmp_path, light, mat, radius, **opts)
+    doc, text, scan = run_fit(case, tmp_path, light, mat, radius, capsys=capsys, **opts)
     assert doc is not None, text
     e_rd, e_n, e_rs = material_errors(doc, mat)
     assert e_rd < 0.01 and e_n < 0.10 and e_rs < 0.05, (name, e_rd, e_n, e_rs, doc["Rd"], doc["n"], doc["Rs"])
     if clipped:
         assert doc["counts"]["saturated"] > 100
+    # where the lobe still carries light beyond beta_t the CLI says so (the broad lobe does)
+    share = max(doc["residuals"]["lobe_share_at_beta_t"])
+    assert ("consider a larger --beta-threshold" in text) == (share > 0.05), (share, text)
+    if name == "broad-lobe-n20-Rs0.02":
+        assert share > 0.05
 
 
 def test_interreflection_is_detected_in_another_frame(tmp_path):

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
+
 from ..imageio import read_mask
 from ..light_model import load_light
 from ..reflectance import FitSettings, class_map_path, fit_reflectance, save_fit
@@ -54,5 +56,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"n = {fit.n:.1f}{n_unc}   (estimator {args.estimator}, beta_t {args.beta_threshold:g} deg, "
           f"interreflection detection {'off' if args.no_interreflection_detection else 'on'})")
     print(f"cosine-fit RMS {', '.join(f'{100 * x:.2f}%' for x in fit.residuals['cosine_fit_rms_relative'])} of Rd")
+    share = fit.residuals.get("lobe_share_at_beta_t")
+    if share is not None and np.all(np.isfinite(share)) and np.max(share) > 0.05:
+        # The paper's separation assumes no highlight beyond beta_t; the default
+        # estimator subtracts the tail, the paper's formulas cannot.
+        print(f"note: the highlight still holds {100 * np.max(share):.0f}% of the diffuse signal at beta_t = "
+              f"{args.beta_threshold:g} deg (a broad lobe, n = {fit.n:.0f}); consider a larger --beta-threshold")
     print(f"wrote {args.output} and {class_map_path(args.output).name}")
     return 0
