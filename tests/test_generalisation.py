@@ -360,10 +360,10 @@ def test_fit_recovers_the_material(name, case, mat, radius, opts, tmp_path, caps
     assert e_rd < 0.01 and e_n < 0.10 and e_rs < 0.05, (name, e_rd, e_n, e_rs, doc["Rd"], doc["n"], doc["Rs"])
     if clipped:
         assert doc["counts"]["saturated"] > 100
-    # where the lobe still carries light beyond beta_t the CLI says so (the broad lobe does)
+    # where the lobe still carries light beyond beta_t the CLI says so (dark-n50: 23 %)
     share = max(doc["residuals"]["lobe_share_at_beta_t"])
     assert ("consider a larger --beta-threshold" in text) == (share > 0.05), (share, text)
-    if name == "broad-lobe-n20-Rs0.02":
+    if name == "dark-n50":
         assert share > 0.05
 
 
