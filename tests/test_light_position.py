@@ -292,3 +292,12 @@ def test_virtual_lab_calibration_scene():
     assert np.all(np.abs(out.position_mm - P) < 3 * out.uncertainty_mm)
     paper = estimate_light_position(res.scan, masks, method="paper")
     assert np.linalg.norm(paper.position_mm - P) < 3.0
+
+
+def test_weak_direction_note_names_the_loose_direction():
+    from reflectlab.core.cli.cmd_light_position import weak_direction_note
+
+    text = weak_direction_note(np.diag([0.1, 0.1, 25.0]), [0, 0, -100], [0, 0, 20])
+    assert "+-5.0 mm" in text and "from the digitizer to the lamp" in text and "spread the cylinders" in text
+    assert "[1.00, 0.00, 0.00]" in weak_direction_note(np.diag([9.0, 0.1, 0.1]), [0, 0, -100], [0, 0, 20])
+    assert weak_direction_note(np.diag([0.1, 0.2, 0.3]), [0, 0, -100], [0, 0, 20]) == ""

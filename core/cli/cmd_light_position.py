@@ -90,5 +90,29 @@ def run(args: argparse.Namespace) -> int:
               f"{d['point_count']} points; endpoints ({d['endpoints_source']}) "
               f"({e[0, 0]:.1f}, {e[0, 1]:.1f}) - ({e[1, 0]:.1f}, {e[1, 1]:.1f}); streak samples "
               f"{d['streak_sample_count']} ({d['saturated_sample_count']} saturated)")
+    note = weak_direction_note(res.covariance_mm2, res.position_mm, scan.viewpoint_mm)
+    if note:
+        print(note)
     print(f"wrote {args.output}")
     return 0
+
+
+def weak_direction_note(covariance_mm2, position_mm, viewpoint_mm, limit_mm: float = 1.0) -> str:
+    """A hint when P is poorly determined along one direction ('' when it is not).
+
+    The three planes meet at a shallow angle when the cylinders' axes are
+    nearly coplanar: P is then loose along the planes' common direction.
+    """
+    cov = np.asarray(covariance_mm2, dtype=float)
+    evals, evecs = np.linalg.eigh(cov)
+    sigma = float(np.sqrt(max(evals[-1], 0.0)))
+    if not np.isfinite(sigma) or sigma <= limit_mm:
+        return ""
+    d = evecs[:, -1]
+    to_light = np.asarray(position_mm, float) - np.asarray(viewpoint_mm, float)
+    along = abs(float(d @ to_light)) / max(float(np.linalg.norm(to_light)), 1e-9)
+    where = "mostly along the line from the digitizer to the lamp" if along > 0.7 else \
+        f"along [{d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}]"
+    return (f"note: P is loose to +-{sigma:.1f} mm (1 sigma) {where}: the cylinders' highlight planes meet at a "
+            "shallow angle; spread the cylinders farther apart (also in depth) or tilt their axes more "
+            "differently, and scan again for a tighter estimate")
