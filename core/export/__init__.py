@@ -1,0 +1,17 @@
+"""Exporters: fitted materials, the light, meshes and measurement reports in users' formats.
+
+==============  ==============================================================
+module          writes
+==============  ==============================================================
+``pbr``         the Rd, Rs, n -> base colour / roughness / F0 / IOR conversion
+``mesh``        the exported surface (scan region or preview sphere)
+``obj_mtl``     Wavefront OBJ + MTL (Kd, Ks, Ns, illum 2), full precision
+``gltf``        glTF 2.0 .glb with KHR_materials_specular and KHR_materials_ior
+``materialx``   MaterialX standard_surface
+``usd``         USD Preview Surface (.usda text)
+``light``       light position and per-channel attenuation (JSON)
+``report``      measurement report: JSON with provenance, class CSV, plots (PNG, SVG)
+==============  ==============================================================
+
+The VTK/pyvista scene lives in :mod:`reflectlab.widgets.vtk_scene` (core does not import VTK).
+"""
