@@ -1,0 +1,4 @@
+"""``python -m reflectlab.app``: the workstation."""
+from .main import main
+
+raise SystemExit(main())

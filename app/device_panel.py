@@ -1,0 +1,457 @@
+"""The digitizer in the workstation: the virtual bench, the device controller, the device panel.
+
+:class:`VirtualBench`
+    The built-in virtual digitizer (:mod:`reflectlab.core.digitizer.sim`) served
+    in this process on a pseudo-terminal, so that the workstation talks to it
+    through the real serial protocol exactly as to a device; plus the
+    simulator-only lab-control actions (place the cylinders, the white plate at
+    distance k, an object).
+:class:`DeviceController`
+    Runs the synchronous :class:`~reflectlab.core.digitizer.DigitizerDriver` in
+    worker tasks, one command at a time, and turns its state changes (announced
+    on the worker thread) into Qt signals.
+:class:`DevicePanel`
+    Ports, connect/disconnect, identity and state, settings, the scan button
+    with transfer progress and cancel, errors in words, reconnect, and the lab
+    actions when the device is the virtual one.
+"""
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+from PySide6.QtCore import QObject, Qt, Signal
+from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
+                               QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
+
+from ..core.digitizer import DigitizerDriver, LinkState
+from ..core.digitizer.discovery import list_candidate_ports
+from ..core.digitizer.messages import SETTINGS
+from ..core.errors import ReflectLabError
+from .workers import TaskManager
+
+#: Scenes of the demo lab a user can place in front of the virtual digitizer.
+OBJECT_SCENES = ("paper_pair", "paper_pair_alone")
+PLATE_COUNT = 5
+
+
+def scan_source_for(width_px: Optional[int] = None, height_px: Optional[int] = None,
+                    bounces: Optional[int] = None, samples: Optional[int] = None) -> Optional[Callable]:
+    """A virtual-lab scan source rendering the shipped scenes at another size/quality (None = as shipped)."""
+    if width_px is None and bounces is None and samples is None:
+        return None
+    overrides: dict = {}
+    if width_px is not None:
+        overrides["digitizer"] = {"width_px": int(width_px), "height_px": int(height_px or width_px * 3 // 4)}
+    render = {k: v for k, v in (("bounces", bounces), ("samples", samples)) if v is not None}
+    if render:
+        overrides["render"] = render
+
+    def source(scene: str, progress=None, cancel=None):
+        from ..core.resources import scene_path
+        from ..core.scene import load_scene
+        from ..core.synth import synthesize
+
+        return synthesize(load_scene(scene_path(scene), overrides=overrides), progress=progress, cancel=cancel).scan
+
+    return source
+
+
+class VirtualBench:
+    """The virtual digitizer on a pty in this process, with the demo lab in front of it.
+
+    Parameters
+    ----------
+    scene : str, the first placement (default: the three calibration cylinders).
+    scan_source : optional callable, see :class:`~reflectlab.core.digitizer.sim.VirtualLab`.
+    baud : int, line rate the simulator paces its output to.
+    scan_seconds : float, busy time of a fine scan.
+    """
+
+    def __init__(self, scene: str = "calib_cylinders", scan_source: Optional[Callable] = None, baud: int = 921600,
+                 scan_seconds: float = 2.5) -> None:
+        from ..core.digitizer.sim import DigitizerSimulator, PtyTransport, VirtualLab
+
+        self.lab = VirtualLab(scan_source=scan_source, scene=scene)
+        self.sim = DigitizerSimulator(PtyTransport(), self.lab, baud=baud, fine_scan_s=scan_seconds,
+                                      fast_scan_s=min(0.5, scan_seconds))
+        self.sim.start()
+        self.baud = baud
+
+    @property
+    def address(self) -> str:
+        return self.sim.address
+
+    @property
+    def placement(self) -> str:
+        return self.lab.scene or ""
+
+    def control(self, command: str) -> str:
+        """One lab-control command (``place SCENE``, ``cylinders``, ``plate K``, ``object NAME``, ...)."""
+        return self.sim.control(command)
+
+    def stop(self) -> None:
+        self.sim.stop()
+
+
+def kind_of_placement(placement: str) -> str:
+    """The scan kind a placement of the virtual lab gives."""
+    if placement.startswith("calib_cylinders"):
+        return "cylinders"
+    if placement.startswith("plate_"):
+        return "plate"
+    return "object"
+
+
+class DeviceController(QObject):
+    """The driver behind the panel; all its I/O runs in worker tasks.
+
+    Signals: ``stateChanged(str state, str detail)``, ``identityChanged(str)``,
+    ``settingsChanged(dict)``, ``scanProgress(float, str)``, ``scanned(object scan)``,
+    ``failed(str)``, ``busyChanged(bool)``.
+    """
+
+    stateChanged = Signal(str, str)
+    identityChanged = Signal(str)
+    settingsChanged = Signal(dict)
+    scanProgress = Signal(float, str)
+    scanned = Signal(object)
+    failed = Signal(str)
+    busyChanged = Signal(bool)
+    _driverState = Signal(str, str)
+
+    def __init__(self, tasks: TaskManager, parent: Optional[QObject] = None) -> None:
+        super().__init__(parent)
+        self.tasks = tasks
+        self.driver: Optional[DigitizerDriver] = None
+        self.state = LinkState.DISCONNECTED.value
+        self.busy = False
+        self._task = None
+        # the driver calls its listeners on the worker thread: hop to the GUI thread
+        self._driverState.connect(self._on_driver_state, Qt.QueuedConnection)
+
+    def _on_driver_state(self, state: str, detail: str) -> None:
+        self.state = state
+        self.stateChanged.emit(state, detail)
+
+    def _listener(self, state: LinkState, detail: str) -> None:
+        self._driverState.emit(state.value, detail)
+
+    def _run(self, name: str, fn, on_success=None) -> bool:
+        if self.busy:
+            self.failed.emit(f"the digitizer is busy ({self._task.name if self._task else 'working'}); "
+                             "wait or cancel")
+            return False
+        self.busy = True
+        self.busyChanged.emit(True)
+
+        def done():
+            self.busy = False
+            self._task = None
+            self.busyChanged.emit(False)
+
+        self._task = self.tasks.run(name, fn, on_success=on_success, on_error=self.failed.emit,
+                                    on_cancel=lambda: self.failed.emit(f"{name} cancelled"), on_done=done,
+                                    on_progress=self.scanProgress.emit if name == "scan" else None)
+        return True
+
+    @property
+    def connected(self) -> bool:
+        return self.driver is not None and self.driver.is_open
+
+    def connect_to(self, url: str, baudrate: int = 921600) -> bool:
+        if self.driver is not None:
+            self.driver.close() if not self.busy else None
+        self.driver = DigitizerDriver(url, baudrate=baudrate, listener=self._listener)
+        driver = self.driver
+
+        def work(ctx):
+            info = driver.connect()
+            return info, driver.get_settings()
+
+        def ok(result):
+            info, settings = result
+            self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware} · "
+                                      f"protocol {info.protocol_version}")
+            self.settingsChanged.emit(settings)
+
+        return self._run("connect", work, ok)
+
+    def disconnect_device(self) -> None:
+        if self.busy and self._task is not None:
+            self._task.cancel()
+            return
+        if self.driver is not None:
+            self.driver.close()
+        self.identityChanged.emit("")
+
+    def reconnect(self) -> bool:
+        if self.driver is None:
+            self.failed.emit("connect to a digitizer first")
+            return False
+        driver = self.driver
+
+        def work(ctx):
+            info = driver.reconnect(cancel=ctx.cancel)
+            return info, driver.get_settings()
+
+        def ok(result):
+            info, settings = result
+            self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware}")
+            self.settingsChanged.emit(settings)
+
+        return self._run("reconnect", work, ok)
+
+    def apply_settings(self, settings: dict) -> bool:
+        if not self.connected:
+            self.failed.emit("the digitizer is not connected: connect first, then apply the settings")
+            return False
+        driver = self.driver
+        return self._run("settings", lambda ctx: driver.set_settings(settings), self.settingsChanged.emit)
+
+    def scan(self) -> bool:
+        if not self.connected:
+            self.failed.emit("the digitizer is not connected: press Connect (or check the cable and the port)")
+            return False
+        driver = self.driver
+
+        def work(ctx):
+            return driver.acquire(progress=ctx.progress, cancel=ctx.cancel)
+
+        return self._run("scan", work, self.scanned.emit)
+
+    def cancel(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+
+    def close(self) -> None:
+        """Close the port (call after the tasks have stopped)."""
+        if self.driver is not None:
+            try:
+                self.driver.close()
+            except ReflectLabError:
+                pass
+
+
+_SETTING_LABELS = {"laser_power": "Laser power (%)", "focus_distance_mm": "Focus distance (mm)",
+                   "exposure": "Exposure", "gain": "Gain", "scan_mode": "Scan mode"}
+_STATE_WORDS = {"disconnected": "not connected", "connecting": "connecting…", "idle": "ready",
+                "scanning": "scanning…", "transferring": "transferring the scan…", "error": "device error"}
+
+
+class DevicePanel(QWidget):
+    """The device panel (see the module docstring).
+
+    Signals: ``placementChanged(str)`` when a lab action placed something.
+    """
+
+    placementChanged = Signal(str)
+
+    def __init__(self, controller: DeviceController, bench: Optional[VirtualBench] = None,
+                 default_port: str = "", parent: Optional[QWidget] = None) -> None:
+        super().__init__(parent)
+        self.controller = controller
+        self.bench = bench
+        lay = QVBoxLayout(self)
+
+        link = QGroupBox("Link")
+        form = QFormLayout(link)
+        self.port_combo = QComboBox()
+        self.port_combo.setEditable(True)
+        self.port_combo.setObjectName("portCombo")
+        self.refresh_button = QPushButton("Refresh")
+        row = QHBoxLayout()
+        row.addWidget(self.port_combo, 1)
+        row.addWidget(self.refresh_button)
+        form.addRow("Port", row)
+        self.baud_spin = QSpinBox()
+        self.baud_spin.setRange(9600, 4_000_000)
+        self.baud_spin.setValue(921600)
+        form.addRow("Baud", self.baud_spin)
+        buttons = QHBoxLayout()
+        self.connect_button = QPushButton("Connect")
+        self.connect_button.setObjectName("connectButton")
+        self.disconnect_button = QPushButton("Disconnect")
+        self.reconnect_button = QPushButton("Reconnect")
+        for b in (self.connect_button, self.disconnect_button, self.reconnect_button):
+            buttons.addWidget(b)
+        form.addRow(buttons)
+        self.identity_label = QLabel("—")
+        self.identity_label.setWordWrap(True)
+        form.addRow("Device", self.identity_label)
+        self.state_label = QLabel(_STATE_WORDS["disconnected"])
+        self.state_label.setObjectName("deviceState")
+        form.addRow("State", self.state_label)
+        lay.addWidget(link)
+
+        sett = QGroupBox("Settings")
+        sform = QFormLayout(sett)
+        self.setting_widgets = {}
+        for spec in SETTINGS:
+            if spec.choices:
+                w = QComboBox()
+                for name, _value in spec.choices:
+                    w.addItem(name)
+            else:
+                w = QDoubleSpinBox()
+                w.setDecimals(3)
+                w.setRange(spec.minimum, spec.maximum)
+                w.setValue(spec.default)
+            self.setting_widgets[spec.name] = w
+            sform.addRow(_SETTING_LABELS.get(spec.name, spec.name), w)
+        self.apply_button = QPushButton("Apply settings")
+        sform.addRow(self.apply_button)
+        lay.addWidget(sett)
+
+        scan = QGroupBox("Scan")
+        sl = QVBoxLayout(scan)
+        self.scan_button = QPushButton("Scan")
+        self.scan_button.setObjectName("scanButton")
+        self.scan_progress = QProgressBar()
+        self.scan_progress.setRange(0, 1000)
+        self.scan_progress.setValue(0)
+        self.scan_progress.setFormat("%p%")
+        self.scan_status = QLabel("")
+        self.cancel_button = QPushButton("Cancel")
+        row2 = QHBoxLayout()
+        row2.addWidget(self.scan_button, 1)
+        row2.addWidget(self.cancel_button)
+        sl.addLayout(row2)
+        sl.addWidget(self.scan_progress)
+        sl.addWidget(self.scan_status)
+        lay.addWidget(scan)
+
+        self.error_label = QLabel("")
+        self.error_label.setObjectName("deviceError")
+        self.error_label.setWordWrap(True)
+        self.error_label.setStyleSheet("color: #b00020;")
+        lay.addWidget(self.error_label)
+
+        self.lab_box = QGroupBox("Virtual lab (simulator only)")
+        ll = QFormLayout(self.lab_box)
+        self.place_cylinders_button = QPushButton("Place the three cylinders")
+        ll.addRow(self.place_cylinders_button)
+        self.plate_spin = QSpinBox()
+        self.plate_spin.setRange(1, PLATE_COUNT)
+        self.place_plate_button = QPushButton("Place white plate")
+        prow = QHBoxLayout()
+        prow.addWidget(QLabel("distance"))
+        prow.addWidget(self.plate_spin)
+        prow.addWidget(self.place_plate_button, 1)
+        ll.addRow(prow)
+        self.object_combo = QComboBox()
+        self.object_combo.addItems(OBJECT_SCENES)
+        self.place_object_button = QPushButton("Place object")
+        orow = QHBoxLayout()
+        orow.addWidget(self.object_combo, 1)
+        orow.addWidget(self.place_object_button)
+        ll.addRow(orow)
+        self.placement_label = QLabel(bench.placement if bench else "")
+        self.placement_label.setObjectName("placementLabel")
+        ll.addRow("In front", self.placement_label)
+        lay.addWidget(self.lab_box)
+        self.lab_box.setVisible(bench is not None)
+        lay.addStretch(1)
+
+        self.refresh_ports(default_port or (bench.address if bench else ""))
+        self.refresh_button.clicked.connect(lambda: self.refresh_ports(self.port_combo.currentText()))
+        self.connect_button.clicked.connect(self._on_connect)
+        self.disconnect_button.clicked.connect(controller.disconnect_device)
+        self.reconnect_button.clicked.connect(controller.reconnect)
+        self.apply_button.clicked.connect(self._on_apply)
+        self.scan_button.clicked.connect(self._on_scan)
+        self.cancel_button.clicked.connect(controller.cancel)
+        self.place_cylinders_button.clicked.connect(lambda: self.place("cylinders"))
+        self.place_plate_button.clicked.connect(lambda: self.place(f"plate {self.plate_spin.value()}"))
+        self.place_object_button.clicked.connect(lambda: self.place(f"object {self.object_combo.currentText()}"))
+        controller.stateChanged.connect(self._on_state)
+        controller.identityChanged.connect(lambda text: self.identity_label.setText(text or "—"))
+        controller.settingsChanged.connect(self._on_settings)
+        controller.scanProgress.connect(self._on_progress)
+        controller.failed.connect(self._on_error)
+        controller.busyChanged.connect(self._on_busy)
+        self._on_busy(False)
+
+    # -- ports ----------------------------------------------------------------
+    def refresh_ports(self, keep: str = "") -> None:
+        self.port_combo.clear()
+        if self.bench is not None:
+            self.port_combo.addItem(self.bench.address, "virtual digitizer")
+            self.port_combo.setItemData(0, "the built-in virtual digitizer (pseudo-terminal)", Qt.ToolTipRole)
+        for p in list_candidate_ports():
+            self.port_combo.addItem(p.device)
+            self.port_combo.setItemData(self.port_combo.count() - 1,
+                                        f"{p.description} {p.usb_id}".strip(), Qt.ToolTipRole)
+        if keep:
+            i = self.port_combo.findText(keep)
+            if i < 0:
+                self.port_combo.insertItem(0, keep)
+                i = 0
+            self.port_combo.setCurrentIndex(i)
+
+    # -- actions --------------------------------------------------------------
+    def _on_connect(self) -> None:
+        url = self.port_combo.currentText().strip()
+        if not url:
+            self._on_error("choose a port (or type a URL such as socket://host:port) first")
+            return
+        self.error_label.setText("")
+        self.controller.connect_to(url, self.baud_spin.value())
+
+    def _on_apply(self) -> None:
+        values = {}
+        for name, w in self.setting_widgets.items():
+            values[name] = w.currentText() if isinstance(w, QComboBox) else w.value()
+        self.controller.apply_settings(values)
+
+    def _on_scan(self) -> None:
+        self.error_label.setText("")
+        self.scan_progress.setValue(0)
+        self.controller.scan()
+
+    def place(self, command: str) -> str:
+        """A lab-control action on the virtual bench; returns its reply."""
+        if self.bench is None:
+            return "error no virtual bench"
+        reply = self.bench.control(command)
+        if reply.startswith("ok"):
+            self.placement_label.setText(self.bench.placement)
+            self.placementChanged.emit(self.bench.placement)
+        else:
+            self._on_error(reply[len("error "):] if reply.startswith("error ") else reply)
+        return reply
+
+    # -- controller -> view ---------------------------------------------------
+    def _on_state(self, state: str, detail: str) -> None:
+        words = _STATE_WORDS.get(state, state)
+        self.state_label.setText(f"{words} ({detail})" if detail and state in ("error", "scanning") else words)
+        if state == "transferring":
+            self.scan_status.setText(detail)
+
+    def _on_settings(self, settings: dict) -> None:
+        for name, value in settings.items():
+            w = self.setting_widgets.get(name)
+            if w is None:
+                continue
+            if isinstance(w, QComboBox):
+                spec = next(s for s in SETTINGS if s.name == name)
+                names = [n for n, v in spec.choices if v == int(round(value))]
+                if names:
+                    w.setCurrentText(names[0])
+            else:
+                w.setValue(float(value))
+
+    def _on_progress(self, fraction: float, message: str) -> None:
+        self.scan_progress.setValue(int(round(1000 * fraction)))
+        self.scan_status.setText(message)
+
+    def _on_error(self, message: str) -> None:
+        self.error_label.setText(message)
+
+    def _on_busy(self, busy: bool) -> None:
+        connected = self.controller.connected
+        self.scan_button.setEnabled(not busy)
+        self.cancel_button.setEnabled(busy)
+        self.connect_button.setEnabled(not busy)
+        self.apply_button.setEnabled(not busy)
+        self.reconnect_button.setEnabled(not busy)
+        self.disconnect_button.setEnabled(busy or connected)

@@ -1,0 +1,85 @@
+"""Entry point of the workstation: ``reflectlab-gui`` and ``python -m reflectlab.app``.
+
+With no arguments the workstation starts the built-in virtual digitizer in this
+process on a pseudo-terminal, with the demo lab in front of it (the three
+calibration cylinders placed), and connects to it through the real serial
+protocol.  ``--port URL`` drives a real digitizer (a device path, a pty, or any
+pyserial URL such as ``socket://host:5000``) instead.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Optional, Sequence
+
+# pyvistaqt goes through qtpy: make it use PySide6 before anything imports Qt.
+os.environ.setdefault("QT_API", "pyside6")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="reflectlab-gui",
+        description="ReflectLab workstation: measure reflectance (Rd, Rs, n) with interreflection detection. "
+        "Without --port it starts the built-in virtual digitizer with the demo lab.")
+    p.add_argument("session", nargs="?", help="a session folder (or .zip) to open")
+    p.add_argument("--port", metavar="URL", help="the digitizer's port or pyserial URL (default: the virtual "
+                   "digitizer)")
+    p.add_argument("--baud", type=int, default=921600, help="line rate (default 921600)")
+    p.add_argument("--sim-size", metavar="WxH", help="virtual digitizer: render the lab at this resolution "
+                   "(default: the scenes' own 640x480); e.g. 320x240 for quicker scans")
+    p.add_argument("--sim-quality", choices=("full", "fast"), default="full",
+                   help="virtual digitizer: 'fast' renders one bounce with 16 samples instead of the scenes' own")
+    p.add_argument("--sim-scene", default="calib_cylinders", help="first placement in the virtual lab")
+    p.add_argument("--no-connect", action="store_true", help="do not connect at start")
+    p.add_argument("--settings", metavar="INI", help="preferences file (default: the user's QSettings)")
+    p.add_argument("--autosave-dir", metavar="DIR", help="where autosaves are kept")
+    return p
+
+
+def parse_size(text: Optional[str]):
+    if not text:
+        return None, None
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"reflectlab-gui: error: --sim-size must be WxH, e.g. 320x240; got {text!r}")
+    if w < 16 or h < 12:
+        raise SystemExit(f"reflectlab-gui: error: --sim-size {text} is too small (at least 16x12)")
+    return w, h
+
+
+def create_window(args: argparse.Namespace, confirm_close: bool = True):
+    """The main window for parsed arguments (starting the virtual bench if no port is given)."""
+    from .device_panel import VirtualBench, scan_source_for
+    from .main_window import MainWindow
+    from .settings import AppSettings
+
+    bench = None
+    if not args.port:
+        w, h = parse_size(args.sim_size)
+        fast = args.sim_quality == "fast"
+        source = scan_source_for(w, h, bounces=1 if fast else None, samples=16 if fast else None)
+        bench = VirtualBench(scene=args.sim_scene, scan_source=source, baud=args.baud)
+    window = MainWindow(bench=bench, port=args.port or "", settings=AppSettings(args.settings),
+                        autosave_dir=args.autosave_dir, session_path=args.session, confirm_close=confirm_close)
+    window.device_panel.baud_spin.setValue(args.baud)
+    if not args.no_connect and (bench is not None or args.port):
+        window.device_panel._on_connect()
+    return window
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    from PySide6.QtWidgets import QApplication
+
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    app.setApplicationName("ReflectLab")
+    app.setOrganizationName("ReflectLab")
+    window = create_window(args)
+    window.show()
+    return app.exec()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1048 @@
+"""The workstation's main window: a whole lab session in one window.
+
+Layout: the session (scans, calibration, regions, results) and the device in
+docks on the left; the 3D view and the photo view side by side in the centre
+(the preview in a second tab); the fit settings, results and plots on the
+right; the log at the bottom; a status bar with progress and Cancel.
+
+The window is a client of the Qt-free :class:`~reflectlab.core.session.Session`:
+user actions become session changes (through QUndoStack commands for every
+selection and pick), the session announces them, and ``_on_<event>`` handlers
+update the views.  Long work runs in :mod:`.workers` tasks; their results come
+back to handlers on the GUI thread, the only thread that touches widgets or VTK.
+
+The measurement, as the menus order it:
+
+1. Device ▸ Connect (the virtual digitizer is pre-selected), place the three
+   cylinders, Scan; select each cylinder (box/lasso/brush, in either view),
+   optionally pick its highlight endpoints; Calibrate ▸ Estimate light position.
+2. Place the white plate at two or more distances, Scan each;
+   Calibrate ▸ Fit light colour.
+3. Place the object, Scan; select one region per material; Fit ▸ Fit region
+   (or Fit all); Fit ▸ Preview renders the scan with the fitted materials.
+4. File ▸ Save (a session folder, or .zip).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+from PySide6.QtCore import QByteArray, QPoint, Qt, QTimer
+from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter, QUndoStack
+from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QHBoxLayout, QInputDialog, QLabel,
+                               QMainWindow, QMessageBox, QPlainTextEdit, QProgressBar, QPushButton, QSplitter,
+                               QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
+
+from ..core.errors import ReflectLabError
+from ..core.light_model import load_light
+from ..core.session import AutosaveStore, Session
+from ..widgets.photo_view import PhotoView
+from ..widgets.preview_view import PreviewView
+from ..widgets.surface_view import SurfaceView
+from .device_panel import DeviceController, DevicePanel, VirtualBench, kind_of_placement
+from .fit_panel import FitPanel
+from .settings import AppSettings
+from .undo import AddRegionCommand, EndpointsCommand, RegionMaskCommand, RemoveRegionCommand
+from .workers import TaskManager, display_rgb, mesh_job, render_preview
+
+TOOLS = (("none", "Navigate", "N"), ("box", "Box select", "B"), ("lasso", "Lasso select", "L"),
+         ("brush", "Brush", "R"), ("pick", "Pick endpoint", "P"))
+
+
+class MainWindow(QMainWindow):
+    """The workstation window.
+
+    Parameters
+    ----------
+    bench : VirtualBench, optional; the built-in virtual digitizer (stopped when the window closes).
+    port : str, optional; the port or URL pre-selected in the device panel.
+    settings : AppSettings, optional.
+    autosave_dir : path, optional; where autosaves go (default: beside the settings).
+    session_path : path, optional; a session to open.
+    confirm_close : bool; ask before discarding unsaved changes.
+    """
+
+    def __init__(self, bench: Optional[VirtualBench] = None, port: str = "", settings: Optional[AppSettings] = None,
+                 autosave_dir=None, session_path=None, confirm_close: bool = True) -> None:
+        super().__init__()
+        self.setObjectName("ReflectLabMainWindow")
+        self.bench = bench
+        self.settings = settings or AppSettings()
+        self.confirm_close = confirm_close
+        self.session = Session()
+        self.undo_stack = QUndoStack(self)
+        self.tasks = TaskManager(self)
+        self.device = DeviceController(self.tasks, self)
+        self.current_scan: Optional[str] = None
+        self.active_region: Optional[int] = None
+        self.tool = "none"
+        self._meshes: dict = {}
+        self._closed = False
+        if autosave_dir is None:
+            autosave_dir = Path(self.settings.qs.fileName()).parent / "reflectlab-autosave"
+        self.autosave = AutosaveStore(autosave_dir)
+        self._autosaved_revision = -1
+
+        self._build_views()
+        self._build_docks(port)
+        self._build_status()
+        self._build_actions()
+        self._connect_session()
+        self._autosave_timer = QTimer(self)
+        self._autosave_timer.timeout.connect(self.autosave_now)
+        interval = int(self.settings.get("autosave/interval_s"))
+        if interval > 0:
+            self._autosave_timer.start(interval * 1000)
+        geometry = self.settings.qs.value("window/geometry")
+        if isinstance(geometry, QByteArray):
+            self.restoreGeometry(geometry)
+        else:
+            self.resize(1500, 950)
+        state = self.settings.qs.value("window/state")
+        if isinstance(state, QByteArray):
+            self.restoreState(state)
+        self._update_title()
+        self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
+        if self.autosave.available():
+            self.log("an autosave from an earlier session that did not close cleanly was found: "
+                     "File ▸ Recover autosave restores it", level="warn")
+        if session_path:
+            self.open_session(session_path)
+
+    # ------------------------------------------------------------------ building
+    def _build_views(self) -> None:
+        self.photo_view = PhotoView()
+        self.photo_view.setObjectName("photoView")
+        self.surface_view = SurfaceView()
+        self.surface_view.setObjectName("surfaceView")
+        self.preview_view = PreviewView()
+        self.preview_view.setObjectName("previewView")
+        self.view_split = QSplitter(Qt.Horizontal)
+        self.view_split.addWidget(self.surface_view)
+        self.view_split.addWidget(self.photo_view)
+        self.view_split.setSizes([600, 600])
+        self.central_tabs = QTabWidget()
+        self.central_tabs.addTab(self.view_split, "Scan")
+        self.central_tabs.addTab(self.preview_view, "Preview")
+        self.setCentralWidget(self.central_tabs)
+        self.photo_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "photo view"))
+        self.surface_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "3D view"))
+        self.photo_view.pixelClicked.connect(self._on_pixel_clicked)
+        self.surface_view.pointPicked.connect(lambda v, u, xyz: self._on_pick(u, v))
+
+    def _build_docks(self, port: str) -> None:
+        # session
+        panel = QWidget()
+        lay = QVBoxLayout(panel)
+        self.tree = QTreeWidget()
+        self.tree.setObjectName("sessionTree")
+        self.tree.setHeaderLabels(["Session", ""])
+        self.tree.setColumnWidth(0, 210)
+        self.tree.itemSelectionChanged.connect(self._on_tree_selection)
+        self.tree.itemDoubleClicked.connect(self._on_tree_double_click)
+        lay.addWidget(self.tree, 1)
+        row = QHBoxLayout()
+        self.new_region_button = QPushButton("New region")
+        self.new_region_button.clicked.connect(self.new_region)
+        self.remove_region_button = QPushButton("Remove")
+        self.remove_region_button.clicked.connect(self.remove_region)
+        row.addWidget(self.new_region_button)
+        row.addWidget(self.remove_region_button)
+        lay.addLayout(row)
+        self.session_dock = self._dock("Session", panel, Qt.LeftDockWidgetArea)
+        # device
+        self.device_panel = DevicePanel(self.device, self.bench, port or self.settings.get("device/port"))
+        self.device_dock = self._dock("Device", self.device_panel, Qt.LeftDockWidgetArea)
+        self.device.scanned.connect(self._on_scanned)
+        self.device.failed.connect(lambda m: self.log(m, level="error"))
+        self.device.stateChanged.connect(lambda s, d: self.statusBar().showMessage(f"digitizer: {s} {d}", 4000))
+        self.device_panel.placementChanged.connect(lambda p: self.log(f"virtual lab: {p} placed in front of "
+                                                                      "the digitizer"))
+        # fit
+        self.fit_panel = FitPanel()
+        self.fit_panel.show_settings(self._default_settings())
+        self.fit_dock = self._dock("Fit", self.fit_panel, Qt.RightDockWidgetArea)
+        self.fit_panel.settingsEdited.connect(self._on_settings_edited)
+        self.fit_panel.fitRequested.connect(self.fit_region)
+        self.fit_panel.fitAllRequested.connect(self.fit_all)
+        self.fit_panel.previewRequested.connect(self.preview)
+        # log
+        self.log_view = QPlainTextEdit()
+        self.log_view.setObjectName("logView")
+        self.log_view.setReadOnly(True)
+        self.log_view.setMaximumBlockCount(5000)
+        self.log_dock = self._dock("Log", self.log_view, Qt.BottomDockWidgetArea)
+        self.tabifyDockWidget(self.session_dock, self.device_dock)
+        self.session_dock.raise_()
+
+    def _dock(self, title: str, widget: QWidget, area) -> QDockWidget:
+        dock = QDockWidget(title, self)
+        dock.setObjectName(f"dock{title}")
+        dock.setWidget(widget)
+        self.addDockWidget(area, dock)
+        return dock
+
+    def _build_status(self) -> None:
+        sb = self.statusBar()
+        self.progress_label = QLabel("")
+        self.progress_bar = QProgressBar()
+        self.progress_bar.setRange(0, 1000)
+        self.progress_bar.setMaximumWidth(260)
+        self.cancel_button = QPushButton("Cancel")
+        self.cancel_button.setObjectName("statusCancel")
+        self.cancel_button.clicked.connect(self.cancel_work)
+        for w in (self.progress_label, self.progress_bar, self.cancel_button):
+            sb.addPermanentWidget(w)
+        self._set_busy(False)
+        self.tasks.busy.connect(self._set_busy)
+        self.tasks.progressed.connect(self._on_progress)
+
+    def _action(self, menu, text: str, slot, shortcut=None, checkable: bool = False, tip: str = "") -> QAction:
+        a = QAction(text, self)
+        if shortcut:
+            a.setShortcut(QKeySequence(shortcut))
+        a.setCheckable(checkable)
+        if tip:
+            a.setStatusTip(tip)
+            a.setToolTip(tip)
+        if slot is not None:
+            a.triggered.connect(slot)
+        menu.addAction(a)
+        return a
+
+    def _build_actions(self) -> None:
+        mb = self.menuBar()
+        m = mb.addMenu("&File")
+        self.act_new = self._action(m, "&New session", self.new_session, QKeySequence.New)
+        self.act_open = self._action(m, "&Open session…", self.open_session_dialog, QKeySequence.Open)
+        self.recent_menu = m.addMenu("Open &recent")
+        self.act_save = self._action(m, "&Save", self.save_session, QKeySequence.Save)
+        self.act_save_as = self._action(m, "Save &as…", self.save_session_as, QKeySequence.SaveAs)
+        self.act_recover = self._action(m, "Recover autosave", self.recover_autosave)
+        m.addSeparator()
+        self._action(m, "Import scan folder…", self.import_scan_dialog)
+        m.addSeparator()
+        self._action(m, "&Quit", self.close, QKeySequence.Quit)
+        self._fill_recent()
+
+        m = mb.addMenu("&Edit")
+        self.act_undo = self.undo_stack.createUndoAction(self, "&Undo")
+        self.act_undo.setShortcut(QKeySequence.Undo)
+        self.act_redo = self.undo_stack.createRedoAction(self, "&Redo")
+        self.act_redo.setShortcuts([QKeySequence.Redo, QKeySequence("Ctrl+Y")])
+        m.addAction(self.act_undo)
+        m.addAction(self.act_redo)
+        m.addSeparator()
+        self._action(m, "New region", self.new_region, "Ctrl+Shift+N")
+        self._action(m, "Remove region", self.remove_region, "Ctrl+Del")
+        self._action(m, "Rename region…", self.rename_region, "F2")
+        self.act_invert = self._action(m, "&Invert selection", lambda: self._edit_region(None, "invert"), "Ctrl+I")
+        self.act_clear = self._action(m, "&Clear selection", lambda: self._edit_region(None, "clear"),
+                                      "Ctrl+Shift+A")
+        self._action(m, "Clear endpoint picks", self.clear_endpoints)
+        m.addSeparator()
+        self._action(m, "Reset preferences", self.reset_settings)
+
+        m = mb.addMenu("&Tools")
+        group = QActionGroup(self)
+        self.tool_actions = {}
+        tb = self.addToolBar("Tools")
+        tb.setObjectName("toolbarTools")
+        for name, text, key in TOOLS:
+            a = self._action(m, text, lambda checked=False, n=name: self.set_tool(n), key, checkable=True)
+            group.addAction(a)
+            tb.addAction(a)
+            self.tool_actions[name] = a
+        self.tool_actions["none"].setChecked(True)
+        m.addSeparator()
+        self.act_subtract = self._action(m, "Subtract mode", self._on_subtract_toggled, "X", checkable=True,
+                                         tip="drags remove from the region (Ctrl+drag does too)")
+        tb.addAction(self.act_subtract)
+        tb.addSeparator()
+        tb.addAction(self.act_undo)
+        tb.addAction(self.act_redo)
+
+        m = mb.addMenu("&Device")
+        self._action(m, "Connect", self.device_panel._on_connect, "Ctrl+Shift+C")
+        self._action(m, "Disconnect", self.device.disconnect_device)
+        self._action(m, "Reconnect", self.device.reconnect)
+        self.act_scan = self._action(m, "&Scan", self.device_panel._on_scan, "F5")
+        self._action(m, "Cancel", self.cancel_work, "Ctrl+.")
+        tb2 = self.addToolBar("Measure")
+        tb2.setObjectName("toolbarMeasure")
+        tb2.addAction(self.act_scan)
+
+        m = mb.addMenu("&Calibrate")
+        self.act_light_pos = self._action(m, "Estimate &light position", self.estimate_light_position, "Ctrl+L",
+                                          tip="from the cylinder regions of the current cylinders scan")
+        self.act_light_color = self._action(m, "Fit light &colour", self.fit_light_color, "Ctrl+K",
+                                            tip="from every white-plate scan of the session")
+        self._action(m, "Load light file…", self.load_light_dialog)
+        self._action(m, "Save light file…", self.save_light_dialog)
+        tb2.addAction(self.act_light_pos)
+        tb2.addAction(self.act_light_color)
+
+        m = mb.addMenu("F&it")
+        self.act_fit = self._action(m, "&Fit region", self.fit_region, "Ctrl+F")
+        self.act_fit_all = self._action(m, "Fit &all regions", self.fit_all, "Ctrl+Shift+F")
+        self.act_preview = self._action(m, "&Preview", self.preview, "Ctrl+R")
+        tb2.addAction(self.act_fit)
+        tb2.addAction(self.act_preview)
+
+        m = mb.addMenu("&View")
+        for dock in (self.session_dock, self.device_dock, self.fit_dock, self.log_dock):
+            m.addAction(dock.toggleViewAction())
+        self._action(m, "Show scan", lambda: self.central_tabs.setCurrentIndex(0), "Ctrl+1")
+        self._action(m, "Show preview", lambda: self.central_tabs.setCurrentIndex(1), "Ctrl+2")
+
+    def _connect_session(self) -> None:
+        s = self.session
+        s.scans_changed.connect(self._on_scans_changed)
+        s.regions_changed.connect(self._on_regions_changed)
+        s.region_changed.connect(self._on_region_changed)
+        s.fit_changed.connect(self._on_fit_changed)
+        s.light_changed.connect(self._on_light_changed)
+        s.preview_changed.connect(self._on_preview_changed)
+        s.dirty_changed.connect(lambda d: self._update_title())
+        s.path_changed.connect(lambda p: self._update_title())
+
+    def _disconnect_session(self) -> None:
+        for sig in (self.session.scans_changed, self.session.regions_changed, self.session.region_changed,
+                    self.session.fit_changed, self.session.light_changed, self.session.preview_changed,
+                    self.session.dirty_changed, self.session.path_changed):
+            sig.disconnect()
+
+    # ------------------------------------------------------------------ helpers
+    def log(self, message: str, level: str = "info") -> None:
+        stamp = time.strftime("%H:%M:%S")
+        prefix = {"error": "error: ", "warn": "note: "}.get(level, "")
+        self.log_view.appendPlainText(f"{stamp}  {prefix}{message}")
+        if level == "error":
+            self.statusBar().showMessage(message.splitlines()[0], 8000)
+
+    def _default_settings(self):
+        from ..core.reflectance import FitSettings
+
+        return FitSettings(beta_threshold_deg=float(self.settings.get("fit/beta_t_deg")),
+                           estimator=str(self.settings.get("fit/estimator")),
+                           interreflection_detection=bool(self.settings.get("fit/detection")))
+
+    def _update_title(self) -> None:
+        name = self.session.path.name if self.session.path else "untitled"
+        self.setWindowTitle(f"ReflectLab — {name}{' *' if self.session.dirty else ''}")
+
+    def _set_busy(self, busy: bool) -> None:
+        self.progress_bar.setVisible(busy)
+        self.cancel_button.setVisible(busy)
+        if not busy:
+            self.progress_label.setText("")
+            self.progress_bar.setValue(0)
+
+    def _on_progress(self, name: str, fraction: float, message: str) -> None:
+        self.progress_bar.setValue(int(round(1000 * fraction)))
+        self.progress_label.setText(f"{name}: {message}")
+
+    def cancel_work(self) -> None:
+        self.tasks.cancel_all()
+
+    def _run(self, name: str, fn, on_success, **kw):
+        try:
+            return self.tasks.run(name, fn, on_success=on_success,
+                                  on_error=kw.pop("on_error", lambda m: self.log(f"{name}: {m}", level="error")),
+                                  on_cancel=kw.pop("on_cancel", lambda: self.log(f"{name} cancelled", level="warn")),
+                                  **kw)
+        except ReflectLabError as exc:
+            self.log(str(exc), level="error")
+            return None
+
+    def error(self, message: str) -> None:
+        self.log(message, level="error")
+
+    # ------------------------------------------------------------------ scans
+    def _on_scanned(self, scan) -> None:
+        placement = self.bench.placement if self.bench is not None else ""
+        kind = kind_of_placement(placement) if placement else "object"
+        name = self.session.add_scan(scan, kind, placement)
+        self.log(f"scan {name} received: {scan.shape[1]}x{scan.shape[0]} px, {int(scan.valid().sum())} measured "
+                 f"points ({kind})")
+        self.show_scan(name)
+
+    def add_scan(self, scan, kind: str = "object", placement: str = "", name: Optional[str] = None) -> str:
+        """Add a scan (from a file or a test) and show it."""
+        name = self.session.add_scan(scan, kind, placement, name)
+        self.show_scan(name)
+        return name
+
+    def import_scan_dialog(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Import scan folder")
+        if not folder:
+            return
+        from ..core.scan_io import load_scan
+
+        try:
+            scan = load_scan(folder)
+        except ReflectLabError as exc:
+            self.error(str(exc))
+            return
+        kind, ok = QInputDialog.getItem(self, "Scan kind", "What does the scan show?",
+                                        ["object", "cylinders", "plate"], 0, False)
+        if ok:
+            self.add_scan(scan, kind, name=Path(folder).name)
+
+    def show_scan(self, name: Optional[str]) -> None:
+        """Show a scan in the photo and 3D views (its mesh is built in a worker)."""
+        self.current_scan = name
+        if name is None or name not in self.session.scans:
+            self.current_scan = None
+            self.photo_view.set_image(None)
+            self._select_region(None)
+            return
+        rec = self.session.scans[name]
+        self.photo_view.set_image(display_rgb(rec.scan.image))
+        self.preview_view.set_photo(display_rgb(rec.scan.image))
+        prev = self.session.previews.get(name)
+        if prev is not None:
+            union = np.zeros(rec.scan.shape, bool)
+            for r in self.session.fitted_regions(name):
+                union |= r.mask
+            self.preview_view.set_mask(union)
+            self.preview_view.set_render(prev.rgb)
+            self.preview_view.set_metrics(prev.metrics)
+        regions = self.session.regions_of(name)
+        self._select_region(regions[0].id if regions else None)
+        if name in self._meshes:
+            self._show_mesh(name)
+        else:
+            scan = rec.scan
+            self._run("mesh", lambda ctx: mesh_job(scan), lambda result, n=name: self._on_mesh(n, result))
+        self._update_scene_extras()
+        self._refresh_tree()
+
+    def _on_mesh(self, name: str, result) -> None:
+        self._meshes[name] = result
+        if name == self.current_scan and not self._closed:
+            self._show_mesh(name)
+
+    def _show_mesh(self, name: str) -> None:
+        vertices, faces, rgb, pv, shape = self._meshes[name]
+        self.surface_view.set_mesh(vertices, faces, rgb, pv, shape)
+        self._update_region_views()
+        self._update_scene_extras()
+
+    def _update_scene_extras(self) -> None:
+        rec = self.session.scans.get(self.current_scan) if self.current_scan else None
+        light = self.session.light
+        if rec is not None and rec.kind == "cylinders" and self.session.light_position:
+            self.surface_view.set_cylinders(self.session.cylinder_geometry())
+        else:
+            self.surface_view.set_cylinders([])
+        if light is not None:
+            rays = []
+            for c in (self.session.light_position or {}).get("cylinders", []) if rec and rec.kind == "cylinders" else []:
+                for p in c.get("endpoints_mm", []):
+                    rays.append((np.asarray(light.position_mm, float), np.asarray(p, float)))
+            self.surface_view.set_light(np.asarray(light.position_mm, float), rays or None)
+        else:
+            self.surface_view.set_light(None, None)
+
+    # ------------------------------------------------------------------ regions
+    def _select_region(self, region_id: Optional[int]) -> None:
+        self.active_region = region_id
+        self._update_region_views()
+        region = self.session.regions.get(region_id) if region_id is not None else None
+        if region is not None:
+            self.fit_panel.show_settings(region.settings)
+            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+        self._select_tree_item(("region", region_id) if region_id is not None else None)
+
+    def _update_region_views(self) -> None:
+        region = self.session.regions.get(self.active_region) if self.active_region is not None else None
+        if region is None or region.scan_name != self.current_scan:
+            shape = self.session.scans[self.current_scan].scan.shape if self.current_scan else None
+            empty = np.zeros(shape, bool) if shape else None
+            if empty is not None:
+                self.photo_view.set_region(empty)
+                self.surface_view.set_region(empty)
+            self.photo_view.set_classes(None)
+            self.surface_view.set_classes(None)
+            self.photo_view.set_markers([])
+            self.surface_view.set_markers(np.zeros((0, 3)))
+            return
+        self.photo_view.set_region(region.mask)
+        self.surface_view.set_region(region.mask)
+        cmap = region.fit.class_map if region.fit is not None and not region.fit_stale else None
+        self.photo_view.set_classes(cmap)
+        self.surface_view.set_classes(cmap)
+        pts = [(float(u), float(v)) for u, v in region.endpoints_px]
+        self.photo_view.set_markers(pts)
+        scan = self.session.scans[region.scan_name].scan
+        xyz = []
+        for u, v in pts:
+            p = scan.points_mm[int(round(v)), int(round(u))]
+            if np.isfinite(p).all():
+                xyz.append(p)
+        self.surface_view.set_markers(np.asarray(xyz, float).reshape(-1, 3))
+
+    def new_region(self, purpose: Optional[str] = None) -> Optional[int]:
+        if self.current_scan is None:
+            self.error("scan something first (or open a session): a region belongs to a scan")
+            return None
+        region = self.session.new_region(self.current_scan, purpose if isinstance(purpose, str) else None)
+        region.settings = self._default_settings() if region.purpose == "material" else region.settings
+        self.undo_stack.push(AddRegionCommand(self.session, region))
+        self._select_region(region.id)
+        return region.id
+
+    def remove_region(self) -> None:
+        if self.active_region is None:
+            return
+        self.undo_stack.push(RemoveRegionCommand(self.session, self.active_region))
+        regions = self.session.regions_of(self.current_scan) if self.current_scan else []
+        self._select_region(regions[-1].id if regions else None)
+
+    def rename_region(self) -> None:
+        region = self.session.regions.get(self.active_region) if self.active_region is not None else None
+        if region is None:
+            return
+        text, ok = QInputDialog.getText(self, "Rename region", "Name:", text=region.name)
+        if ok and text.strip():
+            self.session.rename_region(region.id, text.strip())
+
+    def _ensure_region(self) -> Optional[int]:
+        region = self.session.regions.get(self.active_region) if self.active_region is not None else None
+        if region is not None and region.scan_name == self.current_scan:
+            return region.id
+        return self.new_region()
+
+    def _on_selection_edited(self, delta, op: str, where: str) -> None:
+        self._edit_region(delta, op, where)
+
+    def _edit_region(self, delta, op: str, where: str = "") -> None:
+        if self.current_scan is None:
+            return
+        rid = self._ensure_region()
+        if rid is None:
+            return
+        self.undo_stack.push(RegionMaskCommand.edit(self.session, rid, delta, op, where))
+
+    def clear_endpoints(self) -> None:
+        if self.active_region is not None:
+            self.undo_stack.push(EndpointsCommand(self.session, self.active_region, [], "clear endpoint picks"))
+
+    def _on_pixel_clicked(self, u: int, v: int) -> None:
+        if self.tool == "pick":
+            self._on_pick(u, v)
+
+    def _on_pick(self, u: float, v: float) -> None:
+        region = self.session.regions.get(self.active_region) if self.active_region is not None else None
+        if region is None or region.scan_name != self.current_scan:
+            # the pick belongs to the cylinder region under it, if any
+            for r in self.session.regions_of(self.current_scan or "", "cylinder"):
+                if r.mask[int(v), int(u)]:
+                    region = r
+                    break
+        if region is None:
+            self.error("select the cylinder's region first, then pick its highlight endpoints")
+            return
+        if region.purpose != "cylinder":
+            self.error(f"{region.name} is a material region; endpoints are picked on cylinder regions "
+                       "(scans of the three cylinders)")
+            return
+        if region.id != self.active_region:
+            self._select_region(region.id)
+        self.undo_stack.push(EndpointsCommand.pick(self.session, region.id, u, v))
+
+    def set_tool(self, tool: str) -> None:
+        self.tool = tool
+        self.photo_view.set_tool("none" if tool == "pick" else tool)
+        self.surface_view.set_tool(tool)
+        r = float(self.settings.get("view/brush_radius_px"))
+        self.photo_view.set_brush_radius_px(r)
+        self.surface_view.set_brush_radius_px(r)
+        if tool in self.tool_actions and not self.tool_actions[tool].isChecked():
+            self.tool_actions[tool].setChecked(True)
+
+    def _on_subtract_toggled(self, checked: bool) -> None:
+        for view in (self.photo_view, self.surface_view):
+            if hasattr(view, "set_mode"):
+                view.set_mode("subtract" if checked else "add")
+
+    # ------------------------------------------------------------------ session events
+    def _on_scans_changed(self) -> None:
+        self._refresh_tree()
+
+    def _on_regions_changed(self) -> None:
+        if self.active_region is not None and self.active_region not in self.session.regions:
+            self.active_region = None
+        self._refresh_tree()
+        self._update_region_views()
+
+    def _on_region_changed(self, region_id: int) -> None:
+        if region_id == self.active_region:
+            self._update_region_views()
+            region = self.session.regions[region_id]
+            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+        self._refresh_tree()
+
+    def _on_fit_changed(self, region_id: int) -> None:
+        region = self.session.regions[region_id]
+        if region_id == self.active_region:
+            self._update_region_views()
+            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+        self._refresh_tree()
+
+    def _on_light_changed(self) -> None:
+        self.fit_panel.show_falloff(self.session.attenuation_fit)
+        self._update_scene_extras()
+        self._refresh_tree()
+
+    def _on_preview_changed(self, scan_name: str) -> None:
+        prev = self.session.previews[scan_name]
+        if scan_name == self.current_scan:
+            self.preview_view.set_render(prev.rgb)
+            self.preview_view.set_metrics(prev.metrics)
+        self._refresh_tree()
+
+    def _on_settings_edited(self, settings) -> None:
+        region = self.session.regions.get(self.active_region) if self.active_region is not None else None
+        if region is None:
+            return
+        self.session.set_settings(region.id, replace(region.settings, beta_threshold_deg=settings.beta_threshold_deg,
+                                                      estimator=settings.estimator,
+                                                      interreflection_detection=settings.interreflection_detection,
+                                                      tolerance_sigma=settings.tolerance_sigma))
+
+    # ------------------------------------------------------------------ tree
+    def _refresh_tree(self) -> None:
+        self.tree.blockSignals(True)
+        try:
+            self.tree.clear()
+            s = self.session
+            scans = QTreeWidgetItem(self.tree, ["Scans", str(len(s.scans))])
+            for rec in s.scans.values():
+                it = QTreeWidgetItem(scans, [rec.name, rec.kind])
+                it.setData(0, Qt.UserRole, ("scan", rec.name))
+                for r in s.regions_of(rec.name):
+                    state = ("fit stale" if r.fit_stale else f"n={r.fit.n:.0f}") if r.fit is not None else \
+                        (f"{len(r.endpoints_px)} endpoints" if r.purpose == "cylinder" else "not fitted")
+                    ri = QTreeWidgetItem(it, [f"{r.name} ({r.pixel_count} px)", state])
+                    ri.setData(0, Qt.UserRole, ("region", r.id))
+            cal = QTreeWidgetItem(self.tree, ["Calibration", ""])
+            lp = s.light_position
+            if s.light is not None:
+                pos = ", ".join(f"{x:.1f}" for x in s.light.position_mm)
+                unc = s.light.position_uncertainty_mm
+                QTreeWidgetItem(cal, ["Light position (mm)", f"[{pos}]" + (
+                    f" ± [{', '.join(f'{x:.1f}' for x in unc)}]" if unc is not None else "")])
+                QTreeWidgetItem(cal, ["Light colour", "calibrated" if s.light.attenuation is not None else
+                                      "not yet: scan the white plate"])
+            else:
+                QTreeWidgetItem(cal, ["Light", "not calibrated"])
+            if lp:
+                QTreeWidgetItem(cal, ["  method / samples", f"{lp.get('method')} / {lp.get('sample_count')}"])
+            prev = QTreeWidgetItem(self.tree, ["Previews", str(len(s.previews))])
+            for p in s.previews.values():
+                QTreeWidgetItem(prev, [p.scan_name, f"RMSE {p.metrics.get('rmse_codes', float('nan')):.1f} codes"])
+            self.tree.expandAll()
+            self._select_tree_item(("region", self.active_region) if self.active_region is not None else
+                                   (("scan", self.current_scan) if self.current_scan else None))
+        finally:
+            self.tree.blockSignals(False)
+
+    def _select_tree_item(self, key) -> None:
+        if key is None:
+            return
+        was = self.tree.blockSignals(True)
+        try:
+            it = self._find_item(self.tree.invisibleRootItem(), key)
+            if it is not None:
+                self.tree.setCurrentItem(it)
+        finally:
+            self.tree.blockSignals(was)
+
+    def _find_item(self, parent, key):
+        for i in range(parent.childCount()):
+            c = parent.child(i)
+            if c.data(0, Qt.UserRole) == key:
+                return c
+            found = self._find_item(c, key)
+            if found is not None:
+                return found
+        return None
+
+    def _on_tree_selection(self) -> None:
+        items = self.tree.selectedItems()
+        if not items:
+            return
+        key = items[0].data(0, Qt.UserRole)
+        if not key:
+            return
+        if key[0] == "scan" and key[1] != self.current_scan:
+            self.show_scan(key[1])
+        elif key[0] == "region":
+            r = self.session.regions.get(key[1])
+            if r is None:
+                return
+            if r.scan_name != self.current_scan:
+                self.show_scan(r.scan_name)
+            self._select_region(r.id)
+
+    def _on_tree_double_click(self, item, column) -> None:
+        key = item.data(0, Qt.UserRole)
+        if key and key[0] == "region":
+            self.rename_region()
+
+    # ------------------------------------------------------------------ calibration
+    def estimate_light_position(self) -> None:
+        rec = self.session.scans.get(self.current_scan) if self.current_scan else None
+        if rec is None or rec.kind != "cylinders":
+            cands = self.session.scans_of("cylinders")
+            if not cands:
+                self.error("no scan of the calibration cylinders: place the three cylinders, scan them, and "
+                           "select each one (a region per cylinder)")
+                return
+            rec = cands[-1]
+        regions = self.session.regions_of(rec.name, "cylinder")
+        regions = [r for r in regions if r.pixel_count > 0]
+        if len(regions) < 3:
+            self.error(f"the light position needs three or more cylinder regions on {rec.name}; it has "
+                       f"{len(regions)}: select each cylinder (New region, then box/lasso/brush)")
+            return
+        from ..core.light_position import estimate_light_position
+
+        scan = rec.scan
+        masks = [r.mask.copy() for r in regions]
+        names = [r.name for r in regions]
+        endpoints = [[list(p) for p in r.endpoints_px] if len(r.endpoints_px) == 2 else None for r in regions]
+
+        def work(ctx):
+            return estimate_light_position(scan, masks, endpoints, names=names, progress=ctx.progress,
+                                           cancel=ctx.cancel)
+
+        def done(res):
+            light = res.to_light()
+            self.session.set_light(light, light_position=res.to_dict())
+            self.session.attenuation_fit = None
+            pos = ", ".join(f"{x:.1f}" for x in res.position_mm)
+            unc = ", ".join(f"{x:.2f}" for x in res.uncertainty_mm)
+            self.log(f"light position [{pos}] mm ± [{unc}] (1σ) by the {res.method} method from "
+                     f"{len(masks)} cylinders, {res.sample_count} streak samples; now scan the white plate and "
+                     "fit the light colour")
+
+        self._run("light position", work, done)
+
+    def fit_light_color(self) -> None:
+        light = self.session.light
+        if light is None:
+            self.error("estimate the light position first (Calibrate ▸ Estimate light position)")
+            return
+        plates = self.session.scans_of("plate")
+        if not plates:
+            self.error("no white-plate scans: place the white plate at several distances from the lamp and scan "
+                       "each (Device panel: Place white plate, Scan)")
+            return
+        from ..core.light_color import fit_attenuation
+
+        scans = [p.scan for p in plates]
+        regions = []
+        for p in plates:
+            rs = [r for r in self.session.regions_of(p.name) if r.pixel_count > 0]
+            regions.append(rs[0].mask.copy() if rs else None)
+        position = np.asarray(light.position_mm, float)
+
+        def work(ctx):
+            return fit_attenuation(scans, position, regions, progress=ctx.progress, cancel=ctx.cancel)
+
+        def done(fit):
+            new = replace(light, attenuation=fit.attenuation, document=dict(light.document))
+            doc = fit.to_dict()
+            new.document["attenuation"] = doc
+            doc = dict(doc)
+            if fit.r_bins_mm is not None:
+                doc["r_bins_mm"] = np.asarray(fit.r_bins_mm).tolist()
+                doc["L_bins"] = np.asarray(fit.L_bins).tolist()
+            self.session.set_light(new, attenuation_fit=doc)
+            self.log(f"light colour from {len(scans)} plate scans, {fit.used} pixels over r = "
+                     f"{fit.range_mm[0]:.0f}-{fit.range_mm[1]:.0f} mm; largest 1σ relative error of L: "
+                     + ", ".join(f"{100 * x:.2f}%" for x in fit.L_relative_uncertainty_max))
+
+        self._run("light colour", work, done)
+
+    def load_light_dialog(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Load light file", "", "Light files (*.json)")
+        if path:
+            self.load_light(path)
+
+    def load_light(self, path) -> None:
+        try:
+            light = load_light(path)
+        except ReflectLabError as exc:
+            self.error(str(exc))
+            return
+        self.session.set_light(light, light_position=light.document.get("light_position"),
+                               attenuation_fit=light.document.get("attenuation"))
+        self.log(f"light loaded from {path}")
+
+    def save_light_dialog(self) -> None:
+        if self.session.light is None:
+            self.error("no light to save: calibrate first")
+            return
+        path, _ = QFileDialog.getSaveFileName(self, "Save light file", "light.json", "Light files (*.json)")
+        if path:
+            self.session.light.save(path)
+            self.log(f"light saved to {path}")
+
+    # ------------------------------------------------------------------ fits
+    def _light_for_fit(self):
+        light = self.session.light
+        if light is None or light.attenuation is None:
+            self.error("the light is not calibrated: scan the three cylinders (Calibrate ▸ Estimate light "
+                       "position), then the white plate (Calibrate ▸ Fit light colour), or load a light file")
+            return None
+        return light
+
+    def fit_region(self, region_id: Optional[int] = None) -> None:
+        rid = region_id if isinstance(region_id, int) else self.active_region
+        region = self.session.regions.get(rid) if rid is not None else None
+        if region is None:
+            self.error("select a region of uniform reflectance first (box, lasso or brush in either view)")
+            return
+        if region.purpose != "material":
+            self.error(f"{region.name} is a {region.purpose} region; fit a material region of an object scan")
+            return
+        if region.pixel_count == 0:
+            self.error(f"{region.name} is empty: select its pixels first")
+            return
+        light = self._light_for_fit()
+        if light is None:
+            return
+        from ..core.reflectance import fit_reflectance
+
+        scan = self.session.scans[region.scan_name].scan
+        mask, settings, name = region.mask.copy(), replace(region.settings), region.name
+
+        def work(ctx):
+            return fit_reflectance(scan, mask, light, settings, progress=ctx.progress, cancel=ctx.cancel)
+
+        def done(fit):
+            if rid not in self.session.regions:
+                return
+            self.session.set_fit(rid, fit)
+            if not np.array_equal(self.session.regions[rid].mask, mask):
+                self.session.regions[rid].fit_stale = True
+            c = fit.counts
+            self.log(f"fit {name}: Rd [{', '.join(f'{x:.3f}' for x in fit.Rd)}], Rs "
+                     f"[{', '.join(f'{x:.3f}' for x in fit.Rs)}], n {fit.n:.1f} ± {fit.n_sigma:.1f} from "
+                     f"{c['diffuse_used']} diffuse and {c['highlight_used']} highlight pixels "
+                     f"({c['interreflection']} flagged as interreflection)")
+
+        self._run("fit", work, done)
+
+    def fit_all(self) -> None:
+        if self.current_scan is None:
+            return
+        for r in self.session.regions_of(self.current_scan, "material"):
+            if r.pixel_count:
+                self.fit_region(r.id)
+
+    def preview(self) -> None:
+        if self.current_scan is None:
+            self.error("show a scan first")
+            return
+        light = self._light_for_fit()
+        if light is None:
+            return
+        fitted = self.session.fitted_regions(self.current_scan)
+        if not fitted:
+            self.error(f"no region of {self.current_scan} is fitted: fit a region first (Fit ▸ Fit region)")
+            return
+        name = self.current_scan
+        scan = self.session.scans[name].scan
+        pairs = [(r.mask.copy(), r.fit.material(r.name)) for r in fitted]
+        bounces = int(self.settings.get("preview/bounces"))
+        samples = int(self.settings.get("preview/samples"))
+        self.central_tabs.setCurrentIndex(1)
+        self.preview_view.set_photo(display_rgb(scan.image))
+
+        def work(ctx):
+            return render_preview(scan, pairs, light, bounces=bounces, samples=samples, ctx=ctx)
+
+        union = np.zeros(scan.shape, bool)
+        for mask, _ in pairs:
+            union |= mask
+        self.preview_view.set_mask(union)
+
+        def partial(item):
+            rgb, rendered, fraction = item
+            if name == self.current_scan:
+                self.preview_view.set_render(rgb, rendered, fraction)
+
+        def done(prev):
+            prev.scan_name = name
+            self.session.set_preview(prev)
+            m = prev.metrics
+            self.log(f"preview of {name} with {len(pairs)} material(s): RMSE {m['rmse_linear']:.4f} linear "
+                     f"intensity ({m['rmse_codes']:.2f} codes), max {m['max_codes']:.0f} codes over "
+                     f"{m['pixels']} region pixels")
+
+        self._run("preview", work, done, on_publish=partial)
+
+    # ------------------------------------------------------------------ sessions
+    def _maybe_discard(self) -> bool:
+        if not self.session.dirty or not self.confirm_close:
+            return True
+        answer = QMessageBox.question(self, "Unsaved changes", "The session has unsaved changes. Save them?",
+                                      QMessageBox.Save | QMessageBox.Discard | QMessageBox.Cancel)
+        if answer == QMessageBox.Save:
+            return self.save_session()
+        return answer == QMessageBox.Discard
+
+    def _replace_session(self, session: Session) -> None:
+        self._disconnect_session()
+        self.session = session
+        self._connect_session()
+        self.undo_stack.clear()
+        self._meshes.clear()
+        self.current_scan = None
+        self.active_region = None
+        self._on_light_changed()
+        first = next(iter(session.scans), None)
+        self.show_scan(first)
+        self._update_title()
+
+    def new_session(self) -> None:
+        if self._maybe_discard():
+            self._replace_session(Session())
+            self.autosave.clear()
+            self.log("new session")
+
+    def open_session_dialog(self) -> None:
+        if not self._maybe_discard():
+            return
+        path = QFileDialog.getExistingDirectory(self, "Open session folder")
+        if path:
+            self.open_session(path)
+
+    def open_session(self, path) -> bool:
+        try:
+            session = Session.load(path)
+        except ReflectLabError as exc:
+            self.error(f"cannot open the session: {exc}")
+            self.settings.remove_recent(path)
+            self._fill_recent()
+            return False
+        self._replace_session(session)
+        self.settings.add_recent(path)
+        self._fill_recent()
+        self.log(f"opened {path}: {len(session.scans)} scans, {len(session.regions)} regions")
+        return True
+
+    def save_session(self) -> bool:
+        if self.session.path is None:
+            return self.save_session_as()
+        return self.save_session_to(self.session.path)
+
+    def save_session_as(self) -> bool:
+        path, _ = QFileDialog.getSaveFileName(self, "Save session as", "measurement.rlsession",
+                                              "Session folder (*.rlsession);;Session archive (*.zip)")
+        if not path:
+            return False
+        return self.save_session_to(path)
+
+    def save_session_to(self, path) -> bool:
+        """Save (on the GUI thread: the user waits for it, and the result must be on disk when it returns)."""
+        QApplication.setOverrideCursor(Qt.WaitCursor)
+        try:
+            self.session.save(path)
+        except (ReflectLabError, OSError) as exc:
+            self.error(f"cannot save the session to {path}: {exc}")
+            return False
+        finally:
+            QApplication.restoreOverrideCursor()
+        self.settings.add_recent(path)
+        self._fill_recent()
+        self.autosave.clear()
+        self.log(f"session saved to {path}")
+        return True
+
+    def autosave_now(self) -> Optional[Path]:
+        if not self.session.dirty or self._closed:
+            return None
+        try:
+            where = self.autosave.save(self.session)
+        except (ReflectLabError, OSError) as exc:
+            self.log(f"autosave failed: {exc}", level="warn")
+            return None
+        self.statusBar().showMessage(f"autosaved ({where.name})", 3000)
+        return where
+
+    def recover_autosave(self) -> bool:
+        try:
+            session = self.autosave.recover()
+        except ReflectLabError as exc:
+            self.error(str(exc))
+            return False
+        self._replace_session(session)
+        self.log("recovered the newest autosave; save it to keep it")
+        return True
+
+    def _fill_recent(self) -> None:
+        self.recent_menu.clear()
+        items = self.settings.recent_sessions()
+        for p in items:
+            a = self.recent_menu.addAction(p)
+            a.triggered.connect(lambda checked=False, path=p: self._maybe_discard() and self.open_session(path))
+        self.recent_menu.setEnabled(bool(items))
+
+    def reset_settings(self) -> None:
+        self.settings.reset()
+        self._fill_recent()
+        self.fit_panel.show_settings(self._default_settings())
+        self.log("preferences reset to their defaults")
+
+    # ------------------------------------------------------------------ screenshots
+    def screenshot(self) -> np.ndarray:
+        """(H, W, 3) uint8 of the whole window, with the 3D view's GL content painted in."""
+        img = self.grab().toImage().convertToFormat(QImage.Format_RGB888)
+        if self.surface_view.isVisible():
+            shot = np.ascontiguousarray(self.surface_view.screenshot()[..., :3])
+            h, w = shot.shape[:2]
+            q = QImage(shot.data, w, h, 3 * w, QImage.Format_RGB888).copy()
+            pos = self.surface_view.mapTo(self, QPoint(0, 0))
+            size = self.surface_view.size()
+            painter = QPainter(img)
+            painter.drawImage(pos, q.scaled(size.width(), size.height()))
+            painter.end()
+        ptr = img.constBits()
+        arr = np.frombuffer(ptr, np.uint8, img.sizeInBytes()).reshape(img.height(), img.bytesPerLine())
+        return arr[:, :img.width() * 3].reshape(img.height(), img.width(), 3).copy()
+
+    # ------------------------------------------------------------------ closing
+    def closeEvent(self, event) -> None:  # noqa: N802
+        if self._closed:
+            event.accept()
+            return
+        if not self._maybe_discard():
+            event.ignore()
+            return
+        self._closed = True
+        self._autosave_timer.stop()
+        self.settings.set("window/geometry", self.saveGeometry())
+        self.settings.set("window/state", self.saveState())
+        self.settings.set("device/port", self.device_panel.port_combo.currentText())
+        self.settings.sync()
+        self.tasks.shutdown(4.0)
+        self.device.close()
+        if self.bench is not None:
+            self.bench.stop()
+        # a clean exit needs no crash recovery
+        self.autosave.clear()
+        for view in (self.surface_view, self.preview_view, self.photo_view):
+            try:
+                view.close()
+            except RuntimeError:
+                pass
+        event.accept()

@@ -1,0 +1,91 @@
+"""Workstation preferences in QSettings, with defaults and a reset.
+
+Keys (all optional; missing keys read as their default)::
+
+    recent_sessions    list of paths, newest first (at most MAX_RECENT)
+    device/port        last port or URL;  device/baud
+    fit/beta_t_deg, fit/estimator, fit/detection
+    view/brush_radius_px
+    preview/bounces, preview/samples
+    autosave/interval_s   (0 = off)
+    window/geometry, window/state
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, List, Optional
+
+from PySide6.QtCore import QSettings
+
+MAX_RECENT = 8
+DEFAULTS = {
+    "device/port": "",
+    "device/baud": 921600,
+    "fit/beta_t_deg": 20.0,
+    "fit/estimator": "default",
+    "fit/detection": True,
+    "view/brush_radius_px": 6,
+    "preview/bounces": 1,
+    "preview/samples": 16,
+    "autosave/interval_s": 60,
+}
+
+
+class AppSettings:
+    """Typed access to the workstation's QSettings.
+
+    Parameters
+    ----------
+    path : optional ini file (tests, portable installs); default: the user's
+        ``ReflectLab/workstation`` settings.
+    """
+
+    def __init__(self, path: Optional[str] = None) -> None:
+        if path:
+            self.qs = QSettings(str(path), QSettings.IniFormat)
+        else:
+            self.qs = QSettings("ReflectLab", "workstation")
+
+    def get(self, key: str) -> Any:
+        default = DEFAULTS.get(key)
+        value = self.qs.value(key, default)
+        if isinstance(default, bool):
+            return value in (True, "true", "1", 1)
+        if isinstance(default, int):
+            try:
+                return int(value)
+            except (TypeError, ValueError):
+                return default
+        if isinstance(default, float):
+            try:
+                return float(value)
+            except (TypeError, ValueError):
+                return default
+        return value
+
+    def set(self, key: str, value: Any) -> None:
+        self.qs.setValue(key, value)
+
+    def recent_sessions(self) -> List[str]:
+        value = self.qs.value("recent_sessions", [])
+        if isinstance(value, str):
+            value = [value]
+        return [str(v) for v in (value or [])]
+
+    def add_recent(self, path) -> List[str]:
+        p = str(Path(path))
+        items = [p] + [r for r in self.recent_sessions() if r != p]
+        items = items[:MAX_RECENT]
+        self.qs.setValue("recent_sessions", items)
+        return items
+
+    def remove_recent(self, path) -> None:
+        self.qs.setValue("recent_sessions", [r for r in self.recent_sessions() if r != str(path)])
+
+    def reset(self) -> None:
+        """Forget every preference (recent sessions, window layout, defaults come back)."""
+        self.qs.clear()
+        self.qs.sync()
+
+    def sync(self) -> None:
+        self.qs.sync()

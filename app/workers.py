@@ -1,0 +1,318 @@
+"""Long work off the GUI thread: scans, transfers, fits, renders.
+
+A :class:`Task` runs ``fn(ctx)`` in its own :class:`QThread`.  ``ctx`` carries a
+core-style progress callable (``ctx.progress(fraction, message)``), a
+:class:`~reflectlab.core.progress.CancelToken` (``ctx.cancel``) that core
+functions check between chunks, and ``ctx.publish(obj)`` for intermediate
+results (a progressive render).  The task's signals arrive on the GUI thread:
+``progressed(fraction, message)``, ``published(obj)``, ``succeeded(result)``,
+``failed(message)``, ``cancelled()``, ``done()`` (always last).
+
+Workers return numpy arrays and core results only; VTK and widgets are touched
+by the slots on the GUI thread.  Progress is throttled (at most every 50 ms) so
+that a chatty core function cannot flood the event loop.
+
+:class:`TaskManager` owns the running tasks: the status bar shows its
+progress, its ``cancel_all`` is the Cancel button, and ``shutdown`` (called
+when the window closes) cancels everything and waits for the threads.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+import weakref
+from typing import Callable, List, Optional
+
+from PySide6.QtCore import QObject, QThread, Signal
+
+from ..core.errors import Cancelled, ReflectLabError
+from ..core.progress import CancelToken
+
+#: Every QThread this module started (tests check that none outlives its test).
+_ALL_THREADS: "weakref.WeakSet[QThread]" = weakref.WeakSet()
+
+
+class TaskContext:
+    """What a task function gets: ``progress``, ``cancel``, ``publish``."""
+
+    def __init__(self, task: "Task") -> None:
+        self._task = task
+        self.cancel = task.token
+        self._last = 0.0
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        now = time.monotonic()
+        if fraction >= 1.0 or now - self._last >= 0.05:
+            self._last = now
+            self._task.progressed.emit(float(fraction), str(message))
+
+    def publish(self, obj) -> None:
+        self._task.published.emit(obj)
+
+
+class _Thread(QThread):
+    def __init__(self, task: "Task") -> None:
+        super().__init__()
+        self._task = task
+        self.setObjectName(f"task:{task.name}")
+
+    def run(self) -> None:  # runs in the new thread
+        self._task._run()
+
+
+class Task(QObject):
+    """One piece of long work in its own thread (see the module docstring)."""
+
+    progressed = Signal(float, str)
+    published = Signal(object)
+    succeeded = Signal(object)
+    failed = Signal(str)
+    cancelled = Signal()
+    done = Signal()
+
+    def __init__(self, name: str, fn: Callable[[TaskContext], object], parent: Optional[QObject] = None) -> None:
+        super().__init__(parent)
+        self.name = name
+        self.fn = fn
+        self.token = CancelToken()
+        self.result = None
+        self.error: Optional[str] = None
+        self._thread: Optional[_Thread] = None
+
+    def start(self) -> "Task":
+        self._thread = _Thread(self)
+        _ALL_THREADS.add(self._thread)
+        self._thread.finished.connect(self._on_finished)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        ctx = TaskContext(self)
+        try:
+            self.result = self.fn(ctx)
+        except Cancelled:
+            self.error = "cancelled"
+            self.cancelled.emit()
+        except ReflectLabError as exc:
+            self.error = str(exc)
+            self.failed.emit(str(exc))
+        except Exception as exc:  # an unexpected bug: show it in words, keep the trace in the log
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.failed.emit(f"internal error in {self.name}: {type(exc).__name__}: {exc}\n"
+                             + traceback.format_exc(limit=6))
+        else:
+            if self.token.cancelled:
+                self.cancelled.emit()
+            else:
+                self.succeeded.emit(self.result)
+
+    def _on_finished(self) -> None:
+        # GUI thread: the thread has ended; release it before telling anyone
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.wait()
+            thread.deleteLater()
+        self.done.emit()
+
+    def cancel(self) -> None:
+        self.token.cancel()
+
+    def is_running(self) -> bool:
+        return self._thread is not None and self._thread.isRunning()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the thread ends (GUI thread only at shutdown); True if it did."""
+        thread = self._thread
+        if thread is None:
+            return True
+        return thread.wait(int(max(0.0, timeout_s) * 1000))
+
+
+class TaskManager(QObject):
+    """The running tasks; signals ``busy(bool)`` and ``progressed(name, fraction, message)``."""
+
+    busy = Signal(bool)
+    progressed = Signal(str, float, str)
+
+    def __init__(self, parent: Optional[QObject] = None) -> None:
+        super().__init__(parent)
+        self.tasks: List[Task] = []
+        self.closing = False
+
+    def run(self, name: str, fn: Callable[[TaskContext], object], *, on_success: Optional[Callable] = None,
+            on_error: Optional[Callable] = None, on_cancel: Optional[Callable] = None,
+            on_publish: Optional[Callable] = None, on_progress: Optional[Callable] = None,
+            on_done: Optional[Callable] = None) -> Task:
+        """Start ``fn`` in a worker thread and connect the callbacks (called on the GUI thread)."""
+        if self.closing:
+            raise ReflectLabError("the window is closing; no new work is started")
+        task = Task(name, fn, self)
+        task.progressed.connect(lambda f, m, n=name: self.progressed.emit(n, f, m))
+        if on_progress:
+            task.progressed.connect(on_progress)
+        if on_success:
+            task.succeeded.connect(on_success)
+        if on_error:
+            task.failed.connect(on_error)
+        if on_cancel:
+            task.cancelled.connect(on_cancel)
+        if on_publish:
+            task.published.connect(on_publish)
+        task.done.connect(lambda t=task: self._finished(t))
+        if on_done:
+            task.done.connect(on_done)
+        was_busy = bool(self.tasks)
+        self.tasks.append(task)
+        task.start()
+        if not was_busy:
+            self.busy.emit(True)
+        return task
+
+    def _finished(self, task: Task) -> None:
+        if task in self.tasks:
+            self.tasks.remove(task)
+        task.deleteLater()
+        if not self.tasks:
+            self.busy.emit(False)
+
+    def running(self, name: Optional[str] = None) -> List[Task]:
+        return [t for t in self.tasks if name is None or t.name == name]
+
+    def cancel_all(self) -> None:
+        for t in list(self.tasks):
+            t.cancel()
+
+    def shutdown(self, timeout_s: float = 4.0) -> bool:
+        """Cancel every task and wait for the threads (at most ``timeout_s`` in all)."""
+        self.closing = True
+        self.cancel_all()
+        deadline = time.monotonic() + timeout_s
+        ok = True
+        for t in list(self.tasks):
+            ok = t.wait(deadline - time.monotonic()) and ok
+        return ok
+
+
+# ---------------------------------------------------------------------------- jobs
+# Plain functions run by tasks: core calls in, numpy and core results out.
+
+def mesh_job(scan):
+    """(vertices_mm, faces, vertex_rgb uint8, pixel_of_vertex, shape) of a scan, for SurfaceView.set_mesh."""
+    import numpy as np
+
+    from ..core.grid_mesh import mesh_from_grid
+
+    mesh = mesh_from_grid(scan.points_mm, scan.valid(), scan.viewpoint_mm)
+    pv = mesh.pixel_of_vertex
+    rgb = display_rgb(scan.image)[pv[:, 0], pv[:, 1]]
+    return mesh.vertices_mm, mesh.faces, np.ascontiguousarray(rgb), pv, scan.shape
+
+
+def display_rgb(image):
+    """An RGB image as 8-bit codes for display (16-bit scans are scaled)."""
+    import numpy as np
+
+    if image.dtype == np.uint8:
+        return image
+    return (image.astype(np.float64) / 257.0 + 0.5).clip(0, 255).astype(np.uint8)
+
+
+def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: int = 16, passes: int = 4,
+                   ctx: Optional[TaskContext] = None):
+    """Render ``scan``'s surface with the fitted materials, progressively.
+
+    Parameters
+    ----------
+    scan : Scan
+    region_materials : list of (mask (H, W) bool, Material); a pixel takes the first region holding it,
+        pixels in no region render black (no material: they emit nothing and still block light).
+    light : Light with attenuation.
+    passes : 1 or 4; with 4, every second pixel in u and v is rendered first (a coarse
+        image is published after each pass through ``ctx.publish``).
+
+    Returns
+    -------
+    reflectlab.core.session.Preview
+    """
+    import numpy as np
+
+    from ..core.errors import FitError
+    from ..core.grid_mesh import mesh_from_grid, normals_from_grid
+    from ..core.imageio import encode_intensity
+    from ..core.phong import unit
+    from ..core.progress import check, sub_progress
+    from ..core.render import render_points, render_scene_from_grid
+    from ..core.session import Preview
+
+    att = light.require_attenuation()
+    if not region_materials:
+        raise FitError("nothing to render: fit at least one region of this scan first")
+    progress = ctx.progress if ctx else None
+    cancel = ctx.cancel if ctx else None
+    valid = scan.valid()
+    eye = scan.viewpoint_mm
+    h, w = scan.shape
+    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    gn = normals_from_grid(scan.points_mm, valid, eye)
+    check(cancel)
+    pv = mesh.pixel_of_vertex
+    vn = gn.normals[pv[:, 0], pv[:, 1]].astype(np.float64)
+    missing = ~np.isfinite(vn).all(axis=1)
+    if missing.any():  # as `reflectlab render`: mean face normal, facing E
+        tri = mesh.vertices_mm[mesh.faces]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        acc = np.zeros_like(mesh.vertices_mm)
+        for c in range(3):
+            np.add.at(acc, mesh.faces[:, c], fn)
+        acc = unit(acc)
+        acc[np.einsum("ij,ij->i", acc, eye - mesh.vertices_mm) < 0] *= -1
+        vn[missing] = acc[missing]
+    index = np.full((h, w), -1, np.int64)
+    materials = []
+    covered = np.zeros((h, w), bool)
+    for i, (mask, material) in enumerate(region_materials):
+        m = np.asarray(mask, bool) & ~covered
+        index[m] = i
+        covered |= m
+        materials.append(material)
+    has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
+    vmat = index[pv[:, 0], pv[:, 1]]
+    vmat[~has_normal] = -1
+    fmat = vmat[mesh.faces[:, 0]]
+    rms = gn.plane_rms_mm[valid]
+    rms = rms[np.isfinite(rms)]
+    extent = float(np.max(np.ptp(mesh.vertices_mm, axis=0)))
+    eps = max(1e-3, 2e-5 * extent, 3.0 * float(np.median(rms)) if rms.size else 0.0)
+    scene = render_scene_from_grid(mesh, vn, fmat, materials, light.position_mm, att, eps)
+    total = np.zeros((h, w, 3))
+    done = np.zeros((h, w), bool)
+    groups = [(0, 0), (1, 1), (0, 1), (1, 0)] if passes == 4 else [None]
+    max_code = scan.max_code
+    for k, g in enumerate(groups):
+        check(cancel)
+        sel = np.ones(len(pv), bool) if g is None else ((pv[:, 0] % 2 == g[0]) & (pv[:, 1] % 2 == g[1]))
+        idx = np.flatnonzero(sel)
+        part = sub_progress(progress, k / len(groups), (k + 1) / len(groups))
+        res = render_points(scene, mesh.vertices_mm[idx], vn[idx], vmat[idx], eye, bounces=bounces,
+                            samples=samples, seed=k, progress=part, cancel=cancel)
+        total[pv[idx, 0], pv[idx, 1]] = res.total
+        done[pv[idx, 0], pv[idx, 1]] = True
+        if ctx is not None and k + 1 < len(groups):
+            # until every pixel is rendered, the missing ones show their coarse-grid neighbour
+            fill = total[(np.arange(h) // 2) * 2][:, (np.arange(w) // 2) * 2]
+            shown = np.where(done[..., None], total, fill)
+            rgb = display_rgb(encode_intensity(shown * scan.meta.exposure, max_code, scan.meta.encoding))
+            ctx.publish((rgb, done.copy(), (k + 1) / len(groups)))
+    codes = encode_intensity(total * scan.meta.exposure, max_code, scan.meta.encoding)
+    rgb = display_rgb(codes)
+    photo_lin = scan.intensity()
+    use = covered & valid
+    diff = (photo_lin - total)[use]
+    dcodes = (scan.image.astype(np.float64) - codes.astype(np.float64))[use]
+    metrics = {"pixels": int(use.sum()),
+               "rmse_linear": float(np.sqrt(np.mean(diff ** 2))) if diff.size else float("nan"),
+               "max_linear": float(np.max(np.abs(diff))) if diff.size else float("nan"),
+               "rmse_codes": float(np.sqrt(np.mean(dcodes ** 2))) if dcodes.size else float("nan"),
+               "max_codes": float(np.max(np.abs(dcodes))) if dcodes.size else float("nan"),
+               "bounces": int(bounces), "samples": int(samples)}
+    return Preview(scan.meta.scan_id, total.astype(np.float32), rgb, metrics)
