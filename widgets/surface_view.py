@@ -1,0 +1,803 @@
+"""SurfaceView: the scanned mesh in its colours, with picking and region selection.
+
+A pyvistaqt :class:`QtInteractor` (VTK inside Qt, created with
+``auto_update=False`` so that no render timer runs) shows the scan's grid mesh
+coloured by the photo, tinted by the region and the pixel classes (the same
+colours as the photo view, :mod:`reflectlab.widgets.overlay_colors`), with a
+legend, endpoint markers, fitted cylinder axes and the light with its rays.
+
+Interaction (left button; middle = pan, right / wheel = zoom, always):
+
+``"none"``   left drag rotates (trackball camera).
+``"pick"``   a left click picks the surface point under the cursor: a
+             :class:`vtkCellPicker` ray (accelerated by a static cell locator)
+             hits the mesh, and the nearest corner of the hit triangle gives the
+             scan pixel; ``pointPicked(v, u, xyz_mm)`` carries that vertex's
+             pixel and measured position.  A left drag still rotates.
+``"box"``, ``"lasso"``, ``"brush"``
+             left drag draws a screen shape (a Qt overlay above the GL
+             surface, so drawing does not re-render the mesh); on release the
+             vertices that are both *inside the shape* (projected with the
+             camera's own matrices) and *visible* (not behind nearer surface
+             in the depth buffer) give ``selectionEdited(delta, op)``, with
+             ``delta`` an ``(H, W)`` mask in scan pixels.  Ctrl at the press or
+             :meth:`set_mode` ``("subtract")`` makes the op ``"subtract"``.
+
+Screen coordinates: Qt gives logical pixels, VTK and the depth buffer work in
+device pixels; every conversion multiplies by ``devicePixelRatioF()`` (the
+same rounding pyvistaqt uses for its interactor events), so picking and
+selection are right on HiDPI screens.
+
+Visibility test (why it is correct and fast): after a render of the mesh alone
+(3D overlays hidden, so cylinders or rays never hide the surface) the depth
+buffer holds the nearest surface per device pixel.  A vertex is visible when
+its eye distance exceeds the buffer's at its pixel by at most the depth its own
+surface can change over the <= 0.7 px between the vertex and the pixel centre:
+one pixel footprint x (1 + 0.75 tan(angle between its normal and the view ray)),
+the tangent capped at 6.  Surface hidden behind nearer surface is farther by much more.  The
+snapshot (one extra render) is cached for an unchanged camera and window size,
+and is taken at the press of a selection drag, not after the release.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import List, Optional, Sequence, Tuple
+
+os.environ.setdefault("QT_API", "pyside6")  # pyvistaqt / qtpy must use PySide6 like the rest of the GUI
+
+import cv2
+import numpy as np
+import pyvista as pv
+from PySide6.QtCore import QEvent, QObject, QPointF, Qt, Signal
+from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
+from PySide6.QtWidgets import QVBoxLayout, QWidget
+from pyvistaqt import QtInteractor
+from vtkmodules.util.numpy_support import vtk_to_numpy
+from vtkmodules.vtkCommonCore import vtkFloatArray
+from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
+from vtkmodules.vtkRenderingCore import vtkCellPicker
+
+from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
+
+from .overlay_colors import (AXIS_COLOR, CLASS_COLORS, CLASS_NAMES, LIGHT_COLOR, MARKER_COLOR, REGION_COLOR,
+                             blend, classes_present, overlay_rgba)
+
+TOOLS = ("none", "pick", "box", "lasso", "brush")
+MODES = ("add", "subtract")
+CLICK_SLOP_PX = 4
+BACKGROUND = (0.12, 0.12, 0.14)
+_OVERLAY_NAMES = ("markers", "cylinders", "cylinder_axes", "light", "rays")
+
+
+def _rgb01(rgb) -> Tuple[float, float, float]:
+    return tuple(float(c) / 255.0 for c in rgb)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (zero for vertices in no face)."""
+    v0, v1, v2 = (vertices[faces[:, k]] for k in range(3))
+    fn = np.cross(v1 - v0, v2 - v0)
+    n = np.zeros_like(vertices, dtype=np.float64)
+    for k in range(3):
+        for c in range(3):
+            n[:, c] += np.bincount(faces[:, k], weights=fn[:, c], minlength=len(vertices))
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+class _StrokeOverlay(QWidget):
+    """Transparent child of the GL widget that draws the selection shape in Qt (no VTK render per move)."""
+
+    def __init__(self, parent: QWidget) -> None:
+        super().__init__(parent)
+        self.setAttribute(Qt.WidgetAttribute.WA_TransparentForMouseEvents)
+        self.setAttribute(Qt.WidgetAttribute.WA_NoSystemBackground)
+        self.tool = "none"
+        self.op = "add"
+        self.points: List[Tuple[float, float]] = []   # logical widget pixels
+        self.cursor: Optional[Tuple[float, float]] = None
+        self.radius = 0.0
+
+    def paintEvent(self, ev):  # noqa: N802
+        if not self.points and self.cursor is None:
+            return
+        p = QPainter(self)
+        p.setRenderHint(QPainter.RenderHint.Antialiasing)
+        colour = QColor(255, 80, 80) if self.op == "subtract" else QColor(80, 255, 160)
+        if self.points:
+            path = QPainterPath()
+            pts = self.points
+            if self.tool == "box":
+                (x0, y0), (x1, y1) = pts[0], pts[-1]
+                path.addRect(min(x0, x1), min(y0, y1), abs(x1 - x0), abs(y1 - y0))
+                p.setPen(QPen(colour, 1.5, Qt.PenStyle.DashLine))
+            elif self.tool == "lasso":
+                path.moveTo(*pts[0])
+                for q in pts[1:]:
+                    path.lineTo(*q)
+                path.closeSubpath()
+                p.setPen(QPen(colour, 1.5, Qt.PenStyle.DashLine))
+            else:
+                path.moveTo(*pts[0])
+                for q in pts[1:]:
+                    path.lineTo(*q)
+                c = QColor(colour)
+                c.setAlpha(110)
+                p.setPen(QPen(c, max(2 * self.radius, 1.0), Qt.PenStyle.SolidLine, Qt.PenCapStyle.RoundCap,
+                              Qt.PenJoinStyle.RoundJoin))
+            p.drawPath(path)
+        if self.cursor is not None and self.tool == "brush":
+            p.setPen(QPen(QColor(255, 255, 255), 1.0))
+            p.drawEllipse(QPointF(*self.cursor), self.radius, self.radius)
+        p.end()
+
+
+class SurfaceView(QWidget):
+    """The scanned mesh in its colours, with overlays, picking and region selection.
+
+    Signals
+    -------
+    pointPicked(int v, int u, object xyz_mm)
+        A pick (tool ``"pick"``): the scan pixel of the vertex nearest to the
+        surface point hit, and that vertex's position (``(3,)`` float64, mm).
+    selectionEdited(object delta, str op)
+        A box / lasso / brush selection: ``(H, W)`` bool mask of the scan
+        pixels whose vertices were selected, op ``"add"`` or ``"subtract"``.
+        Not emitted when nothing visible was selected.
+    """
+
+    pointPicked = Signal(int, int, object)
+    selectionEdited = Signal(object, str)
+
+    def __init__(self, parent: Optional[QWidget] = None, *, shaded: bool = True) -> None:
+        super().__init__(parent)
+        # auto_update=False: no render timer (an always-on timer crashed windows
+        # sharing a GL context, pyvistaqt#762); we render when something changes.
+        self._plotter = QtInteractor(self, auto_update=False, multi_samples=0, lighting="none")
+        self._plotter.set_background(BACKGROUND)
+        self._plotter.add_light(pv.Light(light_type="headlight"))
+        with contextlib.suppress(Exception):
+            self._plotter.clear_events_for_key("q")   # pyvista's "q" would close the plotter
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(0, 0, 0, 0)
+        lay.addWidget(self._plotter)
+        self._overlay = _StrokeOverlay(self._plotter)
+        self._plotter.installEventFilter(self)
+
+        self._picker = vtkCellPicker()
+        self._picker.SetTolerance(0.0005)
+        self._picker.PickFromListOn()
+        self._locator: Optional[vtkStaticCellLocator] = None
+
+        self._shaded = bool(shaded)
+        self._poly: Optional[pv.PolyData] = None
+        self._actor = None
+        self._vertices: Optional[np.ndarray] = None
+        self._normals: Optional[np.ndarray] = None
+        self._faces: Optional[np.ndarray] = None
+        self._base_rgb: Optional[np.ndarray] = None
+        self._pov: Optional[np.ndarray] = None
+        self._shape: Optional[Tuple[int, int]] = None
+        self._viewpoint: Optional[np.ndarray] = None
+        self._region: Optional[np.ndarray] = None
+        self._classes: Optional[np.ndarray] = None
+        self._legend_on = False
+        self._markers = np.zeros((0, 3))
+
+        self._tool = "none"
+        self._mode = "add"
+        self._brush_radius_px = 12.0
+        self._selecting = False
+        self._press_pos: Optional[QPointF] = None
+        self._drag_op = "add"
+        self._snapshot = None
+        self._snapshot_key = None
+        self._closed = False
+
+    # -- mesh and overlays ------------------------------------------------------
+    @property
+    def plotter(self) -> QtInteractor:
+        """The pyvistaqt QtInteractor (for advanced use; render on the GUI thread only)."""
+        return self._plotter
+
+    @property
+    def canvas(self) -> QWidget:
+        """The widget that receives the mouse events (the render widget)."""
+        return self._plotter
+
+    def set_mesh(self, vertices_mm: np.ndarray, faces: np.ndarray, vertex_rgb: np.ndarray,
+                 pixel_of_vertex: np.ndarray, image_shape: Tuple[int, int], *,
+                 viewpoint_mm: Optional[Sequence[float]] = None, reset_camera: bool = True) -> None:
+        """Show a scan mesh.
+
+        Parameters
+        ----------
+        vertices_mm : (N, 3) float
+        faces : (M, 3) int, indices into ``vertices_mm``
+        vertex_rgb : (N, 3) uint8, the photo colour of each vertex
+        pixel_of_vertex : (N, 2) int, ``[v, u]`` scan pixel of each vertex
+        image_shape : (H, W) of the scan
+        viewpoint_mm : (3,), optional
+            Where the digitizer looked from; :meth:`reset_camera` then looks
+            from that direction (default: from +z, the digitizer's convention).
+        reset_camera : bool
+            Fit the camera to the mesh (default).  False keeps the user's view
+            (e.g. when the same scan's mesh is rebuilt).
+        """
+        v = np.ascontiguousarray(vertices_mm, dtype=np.float64)
+        f = np.ascontiguousarray(faces, dtype=np.int64)
+        rgb = np.ascontiguousarray(vertex_rgb, dtype=np.uint8)
+        pov = np.ascontiguousarray(pixel_of_vertex, dtype=np.int64)
+        shape = (int(image_shape[0]), int(image_shape[1]))
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+            raise ValueError(f"vertices have shape {v.shape}: pass an (N, 3) array with N > 0")
+        if f.ndim != 2 or f.shape[1] != 3 or (f.size and (f.min() < 0 or f.max() >= len(v))):
+            raise ValueError("faces must be an (M, 3) array of indices into the vertices")
+        if rgb.shape != v.shape:
+            raise ValueError(f"vertex_rgb has shape {rgb.shape}, expected {v.shape} (one RGB per vertex)")
+        if pov.shape != (len(v), 2):
+            raise ValueError(f"pixel_of_vertex has shape {pov.shape}, expected ({len(v)}, 2) [v, u] rows")
+        if pov.min() < 0 or pov[:, 0].max() >= shape[0] or pov[:, 1].max() >= shape[1]:
+            raise ValueError(f"pixel_of_vertex has pixels outside the {shape[1]}x{shape[0]} image")
+        self._vertices, self._faces, self._base_rgb, self._pov, self._shape = v, f, rgb, pov, shape
+        self._viewpoint = None if viewpoint_mm is None else np.asarray(viewpoint_mm, dtype=np.float64).reshape(3)
+        if self._region is not None and self._region.shape != shape:
+            self._region = None
+        if self._classes is not None and self._classes.shape != shape:
+            self._classes = None
+
+        cells = np.hstack([np.full((len(f), 1), 3, dtype=np.int64), f]).ravel()
+        poly = pv.PolyData(v, cells) if len(f) else pv.PolyData(v)
+        self._normals = vertex_normals(v, f) if len(f) else np.zeros_like(v)
+        poly.point_data["Normals"] = self._normals
+        poly.point_data.active_normals_name = "Normals"
+        poly.point_data["rgb"] = rgb.copy()
+        self._poly = poly
+        self._actor = self._plotter.add_mesh(
+            poly, scalars="rgb", rgb=True, name="mesh", show_scalar_bar=False, reset_camera=False,
+            lighting=self._shaded, ambient=0.45 if self._shaded else 1.0, diffuse=0.55 if self._shaded else 0.0,
+            specular=0.0, pickable=True, render=False)
+        self._actor.GetProperty().SetInterpolationToGouraud()
+        self._locator = vtkStaticCellLocator()
+        self._locator.SetDataSet(poly)
+        self._locator.BuildLocator()
+        self._picker.RemoveAllLocators()
+        self._picker.AddLocator(self._locator)
+        self._picker.InitializePickList()
+        self._picker.AddPickList(self._actor)
+        self._snapshot = None
+        self._update_colors(render=False)
+        if reset_camera:
+            self.reset_camera(render=False)
+        self._render()
+
+    def has_mesh(self) -> bool:
+        return self._poly is not None
+
+    def clear(self) -> None:
+        """Remove the mesh and every overlay."""
+        for name in ("mesh",) + _OVERLAY_NAMES:
+            self._plotter.remove_actor(name, render=False)
+        self._remove_legend()
+        self._poly = self._actor = self._vertices = self._faces = self._base_rgb = self._pov = None
+        self._shape = None
+        self._region = self._classes = None
+        self._snapshot = None
+        self._render()
+
+    def set_region(self, mask: Optional[np.ndarray]) -> None:
+        """Tint the vertices whose pixels are in the (H, W) bool mask (None: no region)."""
+        self._region = None if mask is None else self._checked(mask, "region mask").astype(bool)
+        self._update_colors()
+
+    def set_classes(self, class_map: Optional[np.ndarray]) -> None:
+        """Tint the vertices by the class code of their pixel, with a legend (None: no classes)."""
+        self._classes = None if class_map is None else self._checked(class_map, "class map").astype(np.uint8)
+        self._update_colors()
+
+    def vertex_colors(self) -> Optional[np.ndarray]:
+        """(N, 3) uint8 colours currently drawn (photo colours blended with the overlays)."""
+        return None if self._poly is None else np.asarray(self._poly.point_data["rgb"]).copy()
+
+    def legend_labels(self) -> List[str]:
+        """Texts of the legend entries shown (empty without a legend)."""
+        return list(self._legend_texts) if self._legend_on else []
+
+    def set_shaded(self, shaded: bool) -> None:
+        """Shade the mesh with a headlight (True) or show the bare photo colours (False)."""
+        self._shaded = bool(shaded)
+        if self._actor is not None:
+            prop = self._actor.GetProperty()
+            prop.SetLighting(self._shaded)
+            prop.SetAmbient(0.45 if self._shaded else 1.0)
+            prop.SetDiffuse(0.55 if self._shaded else 0.0)
+            self._render()
+
+    def marker_radius_mm(self) -> float:
+        """Radius of the marker spheres: 0.8 % of the mesh's bounding-box diagonal."""
+        if self._vertices is None:
+            return 2.0
+        ext = np.ptp(self._vertices, axis=0)
+        return max(float(np.linalg.norm(ext)) * 0.008, 1e-3)
+
+    def set_markers(self, points_mm) -> None:
+        """Draw a sphere at each endpoint (K, 3) mm (replaces the previous markers; empty removes them)."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        self._markers = pts
+        self._plotter.remove_actor("markers", render=False)
+        if len(pts):
+            glyphs = pv.PolyData(pts).glyph(geom=pv.Sphere(radius=self.marker_radius_mm()), scale=False,
+                                            orient=False)
+            self._plotter.add_mesh(glyphs, color=_rgb01(MARKER_COLOR), name="markers", pickable=False,
+                                   reset_camera=False, ambient=0.5, diffuse=0.5, render=False)
+        self._render()
+
+    def set_cylinders(self, cylinders) -> None:
+        """Draw fitted cylinders as wireframes with their axes.
+
+        Parameters
+        ----------
+        cylinders : list of (axis_point_mm (3,), axis_dir (3,), radius_mm, length_mm)
+            ``axis_point_mm`` is the middle of the drawn segment of the axis.
+        """
+        self._plotter.remove_actor("cylinders", render=False)
+        self._plotter.remove_actor("cylinder_axes", render=False)
+        walls, axes = [], []
+        for point, direction, radius_mm, length_mm in cylinders:
+            p = np.asarray(point, dtype=np.float64).reshape(3)
+            d = np.asarray(direction, dtype=np.float64).reshape(3)
+            d = d / max(np.linalg.norm(d), 1e-12)
+            walls.append(pv.Cylinder(center=p, direction=d, radius=float(radius_mm), height=float(length_mm),
+                                     resolution=24, capping=False))
+            half = 0.5 * float(length_mm) * 1.15
+            axes.append(pv.Line(p - half * d, p + half * d))
+        if walls:
+            self._plotter.add_mesh(pv.merge(walls), style="wireframe", color=_rgb01(AXIS_COLOR), opacity=0.35,
+                                   line_width=1, name="cylinders", pickable=False, reset_camera=False,
+                                   lighting=False, render=False)
+            self._plotter.add_mesh(pv.merge(axes), color=_rgb01(AXIS_COLOR), line_width=4,
+                                   name="cylinder_axes", pickable=False, reset_camera=False, lighting=False,
+                                   render=False)
+        self._render()
+
+    def set_light(self, position_mm=None, rays=None) -> None:
+        """Draw the light as a sphere at ``position_mm`` and ``rays`` as segments [(start, end), ...]."""
+        self._plotter.remove_actor("light", render=False)
+        self._plotter.remove_actor("rays", render=False)
+        if position_mm is not None:
+            p = np.asarray(position_mm, dtype=np.float64).reshape(3)
+            self._plotter.add_mesh(pv.Sphere(radius=2.0 * self.marker_radius_mm(), center=p),
+                                   color=_rgb01(LIGHT_COLOR), name="light", pickable=False,
+                                   reset_camera=False, lighting=False, render=False)
+        if rays:
+            seg = np.asarray([np.r_[np.asarray(a, float).reshape(3), np.asarray(b, float).reshape(3)]
+                              for a, b in rays]).reshape(-1, 2, 3)
+            pts = seg.reshape(-1, 3)
+            lines = np.hstack([np.full((len(seg), 1), 2), np.arange(2 * len(seg)).reshape(-1, 2)]).ravel()
+            self._plotter.add_mesh(pv.PolyData(pts, lines=lines), color=_rgb01(LIGHT_COLOR), line_width=2,
+                                   opacity=0.8, name="rays", pickable=False, reset_camera=False,
+                                   lighting=False, render=False)
+        self._render()
+
+    # -- camera -------------------------------------------------------------
+    def reset_camera(self, render: bool = True) -> None:
+        """Look at the whole mesh from the digitizer's side (from ``viewpoint_mm`` or +z), y up."""
+        if self._vertices is None:
+            return
+        lo, hi = self._vertices.min(axis=0), self._vertices.max(axis=0)
+        c = 0.5 * (lo + hi)
+        d = np.array([0.0, 0.0, 1.0]) if self._viewpoint is None else self._viewpoint - c
+        d = d / max(np.linalg.norm(d), 1e-12)
+        up = np.array([0.0, 1.0, 0.0])
+        if abs(d @ up) > 0.99:
+            up = np.array([0.0, 0.0, -1.0])
+        cam = self._plotter.camera
+        cam.SetFocalPoint(*c)
+        cam.SetPosition(*(c + d * max(np.linalg.norm(hi - lo), 1.0) * 2.0))
+        cam.SetViewUp(*up)
+        self._plotter.renderer.ResetCamera()
+        # ResetCamera fits the bounding *sphere*; zoom in until the bounding box
+        # (its projected corners) fills 90 % of the view's shorter extent.
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        mat, _, _ = self._composite_matrix()
+        hom = corners @ mat[:, :3].T + mat[:, 3]
+        if np.all(hom[:, 3] > 0):
+            extent = float(np.max(np.abs(hom[:, :2] / hom[:, 3:4])))
+            if extent > 1e-6:
+                cam.Zoom(0.9 / extent)
+        self._plotter.renderer.ResetCameraClippingRange()
+        if render:
+            self._render()
+
+    def camera_state(self) -> dict:
+        """Camera position, focal point, view up and angle (plain lists; see :meth:`set_camera_state`)."""
+        cam = self._plotter.camera
+        return {"position": list(cam.GetPosition()), "focal_point": list(cam.GetFocalPoint()),
+                "view_up": list(cam.GetViewUp()), "view_angle": float(cam.GetViewAngle()),
+                "parallel_projection": bool(cam.GetParallelProjection()),
+                "parallel_scale": float(cam.GetParallelScale())}
+
+    def set_camera_state(self, state: dict) -> None:
+        cam = self._plotter.camera
+        cam.SetPosition(*state["position"])
+        cam.SetFocalPoint(*state["focal_point"])
+        cam.SetViewUp(*state["view_up"])
+        if "view_angle" in state:
+            cam.SetViewAngle(float(state["view_angle"]))
+        if "parallel_projection" in state:
+            cam.SetParallelProjection(bool(state["parallel_projection"]))
+        if "parallel_scale" in state:
+            cam.SetParallelScale(float(state["parallel_scale"]))
+        self._plotter.renderer.ResetCameraClippingRange()
+        self._render()
+
+    def rotate(self, azimuth_deg: float = 0.0, elevation_deg: float = 0.0) -> None:
+        """Turn the camera about the focal point (as a trackball drag would)."""
+        cam = self._plotter.camera
+        cam.Azimuth(float(azimuth_deg))
+        cam.Elevation(float(elevation_deg))
+        cam.OrthogonalizeViewUp()
+        self._plotter.renderer.ResetCameraClippingRange()
+        self._render()
+
+    # -- tools ----------------------------------------------------------------
+    def set_tool(self, tool: str) -> None:
+        """``"none"`` (rotate), ``"pick"``, ``"box"``, ``"lasso"`` or ``"brush"``."""
+        if tool not in TOOLS:
+            raise ValueError(f"unknown 3D-view tool {tool!r}: use one of {', '.join(TOOLS)}")
+        self._tool = tool
+        self._cancel_selection()
+        self._overlay.tool = tool
+        self._overlay.cursor = None
+        self._overlay.update()
+        self._plotter.setCursor(Qt.CursorShape.ArrowCursor if tool == "none" else Qt.CursorShape.CrossCursor)
+
+    def tool(self) -> str:
+        return self._tool
+
+    def set_mode(self, mode: str) -> None:
+        """Default op of a selection drag: ``"add"`` or ``"subtract"`` (Ctrl at the press subtracts)."""
+        if mode not in MODES:
+            raise ValueError(f"unknown selection mode {mode!r}: use add or subtract")
+        self._mode = mode
+
+    def mode(self) -> str:
+        return self._mode
+
+    def set_brush_radius_px(self, radius_px: float) -> None:
+        """Brush radius in logical screen pixels."""
+        r = float(radius_px)
+        if not np.isfinite(r) or r < 0:
+            raise ValueError(f"brush radius {radius_px!r} is not a non-negative number of pixels")
+        self._brush_radius_px = r
+        self._overlay.radius = r
+
+    def brush_radius_px(self) -> float:
+        return self._brush_radius_px
+
+    # -- picking and selection (public, also used by the mouse handlers) -------------
+    def pick_at(self, x: float, y: float) -> Optional[Tuple[int, int, np.ndarray]]:
+        """Pick at logical widget position ``(x, y)``: ``(v, u, xyz_mm)`` of the nearest vertex, or None."""
+        if self._poly is None or self._faces is None or len(self._faces) == 0:
+            return None
+        dpr = self._plotter.devicePixelRatioF()
+        # The same rounding as pyvistaqt's interactor events (VTK's y axis points up).
+        dx = round(x * dpr)
+        dy = round((self._plotter.height() - y - 1) * dpr)
+        if not self._picker.Pick(dx, dy, 0, self._plotter.renderer):
+            return None
+        cell = int(self._picker.GetCellId())
+        if cell < 0 or cell >= len(self._faces):   # the pick list holds only the mesh actor
+            return None
+        hit = np.array(self._picker.GetPickPosition())
+        corners = self._faces[cell]
+        k = corners[int(np.argmin(np.linalg.norm(self._vertices[corners] - hit, axis=1)))]
+        v, u = (int(i) for i in self._pov[k])
+        return v, u, self._vertices[k].copy()
+
+    def last_pick_surface_mm(self) -> np.ndarray:
+        """The exact surface point hit by the last pick (mm)."""
+        return np.array(self._picker.GetPickPosition())
+
+    def visible_vertices(self) -> np.ndarray:
+        """(N,) bool: vertices in the window and not hidden behind nearer surface (see module docstring)."""
+        return self._visibility()[2].copy()
+
+    def project_vertices(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Logical widget coordinates ``(x, y)`` of every vertex with the current camera, (N,) each."""
+        xi, row, _ = self._visibility()
+        dpr = self._plotter.devicePixelRatioF()
+        return xi / dpr, row / dpr
+
+    def world_to_widget(self, points_mm) -> np.ndarray:
+        """(K, 2) logical widget coordinates of world points (mm) with the current camera."""
+        pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+        m, w_px, h_px = self._composite_matrix()
+        xi, row, _, _ = self._project(pts, m, w_px, h_px)
+        dpr = self._plotter.devicePixelRatioF()
+        return np.stack([xi / dpr, row / dpr], axis=1)
+
+    def select_polygon(self, points_xy, op: Optional[str] = None) -> np.ndarray:
+        """Select with a lasso through logical widget points; emits and returns the delta mask."""
+        return self._finish_selection("lasso", np.asarray(points_xy, dtype=np.float64), op or self._mode)
+
+    def select_box(self, x0: float, y0: float, x1: float, y1: float, op: Optional[str] = None) -> np.ndarray:
+        """Select with a box between two logical widget points; emits and returns the delta mask."""
+        return self._finish_selection("box", np.array([[x0, y0], [x1, y1]], dtype=np.float64), op or self._mode)
+
+    def select_brush(self, points_xy, radius_px: Optional[float] = None, op: Optional[str] = None) -> np.ndarray:
+        """Paint with the brush along logical widget points; emits and returns the delta mask."""
+        if radius_px is not None:
+            self.set_brush_radius_px(radius_px)
+        return self._finish_selection("brush", np.asarray(points_xy, dtype=np.float64), op or self._mode)
+
+    def screenshot(self) -> np.ndarray:
+        """(H, W, 3) uint8 image of the render window (the 3D scene, without the Qt selection overlay)."""
+        self._plotter._render()   # synchronous render (render() may only schedule one)
+        img = self._plotter.screenshot(return_img=True, transparent_background=False)
+        return np.ascontiguousarray(np.asarray(img)[:, :, :3], dtype=np.uint8)
+
+    def close(self) -> bool:
+        """Release VTK (the plotter and its GL context) and close the widget."""
+        self._release()
+        return super().close()
+
+    # -- internals ----------------------------------------------------------
+    def closeEvent(self, ev):  # noqa: N802
+        self._release()
+        super().closeEvent(ev)
+
+    def _release(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._plotter.removeEventFilter(self)
+        self._picker.InitializePickList()
+        self._picker.RemoveAllLocators()
+        self._locator = None
+        self._snapshot = None
+        self._plotter.render_timer.stop()
+        self._plotter.close()
+
+    def _render(self) -> None:
+        if not self._closed:
+            self._plotter.render()
+
+    def _checked(self, arr, what: str) -> np.ndarray:
+        a = np.asarray(arr)
+        if self._shape is None:
+            raise ValueError(f"{what} given before a mesh: call set_mesh first")
+        if a.shape != self._shape:
+            raise ValueError(f"{what} has shape {a.shape} but the scan is {self._shape}: "
+                             "pass a mask in the scan's pixel grid")
+        return a
+
+    def _remove_legend(self) -> None:
+        if self._legend_on:
+            with contextlib.suppress(Exception):
+                self._plotter.remove_legend(render=False)
+            self._legend_on = False
+
+    _legend_texts: List[str] = []
+
+    def _update_colors(self, render: bool = True) -> None:
+        if self._poly is None:
+            return
+        if self._region is None and self._classes is None:
+            cols = self._base_rgb
+        else:
+            over = overlay_rgba(self._shape, self._region, self._classes)[self._pov[:, 0], self._pov[:, 1]]
+            cols = blend(self._base_rgb, over)
+        arr = self._poly.point_data["rgb"]
+        arr[:] = cols
+        self._poly.GetPointData().GetArray("rgb").Modified()
+        # legend: the classes present and the region
+        entries = [(CLASS_NAMES[c], _rgb01(CLASS_COLORS[c])) for c in classes_present(self._classes)]
+        if self._region is not None and self._region.any():
+            entries.append(("selected region", _rgb01(REGION_COLOR)))
+        self._remove_legend()
+        if entries:
+            self._plotter.add_legend(labels=[list(e) for e in entries], bcolor=(0.08, 0.08, 0.1), border=True,
+                                     size=(0.36, 0.045 * len(entries)), loc="upper right", face="rectangle")
+            self._legend_on = True
+            self._legend_texts = [e[0] for e in entries]
+        if render:
+            self._render()
+
+    # projection ----------------------------------------------------------------
+    def _window_size(self) -> Tuple[int, int]:
+        w_px, h_px = self._plotter.render_window.GetSize()
+        return int(w_px), int(h_px)
+
+    def _composite_matrix(self):
+        w_px, h_px = self._window_size()
+        cam = self._plotter.camera
+        aspect = w_px / max(h_px, 1)
+        m = cam.GetCompositeProjectionTransformMatrix(aspect, -1, 1)
+        mat = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
+        return mat, w_px, h_px
+
+    @staticmethod
+    def _project(pts, mat, w_px, h_px):
+        """Device-pixel index coordinates (x, row from top), NDC depth and clip w of points."""
+        hom = pts @ mat[:, :3].T + mat[:, 3]
+        w = hom[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ndc = hom[:, :3] / w[:, None]
+        # VTK display coordinates are continuous with pixel i covering [i, i+1);
+        # index units put pixel centres on integers, rows counted from the top.
+        xi = (ndc[:, 0] + 1.0) * 0.5 * w_px - 0.5
+        row = h_px - (ndc[:, 1] + 1.0) * 0.5 * h_px - 0.5
+        return xi, row, ndc[:, 2], w
+
+    def _camera_key(self):
+        cam = self._plotter.camera
+        return (self._window_size(), cam.GetPosition(), cam.GetFocalPoint(), cam.GetViewUp(),
+                cam.GetViewAngle(), cam.GetParallelProjection(), cam.GetParallelScale(), id(self._poly))
+
+    def _visibility(self):
+        """(xi, row, visible) of all vertices; renders the mesh alone once per camera."""
+        if self._poly is None:
+            z = np.zeros(0)
+            return z, z, z.astype(bool)
+        key = self._camera_key()
+        if self._snapshot is not None and self._snapshot_key == key:
+            return self._snapshot
+        hidden = []
+        for name in _OVERLAY_NAMES:
+            actor = self._plotter.renderer.actors.get(name)
+            if actor is not None and actor.GetVisibility():
+                actor.SetVisibility(False)
+                hidden.append(actor)
+        try:
+            self._plotter._render()            # synchronous; sets the clipping range used below
+            mat, w_px, h_px = self._composite_matrix()
+            cam = self._plotter.camera
+            p = cam.GetProjectionTransformMatrix(w_px / max(h_px, 1), -1, 1)
+            p22, p23, p32 = p.GetElement(2, 2), p.GetElement(2, 3), p.GetElement(3, 2)
+            rw = self._plotter.render_window
+            rw.MakeCurrent()
+            buf = vtkFloatArray()
+            rw.GetZbufferData(0, 0, w_px - 1, h_px - 1, buf)
+            zbuf = vtk_to_numpy(buf).reshape(h_px, w_px)[::-1].astype(np.float32)   # rows from the top
+        finally:
+            for actor in hidden:
+                actor.SetVisibility(True)
+            if hidden:
+                self._plotter._render()
+        xi, row, zn, w = self._project(self._vertices, mat, w_px, h_px)
+        ci = np.rint(xi).astype(np.int64)
+        ri = np.rint(row).astype(np.int64)
+        inside = (w > 0) & (ci >= 0) & (ci < w_px) & (ri >= 0) & (ri < h_px) & np.isfinite(zn)
+        zb = np.ones(len(xi), dtype=np.float64)
+        zb[inside] = zbuf[ri[inside], ci[inside]]
+        ndc_buf = 2.0 * zb - 1.0
+        eye = np.array(cam.GetPosition())
+        if p32 != 0:
+            rays = self._vertices - eye
+            rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        else:
+            rays = np.broadcast_to(np.array(cam.GetDirectionOfProjection()), self._vertices.shape)
+        cos_view = np.abs(np.einsum("ij,ij->i", self._normals, rays))
+        tan_view = np.sqrt(np.clip(1.0 - cos_view ** 2, 0.0, 1.0)) / np.maximum(cos_view, 0.1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if p32 != 0:   # perspective: z_ndc = (p22 z_e + p23) / (-z_e)
+                d_vert = p23 / (zn + p22)
+                d_buf = p23 / (ndc_buf + p22)
+                footprint = d_vert * 2.0 * np.tan(np.radians(cam.GetViewAngle()) / 2.0) / h_px
+            else:          # parallel: z_ndc = p22 z_e + p23
+                d_vert = -(zn - p23) / p22
+                d_buf = -(ndc_buf - p23) / p22
+                footprint = np.full(len(xi), 2.0 * cam.GetParallelScale() / h_px)
+        # The buffer holds the surface at the pixel centre, the vertex lies up to
+        # 0.7 px off it: on its own surface the depth differs by about
+        # 0.7 footprint x tan(angle between normal and view ray).  The cap keeps
+        # grazing folds from passing surface hidden by several mm.
+        tol = footprint * (1.0 + 0.75 * np.minimum(tan_view, 6.0)) + 1e-4 * np.abs(d_vert)
+        visible = inside & (d_vert <= d_buf + tol)
+        self._snapshot = (xi, row, visible)
+        self._snapshot_key = self._camera_key()
+        return self._snapshot
+
+    def _screen_mask(self, kind: str, pts_logical: np.ndarray) -> Optional[np.ndarray]:
+        w_px, h_px = self._window_size()
+        dpr = self._plotter.devicePixelRatioF()
+        pts = pts_logical * dpr
+        if kind == "box":
+            (x0, y0), (x1, y1) = pts[0], pts[-1]
+            return box_mask((h_px, w_px), x0, y0, x1, y1)
+        if kind == "lasso":
+            return polygon_mask((h_px, w_px), pts)
+        return brush_mask((h_px, w_px), pts, self._brush_radius_px * dpr)
+
+    def _finish_selection(self, kind: str, pts_logical: np.ndarray, op: str) -> np.ndarray:
+        if op not in MODES:
+            raise ValueError(f"unknown selection op {op!r}: use add or subtract")
+        if self._poly is None:
+            return np.zeros((0, 0), dtype=bool)
+        xi, row, visible = self._visibility()
+        screen = self._screen_mask(kind, pts_logical)
+        h_px, w_px = screen.shape
+        idx = np.flatnonzero(visible)
+        ci = np.rint(xi[idx]).astype(np.int64)
+        ri = np.rint(row[idx]).astype(np.int64)
+        sel = idx[screen[ri, ci]]
+        delta = np.zeros(self._shape, dtype=bool)
+        delta[self._pov[sel, 0], self._pov[sel, 1]] = True
+        if sel.size:
+            self.selectionEdited.emit(delta, op)
+        return delta
+
+    def _cancel_selection(self) -> None:
+        self._selecting = False
+        self._press_pos = None
+        self._overlay.points = []
+        self._overlay.update()
+
+    # mouse ------------------------------------------------------------------
+    def eventFilter(self, obj: QObject, ev: QEvent) -> bool:  # noqa: N802
+        if obj is not self._plotter or self._closed:
+            return False
+        t = ev.type()
+        if t == QEvent.Type.Resize:
+            self._overlay.setGeometry(self._plotter.rect())
+            return False
+        select_tool = self._tool in ("box", "lasso", "brush")
+        if t in (QEvent.Type.MouseButtonPress, QEvent.Type.MouseButtonDblClick):
+            if ev.button() != Qt.MouseButton.LeftButton:
+                return False
+            pos = ev.position()
+            if select_tool and self._poly is not None:
+                self._selecting = True
+                ctrl = bool(ev.modifiers() & Qt.KeyboardModifier.ControlModifier)
+                self._drag_op = "subtract" if (ctrl or self._mode == "subtract") else "add"
+                self._press_pos = QPointF(pos)
+                self._overlay.op = self._drag_op
+                self._overlay.points = [(pos.x(), pos.y())]
+                self._overlay.setGeometry(self._plotter.rect())
+                self._overlay.raise_()
+                self._overlay.update()
+                # Take the depth snapshot now, while the user drags, not after the release.
+                self._visibility()
+                return True
+            if self._tool == "pick":
+                self._press_pos = QPointF(pos)
+            return False
+        if t == QEvent.Type.MouseMove:
+            pos = ev.position()
+            if self._tool == "brush":
+                self._overlay.cursor = (pos.x(), pos.y())
+                self._overlay.radius = self._brush_radius_px
+                self._overlay.update()
+            if self._selecting:
+                self._overlay.points.append((pos.x(), pos.y()))
+                self._overlay.update()
+                return True
+            return False
+        if t == QEvent.Type.MouseButtonRelease:
+            if ev.button() != Qt.MouseButton.LeftButton:
+                return False
+            pos = ev.position()
+            if self._selecting:
+                self._overlay.points.append((pos.x(), pos.y()))
+                pts = np.asarray(self._overlay.points, dtype=np.float64)
+                moved = abs(pos.x() - self._press_pos.x()) + abs(pos.y() - self._press_pos.y())
+                kind, op = self._tool, self._drag_op
+                self._cancel_selection()
+                if kind != "box" or moved > CLICK_SLOP_PX:
+                    self._finish_selection(kind, pts, op)
+                return True
+            if self._tool == "pick" and self._press_pos is not None:
+                moved = abs(pos.x() - self._press_pos.x()) + abs(pos.y() - self._press_pos.y())
+                self._press_pos = None
+                if moved <= CLICK_SLOP_PX:
+                    res = self.pick_at(pos.x(), pos.y())
+                    if res is not None:
+                        self.pointPicked.emit(res[0], res[1], res[2])
+            return False
+        if t == QEvent.Type.Leave:
+            if self._overlay.cursor is not None:
+                self._overlay.cursor = None
+                self._overlay.update()
+        return False
