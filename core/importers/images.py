@@ -1,0 +1,289 @@
+"""Images in, linearised: 8/16-bit PNG/TIFF and EXR, with saturation masks.
+
+:func:`read_linear_image` returns linear intensity (float64, (H, W, 3)) and a
+saturation mask.  Linearisation of integer images (codes 0..max):
+
+``"linear"``, ``"srgb"``, ``"gamma:G"``
+    as :func:`reflectlab.core.imageio.decode_intensity`.
+a camera response curve
+    :func:`load_response`: a table of ``max + 1`` rows (256 for 8 bit, 65536
+    for 16 bit), one or three columns (per channel), non-decreasing, giving
+    the linear value of each code (e.g. the curve of
+    ``cv2.createCalibrateDebevec``); ``.npy`` or ``.csv``.
+
+A channel whose code is at or above ``saturation_level`` (default: the
+largest code) is saturated.  EXR holds linear floats already (read with the
+``OpenEXR`` package, ``pip install 'reflectlab[io]'``); its saturation level
+is a float (default: none) and non-finite or negative values are flagged as
+well.
+
+Every reader parses the header first (PNG IHDR, TIFF IFD0 ImageWidth /
+ImageLength, classic and BigTIFF, EXR dataWindow) and refuses an image
+declaring more than :data:`reflectlab.core.imageio.MAX_PIXELS` pixels before
+any pixel is decoded or allocated.
+"""
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+
+from ..errors import FormatError
+from ..imageio import MAX_PIXELS, decode_intensity, parse_encoding
+
+PathLike = Union[str, os.PathLike]
+
+
+@dataclass
+class LinearImage:
+    """linear (H, W, 3) float64; saturated (H, W) bool; codes (H, W, 3) uint8/uint16 or float32 (EXR);
+    bits: 8, 16 or 32 (float EXR); encoding: how it was linearised."""
+
+    linear: np.ndarray
+    saturated: np.ndarray
+    codes: np.ndarray
+    bits: int
+    encoding: str
+
+
+def _tiff_size(head: bytes) -> Optional[tuple[int, int]]:
+    if len(head) < 16 or head[:2] not in (b"II", b"MM"):
+        return None
+    e = "<" if head[:2] == b"II" else ">"
+    (magic,) = struct.unpack_from(e + "H", head, 2)
+    if magic == 42:
+        (ifd,) = struct.unpack_from(e + "I", head, 4)
+        entry, count_fmt, cnt_size, hdr = 12, "H", 2, "HHI"
+    elif magic == 43:
+        (ifd,) = struct.unpack_from(e + "Q", head, 8)
+        entry, count_fmt, cnt_size, hdr = 20, "Q", 8, "HHQ"
+    else:
+        return None
+    return ifd, e, entry, count_fmt, cnt_size, hdr, magic
+
+
+def tiff_size(data_or_file, source: str) -> tuple[int, int]:
+    """(width, height) from a TIFF's first IFD; :class:`FormatError` if unreadable."""
+    fh = data_or_file
+    head = fh.read(16)
+    info = _tiff_size(head)
+    if info is None:
+        raise FormatError(f"{source} is not a TIFF file")
+    ifd, e, entry, count_fmt, cnt_size, hdr, magic = info
+    fh.seek(ifd)
+    raw = fh.read(cnt_size)
+    if len(raw) != cnt_size:
+        raise FormatError(f"{source}: the TIFF directory offset {ifd} lies past the end of the file")
+    (n,) = struct.unpack(e + count_fmt, raw)
+    if n > 4096:
+        raise FormatError(f"{source}: the TIFF directory claims {n} entries")
+    table = fh.read(n * entry)
+    if len(table) != n * entry:
+        raise FormatError(f"{source}: the TIFF directory is cut off")
+    size = {}
+    for k in range(n):
+        tag, typ, _ = struct.unpack_from(e + hdr, table, k * entry)
+        voff = k * entry + struct.calcsize(e + hdr)
+        if tag in (256, 257):
+            if typ == 3:
+                (v,) = struct.unpack_from(e + "H", table, voff)
+            elif typ == 4:
+                (v,) = struct.unpack_from(e + "I", table, voff)
+            elif typ == 16 and magic == 43:
+                (v,) = struct.unpack_from(e + "Q", table, voff)
+            else:
+                raise FormatError(f"{source}: the TIFF image size has an unexpected type {typ}")
+            size[tag] = v
+    if 256 not in size or 257 not in size:
+        raise FormatError(f"{source}: the TIFF directory has no ImageWidth/ImageLength")
+    return size[256], size[257]
+
+
+def exr_size(fh, source: str) -> tuple[int, int]:
+    """(width, height) from an EXR header's dataWindow; :class:`FormatError` if unreadable."""
+    head = fh.read(8)
+    if len(head) < 8 or head[:4] != b"\x76\x2f\x31\x01":
+        raise FormatError(f"{source} is not an OpenEXR file")
+    for _ in range(1000):
+        name = _cstring(fh, source)
+        if name == b"":
+            break
+        _cstring(fh, source)
+        raw = fh.read(4)
+        if len(raw) != 4:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        (size,) = struct.unpack("<i", raw)
+        if size < 0 or size > 1 << 24:
+            raise FormatError(f"{source}: an EXR header attribute declares {size} bytes")
+        value = fh.read(size)
+        if len(value) != size:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        if name == b"dataWindow":
+            if size != 16:
+                raise FormatError(f"{source}: the EXR dataWindow is not a box2i")
+            x0, y0, x1, y1 = struct.unpack("<iiii", value)
+            return x1 - x0 + 1, y1 - y0 + 1
+    raise FormatError(f"{source}: the EXR header has no dataWindow")
+
+
+def _cstring(fh, source: str) -> bytes:
+    out = bytearray()
+    while True:
+        ch = fh.read(1)
+        if not ch:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        if ch == b"\x00":
+            return bytes(out)
+        out += ch
+        if len(out) > 255:
+            raise FormatError(f"{source}: an EXR header name is longer than 255 bytes")
+
+
+def image_size(path: PathLike, source: str) -> tuple[str, int, int]:
+    """(kind, width, height) of a PNG, TIFF or EXR file from its header alone."""
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+        fh.seek(0)
+        if head[:8] == b"\x89PNG\r\n\x1a\n":
+            if len(head) < 24 or head[12:16] != b"IHDR":
+                raise FormatError(f"{source}: the PNG has no IHDR header")
+            return "png", int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if head[:2] in (b"II", b"MM"):
+            w, h = tiff_size(fh, source)
+            return "tiff", w, h
+        if head[:4] == b"\x76\x2f\x31\x01":
+            w, h = exr_size(fh, source)
+            return "exr", w, h
+    raise FormatError(f"{source} is not a PNG, TIFF or EXR image")
+
+
+def check_pixels(width: int, height: int, source: str, max_pixels: int = MAX_PIXELS) -> None:
+    """Refuse a declared image size beyond ``max_pixels`` (or non-positive)."""
+    if width < 1 or height < 1:
+        raise FormatError(f"{source} declares a {width}x{height} image")
+    if width * height > max_pixels:
+        raise FormatError(f"{source} declares {width}x{height} pixels, more than the limit of {max_pixels}: "
+                          "refused before decoding")
+
+
+def load_response(path: PathLike) -> np.ndarray:
+    """A camera response curve: (K, 3) float64, K = 256 or 65536, non-decreasing per channel."""
+    path = Path(path)
+    source = f"response curve {path}"
+    if not path.is_file():
+        raise FormatError(f"{source} does not exist")
+    if path.suffix.lower() == ".npy":
+        from ..scan_io import load_npy
+
+        table = load_npy(path, source)
+    else:
+        try:
+            table = np.loadtxt(path, delimiter=",", ndmin=2)
+        except (ValueError, UnicodeDecodeError):
+            raise FormatError(f"{source}: a .csv response needs one row per code, 1 or 3 numbers per row") from None
+    return check_response(table, source)
+
+
+def check_response(table, source: str = "response curve") -> np.ndarray:
+    """Validate a response table; return it as (K, 3) float64."""
+    try:
+        t = np.asarray(table, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FormatError(f"{source} is not a numeric table") from None
+    t = t.reshape(t.shape[0], -1) if t.ndim >= 1 and t.size else t
+    if t.ndim != 2 or t.shape[0] not in (256, 65536) or t.shape[1] not in (1, 3):
+        raise FormatError(f"{source} must have 256 (8 bit) or 65536 (16 bit) rows of 1 or 3 values, "
+                          f"found shape {t.shape}")
+    if not np.isfinite(t).all() or (t < 0).any() or (np.diff(t, axis=0) < 0).any():
+        raise FormatError(f"{source} must be finite, non-negative and non-decreasing in the code")
+    return np.repeat(t, 3, axis=1) if t.shape[1] == 1 else t
+
+
+def linearise(codes: np.ndarray, max_code: int, encoding: str = "srgb",
+              response: Optional[np.ndarray] = None) -> np.ndarray:
+    """Linear intensity of integer codes, by encoding or by a response table."""
+    if response is None:
+        return decode_intensity(codes, max_code, encoding)
+    response = check_response(response)
+    if response.shape[0] != max_code + 1:
+        raise FormatError(f"the response curve has {response.shape[0]} rows but the image has codes 0..{max_code}")
+    c = np.asarray(codes).astype(np.int64)
+    if c.ndim == 2:
+        c = np.repeat(c[:, :, None], 3, axis=2)
+    return np.stack([response[c[..., k], k] for k in range(3)], axis=-1)
+
+
+def read_linear_image(path: PathLike, encoding: str = "srgb", response: Optional[np.ndarray] = None,
+                      saturation_level: Optional[float] = None, max_pixels: int = MAX_PIXELS) -> LinearImage:
+    """Read a PNG/TIFF (8/16 bit) or EXR image as linear intensity with its saturation mask.
+
+    Parameters
+    ----------
+    encoding : linear | srgb | gamma:G, for integer images without ``response``.
+    response : (K, 1 or 3) response table (:func:`load_response`), overrides ``encoding``.
+    saturation_level : code (integer images, default the largest code) or value (EXR,
+        default none) at or above which a channel is saturated.
+    max_pixels : the pixel cap checked on the header.
+    """
+    path = Path(path)
+    source = f"image {path}"
+    if not path.is_file():
+        raise FormatError(f"{source} does not exist")
+    kind, w, h = image_size(path, source)
+    check_pixels(w, h, source, max_pixels)
+    if kind == "exr":
+        return _read_exr(path, source, saturation_level)
+    import cv2
+
+    data = np.fromfile(str(path), dtype=np.uint8)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        img = None
+    if img is None:
+        raise FormatError(f"{source} is not a readable {kind.upper()} image")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise FormatError(f"{source} has {img.dtype} samples; integer images must be 8 or 16 bit "
+                          "(float images: use EXR)")
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    elif img.shape[2] == 4:
+        img = img[:, :, :3]
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise FormatError(f"{source} has {img.shape[2]} channels; expected 1, 3 or 4")
+    img = np.ascontiguousarray(img[:, :, ::-1])
+    max_code = 255 if img.dtype == np.uint8 else 65535
+    enc = "response" if response is not None else parse_encoding(encoding)
+    lin = linearise(img, max_code, encoding if response is None else "linear", response)
+    level = max_code if saturation_level is None else saturation_level
+    return LinearImage(lin, (img >= level).any(axis=2), img, 8 if max_code == 255 else 16, enc)
+
+
+def _read_exr(path: Path, source: str, saturation_level: Optional[float]) -> LinearImage:
+    try:
+        import OpenEXR
+    except ImportError:
+        raise FormatError("reading EXR needs the OpenEXR package: pip install 'reflectlab[io]'") from None
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            ch = {k: np.asarray(v.pixels) for k, v in f.channels().items()}
+    except Exception as exc:  # the OpenEXR library raises RuntimeError and others on malformed files
+        raise FormatError(f"{source} is not a readable EXR image ({type(exc).__name__}: {str(exc)[:120]})") from None
+    if {"R", "G", "B"} <= set(ch):
+        rgb = np.stack([ch["R"], ch["G"], ch["B"]], axis=-1)
+    elif "Y" in ch:
+        rgb = np.repeat(ch["Y"][:, :, None], 3, axis=2)
+    else:
+        raise FormatError(f"{source} has channels {sorted(ch)}; expected R, G, B (or Y)")
+    rgb = rgb.astype(np.float32)
+    lin = rgb.astype(np.float64)
+    bad = ~np.isfinite(lin).all(axis=2) | (lin < 0).any(axis=2)
+    sat = bad.copy()
+    if saturation_level is not None:
+        sat |= (lin >= float(saturation_level)).any(axis=2)
+    lin[~np.isfinite(lin)] = 0.0
+    return LinearImage(lin, sat, rgb, 32, "linear")
