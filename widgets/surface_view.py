@@ -46,7 +46,6 @@ from typing import List, Optional, Sequence, Tuple
 
 os.environ.setdefault("QT_API", "pyside6")  # pyvistaqt / qtpy must use PySide6 like the rest of the GUI
 
-import cv2
 import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QEvent, QObject, QPointF, Qt, Signal
@@ -164,6 +163,8 @@ class SurfaceView(QWidget):
         lay.addWidget(self._plotter)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
+        self._last_frame_key = None
+        self._plotter.renderer.AddObserver("EndEvent", self._on_frame_rendered)
 
         self._picker = vtkCellPicker()
         self._picker.SetTolerance(0.0005)
@@ -260,7 +261,10 @@ class SurfaceView(QWidget):
             specular=0.0, pickable=True, render=False)
         self._actor.GetProperty().SetInterpolationToGouraud()
         self._locator = vtkStaticCellLocator()
-        self._locator.SetDataSet(poly)
+        # add_mesh renders a copy of `poly`: the picker only uses a locator built on the mapper's own input.
+        mapper = self._actor.GetMapper()
+        mapper.Update()
+        self._locator.SetDataSet(mapper.GetInput())
         self._locator.BuildLocator()
         self._picker.RemoveAllLocators()
         self._picker.AddLocator(self._locator)
@@ -557,6 +561,9 @@ class SurfaceView(QWidget):
         self._picker.RemoveAllLocators()
         self._locator = None
         self._snapshot = None
+        self._last_frame_key = None
+        with contextlib.suppress(Exception):
+            self._plotter.renderer.RemoveObservers("EndEvent")
         self._plotter.render_timer.stop()
         self._plotter.close()
 
@@ -621,7 +628,9 @@ class SurfaceView(QWidget):
     @staticmethod
     def _project(pts, mat, w_px, h_px):
         """Device-pixel index coordinates (x, row from top), NDC depth and clip w of points."""
-        hom = pts @ mat[:, :3].T + mat[:, 3]
+        # Broadcast columns instead of a BLAS matmul: as fast, and no thread pool
+        # contending with the GUI on a loaded machine.
+        hom = pts[:, 0:1] * mat[:, 0] + pts[:, 1:2] * mat[:, 1] + pts[:, 2:3] * mat[:, 2] + mat[:, 3]
         w = hom[:, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
             ndc = hom[:, :3] / w[:, None]
@@ -631,10 +640,16 @@ class SurfaceView(QWidget):
         row = h_px - (ndc[:, 1] + 1.0) * 0.5 * h_px - 0.5
         return xi, row, ndc[:, 2], w
 
+    def _on_frame_rendered(self, *_args) -> None:
+        overlays = any(a is not None and a.GetVisibility()
+                       for a in (self._plotter.renderer.actors.get(n) for n in _OVERLAY_NAMES))
+        self._last_frame_key = None if (overlays or self._poly is None) else self._camera_key()
+
     def _camera_key(self):
         cam = self._plotter.camera
         return (self._window_size(), cam.GetPosition(), cam.GetFocalPoint(), cam.GetViewUp(),
-                cam.GetViewAngle(), cam.GetParallelProjection(), cam.GetParallelScale(), id(self._poly))
+                cam.GetViewAngle(), cam.GetParallelProjection(), cam.GetParallelScale(), cam.GetClippingRange(),
+                id(self._poly))
 
     def _visibility(self):
         """(xi, row, visible) of all vertices; renders the mesh alone once per camera."""
@@ -650,8 +665,12 @@ class SurfaceView(QWidget):
             if actor is not None and actor.GetVisibility():
                 actor.SetVisibility(False)
                 hidden.append(actor)
+        # The last frame's depth buffer is the mesh alone if it was rendered with
+        # this camera and without 3D overlays: then no extra render is needed.
+        reuse = not hidden and self._last_frame_key == key
         try:
-            self._plotter._render()            # synchronous; sets the clipping range used below
+            if not reuse:
+                self._plotter._render()        # synchronous; sets the clipping range used below
             mat, w_px, h_px = self._composite_matrix()
             cam = self._plotter.camera
             p = cam.GetProjectionTransformMatrix(w_px / max(h_px, 1), -1, 1)
