@@ -1,0 +1,87 @@
+"""``reflectlab export``: every format through the CLI, the report, and every error path."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from reflectlab.core.cli import main
+from reflectlab.core.export.gltf import read_glb
+from reflectlab.core.export.obj_mtl import read_mtl
+from reflectlab.core.imageio import write_mask, write_png
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.material import Material
+from reflectlab.core.scan_io import save_scan
+
+
+@pytest.fixture
+def files(tmp_path, small_scan):
+    mat = Material([0.5, 0.3, 0.2], [0.2, 0.2, 0.1], 80.0, "paint",
+                   {"settings": {"beta_threshold_deg": 20.0, "estimator": "default"},
+                    "counts": {"region": 3}, "scan_id": small_scan.meta.scan_id, "class_map": "m.classes.png"})
+    mat.save(tmp_path / "m.json")
+    cm = np.zeros(small_scan.shape, np.uint8)
+    cm[2:4, 3:6] = [[1, 2, 1], [3, 4, 5]]
+    write_png(tmp_path / "m.classes.png", cm)
+    Light(np.array([-131.8, -41.4, -112.8]), None, Attenuation([4e-6] * 3, [1e-4] * 3, [0.2] * 3)).save(
+        tmp_path / "light.json")
+    Light(np.array([1.0, 2, 3])).save(tmp_path / "nolight.json")
+    save_scan(small_scan, tmp_path / "scan")
+    write_mask(tmp_path / "region.png", np.ones(small_scan.shape, bool))
+    return tmp_path
+
+
+def _run(files, *argv):
+    return main(["export", str(files / "m.json"), *argv])
+
+
+def test_export_every_format(files, capsys):
+    scan = ["--scan", str(files / "scan"), "--region", str(files / "region.png")]
+    assert _run(files, "--format", "mtl", "-o", str(files / "o.mtl")) == 0
+    assert read_mtl(files / "o.mtl")["paint"].n == 80.0
+    assert _run(files, "--format", "mtl", "-o", str(files / "o.obj"), *scan) == 0
+    assert (files / "o.obj").read_text().count("\nf ") > 10
+    assert _run(files, "--format", "gltf", "-o", str(files / "o.glb"), *scan) == 0
+    mats, mesh = read_glb(files / "o.glb")
+    assert mats[0].n == pytest.approx(80.0) and mesh is not None
+    assert _run(files, "--format", "mtlx", "-o", str(files / "o.mtlx")) == 0
+    assert _run(files, "--format", "usda", "-o", str(files / "o.usda"), *scan) == 0
+    assert "UsdPreviewSurface" in (files / "o.usda").read_text()
+    assert _run(files, "--format", "light", "-o", str(files / "l.json"), "--light", str(files / "light.json")) == 0
+    assert json.loads((files / "l.json").read_text())["format"] == "reflectlab.light_export"
+    assert _run(files, "--format", "vtk", "-o", str(files / "s.vtp"), "--light", str(files / "light.json")) == 0
+    assert "preview sphere" in capsys.readouterr().out
+    assert (files / "s.vtp").stat().st_size > 1000
+
+
+def test_export_report_without_scan_has_json_and_csv(files):
+    assert _run(files, "--format", "report", "-o", str(files / "rep")) == 0
+    doc = json.loads((files / "rep" / "report.json").read_text())
+    assert doc["format"] == "reflectlab.report" and doc["software"]["version"]
+    assert doc["region"]["pixels"] == 6 and doc["provenance"]["scan_ids"]
+    assert doc["files"]["plots"] == [] and "scan" in doc["files"]["plots_omitted"]
+    rows = (files / "rep" / "classes.csv").read_text().splitlines()
+    assert rows[0] == "u,v,class_code,class_name" and rows[1] == "3,2,1,diffuse_only" and len(rows) == 7
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--format", "gltf", "-o", "x.gltf"], "writes .glb"),
+    (["--format", "mtl", "-o", "x.obj"], "an OBJ needs a mesh"),
+    (["--format", "light", "-o", "x.json"], "needs the light"),
+    (["--format", "vtk", "-o", "x.vtp"], "needs the light"),
+    (["--format", "gltf", "-o", "x.glb", "--scan", "s"], "go together"),
+])
+def test_export_error_messages(files, capsys, argv, message):
+    assert _run(files, *argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_export_light_without_attenuation(files, capsys):
+    assert _run(files, "--format", "light", "-o", str(files / "l.json"), "--light", str(files / "nolight.json")) == 2
+    assert "light-color" in capsys.readouterr().err
+
+
+def test_export_missing_material(files, capsys):
+    assert main(["export", str(files / "none.json"), "--format", "mtl", "-o", str(files / "a.mtl")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -1,0 +1,198 @@
+"""Fuzzed inputs for every reader: only ReflectLabError (FormatError), no crash, no hang.
+
+Each reader gets ``FUZZ_EXAMPLES`` inputs (environment variable
+``REFLECTLAB_FUZZ_EXAMPLES``, default below) drawn by hypothesis: half are
+arbitrary bytes, half are mutations of a valid file (byte flips, a cut, an
+inserted run, a header number replaced by a huge or negative one), which reach
+past the first header check.  A reader that allocates by a declared count
+would hang or exhaust memory on the mutated headers; pytest-timeout bounds the
+file.  The default keeps this file under about a minute on two cores;
+``REFLECTLAB_FUZZ_EXAMPLES=10000`` runs the full 1e4 per reader.
+"""
+from __future__ import annotations
+
+import io
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from reflectlab.core.errors import ReflectLabError
+from reflectlab.core.export.gltf import glb_bytes, glb_contents
+from reflectlab.core.export.materialx import mtlx_text, parse_mtlx
+from reflectlab.core.export.mesh import preview_sphere
+from reflectlab.core.export.obj_mtl import mtl_text, parse_mtl
+from reflectlab.core.export.usd import parse_usda_material, usda_text
+from reflectlab.core.importers.meshes import mesh_from_bytes
+from reflectlab.core.importers.pcd import pcd_from_bytes
+from reflectlab.core.importers.range_grid import range_grid_from_bytes
+from reflectlab.core.material import Material
+
+FUZZ_EXAMPLES = int(os.environ.get("REFLECTLAB_FUZZ_EXAMPLES", "2000"))
+pytestmark = pytest.mark.timeout(600)
+MAT = Material([0.5, 0.3, 0.2], [0.2, 0.2, 0.1], 80.0, "m")
+_TMP = Path(tempfile.mkdtemp(prefix="reflectlab-fuzz-"))
+
+
+def _seed_mesh(kind: str) -> bytes:
+    mesh = trimesh.creation.icosphere(subdivisions=0)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.full((12, 4), 200, np.uint8))
+    data = mesh.export(file_type=kind)
+    return data.encode() if isinstance(data, str) else data
+
+
+def _seed_range_grid() -> bytes:
+    from test_import import _grid, _range_ply
+
+    pts, rgb = _grid()
+    return _range_ply(pts, rgb, "binary_little_endian")
+
+
+def _seed_pcd(kind: str) -> bytes:
+    from test_import import _grid, _pcd
+
+    pts, rgb = _grid()
+    return _pcd(pts, rgb, kind)
+
+
+def _seed_image(ext: str) -> bytes:
+    import cv2
+
+    img = np.random.default_rng(0).integers(0, 65535, (6, 7, 3), dtype=np.uint16)
+    ok, buf = cv2.imencode(ext, img)
+    assert ok
+    return buf.tobytes()
+
+
+def _seed_exr() -> bytes:
+    import OpenEXR
+
+    path = _TMP / "seed.exr"
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                      {"RGB": np.ones((4, 5, 3), np.float32)}) as f:
+        f.write(str(path))
+    return path.read_bytes()
+
+
+def _seed_e57() -> bytes:
+    import pye57
+
+    path = _TMP / "seed.e57"
+    r, c = np.mgrid[0:3, 0:4]
+    e = pye57.E57(str(path), mode="w")
+    e.write_scan_raw({"cartesianX": np.arange(12.0), "cartesianY": np.zeros(12), "cartesianZ": np.ones(12),
+                      "rowIndex": r.ravel().astype(np.int32), "columnIndex": c.ravel().astype(np.int32)},
+                     rotation=np.array([1.0, 0, 0, 0]), translation=np.zeros(3))
+    e.close()
+    return path.read_bytes()
+
+
+@st.composite
+def mutated(draw, seed: bytes):
+    data = bytearray(seed)
+    for _ in range(draw(st.integers(1, 6))):
+        op = draw(st.sampled_from(["flip", "cut", "insert", "number"]))
+        pos = draw(st.integers(0, max(0, len(data) - 1)))
+        if op == "flip" and data:
+            data[pos] = draw(st.integers(0, 255))
+        elif op == "cut":
+            data = data[:pos]
+        elif op == "insert":
+            data[pos:pos] = draw(st.binary(min_size=1, max_size=64))
+        else:
+            # Replace one decimal number in a text header by an extreme one.
+            nums = list(re.finditer(rb"\d+", bytes(data[:512])))
+            if nums:
+                m = nums[draw(st.integers(0, len(nums) - 1))]
+                big = draw(st.sampled_from([b"0", b"-1", b"4294967295", b"99999999999999", b"1e308", b"nan"]))
+                data[m.start():m.end()] = big
+    return bytes(data)
+
+
+def inputs(seed: bytes):
+    return st.one_of(st.binary(max_size=4096), mutated(seed))
+
+
+def _fuzz(parse, seed: bytes):
+    parse(seed)  # the seed itself must parse: the mutations start from a valid file
+
+    @settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(inputs(seed))
+    def run(data):
+        try:
+            parse(data)
+        except ReflectLabError:
+            pass
+
+    run()
+
+
+def _via_file(suffix: str, reader):
+    path = _TMP / f"fuzz{suffix}"
+
+    def parse(data: bytes):
+        path.write_bytes(data)
+        return reader(path)
+    return parse
+
+
+@pytest.mark.parametrize("kind", ["ply", "obj", "stl"])
+def test_fuzz_mesh_reader(kind):
+    _fuzz(lambda d: mesh_from_bytes(d, kind), _seed_mesh(kind))
+
+
+def test_fuzz_range_grid_reader():
+    _fuzz(range_grid_from_bytes, _seed_range_grid())
+
+
+@pytest.mark.parametrize("kind", ["ascii", "binary", "binary_compressed"])
+def test_fuzz_pcd_reader(kind):
+    _fuzz(pcd_from_bytes, _seed_pcd(kind))
+
+
+@pytest.mark.parametrize("ext", [".png", ".tif"])
+def test_fuzz_integer_image_reader(ext):
+    from reflectlab.core.importers.images import read_linear_image
+
+    _fuzz(_via_file(ext, read_linear_image), _seed_image(ext))
+
+
+def test_fuzz_exr_reader():
+    from reflectlab.core.importers.images import read_linear_image
+
+    _fuzz(_via_file(".exr", read_linear_image), _seed_exr())
+
+
+def test_fuzz_e57_reader():
+    from reflectlab.core.importers.e57 import read_e57
+
+    _fuzz(_via_file(".e57", read_e57), _seed_e57())
+
+
+def test_fuzz_glb_reader():
+    _fuzz(glb_contents, glb_bytes(MAT, preview_sphere(subdivisions=0)))
+
+
+def _text(parse):
+    def run(data: bytes):
+        return parse(data.decode("utf-8", errors="replace"))
+    return run
+
+
+def test_fuzz_mtl_reader():
+    _fuzz(_text(parse_mtl), mtl_text([MAT]).encode())
+
+
+def test_fuzz_mtlx_reader():
+    _fuzz(_text(parse_mtlx), mtlx_text(MAT).encode())
+
+
+def test_fuzz_usda_reader():
+    _fuzz(_text(parse_usda_material), usda_text(MAT).encode())
