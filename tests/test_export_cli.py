@@ -85,3 +85,49 @@ def test_export_light_without_attenuation(files, capsys):
 def test_export_missing_material(files, capsys):
     assert main(["export", str(files / "none.json"), "--format", "mtl", "-o", str(files / "a.mtl")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_export_report_with_plots_from_an_analytic_scan(tmp_path):
+    from analytic_lab import Cyl, Lab, render
+
+    from reflectlab.core.reflectance import FitSettings, fit_reflectance, save_fit
+
+    lab = Lab(width=160, height=120, objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, Rd=(0.5, 0.35, 0.2),
+                                                  Rs=(0.3, 0.3, 0.3), n=60)])
+    scan, labels, _, _ = render(lab)
+    light = Light(np.array(lab.light), None, Attenuation(lab.kq, lab.kl, lab.kc))
+    light.save(tmp_path / "light.json")
+    save_scan(scan, tmp_path / "scan")
+    region = labels == 1
+    write_mask(tmp_path / "region.png", region)
+    fit = fit_reflectance(scan, region, light, FitSettings())
+    save_fit(fit, tmp_path / "m.json", name="cyl")
+    assert main(["export", str(tmp_path / "m.json"), "--format", "report", "-o", str(tmp_path / "rep"),
+                 "--scan", str(tmp_path / "scan"), "--region", str(tmp_path / "region.png"),
+                 "--light", str(tmp_path / "light.json")]) == 0
+    doc = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert sorted(doc["files"]["plots"]) == ["cosine.png", "cosine.svg", "lobe.png", "lobe.svg"]
+    assert doc["provenance"]["scan_ids"] == [scan.meta.scan_id]
+    assert doc["counts"]["highlight_used"] == fit.counts["highlight_used"]
+    assert doc["region"]["pixels"] == int(region.sum())
+    assert doc["material"]["n"] == pytest.approx(60, rel=0.05)
+
+
+def test_import_cli_range_grid_pcd_and_errors(tmp_path, capsys):
+    from test_import import _grid, _pcd, _range_ply
+
+    from reflectlab.core.scan_io import load_scan
+
+    pts, rgb = _grid()
+    (tmp_path / "r.ply").write_bytes(_range_ply(pts, rgb))
+    (tmp_path / "c.pcd").write_bytes(_pcd(pts, rgb))
+    assert main(["import", str(tmp_path / "r.ply"), "--viewpoint", "0,0,20", "-o", str(tmp_path / "s1")]) == 0
+    assert load_scan(tmp_path / "s1").valid().sum() == np.isfinite(pts).all(axis=2).sum()
+    assert main(["import", str(tmp_path / "c.pcd"), "-o", str(tmp_path / "s2")]) == 0
+    assert np.allclose(load_scan(tmp_path / "s2").viewpoint_mm, [0, 0, 20])
+    capsys.readouterr()
+    assert main(["import", str(tmp_path / "r.ply"), "-o", str(tmp_path / "s3")]) == 2
+    assert "--viewpoint" in capsys.readouterr().err
+    (tmp_path / "x.xyz").write_text("1 2 3\n")
+    assert main(["import", str(tmp_path / "x.xyz"), "-o", str(tmp_path / "s4")]) == 2
+    assert "--type" in capsys.readouterr().err
