@@ -29,14 +29,22 @@ Hit points are recomputed in float64 from the triangle's vertices and the
 barycentric coordinates Embree reports, so they lie on the (float64) mesh.
 
 Rays are cast in chunks of ``chunk_rays`` (2**18 by default); the methods take
-``progress`` and ``cancel`` and report/check between chunks.
+``progress`` and ``cancel`` and report/check between chunks, and ``threads``:
+Embree releases the GIL, so chunks run in parallel worker threads (the result
+does not depend on the number of threads).
+
+For the renderer's inner loops :meth:`RayCaster.hit_f32` takes rays already in
+Embree's (centred, float32) frame and returns only what a gather needs.  Every
+Embree call can be recorded (``caster.recorder = []``) so that a benchmark can
+replay exactly the same rays through bare embreex.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Optional
-
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Optional
 
 import numpy as np
 from embreex import mesh_construction, rtcore_scene
@@ -108,6 +116,47 @@ class RayCaster:
         #: counted under a lock because the renderer casts from worker threads.
         self.rays_cast = 0
         self._count_lock = threading.Lock()
+        #: When a list, every Embree call appends ``(origins, dirs, dists or None)``
+        #: (float32, Embree frame; dists only for occlusion queries).
+        self.recorder: Optional[list] = None
+
+    # -- threading -----------------------------------------------------------
+    def map_chunks(self, fn: Callable[[int, int], None], n: int, threads: Optional[int] = None,
+                   cancel: Optional[CancelToken] = None, progress: Optional[ProgressFn] = None,
+                   message: str = "casting rays", chunk: Optional[int] = None) -> None:
+        """Run ``fn(start, stop)`` over chunks of ``range(n)`` in ``threads`` worker threads.
+
+        ``fn`` writes its own slice of preallocated outputs; cancel is checked
+        before every chunk and progress reported after every one.
+        """
+        size = int(chunk or self.chunk_rays)
+        bounds = [(s, min(n, s + size)) for s in range(0, n, size)]
+        workers = max(1, int(threads if threads is not None else 1))
+        if workers == 1 or len(bounds) <= 1:
+            for a, b in bounds:
+                check(cancel)
+                fn(a, b)
+                report(progress, b / max(n, 1), message)
+            return
+        abort = []
+
+        def job(ab):
+            if abort:
+                return
+            check(cancel)
+            fn(*ab)
+
+        with ThreadPoolExecutor(max_workers=min(workers, len(bounds))) as pool:
+            futures = [pool.submit(job, ab) for ab in bounds]
+            try:
+                for fut, (a, b) in zip(futures, bounds):
+                    fut.result()
+                    report(progress, b / max(n, 1), message)
+            except BaseException:
+                abort.append(True)
+                for fut in futures:
+                    fut.cancel()
+                raise
 
     # -- helpers -----------------------------------------------------------
     def lift(self, points: np.ndarray, normals: np.ndarray, towards: np.ndarray) -> np.ndarray:
@@ -122,19 +171,42 @@ class RayCaster:
         side[side == 0] = 1.0
         return np.asarray(points, dtype=np.float64) + (self.epsilon_mm * side)[:, None] * n
 
-    def _run(self, origins: np.ndarray, dirs: np.ndarray, dists: Optional[np.ndarray] = None,
-             occlusion: bool = False):
-        o = (origins - self.centre_mm).astype(np.float32)
-        d = dirs.astype(np.float32)
+    def _count(self, o, d, dists=None) -> None:
         with self._count_lock:
             self.rays_cast += len(o)
+            if self.recorder is not None:
+                self.recorder.append((o.copy(), d.copy(), None if dists is None else dists.copy()))
+
+    def _run(self, origins: np.ndarray, dirs: np.ndarray, dists: Optional[np.ndarray] = None,
+             occlusion: bool = False):
+        o = np.ascontiguousarray(origins - self.centre_mm, dtype=np.float32)
+        d = np.ascontiguousarray(dirs, dtype=np.float32)
         if occlusion:
-            return self._scene.run(o, d, dists=dists.astype(np.float32), query="OCCLUDED")
+            dists = np.ascontiguousarray(dists, dtype=np.float32)
+            self._count(o, d, dists)
+            return self._scene.run(o, d, dists=dists, query="OCCLUDED")
+        self._count(o, d)
         return self._scene.run(o, d, output=1)
+
+    def hit_f32(self, origins32: np.ndarray, dirs32: np.ndarray):
+        """First hits of rays given in Embree's frame (mesh centre at 0), float32, unit dirs.
+
+        No ``tmin`` is applied: the caller starts the rays where it wants them.
+
+        Returns
+        -------
+        (face int32 (-1 = miss), u, v, t) with u, v, t float32 (t = Embree's tfar).
+        """
+        o = np.ascontiguousarray(origins32, dtype=np.float32)
+        d = np.ascontiguousarray(dirs32, dtype=np.float32)
+        self._count(o, d)
+        res = self._scene.run(o, d, output=1)
+        return res["primID"], res["u"], res["v"], res["tfar"]
 
     # -- queries -----------------------------------------------------------
     def first_hit(self, origins: np.ndarray, dirs: np.ndarray, tmin_offset: Optional[float] = None, *,
-                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> Hits:
+                  progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None,
+                  threads: Optional[int] = None) -> Hits:
         """First intersection of rays ``origins + t dirs`` with ``t > tmin_offset``.
 
         Parameters
@@ -143,6 +215,7 @@ class RayCaster:
         dirs : (N, 3) directions (normalised here)
         tmin_offset : float, optional
             Distance skipped at the start of each ray; default ``epsilon_mm``.
+        threads : int, optional, worker threads (default 1).
 
         Returns
         -------
@@ -157,9 +230,9 @@ class RayCaster:
         face = np.full(n, -1, dtype=np.int64)
         u = np.zeros(n)
         v = np.zeros(n)
-        for start in range(0, n, self.chunk_rays):
-            check(cancel)
-            sl = slice(start, min(n, start + self.chunk_rays))
+
+        def chunk(a: int, b: int) -> None:
+            sl = slice(a, b)
             res = self._run(origins[sl] + tmin * dirs[sl], dirs[sl])
             prim = res["primID"].astype(np.int64)
             ok = prim >= 0
@@ -167,7 +240,8 @@ class RayCaster:
             t[sl] = np.where(ok, res["tfar"].astype(np.float64) + tmin, np.inf)
             u[sl] = np.where(ok, res["u"], 0.0)
             v[sl] = np.where(ok, res["v"], 0.0)
-            report(progress, sl.stop / max(n, 1), "casting rays")
+
+        self.map_chunks(chunk, n, threads, cancel, progress, "casting rays")
         hit = face >= 0
         points = np.full((n, 3), np.nan)
         if hit.any():
@@ -177,7 +251,8 @@ class RayCaster:
         return Hits(hit, t, face, u, v, points)
 
     def occluded(self, origins: np.ndarray, targets: np.ndarray, normals: Optional[np.ndarray] = None, *,
-                 progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> np.ndarray:
+                 progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None,
+                 threads: Optional[int] = None) -> np.ndarray:
         """Whether the segment from each origin to its target is blocked.
 
         Parameters
@@ -187,6 +262,7 @@ class RayCaster:
         normals : (N, 3), optional
             Surface normals at ``origins``; the origins are lifted by
             ``epsilon_mm`` along them (towards the target's side) first.
+        threads : int, optional, worker threads (default 1).
 
         Returns
         -------
@@ -199,13 +275,14 @@ class RayCaster:
         n = len(origins)
         blocked = np.zeros(n, dtype=bool)
         eps = self.epsilon_mm
-        for start in range(0, n, self.chunk_rays):
-            check(cancel)
-            sl = slice(start, min(n, start + self.chunk_rays))
+        nrm = None if normals is None else np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+
+        def chunk(start: int, stop: int) -> None:
+            sl = slice(start, stop)
             o = origins[sl]
             seg = targets[sl] - o
-            if normals is not None:
-                o = self.lift(o, np.asarray(normals, dtype=np.float64).reshape(-1, 3)[sl], seg)
+            if nrm is not None:
+                o = self.lift(o, nrm[sl], seg)
                 seg = targets[sl] - o
             length = np.linalg.norm(seg, axis=1)
             live = length > 3 * eps
@@ -214,5 +291,6 @@ class RayCaster:
                 res = self._run(o[live] + eps * d, d, dists=length[live] - 2 * eps, occlusion=True)
                 idx = np.flatnonzero(live) + start
                 blocked[idx] = np.asarray(res) != -1
-            report(progress, sl.stop / max(n, 1), "visibility")
+
+        self.map_chunks(chunk, n, threads, cancel, progress, "visibility")
         return blocked

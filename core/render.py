@@ -60,7 +60,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -105,6 +105,7 @@ class RenderScene:
     epsilon_mm: Optional[float] = None
     _caster: Optional[RayCaster] = field(default=None, init=False, repr=False)
     _vertex_vis: Optional[np.ndarray] = field(default=None, init=False, repr=False)
+    _face_table: Optional[np.ndarray] = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.vertices_mm = np.asarray(self.vertices_mm, dtype=np.float64)
@@ -159,13 +160,39 @@ class RenderScene:
         return n
 
     def vertex_light_visibility(self, progress: Optional[ProgressFn] = None,
-                                cancel: Optional[CancelToken] = None) -> np.ndarray:
+                                cancel: Optional[CancelToken] = None,
+                                threads: Optional[int] = None) -> np.ndarray:
         """(V,) float: 1 where a vertex sees the light, else 0 (cached)."""
         if self._vertex_vis is None:
             blocked = self.caster.occluded(self.vertices_mm, self.light_pos, self.vertex_normals,
-                                           progress=progress, cancel=cancel)
+                                           progress=progress, cancel=cancel, threads=threads)
             self._vertex_vis = (~blocked).astype(np.float64)
         return self._vertex_vis
+
+    def face_exitance_table(self, cancel: Optional[CancelToken] = None,
+                            threads: Optional[int] = None) -> np.ndarray:
+        """(F, 12) float32 per face: its front normal and, at its 3 corners, the diffuse exitance.
+
+        The diffuse exitance of a corner is eq. (1)'s diffuse part at the
+        vertex, ``Rd L(r) max(cos(alpha), 0)`` times the vertex's light
+        visibility (0 for a face without material): the radiance a Lambertian
+        point sends in every direction.  Interpolated barycentrically it is the
+        diffuse ``I_dir(i -> v0)`` of a secondary hit (cached; the light-visibility
+        caveat of ``secondary_shadows="vertex"`` applies).
+        """
+        if self._face_table is None:
+            vis = self.vertex_light_visibility(cancel=cancel, threads=threads)
+            to_light = self.light_pos - self.vertices_mm
+            r = np.linalg.norm(to_light, axis=1)
+            ca = np.maximum(np.einsum("ij,ij->i", self.vertex_normals, to_light) / np.maximum(r, 1e-300), 0.0)
+            radiance = self.attenuation.L(r) * (ca * vis)[:, None]            # (V, 3) per unit Rd
+            rd, _, _ = self.material_rows(self.face_material)                  # (F, 3)
+            table = np.empty((len(self.faces), 12), dtype=np.float32)
+            table[:, 0:3] = self.face_normals
+            for c in range(3):
+                table[:, 3 + 3 * c:6 + 3 * c] = rd * radiance[self.faces[:, c]]
+            self._face_table = table
+        return self._face_table
 
 
 def render_scene_from_grid(grid_mesh, vertex_normals: np.ndarray, face_material: np.ndarray,
@@ -629,13 +656,39 @@ class ViewRender:
 def render_view(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 32,
                 mode: str = "physical", k: Optional[float] = None, seed: int = 0,
                 secondary_shadows: str = "vertex", threads: Optional[int] = None,
-                progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> ViewRender:
+                progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None,
+                receiver_step: Optional[int] = None) -> ViewRender:
     """Render the camera's view of ``scene``: (H, W, 3) total, direct and indirect images.
 
     The camera's first hits are the shading points (their normals the
     interpolated vertex normals, flipped to face the camera where it sees a
     back face).  Other parameters as :func:`render_points`.
+
+    ``receiver_step`` (physical mode, vertex shadows only) selects the fast
+    path of :func:`render_progressive` in one pass: the interreflection is
+    gathered with ``samples`` directions at every ``receiver_step``-th pixel
+    and interpolated; None (the default) gathers at every pixel as above.
     """
+    if receiver_step is not None:
+        if mode != "physical" or secondary_shadows != "vertex":
+            raise ReflectLabError("receiver_step needs mode physical with secondary_shadows vertex")
+        t0 = time.perf_counter()
+        if int(samples) < 1:
+            raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+        fv = _FastView(scene, camera, bounces, receiver_step, seed, threads, cancel)
+        report(progress, 0.05, "direct light")
+        fv.add_pass(int(samples), 0)
+        total, direct, indirect, bimg = fv.images()
+        h, w = camera.height_px, camera.width_px
+        hit = fv.hits.hit
+        res = RenderResult(direct.reshape(-1, 3)[hit], indirect.reshape(-1, 3)[hit], total.reshape(-1, 3)[hit],
+                           [b.reshape(-1, 3)[hit] for b in bimg], int(samples),
+                           scene.caster.rays_cast - fv.rays_before, time.perf_counter() - t0, mode, int(bounces),
+                           None, secondary_shadows)
+        report(progress, 1.0, "rendered")
+        return ViewRender(total, direct, indirect, bimg, hit.reshape(h, w), fv.hits.face.reshape(h, w),
+                          fv.hits.t.reshape(h, w), fv.hits.points.reshape(h, w, 3), fv.normals.reshape(h, w, 3),
+                          res)
     h, w = camera.height_px, camera.width_px
     dirs = camera.directions().reshape(-1, 3)
     origins = np.broadcast_to(camera.eye_mm, dirs.shape)
@@ -662,3 +715,464 @@ def render_view(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, 
     return ViewRender(image(res.total), image(res.direct), image(res.indirect),
                       [image(t) for t in res.bounce_terms], hits.hit.reshape(h, w), hits.face.reshape(h, w),
                       hits.t.reshape(h, w), hits.points.reshape(h, w, 3), normals.reshape(h, w, 3), res)
+
+
+# -- fast views: interreflection gathered on coarse receivers -------------------------
+#
+# The direct term of every pixel is eq. (1) exactly, as in render_view.  The
+# diffuse interreflection is the receiver's Rd times G, the cosine-weighted mean
+# of the radiance arriving at the receiver (the "unit white" gather), and G is
+# smooth over a surface.  So G is gathered only at every ``step``-th pixel in
+# both directions (plus the pixels that no such receiver can stand for) and
+# interpolated bilinearly, each corner kept only if it lies on the same smooth
+# surface as the pixel (normals within ~26 deg, the pixel within 0.25 x their
+# distance of the corner's tangent plane).  Receivers gather with many more
+# samples than a per-pixel render could afford, on a QMC rank-1 lattice, and
+# secondary hits read the diffuse exitance from the face table (no shadow ray
+# per hit).  A glossy receiver's specular part (Rs > 0) is view-dependent and
+# not smooth: it is gathered per pixel with lobe sampling.
+
+_NORMAL_COS_MIN = 0.9
+_PLANE_RATIO_MAX = 0.25
+_REFINE_FRACTION = 0.01
+_REFINE_NOISE = 3.0
+
+
+@dataclass
+class ProgressiveFrame:
+    """One refinement of :func:`render_progressive` (unpacks as ``total, direct, indirect, samples``).
+
+    Attributes
+    ----------
+    total, direct, indirect : (H, W, 3) float64 linear images.
+    samples : int, gather samples per receiver so far.
+    bounce_images : list of (H, W, 3), one per order of interreflection.
+    seconds : float, wall-clock time since the render started.
+    rays_cast : int, rays traced so far.
+    receivers : int, pixels at which the interreflection is gathered.
+    step : int, the receiver spacing in pixels.
+    final : bool, the last frame of the schedule.
+    """
+
+    total: np.ndarray
+    direct: np.ndarray
+    indirect: np.ndarray
+    samples: int
+    bounce_images: list
+    seconds: float
+    rays_cast: int
+    receivers: int
+    step: int
+    final: bool = False
+
+    def __iter__(self):
+        return iter((self.total, self.direct, self.indirect, self.samples))
+
+
+def _corner_candidates(vv: np.ndarray, uu: np.ndarray, step: int, active: np.ndarray, points: np.ndarray,
+                       normals: np.ndarray, width: int, eps_mm: float):
+    """Corner pixels of each pixel's ``step`` cell and their bilinear x same-surface weights.
+
+    Parameters: pixel rows/columns (P,), the step, flat (H*W,) active mask,
+    flat (H*W, 3) points and normals, the image width.  Returns (cpix (P, 4)
+    flat pixel indices, weights (P, 4), 0 for a corner off the image, off the
+    surfaces or on another smooth surface than the pixel).
+    """
+    height = active.size // width
+    cpix = np.zeros((vv.size, 4), dtype=np.int64)
+    wts = np.zeros((vv.size, 4))
+    pix = vv * width + uu
+    if step == 1:
+        cpix[:, 0] = pix
+        wts[:, 0] = 1.0
+        return cpix, wts
+    v0, u0 = (vv // step) * step, (uu // step) * step
+    fy, fx = (vv - v0) / step, (uu - u0) / step
+    p, n = points[pix], normals[pix]
+    for c, (dv, du) in enumerate(((0, 0), (0, step), (step, 0), (step, step))):
+        cv, cu = v0 + dv, u0 + du
+        inside = (cv < height) & (cu < width)
+        cp = np.minimum(cv, height - 1) * width + np.minimum(cu, width - 1)
+        ok = inside & active[cp]
+        pc, nc = points[cp], normals[cp]
+        with np.errstate(invalid="ignore"):
+            off = p - pc
+            ok &= np.einsum("ij,ij->i", n, nc) > _NORMAL_COS_MIN
+            ok &= np.abs(np.einsum("ij,ij->i", nc, off)) <= _PLANE_RATIO_MAX * np.linalg.norm(off, axis=1) \
+                + 4.0 * eps_mm
+        wy = fy if dv else 1.0 - fy
+        wx = fx if du else 1.0 - fx
+        wts[:, c] = np.where(ok, wy * wx, 0.0)
+        cpix[:, c] = cp
+    return cpix, wts
+
+
+class _UnitGather:
+    """Cosine-weighted gather of incoming radiance at receivers (a unit white Lambertian receiver)."""
+
+    def __init__(self, scene: RenderScene, bounces: int, threads: Optional[int], cancel):
+        self.scene = scene
+        self.caster = scene.caster
+        self.bounces = bounces
+        self.threads = threads
+        self.cancel = cancel
+        self.table = scene.face_exitance_table(cancel=cancel, threads=threads)
+        self.glossy_face = (scene.material_rows(scene.face_material)[1] > 0).any(axis=1)
+        self.any_glossy = bool(self.glossy_face.any())
+        self.vis = scene.vertex_light_visibility()
+        self.centre32 = self.caster.centre_mm.astype(np.float32)
+
+    def _radiance(self, f, u, v, d, x, prev):
+        """Radiance (K, 3) leaving hits (faces f, barycentrics u, v) back along -d towards prev."""
+        row = self.table[f]
+        w0 = 1.0 - u - v
+        val = w0[:, None] * row[:, 3:6] + u[:, None] * row[:, 6:9] + v[:, None] * row[:, 9:12]
+        back = np.einsum("ij,ij->i", row[:, 0:3], d) >= 0
+        val[back] = 0.0
+        if self.any_glossy:
+            g = np.flatnonzero(self.glossy_face[f] & ~back)
+            if g.size:
+                sc = self.scene
+                fg = f[g].astype(np.int64)
+                ug, vg = u[g].astype(np.float64), v[g].astype(np.float64)
+                n = sc.shading_normals(fg, ug, vg)
+                _, rs, ne = sc.material_rows(sc.face_material[fg])
+                fv = self.vis[sc.faces[fg]]
+                lv = (1.0 - ug - vg) * fv[:, 0] + ug * fv[:, 1] + vg * fv[:, 2]
+                lobe = _eq1(x[g], n, sc.light_pos, prev[g], np.zeros_like(rs), rs, ne, sc.attenuation)
+                val[g] += (lobe * lv[:, None]).astype(np.float32)
+        return val
+
+    def gather(self, points: np.ndarray, normals: np.ndarray, samples: int, seed: int,
+               pass_index: int):
+        """Per order, the mean over ``samples`` cosine-weighted directions.
+
+        Returns (means (M, bounces, 3), moments (M, 2): the mean and the mean
+        square over the samples of the first order's channel-mean, for noise
+        estimates).
+        """
+        m_all = len(points)
+        out = np.zeros((m_all, self.bounces, 3))
+        moments = np.zeros((m_all, 2))
+        S = int(samples)
+        i = np.arange(S)
+        base1 = ((i + 0.5) / S).astype(np.float64)
+        base2 = np.mod(i * _GOLDEN, 1.0)
+        per_chunk = max(1, CHUNK_RAYS // S)
+        eps = self.caster.epsilon_mm
+
+        def chunk(a: int, b: int) -> None:
+            m = b - a
+            rng = np.random.default_rng([int(seed), 3, int(pass_index), a])
+            shift = rng.random((m, 2))
+            u1 = np.mod(base1[None, :] + shift[:, :1], 1.0).astype(np.float32)
+            u2 = np.mod(base2[None, :] + shift[:, 1:], 1.0).astype(np.float32)
+            n64 = normals[a:b]
+            t64, b64 = _frame(n64)
+            n32, t32, b32 = n64.astype(np.float32), t64.astype(np.float32), b64.astype(np.float32)
+            sin_t = np.sqrt(u1)
+            cos_t = np.sqrt(np.maximum(1.0 - u1, 0.0))
+            phi = np.float32(2.0 * np.pi) * u2
+            x = sin_t * np.cos(phi)
+            y = sin_t * np.sin(phi)
+            d = x[..., None] * t32[:, None, :]
+            d += y[..., None] * b32[:, None, :]
+            d += cos_t[..., None] * n32[:, None, :]
+            d = d.reshape(-1, 3)
+            org = (points[a:b] + eps * n64 - self.caster.centre_mm).astype(np.float32)
+            o = np.repeat(org, S, axis=0)
+            o += np.float32(eps) * d
+            face, u, v, tf = self.caster.hit_f32(o, d)
+            sel = np.flatnonzero(face >= 0)
+            f = face[sel]
+            prev = np.repeat(points[a:b], S, axis=0)
+            xs = None
+            if self.any_glossy or self.bounces > 1:
+                xs = (o[sel] + tf[sel, None] * d[sel]).astype(np.float64) + self.caster.centre_mm
+            val = self._radiance(f, u[sel], v[sel], d[sel], xs, prev[sel] if xs is not None else None)
+            acc = np.zeros((m * S, 3), dtype=np.float32)
+            acc[sel] = val
+            acc = acc.reshape(m, S, 3)
+            out[a:b, 0] = acc.sum(axis=1, dtype=np.float64) / S
+            y = acc.mean(axis=2, dtype=np.float64)
+            moments[a:b, 0] = y.mean(axis=1)
+            moments[a:b, 1] = (y * y).mean(axis=1)
+            if self.bounces > 1:
+                self._continue(rng, sel, f, u[sel], v[sel], d[sel], xs, a, m, S, out)
+
+        if m_all:
+            self.caster.map_chunks(chunk, m_all, self.threads, self.cancel, None, "interreflection", per_chunk)
+        return out, moments
+
+    def _continue(self, rng, sel, f, u, v, d, x, a, m, S, out) -> None:
+        """Orders 2.. : continue every path from its hit (path tracing, NEE from the face table)."""
+        sc = self.scene
+        front = self.table[f, 0:3]
+        keep = (np.einsum("ij,ij->i", front, d) < 0) & (sc.face_material[f] >= 0)
+        recv = (sel // S)[keep]
+        f, u, v, d, x = f[keep].astype(np.int64), u[keep].astype(np.float64), v[keep].astype(np.float64), \
+            d[keep].astype(np.float64), x[keep]
+        thr = np.ones((len(f), 3))
+        for b in range(1, self.bounces):
+            check(self.cancel)
+            if len(f) == 0:
+                return
+            n = sc.shading_normals(f, u, v)
+            rd, rs, ne = sc.material_rows(sc.face_material[f])
+            wi, w = _sample_brdf(n, -d, rd, rs, ne, *rng.random((2, len(f))))
+            thr = thr * w
+            live = thr.any(axis=1)
+            origin = self.caster.lift(x[live], n[live], wi[live])
+            hits = self.caster.first_hit(origin, wi[live])
+            ok = np.flatnonzero(hits.hit)
+            prev = x[live][ok]
+            f2 = hits.face[ok]
+            val = self._radiance(f2, hits.u[ok].astype(np.float32), hits.v[ok].astype(np.float32),
+                                 wi[live][ok].astype(np.float32), hits.points[ok], prev)
+            r2 = recv[live][ok]
+            contrib = thr[live][ok] * val
+            out[a:a + m, b] += _sum_by(r2, contrib, m) / S
+            keep = (np.einsum("ij,ij->i", sc.face_normals[f2], wi[live][ok]) < 0) & (sc.face_material[f2] >= 0)
+            recv, f = r2[keep], f2[keep]
+            u, v = hits.u[ok][keep], hits.v[ok][keep]
+            d, x, thr = wi[live][ok][keep], hits.points[ok][keep], thr[live][ok][keep]
+
+
+class _FastView:
+    """State of a coarse-receiver view render (camera hits, exact direct light, receivers).
+
+    Every pixel interpolates the unit gather G of the corners of its cell at
+    its level (``step`` at first).  After every pass a pixel whose corners
+    differ by more than ``_REFINE_FRACTION`` of its value -- and by more than
+    ``_REFINE_NOISE`` times their noise, so that noise alone does not refine --
+    moves to the next finer level (half the spacing, down to 1 = its own
+    receiver), and the new receivers gather as many samples as the others.
+    """
+
+    def __init__(self, scene: RenderScene, camera: PinholeCamera, bounces: int, step: int, seed: int,
+                 threads: Optional[int], cancel, adaptive: bool = True):
+        self.t0 = time.perf_counter()
+        self.scene, self.camera = scene, camera
+        self.bounces, self.step, self.seed, self.cancel = int(bounces), int(step), int(seed), cancel
+        self.adaptive = bool(adaptive)
+        if self.bounces < 0:
+            raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
+        if self.step < 1:
+            raise ReflectLabError(f"the receiver step must be 1 pixel or more, found {step}")
+        self.threads = threads if threads is not None else min(2, os.cpu_count() or 1)
+        caster = scene.caster
+        self.rays_before = caster.rays_cast
+        h, w = camera.height_px, camera.width_px
+        self.h, self.w = h, w
+        dirs = camera.directions().reshape(-1, 3)
+        check(cancel)
+        hits = caster.first_hit(np.broadcast_to(camera.eye_mm, dirs.shape), dirs, cancel=cancel,
+                                threads=self.threads)
+        self.hits = hits
+        sel = np.flatnonzero(hits.hit)
+        normals = np.full((h * w, 3), np.nan)
+        n = scene.shading_normals(hits.face[sel], hits.u[sel], hits.v[sel])
+        n[np.einsum("ij,ij->i", n, dirs[sel]) > 0] *= -1
+        normals[sel] = n
+        self.normals = normals
+        mi = np.full(h * w, -1, dtype=np.int64)
+        mi[sel] = scene.face_material[hits.face[sel]]
+        rd0, rs0, n0 = np.zeros((h * w, 3)), np.zeros((h * w, 3)), np.zeros(h * w)
+        rd0[sel], rs0[sel], n0[sel] = scene.material_rows(mi[sel])
+        self.rd0, self.rs0, self.n0 = rd0, rs0, n0
+        # Direct light: eq. (1) with one shadow ray per pixel, exact.
+        direct = np.zeros((h * w, 3))
+        lit_px = sel[mi[sel] >= 0]
+        if lit_px.size:
+            d = _eq1(hits.points[lit_px], normals[lit_px], scene.light_pos, camera.eye_mm, rd0[lit_px],
+                     rs0[lit_px], n0[lit_px], scene.attenuation)
+            lit = d.any(axis=1)
+            blocked = caster.occluded(hits.points[lit_px[lit]], scene.light_pos, normals[lit_px[lit]],
+                                      cancel=cancel, threads=self.threads)
+            d[np.flatnonzero(lit)[blocked]] = 0.0
+            direct[lit_px] = d
+        self.direct = direct
+        self.samples_done = 0
+        self.glossy_samples_done = 0
+        self.calls = 0
+        if self.bounces == 0:
+            return
+        # Receivers may sit on any surface pixel with a material (G does not depend on Rd);
+        # the diffuse pixels interpolate them.
+        self.active = np.zeros(h * w, dtype=bool)
+        self.active[sel] = mi[sel] >= 0
+        self.pix = sel[(mi[sel] >= 0) & (rd0[sel] > 0).any(axis=1)]
+        self.recv_id = np.full(h * w, -1, dtype=np.int64)
+        self.recv_pix = np.zeros(0, dtype=np.int64)
+        self.G = np.zeros((0, self.bounces, 3))
+        self.mom = np.zeros((0, 2))
+        self.corners = np.zeros((self.pix.size, 4), dtype=np.int64)
+        self.weights = np.zeros((self.pix.size, 4))
+        self.level = np.full(self.pix.size, self.step, dtype=np.int64)
+        self.glossy_pix = sel[(rs0[sel] > 0).any(axis=1) & (mi[sel] >= 0)]
+        self.glossy = np.zeros((self.bounces, len(self.glossy_pix), 3))
+        self.gatherer = _UnitGather(scene, self.bounces, self.threads, cancel)
+        self._assign(np.arange(self.pix.size), self.step)
+
+    # -- receivers -------------------------------------------------------------
+    def _gather_new(self, new_pix: np.ndarray) -> None:
+        """Make pixels receivers and gather them up to the current sample count."""
+        if new_pix.size == 0:
+            return
+        base = self.recv_pix.size
+        self.recv_id[new_pix] = base + np.arange(new_pix.size)
+        self.recv_pix = np.concatenate([self.recv_pix, new_pix])
+        g = np.zeros((new_pix.size, self.bounces, 3))
+        mom = np.zeros((new_pix.size, 2))
+        if self.samples_done:
+            self.calls += 1
+            g, mom = self.gatherer.gather(self.hits.points[new_pix], self.normals[new_pix], self.samples_done,
+                                          self.seed, 1_000_000 + self.calls)
+        self.G = np.concatenate([self.G, g])
+        self.mom = np.concatenate([self.mom, mom])
+
+    def _assign(self, sub: np.ndarray, step: int) -> None:
+        """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells."""
+        if sub.size == 0:
+            return
+        pix = self.pix[sub]
+        cpix, wts = _corner_candidates(pix // self.w, pix % self.w, step, self.active, self.hits.points,
+                                       self.normals, self.w, self.scene.caster.epsilon_mm)
+        lone = wts.sum(axis=1) <= 1e-9
+        if lone.any():   # pixels no corner can stand for gather themselves
+            cpix[lone] = pix[lone, None]
+            wts[lone] = [1.0, 0.0, 0.0, 0.0]
+        used = wts > 0
+        need = np.unique(cpix[used])
+        self._gather_new(need[self.recv_id[need] < 0])
+        self.corners[sub] = np.where(used, self.recv_id[cpix], 0)
+        self.weights[sub] = wts / wts.sum(axis=1, keepdims=True)
+        self.level[sub] = np.where(lone, 1, step)
+
+    def _refine(self) -> None:
+        """Move the pixels whose corners disagree beyond their noise to finer levels."""
+        while True:
+            coarse = np.flatnonzero(self.level > 1)
+            if coarse.size == 0:
+                return
+            y = self.G.sum(axis=1).mean(axis=1)                              # (R,)
+            n = max(self.samples_done, 1)
+            sd = np.sqrt(np.maximum(self.mom[:, 1] - self.mom[:, 0] ** 2, 0.0) / n)
+            c, wt = self.corners[coarse], self.weights[coarse]
+            used = wt > 0
+            yc = y[c]
+            hi = np.where(used, yc, -np.inf).max(axis=1)
+            lo = np.where(used, yc, np.inf).min(axis=1)
+            noise = np.where(used, sd[c], 0.0).max(axis=1)
+            px = self.pix[coarse]
+            rd = self.rd0[px].mean(axis=1)
+            value = self.direct[px].mean(axis=1) + rd * (wt * yc).sum(axis=1)
+            spread = rd * (hi - lo)
+            bad = (spread > _REFINE_FRACTION * value) & ((hi - lo) > _REFINE_NOISE * noise)
+            if not bad.any():
+                return
+            sub = coarse[bad]
+            levels = self.level[sub]
+            for lv in np.unique(levels):
+                self._assign(sub[levels == lv], max(1, int(lv) // 2))
+
+    def add_pass(self, samples: int, pass_index: int) -> None:
+        """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine."""
+        if self.bounces == 0:
+            return
+        pts = self.hits.points[self.recv_pix]
+        nrm = self.normals[self.recv_pix]
+        g, mom = self.gatherer.gather(pts, nrm, samples, self.seed, pass_index)
+        tot = self.samples_done + samples
+        self.G = (self.G * self.samples_done + g * samples) / tot
+        self.mom = (self.mom * self.samples_done + mom * samples) / tot
+        self.samples_done = tot
+        if self.adaptive:
+            self._refine()
+        if self.glossy_pix.size:
+            gs = max(1, samples // (self.step * self.step))
+            idx = self.glossy_pix
+            # The specular part alone: the receiver's Rd set to zero (lobe sampling, q = 0.9).
+            ctx = _GatherContext(self.scene, self.hits.points, self.normals, np.broadcast_to(
+                self.camera.eye_mm, self.normals.shape), np.zeros_like(self.rd0), self.rs0, self.n0,
+                self.bounces, gs, self.seed * 7919 + pass_index, self.gatherer.vis, None, self.cancel)
+            per_chunk = max(1, CHUNK_RAYS // gs)
+            parts = [ctx.physical_chunk(ci, idx[s:s + per_chunk]) for ci, s in
+                     enumerate(range(0, len(idx), per_chunk))]
+            new = np.stack([np.concatenate([p[b] for p in parts]) for b in range(self.bounces)])
+            tg = self.glossy_samples_done + gs
+            self.glossy = (self.glossy * self.glossy_samples_done + new * gs) / tg
+            self.glossy_samples_done = tg
+
+    def images(self):
+        """(total, direct, indirect, bounce_images) as (H, W, 3) arrays."""
+        h, w = self.h, self.w
+        terms = np.zeros((self.bounces, h * w, 3))
+        if self.bounces and self.pix.size:
+            for b in range(self.bounces):
+                interp = np.einsum("pc,pck->pk", self.weights, self.G[:, b, :][self.corners])
+                terms[b, self.pix] = self.rd0[self.pix] * interp
+            if self.glossy_pix.size:
+                terms[:, self.glossy_pix] += self.glossy
+        indirect = terms.sum(axis=0) if self.bounces else np.zeros((h * w, 3))
+        shape = (h, w, 3)
+        return ((self.direct + indirect).reshape(shape), self.direct.reshape(shape), indirect.reshape(shape),
+                [t.reshape(shape) for t in terms])
+
+    def frame(self, final: bool) -> ProgressiveFrame:
+        total, direct, indirect, bimg = self.images()
+        return ProgressiveFrame(total, direct, indirect, self.samples_done, bimg,
+                                time.perf_counter() - self.t0, self.scene.caster.rays_cast - self.rays_before,
+                                len(self.recv_pix) if self.bounces else 0, self.step, final)
+
+
+def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,
+                       max_samples: int = 1024, step: int = 4, seed: int = 0,
+                       threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
+                       cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+    """Render a view progressively: a quick first frame, then refinements until ``max_samples``.
+
+    The direct light is exact (eq. (1) with a shadow ray per pixel) in every
+    frame.  The interreflection is gathered at every ``step``-th pixel (plus
+    the pixels no such receiver can stand for) and interpolated with
+    geometry-aware weights (see the comments above :class:`ProgressiveFrame`);
+    the first frame uses ``samples`` directions per receiver, every further
+    frame doubles the total (fresh lattice rotations merged with the previous
+    ones), so each frame has about half the noise variance of the one before.
+
+    Parameters
+    ----------
+    scene, camera : see :func:`render_view`.
+    bounces : int >= 0, orders of interreflection.
+    samples : int >= 1, directions per receiver in the first frame.
+    max_samples : int, stop when the total reaches it.
+    step : int >= 1, receiver spacing in pixels (1 = gather at every pixel).
+    seed, threads : see :func:`render_points`.
+    progress : called with the fraction of the schedule done after each frame.
+    cancel : checked between ray chunks; raises :class:`Cancelled`.
+
+    Yields
+    ------
+    ProgressiveFrame, unpackable as ``total, direct, indirect, samples_so_far``.
+    """
+    samples = int(samples)
+    if samples < 1:
+        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+    max_samples = max(int(max_samples), samples)
+    view = _FastView(scene, camera, bounces, step, seed, threads, cancel)
+    if view.bounces == 0:
+        report(progress, 1.0, "rendered")
+        yield view.frame(True)
+        return
+    k = 0
+    add = samples
+    while True:
+        view.add_pass(add, k)
+        done = view.samples_done
+        final = done >= max_samples
+        report(progress, min(1.0, done / max_samples), f"interreflection {done} samples")
+        yield view.frame(final)
+        if final:
+            return
+        add = min(done, max_samples - done)
+        k += 1
