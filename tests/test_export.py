@@ -248,3 +248,13 @@ def test_mesh_from_scan_region_faces_the_viewpoint(small_scan):
     assert np.all(np.einsum("ij,ij->i", fn, to_eye) > 0)
     assert np.all(np.einsum("ij,ij->i", mesh.normals, small_scan.viewpoint_mm - mesh.vertices_mm) > 0)
     assert isinstance(mesh, ExportMesh) and mesh.colors.shape == mesh.vertices_mm.shape
+
+
+def test_readers_refuse_a_mirror_roughness():
+    with pytest.raises(FormatError, match="mirror"):
+        pbr.material_from_pbr([0.5] * 3, 1e-100, [0.04] * 3)
+    doc = {"pbrMetallicRoughness": {"roughnessFactor": 1e-100}}
+    from reflectlab.core.export.gltf import parse_material
+
+    with pytest.raises(FormatError, match="mirror"):
+        parse_material(doc)

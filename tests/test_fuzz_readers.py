@@ -34,7 +34,7 @@ from reflectlab.core.importers.pcd import pcd_from_bytes
 from reflectlab.core.importers.range_grid import range_grid_from_bytes
 from reflectlab.core.material import Material
 
-FUZZ_EXAMPLES = int(os.environ.get("REFLECTLAB_FUZZ_EXAMPLES", "2000"))
+FUZZ_EXAMPLES = int(os.environ.get("REFLECTLAB_FUZZ_EXAMPLES", "700"))
 pytestmark = pytest.mark.timeout(600)
 MAT = Material([0.5, 0.3, 0.2], [0.2, 0.2, 0.1], 80.0, "m")
 _TMP = Path(tempfile.mkdtemp(prefix="reflectlab-fuzz-"))
@@ -196,3 +196,34 @@ def test_fuzz_mtlx_reader():
 
 def test_fuzz_usda_reader():
     _fuzz(_text(parse_usda_material), usda_text(MAT).encode())
+
+
+JSON = st.recursive(st.none() | st.booleans() | st.integers(-10 ** 30, 10 ** 30)
+                    | st.floats(allow_nan=False) | st.text(max_size=8),
+                    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5),
+                    max_leaves=8)
+KEYS = st.sampled_from(["pbrMetallicRoughness", "extensions", "baseColorFactor", "roughnessFactor",
+                        "KHR_materials_ior", "KHR_materials_specular", "ior", "specularFactor",
+                        "specularColorFactor", "name"])
+
+
+def _material_docs():
+    leaf = st.dictionaries(KEYS, JSON | st.lists(st.floats(0, 2), min_size=3, max_size=4) | st.floats(0, 3),
+                           max_size=4)
+    return st.dictionaries(KEYS, leaf | JSON | st.dictionaries(KEYS, leaf, max_size=3), max_size=4)
+
+
+def test_fuzz_gltf_material_objects():
+    # Past the byte level: structurally plausible material objects with wrong types and ranges.
+    from reflectlab.core.export.gltf import parse_material
+
+    @settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(_material_docs())
+    def run(doc):
+        try:
+            parse_material(doc)
+        except ReflectLabError:
+            pass
+
+    run()

@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import FormatError
 from ..material import Material
 
 #: Largest F0 expressed through an IOR (F0 = 1 needs an infinite IOR).
@@ -75,10 +76,10 @@ def roughness_from_n(n: float) -> float:
 
 def n_from_roughness(roughness: float) -> float:
     """Inverse of :func:`roughness_from_n`: n = 2 / roughness^4 - 2."""
-    r = float(roughness)
-    if r <= 0:
+    r4 = float(roughness) ** 4
+    if not r4 > 0:
         return math.inf
-    return 2.0 / r ** 4 - 2.0
+    return 2.0 / r4 - 2.0
 
 
 def f0_from_rs(rs, n: float) -> np.ndarray:
@@ -147,6 +148,11 @@ def pbr_from_material(material: Material) -> PbrParameters:
 
 
 def material_from_pbr(base_color, roughness: float, f0, name: str = "") -> Material:
-    """Rd, Rs, n back from base colour, roughness and F0 (inverse of the export)."""
+    """Rd, Rs, n back from base colour, roughness and F0 (inverse of the export).
+
+    Raises :class:`FormatError` for a roughness so small that n is not a finite number.
+    """
     n = n_from_roughness(roughness)
+    if not math.isfinite(n):
+        raise FormatError(f"roughness {roughness!r} is a mirror: no finite Blinn-Phong exponent n describes it")
     return Material(np.asarray(base_color, dtype=np.float64), rs_from_f0(f0, n), n, name)
