@@ -21,7 +21,7 @@ from typing import Callable, Optional
 
 from PySide6.QtCore import QObject, Qt, Signal
 from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
-                               QProgressBar, QPushButton, QSpinBox, QVBoxLayout, QWidget)
+                               QPushButton, QSizePolicy, QSpinBox, QVBoxLayout, QWidget)
 
 from ..core.digitizer import DigitizerDriver, LinkState
 from ..core.digitizer.discovery import list_candidate_ports
@@ -100,6 +100,53 @@ def kind_of_placement(placement: str) -> str:
     if placement.startswith("plate_"):
         return "plate"
     return "object"
+
+
+class ProgressStrip(QWidget):
+    """A progress bar that repaints asynchronously.
+
+    QProgressBar.setValue repaints synchronously; in this window (a native VTK child,
+    software GL under Xvfb) each such repaint measured 50-80 ms, so a transfer's
+    progress alone stalled the event loop.  This strip only schedules an update(),
+    which Qt coalesces with the rest of the frame.
+    """
+
+    def __init__(self, parent: Optional[QWidget] = None) -> None:
+        super().__init__(parent)
+        self._min, self._max, self._value = 0, 100, 0
+        self.setMinimumSize(80, 16)
+        self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Fixed)
+
+    def setRange(self, lo: int, hi: int) -> None:  # noqa: N802 (QProgressBar's API)
+        self._min, self._max = int(lo), max(int(lo) + 1, int(hi))
+        self.update()
+
+    def setValue(self, value: int) -> None:  # noqa: N802
+        value = min(self._max, max(self._min, int(value)))
+        if value != self._value:
+            self._value = value
+            self.update()
+
+    def value(self) -> int:
+        return self._value
+
+    def fraction(self) -> float:
+        return (self._value - self._min) / (self._max - self._min)
+
+    def paintEvent(self, ev) -> None:  # noqa: N802
+        from PySide6.QtGui import QColor, QPainter
+
+        p = QPainter(self)
+        r = self.rect().adjusted(0, 0, -1, -1)
+        p.setPen(self.palette().mid().color())
+        p.setBrush(self.palette().base())
+        p.drawRect(r)
+        w = int(round((r.width() - 1) * self.fraction()))
+        if w > 0:
+            p.fillRect(r.x() + 1, r.y() + 1, w, r.height() - 1, self.palette().highlight())
+        p.setPen(self.palette().text().color() if self.fraction() < 0.5 else QColor(255, 255, 255))
+        p.drawText(r, Qt.AlignCenter, f"{100 * self.fraction():.0f} %")
+        p.end()
 
 
 class DeviceController(QObject):
@@ -306,10 +353,8 @@ class DevicePanel(QWidget):
         sl = QVBoxLayout(scan)
         self.scan_button = QPushButton("Scan")
         self.scan_button.setObjectName("scanButton")
-        self.scan_progress = QProgressBar()
+        self.scan_progress = ProgressStrip()
         self.scan_progress.setRange(0, 1000)
-        self.scan_progress.setValue(0)
-        self.scan_progress.setFormat("%p%")
         self.scan_status = QLabel("")
         self.cancel_button = QPushButton("Cancel")
         row2 = QHBoxLayout()
@@ -351,6 +396,12 @@ class DevicePanel(QWidget):
         lay.addWidget(self.lab_box)
         self.lab_box.setVisible(bench is not None)
         lay.addStretch(1)
+        # Text that changes while a scan streams in must not change the dock's width: a wider
+        # dock resizes the 3D view, and every resize is a (software-GL) re-render.
+        for label in (self.identity_label, self.state_label, self.scan_status, self.error_label, self.placement_label):
+            label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
+        self.port_combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+        self.port_combo.setMinimumContentsLength(12)
 
         self.refresh_ports(default_port or (bench.address if bench else ""))
         self.refresh_button.clicked.connect(lambda: self.refresh_ports(self.port_combo.currentText()))

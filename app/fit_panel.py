@@ -14,7 +14,7 @@ from typing import Optional
 import numpy as np
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
-                               QPushButton, QTabWidget, QVBoxLayout, QWidget)
+                               QPushButton, QTabWidget, QTextBrowser, QVBoxLayout, QWidget)
 
 from ..core.light_model import Attenuation
 from ..core.reflectance import ESTIMATORS, FitSettings, ReflectanceFit
@@ -93,10 +93,12 @@ class FitPanel(QWidget):
         for b in (self.fit_button, self.fit_all_button, self.preview_button):
             row.addWidget(b)
         lay.addLayout(row)
-        self.results = QLabel("no fit yet: select a region of uniform reflectance and press Fit")
+        # a fixed-height browser: new results never re-layout the window (which would
+        # resize and re-render the 3D view)
+        self.results = QTextBrowser()
         self.results.setObjectName("fitResults")
-        self.results.setWordWrap(True)
-        self.results.setTextFormat(__import__("PySide6.QtCore", fromlist=["Qt"]).Qt.RichText)
+        self.results.setFixedHeight(150)
+        self.results.setHtml("no fit yet: select a region of uniform reflectance and press Fit")
         lay.addWidget(self.results)
         self.plots = QTabWidget()
         self.cosine_plot = CosinePlot()
@@ -139,11 +141,11 @@ class FitPanel(QWidget):
 
     def show_fit(self, name: str, fit: Optional[ReflectanceFit], stale: bool = False) -> None:
         if fit is None:
-            self.results.setText(f"<b>{name}</b>: not fitted yet — press Fit")
+            self.results.setHtml(f"<b>{name}</b>: not fitted yet — press Fit")
             self.cosine_plot.clear_data()
             self.highlight_plot.clear_data()
             return
-        self.results.setText(fit_summary_html(name, fit, stale))
+        self.results.setHtml(fit_summary_html(name, fit, stale))
         p = fit.pixels
         diffuse = (p.cls == DIFFUSE) | (p.cls == INTERREFLECTION)
         self.cosine_plot.set_data(p.cos_alpha[diffuse], p.I_over_L[diffuse], p.cls[diffuse] == INTERREFLECTION,

@@ -24,6 +24,8 @@ The measurement, as the menus order it:
 """
 from __future__ import annotations
 
+import gc
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -33,7 +35,7 @@ import numpy as np
 from PySide6.QtCore import QByteArray, QPoint, Qt, QTimer
 from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter, QUndoStack
 from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QHBoxLayout, QInputDialog, QLabel,
-                               QMainWindow, QMessageBox, QPlainTextEdit, QProgressBar, QPushButton, QSplitter,
+                               QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSplitter,
                                QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
 
 from ..core.errors import ReflectLabError
@@ -42,7 +44,7 @@ from ..core.session import AutosaveStore, Session
 from ..widgets.photo_view import PhotoView
 from ..widgets.preview_view import PreviewView
 from ..widgets.surface_view import SurfaceView
-from .device_panel import DeviceController, DevicePanel, VirtualBench, kind_of_placement
+from .device_panel import DeviceController, DevicePanel, ProgressStrip, VirtualBench, kind_of_placement
 from .fit_panel import FitPanel
 from .settings import AppSettings
 from .undo import AddRegionCommand, EndpointsCommand, RegionMaskCommand, RemoveRegionCommand
@@ -69,6 +71,10 @@ class MainWindow(QMainWindow):
                  autosave_dir=None, session_path=None, confirm_close: bool = True) -> None:
         super().__init__()
         self.setObjectName("ReflectLabMainWindow")
+        # Worker threads (transfer decoding, fits) run Python code too; a shorter GIL
+        # switch interval than the default 5 ms lets the GUI thread in sooner, which
+        # keeps event-loop gaps well under 100 ms while they run.
+        sys.setswitchinterval(0.001)
         self.bench = bench
         self.settings = settings or AppSettings()
         self.confirm_close = confirm_close
@@ -80,6 +86,8 @@ class MainWindow(QMainWindow):
         self.active_region: Optional[int] = None
         self.tool = "none"
         self._meshes: dict = {}
+        self._surface_scan: Optional[str] = None  # the scan whose mesh the 3D view holds
+        self._surface_overlay = (None, None)  # the region mask and class map the 3D view shows
         self._closed = False
         if autosave_dir is None:
             autosave_dir = Path(self.settings.qs.fileName()).parent / "reflectlab-autosave"
@@ -111,6 +119,10 @@ class MainWindow(QMainWindow):
                      "File ▸ Recover autosave restores it", level="warn")
         if session_path:
             self.open_session(session_path)
+        # Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window:
+        # move it out of the cyclic collector's reach, so that a full collection triggered by a
+        # worker's allocations does not hold the GIL (and the GUI) for tens of milliseconds.
+        gc.freeze()
 
     # ------------------------------------------------------------------ building
     def _build_views(self) -> None:
@@ -188,9 +200,10 @@ class MainWindow(QMainWindow):
     def _build_status(self) -> None:
         sb = self.statusBar()
         self.progress_label = QLabel("")
-        self.progress_bar = QProgressBar()
+        self.progress_label.setFixedWidth(320)
+        self.progress_bar = ProgressStrip()
         self.progress_bar.setRange(0, 1000)
-        self.progress_bar.setMaximumWidth(260)
+        self.progress_bar.setFixedWidth(220)
         self.cancel_button = QPushButton("Cancel")
         self.cancel_button.setObjectName("statusCancel")
         self.cancel_button.clicked.connect(self.cancel_work)
@@ -416,6 +429,9 @@ class MainWindow(QMainWindow):
         if name in self._meshes:
             self._show_mesh(name)
         else:
+            if self._surface_scan is not None:
+                self.surface_view.clear()
+                self._surface_scan = None
             scan = rec.scan
             self._run("mesh", lambda ctx: mesh_job(scan), lambda result, n=name: self._on_mesh(n, result))
         self._update_scene_extras()
@@ -429,10 +445,14 @@ class MainWindow(QMainWindow):
     def _show_mesh(self, name: str) -> None:
         vertices, faces, rgb, pv, shape = self._meshes[name]
         self.surface_view.set_mesh(vertices, faces, rgb, pv, shape)
+        self._surface_scan = name
+        self._surface_overlay = (None, None)
         self._update_region_views()
         self._update_scene_extras()
 
     def _update_scene_extras(self) -> None:
+        if self._surface_scan is None or self._surface_scan != self.current_scan:
+            return
         rec = self.session.scans.get(self.current_scan) if self.current_scan else None
         light = self.session.light
         if rec is not None and rec.kind == "cylinders" and self.session.light_position:
@@ -463,21 +483,30 @@ class MainWindow(QMainWindow):
         if region is None or region.scan_name != self.current_scan:
             shape = self.session.scans[self.current_scan].scan.shape if self.current_scan else None
             empty = np.zeros(shape, bool) if shape else None
+            surface = self._surface_scan is not None and self._surface_scan == self.current_scan
             if empty is not None:
                 self.photo_view.set_region(empty)
-                self.surface_view.set_region(empty)
+                if surface:
+                    self.surface_view.set_region(empty)
             self.photo_view.set_classes(None)
-            self.surface_view.set_classes(None)
             self.photo_view.set_markers([])
-            self.surface_view.set_markers(np.zeros((0, 3)))
+            if surface:
+                self.surface_view.set_classes(None)
+                self.surface_view.set_markers(np.zeros((0, 3)))
+                self._surface_overlay = (None, None)
             return
         self.photo_view.set_region(region.mask)
-        self.surface_view.set_region(region.mask)
         cmap = region.fit.class_map if region.fit is not None and not region.fit_stale else None
         self.photo_view.set_classes(cmap)
-        self.surface_view.set_classes(cmap)
         pts = [(float(u), float(v)) for u, v in region.endpoints_px]
         self.photo_view.set_markers(pts)
+        if self._surface_scan != region.scan_name:
+            return
+        if self._surface_overlay[0] is not region.mask:
+            self.surface_view.set_region(region.mask)
+        if self._surface_overlay[1] is not cmap:
+            self.surface_view.set_classes(cmap)
+        self._surface_overlay = (region.mask, cmap)
         scan = self.session.scans[region.scan_name].scan
         xyz = []
         for u, v in pts:
@@ -588,11 +617,20 @@ class MainWindow(QMainWindow):
         self._refresh_tree()
 
     def _on_fit_changed(self, region_id: int) -> None:
-        region = self.session.regions[region_id]
+        # Overlays and plots are redrawn in separate event-loop turns, so that no single
+        # turn blocks the GUI for long (the responsiveness test measures it).
         if region_id == self.active_region:
-            self._update_region_views()
+            region = self.session.regions[region_id]
+            cmap = region.fit.class_map if region.fit is not None and not region.fit_stale else None
+            QTimer.singleShot(0, self, lambda: self.photo_view.set_classes(cmap))
+            QTimer.singleShot(20, self, self._update_region_views)   # the 3D view: one re-render
+            QTimer.singleShot(40, self, lambda rid=region_id: self._show_fit_of(rid))
+        QTimer.singleShot(60, self, self._refresh_tree)
+
+    def _show_fit_of(self, region_id: int) -> None:
+        region = self.session.regions.get(region_id)
+        if region is not None and region_id == self.active_region and not self._closed:
             self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
-        self._refresh_tree()
 
     def _on_light_changed(self) -> None:
         self.fit_panel.show_falloff(self.session.attenuation_fit)
@@ -906,6 +944,9 @@ class MainWindow(QMainWindow):
         self._connect_session()
         self.undo_stack.clear()
         self._meshes.clear()
+        if self._surface_scan is not None:
+            self.surface_view.clear()
+            self._surface_scan = None
         self.current_scan = None
         self.active_region = None
         self._on_light_changed()

@@ -34,7 +34,10 @@ def _leftovers(before_threads: set) -> list:
 
     problems = []
     app = QApplication.instance()
-    threads = [t for t in threading.enumerate() if t not in before_threads and t.is_alive()]
+    # A _DummyThread stands for a thread Python did not start (a QThread that called
+    # into Python); those are covered by the QThread check below.
+    threads = [t for t in threading.enumerate() if t not in before_threads and t.is_alive()
+               and not isinstance(t, threading._DummyThread)]
     if threads:
         problems.append("Python threads left running: " + ", ".join(t.name for t in threads))
     if QThreadPool.globalInstance().activeThreadCount():

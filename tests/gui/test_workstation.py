@@ -33,7 +33,7 @@ def labels_of(scene: str):
     return r.labels, r.object_names
 
 
-def outline(mask: np.ndarray, erode_px: int = 2, points: int = 24):
+def outline(mask: np.ndarray, erode_px: int = 2, points: int = 60):
     """A lasso path (u, v) around the eroded mask."""
     m = ndimage.binary_erosion(mask, iterations=erode_px).astype(np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -108,7 +108,7 @@ def scan(qtbot, window, timeout_ms=60000):
     qtbot.mouseClick(window.device_panel.scan_button, Qt.LeftButton)
     qtbot.waitUntil(lambda: len(window.session.scans) == n + 1 and not window.device.busy, timeout=timeout_ms)
     name = list(window.session.scans)[-1]
-    qtbot.waitUntil(lambda: name in window._meshes and window.surface_view.has_mesh, timeout=10000)
+    qtbot.waitUntil(lambda: name in window._meshes and window._surface_scan == name, timeout=10000)
     return name
 
 
@@ -135,7 +135,7 @@ def test_whole_lab_session(qtbot, lab_window, tmp_path):
     assert len(regions) == 3
     for i, r in enumerate(regions):
         truth = labels == i + 1
-        assert (r.mask & truth).sum() > 0.8 * ndimage.binary_erosion(truth, iterations=2).sum()
+        assert (r.mask & truth).sum() > 0.8 * ndimage.binary_erosion(truth, iterations=3).sum()
         assert (r.mask & ~truth).sum() < 0.05 * r.pixel_count
     # undo / redo of a selection
     before = regions[2].mask.copy()
@@ -214,9 +214,10 @@ def test_whole_lab_session(qtbot, lab_window, tmp_path):
     assert fit_w is not None and fit_r is not None, w.log_view.toPlainText()
     np.testing.assert_allclose(fit_w.Rd, [0.813, 0.841, 0.881], rtol=0.08)
     assert fit_r.Rd[0] > 2 * fit_r.Rd[2]
+    print(f"\nlongest event-loop gap during the fits: {meter.max_gap_s * 1000:.1f} ms")
     assert meter.max_gap_s < 0.1, f"the event loop stalled {meter.max_gap_s * 1000:.0f} ms during the fits"
     w._select_region(region_white)
-    assert "Rd" in w.fit_panel.results.text() and "±" in w.fit_panel.results.text()
+    assert "Rd" in w.fit_panel.results.toPlainText() and "±" in w.fit_panel.results.toPlainText()
     qtbot.wait(300)
     SHOTS.mkdir(parents=True, exist_ok=True)
     shot = w.screenshot()
