@@ -121,17 +121,21 @@ def inputs(seed: bytes):
 
 def _fuzz(parse, seed: bytes):
     parse(seed)  # the seed itself must parse: the mutations start from a valid file
+    calls = []
 
     @settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None, derandomize=True,
               suppress_health_check=list(HealthCheck))
     @given(inputs(seed))
     def run(data):
+        calls.append(len(data))
         try:
             parse(data)
         except ReflectLabError:
             pass
 
     run()
+    # Hypothesis ran the full budget (it stops early only when a strategy is exhausted).
+    assert len(calls) >= FUZZ_EXAMPLES, f"only {len(calls)} fuzzed inputs ran"
 
 
 def _via_file(suffix: str, reader):
@@ -221,9 +225,12 @@ def test_fuzz_gltf_material_objects():
               suppress_health_check=list(HealthCheck))
     @given(_material_docs())
     def run(doc):
+        calls.append(1)
         try:
             parse_material(doc)
         except ReflectLabError:
             pass
 
+    calls = []
     run()
+    assert len(calls) >= FUZZ_EXAMPLES, f"only {len(calls)} fuzzed inputs ran"

@@ -129,7 +129,8 @@ def pcd_from_bytes(data: bytes, source: str = "PCD file", units: str = "m") -> P
             raise FormatError(f"{source}: the ascii data hold a token that is not a number") from None
         c = 0
         for f, d, k in zip(fields, dts, counts):
-            cols[f] = arr[:, c].astype(d) if d.kind in "iu" and f in ("rgb", "rgba") else arr[:, c]
+            with np.errstate(invalid="ignore", over="ignore"):  # a non-finite packed colour is garbage, not an error
+                cols[f] = arr[:, c].astype(d) if d.kind in "iu" and f in ("rgb", "rgba") else arr[:, c]
             c += k
     elif kind == "binary":
         if len(body) < npts * record:
@@ -154,9 +155,11 @@ def pcd_from_bytes(data: bytes, source: str = "PCD file", units: str = "m") -> P
             off += npts * k * d.itemsize
     else:
         raise FormatError(f"{source}: unknown DATA kind {kind!r} (ascii, binary or binary_compressed)")
-    xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64) * scale
-    xyz[~np.isfinite(xyz).all(axis=1)] = np.nan
-    points = xyz.astype(np.float32).reshape(height, width, 3)
+    with np.errstate(over="ignore", invalid="ignore"):
+        # Integer or out-of-range float fields: what does not fit a float32 becomes NaN below.
+        xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1).astype(np.float64) * scale
+        points = xyz.astype(np.float32).reshape(height, width, 3)
+    points[~np.isfinite(points).all(axis=2)] = np.nan
     colors = None
     for key in ("rgb", "rgba"):
         if key in cols:
@@ -174,6 +177,8 @@ def pcd_from_bytes(data: bytes, source: str = "PCD file", units: str = "m") -> P
             raise FormatError(f"{source}: VIEWPOINT must be seven numbers (tx ty tz qw qx qy qz)") from None
         if len(vp) != 7 or not np.all(np.isfinite(vp)):
             raise FormatError(f"{source}: VIEWPOINT must be seven finite numbers (tx ty tz qw qx qy qz)")
+        if max(abs(x) for x in vp[:3]) > 1e12:
+            raise FormatError(f"{source}: VIEWPOINT translation {vp[:3]} is not a plausible sensor position")
         viewpoint = np.array(vp[:3]) * scale
     return PointGrid(points, colors, viewpoint, source, {"format": "pcd", "data": kind, "units": units})
 

@@ -69,7 +69,8 @@ class _Reader:
             self._fail(element.name)
         arr = np.frombuffer(self.data, dtype=dtype, count=element.count, offset=self.pos)
         self.pos += dtype.itemsize * element.count
-        return {n: arr[n].astype(np.float64) for n in names}
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite values become NaN points later
+            return {n: arr[n].astype(np.float64) for n in names}
 
     def single_list(self, element) -> np.ndarray:
         """An element of one list property whose lists hold 0 or 1 items: (count,) int64, -1 for empty."""
