@@ -260,11 +260,11 @@ def fresh(rs: RenderScene) -> RenderScene:
     return rs
 
 
-def reflectlab_run(rs, cam, step, samples, bounces=1, record=False):
+def reflectlab_run(rs, cam, step, samples, bounces=1, record=False, seed=0):
     fresh(rs)
     rs.caster.recorder = [] if record else None
     t0 = time.perf_counter()
-    view = render_view(rs, cam, bounces=bounces, samples=samples, receiver_step=step)
+    view = render_view(rs, cam, bounces=bounces, samples=samples, receiver_step=step, seed=seed)
     sec = time.perf_counter() - t0
     rec = rs.caster.recorder
     rs.caster.recorder = None
@@ -292,16 +292,31 @@ def replay_raw(vertices, faces, batches, threads: int = 2) -> float:
 
 
 def memory_probe(step: int, samples: int) -> None:
-    """Child process: peak RSS of one 640x480 render (prints one JSON line)."""
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    """Child process: peak RSS of one 640x480 render (prints one JSON line).
+
+    The peak is VmHWM of /proc/self/status (ru_maxrss would carry the parent's
+    peak over the fork), read after the imports and after the render.
+    """
+    base = vm_hwm_mb()
     scene = diffuse_pair()
     rs = render_scene_of(scene)
     tracemalloc.start()
     view, sec, _ = reflectlab_run(rs, scene.digitizer.camera(), step, samples)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    print(json.dumps({"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      "baseline_mb": base / 1024, "tracemalloc_peak_mb": peak / 2 ** 20, "seconds": sec}))
+    print(json.dumps({"maxrss_mb": vm_hwm_mb(), "baseline_mb": base, "tracemalloc_peak_mb": peak / 2 ** 20,
+                      "seconds": sec}))
+
+
+def vm_hwm_mb() -> float:
+    """Peak resident set of this process (VmHWM), MB; ru_maxrss where /proc is missing."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def main() -> int:
@@ -310,6 +325,7 @@ def main() -> int:
     ap.add_argument("--ref-passes", type=int, default=8)
     ap.add_argument("--sampler", default="multijitter", help="Mitsuba sampler of the reference and sweep")
     ap.add_argument("--quick", action="store_true", help="shorter sweeps and no scaling runs")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per setting (best time, mean error)")
     ap.add_argument("--memory-probe", nargs=2, type=int, metavar=("STEP", "SAMPLES"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_probe:
@@ -348,11 +364,14 @@ def main() -> int:
             msc = mitsuba_scene(mi, scene, CACHE / "ply_sweep", sampler=sampler)
             spps = (1, 2, 4, 8, 16, 32, 64, 128, 256) if args.quick else (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
             curve = []
-            out(f"\nMitsuba 3 ({sampler}): spp, seconds (warm: kernels compiled by a first run), error")
+            out(f"\nMitsuba 3 ({sampler}): spp, seconds (best of {args.repeats}, kernels compiled by a first run), "
+                f"error (mean of the runs)")
             for spp in spps:
                 mitsuba_render(mi, msc, spp, seed=7)  # compile / warm up
-                img, sec = mitsuba_render(mi, msc, spp, seed=11)
-                e = relative_rmse(img, ref, mask)
+                runs = [mitsuba_render(mi, msc, spp, seed=11 + r) for r in range(args.repeats)]
+                sec = min(r[1] for r in runs)
+                e = float(np.mean([relative_rmse(r[0], ref, mask) for r in runs]))
+                del runs
                 curve.append((sec, e))
                 out(f"  {spp:5d} spp  {sec:7.3f} s  {100 * e:6.3f} %")
             curves[f"mitsuba_{sampler}"] = curve
@@ -360,15 +379,19 @@ def main() -> int:
     if ref is None:
         out("\nno Mitsuba reference: ReflectLab against its own step-1 2048-sample render")
         ref = reflectlab_run(rs, cam, 1, 2048)[0].total
-    settings = [(8, 8), (8, 16), (8, 32), (4, 8), (4, 16), (4, 32), (4, 64), (4, 128), (4, 256), (4, 512),
-                (2, 128), (2, 512)]
+    settings = [(16, 32), (16, 128), (8, 8), (8, 16), (8, 32), (8, 64), (8, 128), (8, 256), (8, 512),
+                (4, 16), (4, 64), (4, 256), (4, 1024), (2, 256)]
     if args.quick:
-        settings = [(8, 8), (4, 8), (4, 16), (4, 32), (4, 64), (4, 256)]
-    out("\nReflectLab (render_view receiver_step, 2 threads): step px, samples/receiver, seconds, error, rays")
+        settings = [(8, 8), (8, 16), (8, 32), (8, 64), (8, 256), (4, 16), (4, 64)]
+    out(f"\nReflectLab (render_view receiver_step, 2 threads): step px, samples/receiver, seconds (best of "
+        f"{args.repeats}), error (mean of the runs, different seeds), rays")
     curve = []
     for step, S in settings:
-        view, sec, _ = reflectlab_run(rs, cam, step, S)
-        e = relative_rmse(view.total, ref, mask)
+        runs = [reflectlab_run(rs, cam, step, S, seed=r) for r in range(args.repeats)]
+        sec = min(r[1] for r in runs)
+        e = float(np.mean([relative_rmse(r[0].total, ref, mask) for r in runs]))
+        view = runs[0][0]
+        del runs
         curve.append((sec, e))
         out(f"  step {step}  {S:5d}  {sec:7.3f} s  {100 * e:6.3f} %  {view.result.rays_cast} rays")
     curves["reflectlab"] = curve
@@ -383,20 +406,22 @@ def main() -> int:
         if len(curves) == 1:
             out(f"  {100 * target:.1f} %: ReflectLab {t_rl}")
 
-    out("\nprogressive preview (render_progressive step 4, 16 samples first, doubling):")
+    out("\nprogressive preview (render_progressive defaults: step 8, 64 samples first, doubling to 1024):")
     fresh(rs)
     t0 = time.perf_counter()
-    for fr in render_progressive(rs, cam, samples=16, max_samples=1024, step=4):
+    for fr in render_progressive(rs, cam):
         out(f"  frame: {fr.samples:5d} samples  {time.perf_counter() - t0:6.3f} s  "
-            f"error {100 * relative_rmse(fr.total, ref, mask):6.3f} %")
+            f"error {100 * relative_rmse(fr.total, ref, mask):6.3f} %  ({fr.receivers} receivers)")
 
     out("\nray throughput (same rays replayed through bare embreex, 2 threads, same batches):")
-    for step, S in ((4, 64), (4, 256), (1, 64)):
-        view, sec, rec = reflectlab_run(rs, cam, step, S, record=True)
+    for step, S in ((8, 64), (4, 256), (4, 1024), (1, 64)):
+        # Timed without recording (copies would slow it); the same seed then casts the same rays.
+        sec = min(reflectlab_run(rs, cam, step, S)[1] for _ in range(2))
+        view, _, rec = reflectlab_run(rs, cam, step, S, record=True)
         nrays = sum(len(b[0]) for b in rec)
-        raw = replay_raw(rs.vertices_mm, rs.faces, rec)
-        out(f"  step {step} x {S}: {nrays} rays, renderer {nrays / sec / 1e6:.2f} M rays/s (whole render "
-            f"{sec:.2f} s), raw embreex {nrays / raw / 1e6:.2f} M rays/s ({raw:.2f} s): ratio {raw / sec:.2f}")
+        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(2))
+        out(f"  step {step} x {S:4d}: {nrays:8d} rays, renderer {nrays / sec / 1e6:.2f} M rays/s (whole render "
+            f"{sec:.3f} s), raw embreex {nrays / raw / 1e6:.2f} M rays/s ({raw:.3f} s): ratio {raw / sec:.2f}")
         del rec
 
     out("\npeak memory of one 640x480 render (child process):")
@@ -405,11 +430,11 @@ def main() -> int:
         r = subprocess.run([sys.executable, __file__, "--memory-probe", str(step), str(S)], capture_output=True,
                            text=True, check=True)
         m = json.loads(r.stdout.strip().splitlines()[-1])
-        out(f"  step {step} x {S}: max RSS {m['maxrss_mb']:.0f} MB (interpreter + imports "
+        out(f"  step {step} x {S}: peak RSS {m['maxrss_mb']:.0f} MB (of which interpreter + imports "
             f"{m['baseline_mb']:.0f} MB), numpy peak (tracemalloc) {m['tracemalloc_peak_mb']:.0f} MB")
 
     if not args.quick:
-        out("\nscaling with the mesh (step 4 x 64 samples, 1 bounce):")
+        out("\nscaling with the mesh (step 8 x 64 samples, 1 bounce):")
         for tris in (100_000, 200_000, 300_000, 450_000, 600_000):
             seg = max(8, int(round(tris / 220)))
             sc2 = diffuse_pair(segments=seg)
@@ -417,11 +442,11 @@ def main() -> int:
             t0 = time.perf_counter()
             r2.caster
             bvh = time.perf_counter() - t0
-            _, sec, _ = reflectlab_run(r2, sc2.digitizer.camera(), 4, 64)
+            _, sec, _ = reflectlab_run(r2, sc2.digitizer.camera(), 8, 64)
             out(f"  {len(r2.faces):7d} triangles: BVH {bvh:.2f} s, render {sec:.3f} s")
-        out("\nscaling with the bounces (step 4 x 64 samples):")
+        out("\nscaling with the bounces (step 8 x 64 samples):")
         for b in (1, 2, 3):
-            _, sec, _ = reflectlab_run(rs, cam, 4, 64, bounces=b)
+            _, sec, _ = reflectlab_run(rs, cam, 8, 64, bounces=b)
             out(f"  {b} bounce(s): {sec:.3f} s")
     return 0
 

@@ -69,7 +69,7 @@ from .light_model import Attenuation
 from .material import Material
 from .phong import unit
 from .progress import CancelToken, ProgressFn, check, report, sub_progress
-from .raycast import CHUNK_RAYS, RayCaster
+from .raycast import CHUNK_RAYS, Hits, RayCaster
 
 MODES = ("physical", "paper")
 SECONDARY_SHADOWS = ("vertex", "exact")
@@ -798,13 +798,32 @@ def _corner_candidates(vv: np.ndarray, uu: np.ndarray, step: int, active: np.nda
         with np.errstate(invalid="ignore"):
             off = p - pc
             ok &= np.einsum("ij,ij->i", n, nc) > _NORMAL_COS_MIN
-            ok &= np.abs(np.einsum("ij,ij->i", nc, off)) <= _PLANE_RATIO_MAX * np.linalg.norm(off, axis=1) \
-                + 4.0 * eps_mm
+            ok &= np.abs(np.einsum("ij,ij->i", nc, off)) <= _PLANE_RATIO_MAX * np.sqrt(
+                np.einsum("ij,ij->i", off, off)) + 4.0 * eps_mm
         wy = fy if dv else 1.0 - fy
         wx = fx if du else 1.0 - fx
         wts[:, c] = np.where(ok, wy * wx, 0.0)
         cpix[:, c] = cp
     return cpix, wts
+
+
+def _projected_box(vertices: np.ndarray, camera: PinholeCamera):
+    """(row0, row1, col0, col1): pixel box holding the mesh's image (the whole image if it reaches behind)."""
+    h, w = camera.height_px, camera.width_px
+    fwd = unit(camera.look_at_mm - camera.eye_mm)
+    right = unit(np.cross(fwd, camera.up))
+    up = np.cross(right, fwd)
+    rel = vertices - camera.eye_mm
+    z = rel @ fwd
+    if vertices.size == 0 or z.min() <= 1e-6 * max(1.0, float(np.abs(rel).max())):
+        return 0, h, 0, w
+    f = camera.focal_px
+    col = f * (rel @ right) / z + 0.5 * w - 0.5        # pixel u's centre sits at u + 0.5
+    row = -f * (rel @ up) / z + 0.5 * h - 0.5
+    # Two pixels of margin for the rounding of float32 ray casting at the silhouettes.
+    c0, c1 = int(np.floor(col.min())) - 2, int(np.ceil(col.max())) + 3
+    r0, r1 = int(np.floor(row.min())) - 2, int(np.ceil(row.max())) + 3
+    return max(0, r0), min(h, max(0, r1)), max(0, c0), min(w, max(0, c1))
 
 
 class _UnitGather:
@@ -856,47 +875,51 @@ class _UnitGather:
         moments = np.zeros((m_all, 2))
         S = int(samples)
         i = np.arange(S)
-        base1 = ((i + 0.5) / S).astype(np.float64)
-        base2 = np.mod(i * _GOLDEN, 1.0)
+        base1 = ((i + 0.5) / S).astype(np.float32)
+        angle = 2.0 * np.pi * np.mod(i * _GOLDEN, 1.0)
+        cos2, sin2 = np.cos(angle).astype(np.float32), np.sin(angle).astype(np.float32)
         per_chunk = max(1, CHUNK_RAYS // S)
         eps = self.caster.epsilon_mm
+        centre = self.caster.centre_mm
 
         def chunk(a: int, b: int) -> None:
             m = b - a
             rng = np.random.default_rng([int(seed), 3, int(pass_index), a])
             shift = rng.random((m, 2))
-            u1 = np.mod(base1[None, :] + shift[:, :1], 1.0).astype(np.float32)
-            u2 = np.mod(base2[None, :] + shift[:, 1:], 1.0).astype(np.float32)
+            # Cranley-Patterson rotation of the lattice: u1 shifted mod 1, phi rotated.
+            u1 = base1[None, :] + shift[:, :1].astype(np.float32)
+            u1 -= (u1 >= 1.0)
+            rot = 2.0 * np.pi * shift[:, 1]
+            cr, sr = np.cos(rot).astype(np.float32)[:, None], np.sin(rot).astype(np.float32)[:, None]
+            sin_t = np.sqrt(u1)
+            cos_t = np.sqrt(np.maximum(1.0 - u1, 0.0))
+            x = sin_t * (cos2[None, :] * cr - sin2[None, :] * sr)
+            y = sin_t * (sin2[None, :] * cr + cos2[None, :] * sr)
             n64 = normals[a:b]
             t64, b64 = _frame(n64)
             n32, t32, b32 = n64.astype(np.float32), t64.astype(np.float32), b64.astype(np.float32)
-            sin_t = np.sqrt(u1)
-            cos_t = np.sqrt(np.maximum(1.0 - u1, 0.0))
-            phi = np.float32(2.0 * np.pi) * u2
-            x = sin_t * np.cos(phi)
-            y = sin_t * np.sin(phi)
             d = x[..., None] * t32[:, None, :]
             d += y[..., None] * b32[:, None, :]
             d += cos_t[..., None] * n32[:, None, :]
             d = d.reshape(-1, 3)
-            org = (points[a:b] + eps * n64 - self.caster.centre_mm).astype(np.float32)
+            org = (points[a:b] + eps * n64 - centre).astype(np.float32)
             o = np.repeat(org, S, axis=0)
             o += np.float32(eps) * d
             face, u, v, tf = self.caster.hit_f32(o, d)
             sel = np.flatnonzero(face >= 0)
             f = face[sel]
-            prev = np.repeat(points[a:b], S, axis=0)
-            xs = None
+            xs = prev = None
             if self.any_glossy or self.bounces > 1:
-                xs = (o[sel] + tf[sel, None] * d[sel]).astype(np.float64) + self.caster.centre_mm
-            val = self._radiance(f, u[sel], v[sel], d[sel], xs, prev[sel] if xs is not None else None)
-            acc = np.zeros((m * S, 3), dtype=np.float32)
-            acc[sel] = val
-            acc = acc.reshape(m, S, 3)
-            out[a:b, 0] = acc.sum(axis=1, dtype=np.float64) / S
-            y = acc.mean(axis=2, dtype=np.float64)
-            moments[a:b, 0] = y.mean(axis=1)
-            moments[a:b, 1] = (y * y).mean(axis=1)
+                xs = (o[sel] + tf[sel, None] * d[sel]).astype(np.float64) + centre
+                prev = np.repeat(points[a:b], S, axis=0)[sel]
+            val = self._radiance(f, u[sel], v[sel], d[sel], xs, prev)
+            # Sums per receiver over the hits (misses add nothing).
+            rid = sel // S
+            for c in range(3):
+                out[a:b, 0, c] = np.bincount(rid, weights=val[:, c], minlength=m) / S
+            ys = val.mean(axis=1, dtype=np.float64) if val.shape[0] else np.zeros(0)
+            moments[a:b, 0] = np.bincount(rid, weights=ys, minlength=m) / S
+            moments[a:b, 1] = np.bincount(rid, weights=ys * ys, minlength=m) / S
             if self.bounces > 1:
                 self._continue(rng, sel, f, u[sel], v[sel], d[sel], xs, a, m, S, out)
 
@@ -966,8 +989,17 @@ class _FastView:
         self.h, self.w = h, w
         dirs = camera.directions().reshape(-1, 3)
         check(cancel)
-        hits = caster.first_hit(np.broadcast_to(camera.eye_mm, dirs.shape), dirs, cancel=cancel,
+        # Camera rays only inside the image box of the projected mesh (misses elsewhere).
+        box = _projected_box(scene.vertices_mm, camera)
+        inside = np.zeros((h, w), dtype=bool)
+        inside[box[0]:box[1], box[2]:box[3]] = True
+        cast = np.flatnonzero(inside.reshape(-1))
+        part = caster.first_hit(np.broadcast_to(camera.eye_mm, (cast.size, 3)), dirs[cast], cancel=cancel,
                                 threads=self.threads)
+        hits = Hits(np.zeros(h * w, dtype=bool), np.full(h * w, np.inf), np.full(h * w, -1, dtype=np.int64),
+                    np.zeros(h * w), np.zeros(h * w), np.full((h * w, 3), np.nan))
+        for name in ("hit", "t", "face", "u", "v", "points"):
+            getattr(hits, name)[cast] = getattr(part, name)
         self.hits = hits
         sel = np.flatnonzero(hits.hit)
         normals = np.full((h * w, 3), np.nan)
@@ -1055,18 +1087,22 @@ class _FastView:
             coarse = np.flatnonzero(self.level > 1)
             if coarse.size == 0:
                 return
-            y = self.G.sum(axis=1).mean(axis=1)                              # (R,)
+            y = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)                   # (R,)
             n = max(self.samples_done, 1)
             sd = np.sqrt(np.maximum(self.mom[:, 1] - self.mom[:, 0] ** 2, 0.0) / n)
             c, wt = self.corners[coarse], self.weights[coarse]
             used = wt > 0
             yc = y[c]
-            hi = np.where(used, yc, -np.inf).max(axis=1)
-            lo = np.where(used, yc, np.inf).min(axis=1)
-            noise = np.where(used, sd[c], 0.0).max(axis=1)
+            # Column-wise max / min / max over the 4 corners (short-axis reductions are slow).
+            hi_c = np.where(used, yc, -np.inf)
+            lo_c = np.where(used, yc, np.inf)
+            sd_c = np.where(used, sd[c], 0.0)
+            hi = np.maximum(np.maximum(hi_c[:, 0], hi_c[:, 1]), np.maximum(hi_c[:, 2], hi_c[:, 3]))
+            lo = np.minimum(np.minimum(lo_c[:, 0], lo_c[:, 1]), np.minimum(lo_c[:, 2], lo_c[:, 3]))
+            noise = np.maximum(np.maximum(sd_c[:, 0], sd_c[:, 1]), np.maximum(sd_c[:, 2], sd_c[:, 3]))
             px = self.pix[coarse]
-            rd = self.rd0[px].mean(axis=1)
-            value = self.direct[px].mean(axis=1) + rd * (wt * yc).sum(axis=1)
+            rd = self.rd0[px] @ np.full(3, 1.0 / 3.0)
+            value = self.direct[px] @ np.full(3, 1.0 / 3.0) + rd * np.einsum("ij,ij->i", wt, yc)
             spread = rd * (hi - lo)
             bad = (spread > _REFINE_FRACTION * value) & ((hi - lo) > _REFINE_NOISE * noise)
             if not bad.any():
@@ -1127,7 +1163,7 @@ class _FastView:
 
 
 def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,
-                       max_samples: int = 1024, step: int = 4, seed: int = 0,
+                       max_samples: int = 1024, step: int = 8, seed: int = 0,
                        threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
                        cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
     """Render a view progressively: a quick first frame, then refinements until ``max_samples``.
@@ -1135,10 +1171,13 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     The direct light is exact (eq. (1) with a shadow ray per pixel) in every
     frame.  The interreflection is gathered at every ``step``-th pixel (plus
     the pixels no such receiver can stand for) and interpolated with
-    geometry-aware weights (see the comments above :class:`ProgressiveFrame`);
-    the first frame uses ``samples`` directions per receiver, every further
-    frame doubles the total (fresh lattice rotations merged with the previous
-    ones), so each frame has about half the noise variance of the one before.
+    geometry-aware weights (see the comments above :class:`ProgressiveFrame`),
+    refined towards single pixels where the corners of a cell disagree beyond
+    their noise; the first frame uses ``samples`` directions per receiver,
+    every further frame doubles the total (fresh lattice rotations merged with
+    the previous ones), so each frame has about half the noise variance of the
+    one before.  On the paper's pair at 640x480 (2 cores) the default first
+    frame takes ~0.4-0.5 s at ~0.45 % RMS error (benchmarks/bench_mitsuba.py).
 
     Parameters
     ----------
