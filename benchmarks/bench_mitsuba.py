@@ -362,7 +362,9 @@ def main() -> int:
             f"(pixel-centre vs box-filtered pixels and Mitsuba's direct noise)")
         for sampler in (args.sampler, "independent"):
             msc = mitsuba_scene(mi, scene, CACHE / "ply_sweep", sampler=sampler)
-            spps = (1, 2, 4, 8, 16, 32, 64, 128, 256) if args.quick else (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+            spps = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+            if sampler == args.sampler and not args.quick:
+                spps += (512,)
             curve = []
             out(f"\nMitsuba 3 ({sampler}): spp, seconds (best of {args.repeats}, kernels compiled by a first run), "
                 f"error (mean of the runs)")

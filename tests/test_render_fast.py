@@ -42,15 +42,15 @@ def test_coarse_receivers_agree_with_the_per_pixel_gather(receiver):
     ref = render_view(scene, cam, samples=512, seed=1)
     floor = (ref.face >= 0) & (scene.face_material[np.maximum(ref.face, 0)] == 0)
     scale = ref.total[floor].mean()
-    for step, tol in ((2, 0.004), (4, 0.008)):
+    for step in (2, 4):
         fast = render_view(scene, cam, samples=512, receiver_step=step, seed=2)
         np.testing.assert_array_equal(fast.direct, ref.direct)
         a, b = fast.indirect[floor].mean(axis=0), ref.indirect[floor].mean(axis=0)
         assert np.all(a > 0.02 * scale)
-        # The interpolation refines until the error is a small fraction of the pixel's value.
-        assert np.all(np.abs(a - b) < tol * scale)
+        # Refined where the corners disagree, the interpolation keeps the floor's mean
+        # interreflection within 3 % (unrefined bilinear interpolation is ~5 % high here).
+        np.testing.assert_allclose(a, b, rtol=0.03)
         assert np.abs(fast.total[floor] - ref.total[floor]).mean() < 0.01 * scale
-    # Without adaptive refinement the error on this small steep view would be far larger.
     assert fast.result.rays_cast < 0.5 * ref.result.rays_cast
 
 
