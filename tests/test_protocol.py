@@ -176,6 +176,10 @@ class DecoderMachine(RuleBasedStateMachine):
     def truncated(self, rid, payload, data):
         wire = encode_frame(0x87, rid, payload)
         cut = data.draw(st.integers(1, len(wire) - 1))
+        if cut == len(wire) - 1:
+            # Only the delimiter is lost: the frame itself is intact and is rightly
+            # delivered once a later 0x00 ends it (found by this machine in CI).
+            self.sent.add((0x87, rid, payload))
         self._check(self.dec.feed(wire[:cut]))
         self.stream_clean = False
 
