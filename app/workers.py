@@ -237,9 +237,8 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
     import numpy as np
 
     from ..core.errors import FitError
-    from ..core.grid_mesh import mesh_from_grid, normals_from_grid
+    from ..core.grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
     from ..core.imageio import encode_intensity
-    from ..core.phong import unit
     from ..core.progress import check, sub_progress
     from ..core.render import render_points, render_scene_from_grid
     from ..core.session import Preview
@@ -256,17 +255,7 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
     gn = normals_from_grid(scan.points_mm, valid, eye)
     check(cancel)
     pv = mesh.pixel_of_vertex
-    vn = gn.normals[pv[:, 0], pv[:, 1]].astype(np.float64)
-    missing = ~np.isfinite(vn).all(axis=1)
-    if missing.any():  # as `reflectlab render`: mean face normal, facing E
-        tri = mesh.vertices_mm[mesh.faces]
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        acc = np.zeros_like(mesh.vertices_mm)
-        for c in range(3):
-            np.add.at(acc, mesh.faces[:, c], fn)
-        acc = unit(acc)
-        acc[np.einsum("ij,ij->i", acc, eye - mesh.vertices_mm) < 0] *= -1
-        vn[missing] = acc[missing]
+    vn = vertex_normals(mesh, gn, eye)
     index = np.full((h, w), -1, np.int64)
     materials = []
     covered = np.zeros((h, w), bool)

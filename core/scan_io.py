@@ -95,14 +95,15 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
             atomic_write_bytes(tmp / name, data)
             names.append(name)
         atomic_write_json(tmp / MANIFEST, manifest_of(scan, extra_files=names))
-        _replace_folder(tmp, folder)
+        replace_folder(tmp, folder)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
 
 
-def _replace_folder(new: Path, target: Path) -> None:
+def replace_folder(new: Path, target: Path) -> None:
+    """Put folder ``new`` in place of ``target`` by renames; the old one is restored on failure."""
     if target.exists():
         old = target.with_name(f".{target.name}.old-{os.getpid()}")
         shutil.rmtree(old, ignore_errors=True)

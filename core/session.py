@@ -57,7 +57,7 @@ from .light_model import Light, load_light
 from .material import load_material
 from .reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
 from .scan import Scan
-from .scan_io import load_npy, load_scan, npy_bytes, save_scan
+from .scan_io import load_npy, load_scan, npy_bytes, replace_folder, save_scan
 
 PathLike = Union[str, os.PathLike]
 
@@ -412,7 +412,7 @@ class Session:
                 atomic_write_bytes(path, _zip_bytes(tmp))
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
-                _replace_folder(tmp, path)
+                replace_folder(tmp, path)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -541,21 +541,6 @@ def _zip_bytes(folder: Path) -> bytes:
             if p.is_file():
                 z.write(p, p.relative_to(folder).as_posix())
     return buf.getvalue()
-
-
-def _replace_folder(new: Path, target: Path) -> None:
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-        try:
-            os.replace(new, target)
-        except BaseException:
-            os.replace(old, target)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(new, target)
 
 
 class AutosaveStore:

@@ -64,3 +64,18 @@ def test_normals_near_a_depth_jump_are_unreliable_not_wrong():
     err = np.degrees(np.arccos(np.clip(np.einsum("...i,...i", g.normals, true_n), -1, 1)))
     # even the unreliable ones next to the jump use only their own surface
     assert np.nanmax(err[valid & (np.abs(np.arange(120) - 60) < 3)[None, :]]) < 5.0
+
+
+def test_vertex_normals_fill_pixels_without_a_plane_fit():
+    from reflectlab.core.grid_mesh import vertex_normals
+
+    pts, valid, true_n = _cylinder_grid()
+    mesh = mesh_from_grid(pts, valid, EYE)
+    g = normals_from_grid(pts, valid, EYE)
+    g.normals[10:12, :] = np.nan  # two rows without a fit
+    vn = vertex_normals(mesh, g, EYE)
+    assert np.isfinite(vn).all()
+    pv = mesh.pixel_of_vertex
+    err = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", vn, true_n[pv[:, 0], pv[:, 1]]), -1, 1)))
+    assert np.percentile(err, 99) < 3.0
+    assert np.all(np.einsum("ij,ij->i", vn, EYE - mesh.vertices_mm) > 0)

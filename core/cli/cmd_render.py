@@ -8,12 +8,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError
-from ..grid_mesh import mesh_from_grid, normals_from_grid
+from ..grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
 from ..imageio import encode_intensity, read_mask, write_png
 from ..jsonio import atomic_write_bytes
 from ..light_model import load_light
 from ..material import load_material
-from ..phong import unit
 from ..render import render_points, render_scene_from_grid
 from ..scan_io import load_scan, npy_bytes
 from .terminal import TerminalProgress
@@ -111,19 +110,7 @@ def run(args: argparse.Namespace) -> int:
     if len(mesh.faces) == 0:
         raise FormatError(f"scan {args.scan} has no surface to render (no neighbouring measured pixels)")
     pv = mesh.pixel_of_vertex
-    vn = gn.normals[pv[:, 0], pv[:, 1]]
-    missing = ~np.isfinite(vn).all(axis=1)
-    if missing.any():
-        # Pixels without a plane fit take the mean of their faces' normals, facing E.
-        tri = mesh.vertices_mm[mesh.faces]
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        acc = np.zeros_like(mesh.vertices_mm)
-        for c in range(3):
-            np.add.at(acc, mesh.faces[:, c], fn)
-        acc = unit(acc)
-        flip = np.einsum("ij,ij->i", acc, eye - mesh.vertices_mm) < 0
-        acc[flip] *= -1
-        vn[missing] = acc[missing]
+    vn = vertex_normals(mesh, gn, eye)
     has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
     vertex_material = index[pv[:, 0], pv[:, 1]]
     vertex_material[~has_normal] = -1
