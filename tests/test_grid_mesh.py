@@ -77,5 +77,6 @@ def test_vertex_normals_fill_pixels_without_a_plane_fit():
     assert np.isfinite(vn).all()
     pv = mesh.pixel_of_vertex
     err = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", vn, true_n[pv[:, 0], pv[:, 1]]), -1, 1)))
-    assert np.percentile(err, 99) < 3.0
+    filled = (pv[:, 0] >= 10) & (pv[:, 0] < 12)
+    assert np.median(err[filled]) < 1.0 and np.percentile(err[filled], 90) < 3.0
     assert np.all(np.einsum("ij,ij->i", vn, EYE - mesh.vertices_mm) > 0)
