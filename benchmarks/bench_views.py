@@ -4,15 +4,19 @@ Measured in a real window (Xvfb + Mesa llvmpipe when there is no display):
 
 * frames while rotating: camera turned 3 degrees, synchronous render, repeated;
 * a pick (``SurfaceView.pick_at``: cell picker with a static cell locator);
-* a lasso selection (``SurfaceView.select_polygon``): *cold* = first after a
-  camera move (includes the depth-buffer snapshot render), *warm* = the release
-  of a drag whose snapshot was taken at the press (what the user waits for);
+* a lasso selection (``SurfaceView.select_polygon``): projection of all
+  vertices, the lasso mask, and one Embree occlusion ray per vertex inside it;
+  *after a rotation* (nothing cached for the new camera), *same view again*
+  (visibility cached), *with 3D overlays shown* (markers, cylinder axes, the
+  light and rays: the ray test ignores them, no render), and a box over the
+  whole window (every vertex a candidate);
+* the one-off build of the mesh's ray caster (done when a selection tool is chosen);
 
 each as milliseconds and as a ratio to a baseline measured in the same run:
 one render of the empty view (same window, no mesh).  The target is a pick and
 a lasso under 100 ms.
 
-Run:  python benchmarks/bench_views.py          (re-runs itself under xvfb-run without a display)
+Run:  nice -n 5 python benchmarks/bench_views.py   (re-runs itself under xvfb-run without a display)
 """
 from __future__ import annotations
 
@@ -96,22 +100,32 @@ def main() -> int:
     assert res is not None and abs(res[0] - 240) <= 1 and abs(res[1] - 320) <= 1, res
     pick = timed(lambda: view.pick_at(*xy), 20)
 
+    t = time.perf_counter()
+    view.prepare_selection()
+    t_caster = time.perf_counter() - t
     lasso = [(200 + 200 * np.cos(a), 300 + 180 * np.sin(a)) for a in np.linspace(0, 2 * np.pi, 120)]
 
-    def after_rotation():
+    def after_rotation(select=lambda: view.select_polygon(lasso)):
         # the user turned the view (a rendered frame), then drags a lasso
         rotate_frame()
         t = time.perf_counter()
-        view.select_polygon(lasso)
+        select()
         return time.perf_counter() - t
 
     lasso_cold = statistics.median(after_rotation() for _ in range(8)) * 1e3
     view.select_polygon(lasso)
     lasso_warm = timed(lambda: view.select_polygon(lasso), 8)
-    # worst case: 3D overlays on screen, so the depth snapshot needs its own mesh-only render
-    view.set_markers(mesh.vertices_mm[[0, 1000]])
-    lasso_overlay = statistics.median(after_rotation() for _ in range(4)) * 1e3
+    w_log, h_log = view.canvas.width(), view.canvas.height()
+    box_all = statistics.median(after_rotation(lambda: view.select_box(0, 0, w_log, h_log)) for _ in range(4)) * 1e3
+    # 3D overlays on screen (they used to need a mesh-only render for a depth snapshot)
+    ends = mesh.vertices_mm[[mesh.vertex_of_pixel[100, 200], mesh.vertex_of_pixel[380, 440]]]
+    view.set_markers(ends)
+    view.set_cylinders([((0.0, 0.0, -620.0), (0, 1, 0), 40.0, 300.0), ((90.0, 0.0, -620.0), (0, 1, 0), 40.0, 300.0)])
+    view.set_light((-131.8, -41.4, -112.8), [((-131.8, -41.4, -112.8), e) for e in ends])
+    lasso_overlay = statistics.median(after_rotation() for _ in range(8)) * 1e3
     view.set_markers([])
+    view.set_cylinders([])
+    view.set_light(None, None)
     selected = int(view.select_polygon(lasso).sum())
 
     n_tri = len(mesh.faces)
@@ -122,13 +136,16 @@ def main() -> int:
     print(f"  frame while rotating                 {rot:7.1f} ms  = {rot / base:6.1f} x baseline  "
           f"({1e3 / rot:.1f} frames/s)")
     print(f"  pick (cell picker + locator)         {pick:7.1f} ms  = {pick / base:6.1f} x baseline")
-    print(f"  lasso after a rotation (depth read + projection + mask) {lasso_cold:6.1f} ms  = "
+    print(f"  ray caster build (once per mesh, at the choice of a selection tool) {t_caster * 1e3:6.0f} ms")
+    print(f"  lasso after a rotation (projection + mask + rays) {lasso_cold:6.1f} ms  = "
           f"{lasso_cold / base:6.1f} x baseline  ({selected} pixels)")
-    print(f"  lasso, same view again (cached snapshot)              {lasso_warm:6.1f} ms  = "
+    print(f"  lasso, same view again (visibility cached)        {lasso_warm:6.1f} ms  = "
           f"{lasso_warm / base:6.1f} x baseline")
-    print(f"  lasso after a rotation with 3D overlays shown (extra render) {lasso_overlay:6.1f} ms  = "
+    print(f"  lasso after a rotation with 3D overlays shown     {lasso_overlay:6.1f} ms  = "
           f"{lasso_overlay / base:6.1f} x baseline")
-    ok = pick < 100 and lasso_cold < 100
+    print(f"  box over the whole window after a rotation        {box_all:6.1f} ms  = "
+          f"{box_all / base:6.1f} x baseline")
+    ok = pick < 100 and lasso_cold < 100 and lasso_overlay < 100
     print(f"  target pick and lasso < 100 ms: {'met' if ok else 'NOT met'}")
     view.close()
     app.processEvents()

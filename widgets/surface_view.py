@@ -18,25 +18,34 @@ Interaction (left button; middle = pan, right / wheel = zoom, always):
              left drag draws a screen shape (a Qt overlay above the GL
              surface, so drawing does not re-render the mesh); on release the
              vertices that are both *inside the shape* (projected with the
-             camera's own matrices) and *visible* (not behind nearer surface
-             in the depth buffer) give ``selectionEdited(delta, op)``, with
-             ``delta`` an ``(H, W)`` mask in scan pixels.  Ctrl at the press or
-             :meth:`set_mode` ``("subtract")`` makes the op ``"subtract"``.
+             camera's own matrices) and *visible* (no surface between them and
+             the camera, by ray casting) give ``selectionEdited(delta, op)``,
+             with ``delta`` an ``(H, W)`` mask in scan pixels.  Ctrl at the
+             press or :meth:`set_mode` ``("subtract")`` makes the op
+             ``"subtract"``.
 
-Screen coordinates: Qt gives logical pixels, VTK and the depth buffer work in
-device pixels; every conversion multiplies by ``devicePixelRatioF()`` (the
-same rounding pyvistaqt uses for its interactor events), so picking and
-selection are right on HiDPI screens.
+Screen coordinates: Qt gives logical pixels, VTK works in device pixels; every
+conversion multiplies by ``devicePixelRatioF()`` (the same rounding pyvistaqt
+uses for its interactor events), so picking and selection are right on HiDPI
+screens.
 
-Visibility test (why it is correct and fast): after a render of the mesh alone
-(3D overlays hidden, so cylinders or rays never hide the surface) the depth
-buffer holds the nearest surface per device pixel.  A vertex is visible when
-its eye distance exceeds the buffer's at its pixel by at most the depth its own
-surface can change over the <= 0.7 px between the vertex and the pixel centre:
-one pixel footprint x (1 + 0.75 tan(angle between its normal and the view ray)),
-the tangent capped at 6.  Surface hidden behind nearer surface is farther by much more.  The
-snapshot (one extra render) is cached for an unchanged camera and window size,
-and is taken at the press of a selection drag, not after the release.
+Visibility test (why it is correct and fast): no render and no depth-buffer
+read.  All vertices are projected (a few ms); only the *candidates* inside the
+screen shape and the view frustum are tested, each by one Embree occlusion ray
+(:class:`reflectlab.core.raycast.RayCaster`, built once per mesh, lazily, and
+cached) along the line of sight: from the camera eye towards the vertex
+(perspective) or along the view direction (parallel projection), starting at
+the near clipping plane, so surface clipped away in front hides nothing.  A
+vertex is visible when nothing is hit before ``tol`` short of it, ``tol = max(0.2 %
+of its distance, 2 x its grid pitch)`` (pitch: its shortest edge): its
+own neighbouring triangles, which at grazing angles or on range noise can
+cross the line of sight within a pitch or two, never hide it, while surface
+hidden behind other surface is farther by much more.  The test uses the mesh
+only, so 3D overlays (markers, cylinders, rays, the light) never hide the
+surface.  Results are cached per camera and window size: a second selection
+in the same view casts only rays for vertices not tested yet.  The ray caster
+is built when a selection tool is chosen (:meth:`set_tool`), or at the first
+selection (:meth:`prepare_selection`).
 """
 from __future__ import annotations
 
@@ -52,11 +61,10 @@ from PySide6.QtCore import QEvent, QObject, QPointF, Qt, Signal
 from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
-from vtkmodules.util.numpy_support import vtk_to_numpy
-from vtkmodules.vtkCommonCore import vtkFloatArray
 from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
 from vtkmodules.vtkRenderingCore import vtkCellPicker
 
+from reflectlab.core.raycast import RayCaster
 from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
 
 from .overlay_colors import (AXIS_COLOR, CLASS_COLORS, CLASS_NAMES, LIGHT_COLOR, MARKER_COLOR, REGION_COLOR,
@@ -67,6 +75,10 @@ MODES = ("add", "subtract")
 CLICK_SLOP_PX = 4
 BACKGROUND = (0.12, 0.12, 0.14)
 _OVERLAY_NAMES = ("markers", "cylinders", "cylinder_axes", "light", "rays")
+#: Visibility tolerance: a vertex is hidden only by surface nearer than
+#: max(VIS_REL_TOL x its distance, VIS_PITCHES x its grid pitch) in front of it.
+VIS_REL_TOL = 0.002
+VIS_PITCHES = 2.0
 
 
 def _rgb01(rgb) -> Tuple[float, float, float]:
@@ -83,6 +95,27 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
             n[:, c] += np.bincount(faces[:, k], weights=fn[:, c], minlength=len(vertices))
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+
+def vertex_pitch_mm(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) grid pitch at each vertex (mm): its shortest edge, capped at 2 x the mesh's median.
+
+    The shortest edge, because at grazing surface a grid triangle is stretched
+    along the line of sight only; its other edge still has the scan's lateral
+    spacing.  Vertices in no face get the median.
+    """
+    n = len(vertices)
+    if len(faces) == 0:
+        return np.zeros(n)
+    pitch = np.full(n, np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        length = np.linalg.norm(vertices[faces[:, a]] - vertices[faces[:, b]], axis=1)
+        np.minimum.at(pitch, faces[:, a], length)
+        np.minimum.at(pitch, faces[:, b], length)
+    used = np.isfinite(pitch)
+    median = float(np.median(pitch[used]))
+    pitch[~used] = median
+    return np.minimum(pitch, 2.0 * median)
 
 
 class _StrokeOverlay(QWidget):
@@ -163,8 +196,6 @@ class SurfaceView(QWidget):
         lay.addWidget(self._plotter)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
-        self._last_frame_key = None
-        self._plotter.renderer.AddObserver("EndEvent", self._on_frame_rendered)
 
         self._picker = vtkCellPicker()
         self._picker.SetTolerance(0.0005)
@@ -192,8 +223,11 @@ class SurfaceView(QWidget):
         self._selecting = False
         self._press_pos: Optional[QPointF] = None
         self._drag_op = "add"
-        self._snapshot = None
-        self._snapshot_key = None
+        self._caster: Optional[RayCaster] = None
+        self._pitch: Optional[np.ndarray] = None
+        self._vertices_t: Optional[np.ndarray] = None   # (3, N) copy for fast projection
+        self._proj = None           # (key, xi, row, in_view) of every vertex for one camera
+        self._vis = None            # (key, int8 state per vertex: -1 untested, 0 hidden, 1 visible)
         self._closed = False
 
     # -- mesh and overlays ------------------------------------------------------
@@ -260,6 +294,10 @@ class SurfaceView(QWidget):
             lighting=self._shaded, ambient=0.45 if self._shaded else 1.0, diffuse=0.55 if self._shaded else 0.0,
             specular=0.0, pickable=True, render=False)
         self._actor.GetProperty().SetInterpolationToGouraud()
+        self._pitch = vertex_pitch_mm(v, f)
+        self._vertices_t = np.ascontiguousarray(v.T)
+        self._caster = None
+        self._proj = self._vis = None
         self._locator = vtkStaticCellLocator()
         # add_mesh renders a copy of `poly`: the picker only uses a locator built on the mapper's own input.
         mapper = self._actor.GetMapper()
@@ -270,7 +308,6 @@ class SurfaceView(QWidget):
         self._picker.AddLocator(self._locator)
         self._picker.InitializePickList()
         self._picker.AddPickList(self._actor)
-        self._snapshot = None
         self._update_colors(render=False)
         if reset_camera:
             self.reset_camera(render=False)
@@ -287,7 +324,7 @@ class SurfaceView(QWidget):
         self._poly = self._actor = self._vertices = self._faces = self._base_rgb = self._pov = None
         self._shape = None
         self._region = self._classes = None
-        self._snapshot = None
+        self._caster = self._pitch = self._vertices_t = self._proj = self._vis = None
         self._render()
 
     def set_region(self, mask: Optional[np.ndarray]) -> None:
@@ -456,6 +493,8 @@ class SurfaceView(QWidget):
         self._overlay.cursor = None
         self._overlay.update()
         self._plotter.setCursor(Qt.CursorShape.ArrowCursor if tool == "none" else Qt.CursorShape.CrossCursor)
+        if tool in ("box", "lasso", "brush"):
+            self.prepare_selection()
 
     def tool(self) -> str:
         return self._tool
@@ -505,14 +544,33 @@ class SurfaceView(QWidget):
         return np.array(self._picker.GetPickPosition())
 
     def visible_vertices(self) -> np.ndarray:
-        """(N,) bool: vertices in the window and not hidden behind nearer surface (see module docstring)."""
-        return self._visibility()[2].copy()
+        """(N,) bool: vertices in the view and not hidden behind nearer surface (see module docstring).
+
+        Casts a ray for every vertex in the view not tested yet with this camera.
+        """
+        if self._poly is None:
+            return np.zeros(0, dtype=bool)
+        _, _, in_view = self._projection()
+        out = np.zeros(len(in_view), dtype=bool)
+        idx = np.flatnonzero(in_view)
+        out[idx] = self._visible(idx)
+        return out
 
     def project_vertices(self) -> Tuple[np.ndarray, np.ndarray]:
         """Logical widget coordinates ``(x, y)`` of every vertex with the current camera, (N,) each."""
-        xi, row, _ = self._visibility()
+        if self._poly is None:
+            return np.zeros(0), np.zeros(0)
+        xi, row, _ = self._projection()
         dpr = self._plotter.devicePixelRatioF()
         return xi / dpr, row / dpr
+
+    def prepare_selection(self) -> None:
+        """Build the mesh's ray caster now (else the first selection does; about 1 s for 600k triangles).
+
+        Called by :meth:`set_tool` for the selection tools and at the press of a
+        selection drag; a no-op when it is built or there is no mesh.
+        """
+        self._ray_caster()
 
     def world_to_widget(self, points_mm) -> np.ndarray:
         """(K, 2) logical widget coordinates of world points (mm) with the current camera."""
@@ -560,10 +618,7 @@ class SurfaceView(QWidget):
         self._picker.InitializePickList()
         self._picker.RemoveAllLocators()
         self._locator = None
-        self._snapshot = None
-        self._last_frame_key = None
-        with contextlib.suppress(Exception):
-            self._plotter.renderer.RemoveObservers("EndEvent")
+        self._caster = self._proj = self._vis = None
         self._plotter.render_timer.stop()
         self._plotter.close()
 
@@ -626,24 +681,32 @@ class SurfaceView(QWidget):
         return mat, w_px, h_px
 
     @staticmethod
-    def _project(pts, mat, w_px, h_px):
-        """Device-pixel index coordinates (x, row from top), NDC depth and clip w of points."""
-        # Broadcast columns instead of a BLAS matmul: as fast, and no thread pool
-        # contending with the GUI on a loaded machine.
-        hom = pts[:, 0:1] * mat[:, 0] + pts[:, 1:2] * mat[:, 1] + pts[:, 2:3] * mat[:, 2] + mat[:, 3]
-        w = hom[:, 3]
+    def _project(pts, mat, w_px, h_px, pts_t=None):
+        """Device-pixel index coordinates (x, row from top), NDC depth and clip w of points.
+
+        ``pts_t``: the same points as a contiguous (3, N) array, if the caller keeps one.
+        """
+        # In-place row operations on the transposed points instead of a BLAS
+        # matmul: 4x faster than broadcasting (N, 4) temporaries, and no BLAS
+        # thread pool contending with the GUI on a loaded machine.
+        pt = np.ascontiguousarray(np.asarray(pts, dtype=np.float64).T) if pts_t is None else pts_t
+        n = pt.shape[1]
+        hom = np.empty((4, n))
+        tmp = np.empty(n)
+        for r in range(4):
+            np.multiply(pt[0], mat[r, 0], out=hom[r])
+            for c in (1, 2):
+                np.multiply(pt[c], mat[r, c], out=tmp)
+                hom[r] += tmp
+            hom[r] += mat[r, 3]
+        w = hom[3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            ndc = hom[:, :3] / w[:, None]
+            np.divide(hom[:3], w, out=hom[:3])
         # VTK display coordinates are continuous with pixel i covering [i, i+1);
         # index units put pixel centres on integers, rows counted from the top.
-        xi = (ndc[:, 0] + 1.0) * 0.5 * w_px - 0.5
-        row = h_px - (ndc[:, 1] + 1.0) * 0.5 * h_px - 0.5
-        return xi, row, ndc[:, 2], w
-
-    def _on_frame_rendered(self, *_args) -> None:
-        overlays = any(a is not None and a.GetVisibility()
-                       for a in (self._plotter.renderer.actors.get(n) for n in _OVERLAY_NAMES))
-        self._last_frame_key = None if (overlays or self._poly is None) else self._camera_key()
+        xi = (hom[0] + 1.0) * (0.5 * w_px) - 0.5
+        row = (h_px - 0.5) - (hom[1] + 1.0) * (0.5 * h_px)
+        return xi, row, hom[2], w
 
     def _camera_key(self):
         cam = self._plotter.camera
@@ -651,73 +714,74 @@ class SurfaceView(QWidget):
                 cam.GetViewAngle(), cam.GetParallelProjection(), cam.GetParallelScale(), cam.GetClippingRange(),
                 id(self._poly))
 
-    def _visibility(self):
-        """(xi, row, visible) of all vertices; renders the mesh alone once per camera."""
-        if self._poly is None:
-            z = np.zeros(0)
-            return z, z, z.astype(bool)
+    def _projection(self):
+        """(xi, row, in_view) of every vertex: device-pixel position and whether it is drawn in the window.
+
+        Cached per camera; ``in_view``: in front of the camera, inside the
+        window and between the clipping planes.
+        """
         key = self._camera_key()
-        if self._snapshot is not None and self._snapshot_key == key:
-            return self._snapshot
-        hidden = []
-        for name in _OVERLAY_NAMES:
-            actor = self._plotter.renderer.actors.get(name)
-            if actor is not None and actor.GetVisibility():
-                actor.SetVisibility(False)
-                hidden.append(actor)
-        # The last frame's depth buffer is the mesh alone if it was rendered with
-        # this camera and without 3D overlays: then no extra render is needed.
-        reuse = not hidden and self._last_frame_key == key
-        try:
-            if not reuse:
-                self._plotter._render()        # synchronous; sets the clipping range used below
-            mat, w_px, h_px = self._composite_matrix()
-            cam = self._plotter.camera
-            p = cam.GetProjectionTransformMatrix(w_px / max(h_px, 1), -1, 1)
-            p22, p23, p32 = p.GetElement(2, 2), p.GetElement(2, 3), p.GetElement(3, 2)
-            rw = self._plotter.render_window
-            rw.MakeCurrent()
-            buf = vtkFloatArray()
-            rw.GetZbufferData(0, 0, w_px - 1, h_px - 1, buf)
-            zbuf = vtk_to_numpy(buf).reshape(h_px, w_px)[::-1].astype(np.float32)   # rows from the top
-        finally:
-            for actor in hidden:
-                actor.SetVisibility(True)
-            if hidden:
-                self._plotter._render()
-        xi, row, zn, w = self._project(self._vertices, mat, w_px, h_px)
-        ci = np.rint(xi).astype(np.int64)
-        ri = np.rint(row).astype(np.int64)
-        inside = (w > 0) & (ci >= 0) & (ci < w_px) & (ri >= 0) & (ri < h_px) & np.isfinite(zn)
-        zb = np.ones(len(xi), dtype=np.float64)
-        zb[inside] = zbuf[ri[inside], ci[inside]]
-        ndc_buf = 2.0 * zb - 1.0
+        if self._proj is not None and self._proj[0] == key:
+            return self._proj[1:]
+        mat, w_px, h_px = self._composite_matrix()
+        xi, row, zn, w = self._project(self._vertices, mat, w_px, h_px, self._vertices_t)
+        with np.errstate(invalid="ignore"):
+            in_view = ((w > 0) & (xi > -0.5) & (xi < w_px - 0.5) & (row > -0.5) & (row < h_px - 0.5)
+                       & (zn >= -1.0) & (zn <= 1.0))
+        self._proj = (key, xi, row, in_view)
+        return xi, row, in_view
+
+    def _ray_caster(self) -> Optional[RayCaster]:
+        """The mesh's Embree ray caster, built at the first need (None without triangles)."""
+        if self._caster is None and self._faces is not None and len(self._faces):
+            caster = RayCaster(self._vertices, self._faces)
+            # Embree builds its BVH at the first query: do it now, not in the first selection.
+            c = caster.centre_mm
+            caster.occluded(c[None] + [0.0, 0.0, caster.extent_mm], c[None] + [0.0, 0.0, caster.extent_mm + 1.0])
+            self._caster = caster
+        return self._caster
+
+    def _visible(self, idx: np.ndarray) -> np.ndarray:
+        """(len(idx),) bool visibility of the vertices ``idx`` (in the view) with the current camera."""
+        key = self._camera_key()
+        if self._vis is None or self._vis[0] != key:
+            self._vis = (key, np.full(len(self._vertices), -1, dtype=np.int8))
+        state = self._vis[1]
+        todo = idx[state[idx] < 0]
+        if todo.size:
+            state[todo] = self._cast_visibility(todo)
+        return state[idx] == 1
+
+    def _cast_visibility(self, idx: np.ndarray) -> np.ndarray:
+        """Occlusion rays along the lines of sight of vertices ``idx`` (see the module docstring)."""
+        caster = self._ray_caster()
+        vis = np.ones(len(idx), dtype=bool)
+        if caster is None:
+            return vis
+        cam = self._plotter.camera
         eye = np.array(cam.GetPosition())
-        if p32 != 0:
-            rays = self._vertices - eye
-            rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-12)
+        dop = np.array(cam.GetDirectionOfProjection())
+        near = float(cam.GetClippingRange()[0])
+        p = self._vertices[idx]
+        # (einsum, not BLAS: no thread pool contending with the GUI)
+        if cam.GetParallelProjection():
+            sight = np.broadcast_to(dop, p.shape)          # from the viewer towards the vertex
+            depth = np.einsum("ij,j->i", p - eye, dop)
+            reach = depth - near                           # from the near plane to the vertex
         else:
-            rays = np.broadcast_to(np.array(cam.GetDirectionOfProjection()), self._vertices.shape)
-        cos_view = np.abs(np.einsum("ij,ij->i", self._normals, rays))
-        tan_view = np.sqrt(np.clip(1.0 - cos_view ** 2, 0.0, 1.0)) / np.maximum(cos_view, 0.1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            if p32 != 0:   # perspective: z_ndc = (p22 z_e + p23) / (-z_e)
-                d_vert = p23 / (zn + p22)
-                d_buf = p23 / (ndc_buf + p22)
-                footprint = d_vert * 2.0 * np.tan(np.radians(cam.GetViewAngle()) / 2.0) / h_px
-            else:          # parallel: z_ndc = p22 z_e + p23
-                d_vert = -(zn - p23) / p22
-                d_buf = -(ndc_buf - p23) / p22
-                footprint = np.full(len(xi), 2.0 * cam.GetParallelScale() / h_px)
-        # The buffer holds the surface at the pixel centre, the vertex lies up to
-        # 0.7 px off it: on its own surface the depth differs by about
-        # 0.7 footprint x tan(angle between normal and view ray).  The cap keeps
-        # grazing folds from passing surface hidden by several mm.
-        tol = footprint * (1.0 + 0.75 * np.minimum(tan_view, 6.0)) + 1e-4 * np.abs(d_vert)
-        visible = inside & (d_vert <= d_buf + tol)
-        self._snapshot = (xi, row, visible)
-        self._snapshot_key = self._camera_key()
-        return self._snapshot
+            sight = p - eye
+            depth = np.sqrt(np.einsum("ij,ij->i", sight, sight))
+            sight /= np.maximum(depth, 1e-12)[:, None]
+            reach = depth - near / np.maximum(np.einsum("ij,j->i", sight, dop), 1e-6)
+        tol = np.maximum(VIS_REL_TOL * np.abs(depth), VIS_PITCHES * self._pitch[idx])
+        live = reach > tol + 3.0 * caster.epsilon_mm
+        if not live.all():
+            p, sight, tol, reach = p[live], sight[live], tol[live], reach[live]
+        if len(p):
+            origins = p - tol[:, None] * sight
+            targets = p - reach[:, None] * sight
+            vis[live] = ~caster.occluded(origins, targets)
+        return vis
 
     def _screen_mask(self, kind: str, pts_logical: np.ndarray) -> Optional[np.ndarray]:
         w_px, h_px = self._window_size()
@@ -735,13 +799,18 @@ class SurfaceView(QWidget):
             raise ValueError(f"unknown selection op {op!r}: use add or subtract")
         if self._poly is None:
             return np.zeros((0, 0), dtype=bool)
-        xi, row, visible = self._visibility()
+        xi, row, in_view = self._projection()
         screen = self._screen_mask(kind, pts_logical)
-        h_px, w_px = screen.shape
-        idx = np.flatnonzero(visible)
-        ci = np.rint(xi[idx]).astype(np.int64)
-        ri = np.rint(row[idx]).astype(np.int64)
-        sel = idx[screen[ri, ci]]
+        # only the vertices in the shape's bounding box, then the mask itself
+        rows, cols = np.flatnonzero(screen.any(axis=1)), np.flatnonzero(screen.any(axis=0))
+        if rows.size == 0:
+            return np.zeros(self._shape, dtype=bool)
+        box = in_view & (xi > cols[0] - 0.5) & (xi < cols[-1] + 0.5) & (row > rows[0] - 0.5) & (row < rows[-1] + 0.5)
+        idx = np.flatnonzero(box)
+        ci = np.clip(np.rint(xi[idx]).astype(np.int64), 0, screen.shape[1] - 1)
+        ri = np.clip(np.rint(row[idx]).astype(np.int64), 0, screen.shape[0] - 1)
+        cand = idx[screen[ri, ci]]
+        sel = cand[self._visible(cand)]
         delta = np.zeros(self._shape, dtype=bool)
         delta[self._pov[sel, 0], self._pov[sel, 1]] = True
         if sel.size:
@@ -777,8 +846,9 @@ class SurfaceView(QWidget):
                 self._overlay.setGeometry(self._plotter.rect())
                 self._overlay.raise_()
                 self._overlay.update()
-                # Take the depth snapshot now, while the user drags, not after the release.
-                self._visibility()
+                # Build the ray caster and project now, while the user drags, not after the release.
+                self.prepare_selection()
+                self._projection()
                 return True
             if self._tool == "pick":
                 self._press_pos = QPointF(pos)

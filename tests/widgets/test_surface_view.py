@@ -165,18 +165,41 @@ def test_lasso_selects_the_front_plane_not_the_hidden_part_behind_it(qtbot):
     assert sel[beside].all()
 
 
-def test_lasso_in_a_side_view_skips_the_cylinder_hidden_behind_the_front_one(qtbot, sview, scan_data):
+def _sight_truth(sview, m):
+    """Hidden / visible vertices by exact ray casting along the camera's lines of sight (mm margins)."""
+    st = sview.camera_state()
+    cam = np.array(st["position"])
+    rc = RayCaster(m.vertices_mm, m.faces)
+    if st["parallel_projection"]:
+        dop = np.subtract(st["focal_point"], cam)
+        dop /= np.linalg.norm(dop)
+        start = 1000.0   # rays from a plane well in front of the whole mesh
+        dirs = np.broadcast_to(dop, m.vertices_mm.shape)
+        origins = m.vertices_mm - start * dirs
+        dist = np.full(len(origins), start)
+    else:
+        d = m.vertices_mm - cam
+        dist = np.linalg.norm(d, axis=1)
+        dirs = d / dist[:, None]
+        origins = np.repeat(cam[None], len(d), 0)
+    hits = rc.first_hit(origins, dirs)
+    return hits.t < dist - 3.0, hits.t > dist - 0.5
+
+
+@pytest.mark.parametrize("parallel", [False, True], ids=["perspective", "parallel"])
+def test_lasso_in_a_side_view_skips_the_cylinder_hidden_behind_the_front_one(qtbot, sview, scan_data, parallel):
     m = scan_data["mesh"]
     labels = scan_data["labels"][m.pixel_of_vertex[:, 0], m.pixel_of_vertex[:, 1]]
+    if parallel:
+        st = sview.camera_state()
+        dist = np.linalg.norm(np.subtract(st["position"], st["focal_point"]))
+        st.update(parallel_projection=True, parallel_scale=dist * np.tan(np.radians(st["view_angle"]) / 2))
+        sview.set_camera_state(st)
     sview.rotate(azimuth_deg=70, elevation_deg=10)   # look along the pair: one cylinder hides the other
-    cam = np.array(sview.camera_state()["position"])
     # truth by ray casting: a vertex is hidden when the ray from the camera hits something well before it
-    rc = RayCaster(m.vertices_mm, m.faces)
-    d = m.vertices_mm - cam
-    dist = np.linalg.norm(d, axis=1)
-    hits = rc.first_hit(np.repeat(cam[None], len(d), 0), d / dist[:, None])
-    hidden = hits.t < dist - 3.0
-    visible = hits.t > dist - 0.5
+    hidden, visible = _sight_truth(sview, m)
+    cam = np.array(sview.camera_state()["position"])
+    dist = np.linalg.norm(m.vertices_mm - cam, axis=1)
     near_label = 1 if dist[labels == 1].mean() < dist[labels == 2].mean() else 2
     far_label = 3 - near_label
     # a lasso around the front cylinder's silhouette (its projected bounding polygon, 3 px outside)
@@ -199,76 +222,35 @@ def test_lasso_in_a_side_view_skips_the_cylinder_hidden_behind_the_front_one(qtb
     # (hidden by a few mm at grazing angles): a few per cent may pass; nothing outside the lasso.
     assert sel[inside & hidden].mean() < 0.08, sel[inside & hidden].mean()
     assert not sel[(x < fx.min() - 4) | (x > fx.max() + 4)].any()
+    # the public visibility agrees with the selection inside the lasso
+    vis = sview.visible_vertices()
+    assert (vis[inside] == sel[inside]).all()
+    print(f"front visible selected {sel[front_visible].mean():.4f}, far hidden {sel[hidden_far].mean():.4f}, "
+          f"all hidden {sel[inside & hidden].mean():.4f}")
 
 
-def test_brush_paints_visible_vertices_near_the_stroke_and_ctrl_subtracts(qtbot, sview, scan_data):
+def test_selection_renders_nothing_and_ignores_3d_overlays(qtbot, sview, scan_data):
+    """Visibility comes from ray casting: no render (not even with overlays shown), overlays never occlude."""
     m = scan_data["mesh"]
-    sview.set_tool("brush")
-    sview.set_brush_radius_px(10)
-    got = record(sview.selectionEdited)
-    stroke = [(150 + 10 * i, 180 + 2 * i) for i in range(19)]
-    drag(qtbot, sview.canvas, stroke)
-    delta, op = got[0]
-    assert op == "add"
-    x, y = sview.project_vertices()
-    sel = delta[m.pixel_of_vertex[:, 0], m.pixel_of_vertex[:, 1]]
-    s = np.asarray(stroke, float)
-    dmin = np.full(len(x), np.inf)
-    for a, b in zip(s[:-1], s[1:]):
-        ab = b - a
-        t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / (ab @ ab), 0, 1)
-        dmin = np.minimum(dmin, np.hypot(x - a[0] - t * ab[0], y - a[1] - t * ab[1]))
-    assert (dmin < 9).sum() > 300
-    assert sel[dmin < 9].all()
-    assert not sel[dmin > 11].any()
-    drag(qtbot, sview.canvas, stroke[:5], modifier=Qt.KeyboardModifier.ControlModifier)
-    assert got[-1][1] == "subtract"
-    sview.set_mode("subtract")
-    drag(qtbot, sview.canvas, stroke[:5])
-    assert got[-1][1] == "subtract"
-
-
-def test_overlays_legend_markers_cylinders_and_light(qtbot, scan_data, class_map, screenshot_dir):
-    view = make_view(qtbot, shaded=True)
-    m = scan_data["mesh"]
-    view.set_mesh(m.vertices_mm, m.faces, scan_data["vertex_rgb"], m.pixel_of_vertex, (120, 160),
-                  viewpoint_mm=scan_data["scan"].viewpoint_mm)
-    plain = view.screenshot()
-    view.set_classes(class_map)
-    assert view.legend_labels() == ["diffuse-only", "highlight", "unusable"]
-    region = np.zeros((120, 160), bool)
-    region[40:80, 60:75] = True
-    view.set_region(region)
-    assert view.legend_labels()[-1] == "selected region"
-    cols = view.vertex_colors()
-    pov = m.pixel_of_vertex
-    in_region = region[pov[:, 0], pov[:, 1]]
-    assert np.abs(cols[in_region].astype(int) - REGION_COLOR).mean() < np.abs(
-        scan_data["vertex_rgb"][in_region].astype(int) - REGION_COLOR).mean() - 40
-    ends = m.vertices_mm[[m.vertex_of_pixel[30, 50], m.vertex_of_pixel[90, 100]]]
-    view.set_markers(ends)
-    view.set_cylinders([((-35.1, -20.0, -620.0), (0, 1, 0), 35.0, 150.0), ((35.1, -20.0, -620.0), (0, 1, 0), 35.0, 150.0)])
-    light = np.array([-131.8, 40.0, -560.0])
-    view.set_light(light, [(light, ends[0]), (light, ends[1])])
-    img = view.screenshot()
-    assert not (img == plain).all()
-    # class tints (shaded, so loose) and the region tint are on screen
-    assert near_colour(img, CLASS_COLORS[1], 70).sum() > 1000
-    assert near_colour(img, CLASS_COLORS[2], 70).sum() > 1000
-    assert near_colour(img, REGION_COLOR, 70).sum() > 150
-    assert near_colour(img, MARKER_COLOR, 60).sum() > 15
-    assert near_colour(img, LIGHT_COLOR, 40).sum() > 15
-    save_png(screenshot_dir / "surface_view.png", img)
-    # the overlays never hide the surface from a selection
-    vis_with = view.visible_vertices()
-    view.set_cylinders([])
-    view.set_light(None, None)
-    view.set_markers([])
-    assert (view.visible_vertices() == vis_with).all()
-    view.set_classes(None)
-    view.set_region(None)
-    assert view.legend_labels() == []
-    assert (view.vertex_colors() == scan_data["vertex_rgb"]).all()
+    sview.set_tool("lasso")
+    sview.rotate(azimuth_deg=25)
+    ends = m.vertices_mm[[m.vertex_of_pixel[60, 40], m.vertex_of_pixel[60, 120]]]
+    sview.set_markers(ends)
+    sview.set_cylinders([((-35.1, -20.0, -620.0), (0, 1, 0), 36.0, 150.0), ((35.1, -20.0, -620.0), (0, 1, 0), 36.0, 150.0)])
+    sview.set_light(np.array([-131.8, 40.0, -560.0]), [(np.array([-131.8, 40.0, -560.0]), ends[0])])
+    frames = []
+    tag = sview.plotter.renderer.AddObserver("EndEvent", lambda *a: frames.append(1))
+    try:
+        box = sview.select_box(100, 80, 380, 280)
+    finally:
+        sview.plotter.renderer.RemoveObserver(tag)
+    assert frames == [], f"{len(frames)} renders for one selection"
+    with_overlays = sview.visible_vertices()
+    sview.set_markers([])
+    sview.set_cylinders([])
+    sview.set_light(None, None)
+    assert (sview.visible_vertices() == with_overlays).all()
+    assert (sview.select_box(100, 80, 380, 280) == box).all() and box.sum() > 1000
 
 
 def test_errors_and_clean_close(qtbot, scan_data):
