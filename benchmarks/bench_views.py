@@ -3,6 +3,9 @@
 Measured in a real window (Xvfb + Mesa llvmpipe when there is no display):
 
 * frames while rotating: camera turned 3 degrees, synchronous render, repeated;
+  once with the full mesh (what a still frame costs) and once inside an
+  interaction (the interactor style's StartInteractionEvent .. EndInteractionEvent,
+  as a trackball drag sends them), where the view draws its decimated mesh;
 * a pick (``SurfaceView.pick_at``: cell picker with a static cell locator);
 * a lasso selection (``SurfaceView.select_polygon``): projection of all
   vertices, the lasso mask, and one Embree occlusion ray per vertex inside it;
@@ -13,8 +16,8 @@ Measured in a real window (Xvfb + Mesa llvmpipe when there is no display):
 * the one-off build of the mesh's ray caster (done when a selection tool is chosen);
 
 each as milliseconds and as a ratio to a baseline measured in the same run:
-one render of the empty view (same window, no mesh).  The target is a pick and
-a lasso under 100 ms.
+one render of the empty view (same window, no mesh).  The targets: a pick and
+a lasso under 100 ms, rotation at 10 frames/s or more.
 
 Run:  nice -n 5 python benchmarks/bench_views.py   (re-runs itself under xvfb-run without a display)
 """
@@ -92,6 +95,12 @@ def main() -> int:
         frame()
 
     rot = timed(rotate_frame, 30)
+    style = view.plotter.iren.interactor.GetInteractorStyle()
+    style.InvokeEvent("StartInteractionEvent")
+    assert view.interaction_lod_shown()
+    rot_lod = timed(rotate_frame, 30)
+    style.InvokeEvent("EndInteractionEvent")
+    assert not view.interaction_lod_shown()
     view.reset_camera()
     frame()
 
@@ -133,8 +142,10 @@ def main() -> int:
           f"window {rw.GetSize()[0]}x{rw.GetSize()[1]}, GL: {rw.ReportCapabilities().splitlines()[1].strip()}")
     print(f"  mesh_from_grid {t_mesh * 1e3:.0f} ms, set_mesh + first frame {t_set * 1e3:.0f} ms")
     print(f"  baseline: empty-view frame           {base:7.1f} ms")
-    print(f"  frame while rotating                 {rot:7.1f} ms  = {rot / base:6.1f} x baseline  "
+    print(f"  frame while rotating, full mesh      {rot:7.1f} ms  = {rot / base:6.1f} x baseline  "
           f"({1e3 / rot:.1f} frames/s)")
+    print(f"  frame while rotating, interaction mesh ({view.interaction_face_count()} triangles) {rot_lod:6.1f} ms  = "
+          f"{rot_lod / base:6.1f} x baseline  ({1e3 / rot_lod:.1f} frames/s)")
     print(f"  pick (cell picker + locator)         {pick:7.1f} ms  = {pick / base:6.1f} x baseline")
     print(f"  ray caster build (once per mesh, at the choice of a selection tool) {t_caster * 1e3:6.0f} ms")
     print(f"  lasso after a rotation (projection + mask + rays) {lasso_cold:6.1f} ms  = "
@@ -146,7 +157,8 @@ def main() -> int:
     print(f"  box over the whole window after a rotation        {box_all:6.1f} ms  = "
           f"{box_all / base:6.1f} x baseline")
     ok = pick < 100 and lasso_cold < 100 and lasso_overlay < 100
-    print(f"  target pick and lasso < 100 ms: {'met' if ok else 'NOT met'}")
+    print(f"  target pick and lasso < 100 ms: {'met' if ok else 'NOT met'}; "
+          f"rotation >= 10 frames/s: {'met' if rot_lod <= 100 else 'NOT met'}")
     view.close()
     app.processEvents()
     return 0

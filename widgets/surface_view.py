@@ -46,6 +46,15 @@ surface.  Results are cached per camera and window size: a second selection
 in the same view casts only rays for vertices not tested yet.  The ray caster
 is built when a selection tool is chosen (:meth:`set_tool`), or at the first
 selection (:meth:`prepare_selection`).
+
+Interaction level of detail: a mesh of more than ``interaction_lod_faces``
+triangles is drawn, while the camera moves (VTK's Start/EndInteractionEvent
+of the interactor style: trackball rotation, pan, zoom), as a grid-subsampled
+copy with at most about ``interaction_lod_faces`` triangles (every k-th row and
+column of the scan grid where the k x k block of grid cells is complete,
+the original triangles elsewhere, so no hole opens); the full mesh is back as
+soon as the interaction ends (for wheel zoom, ``LOD_WHEEL_HOLD_MS`` after the
+last step).  Picking, selection and screenshots always use the full mesh.
 """
 from __future__ import annotations
 
@@ -57,7 +66,7 @@ os.environ.setdefault("QT_API", "pyside6")  # pyvistaqt / qtpy must use PySide6 
 
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import QEvent, QObject, QPointF, Qt, Signal
+from PySide6.QtCore import QEvent, QObject, QPointF, Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
@@ -79,6 +88,10 @@ _OVERLAY_NAMES = ("markers", "cylinders", "cylinder_axes", "light", "rays")
 #: max(VIS_REL_TOL x its distance, VIS_PITCHES x its grid pitch) in front of it.
 VIS_REL_TOL = 0.002
 VIS_PITCHES = 2.0
+#: Meshes with more triangles than this are drawn decimated while the camera moves.
+INTERACTION_LOD_FACES = 100_000
+#: After a wheel zoom step the decimated mesh stays this long (the next step is likely to follow).
+LOD_WHEEL_HOLD_MS = 250
 
 
 def _rgb01(rgb) -> Tuple[float, float, float]:
@@ -116,6 +129,57 @@ def vertex_pitch_mm(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     median = float(np.median(pitch[used]))
     pitch[~used] = median
     return np.minimum(pitch, 2.0 * median)
+
+
+def grid_lod_faces(faces: np.ndarray, pixel_of_vertex: np.ndarray, step: int) -> np.ndarray:
+    """Triangles of a grid mesh subsampled to every ``step``-th row and column.
+
+    A ``step x step`` block of grid cells whose cells all hold their two
+    triangles (and whose corner pixels are vertices) becomes two triangles
+    between its corners, wound like the original ones; every other triangle
+    (at holes, depth jumps, borders, or not between grid neighbours) is kept,
+    so the decimated surface has no holes the full one lacks.
+
+    Parameters
+    ----------
+    faces : (M, 3) int
+    pixel_of_vertex : (N, 2) int, ``[v, u]`` of each vertex
+    step : int >= 2
+
+    Returns
+    -------
+    (K, 3) int64, indices into the same vertices.
+    """
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0 or step < 2:
+        return faces.copy()
+    pv_ = pixel_of_vertex[faces]                                 # (M, 3, 2)
+    lo = pv_.min(axis=1)
+    grid_face = np.all(pv_.max(axis=1) - lo == 1, axis=1)        # a triangle of one grid cell
+    h = int(pixel_of_vertex[:, 0].max()) + 1
+    w = int(pixel_of_vertex[:, 1].max()) + 1
+    cells = np.zeros((h, w), dtype=np.int32)
+    np.add.at(cells, (lo[grid_face, 0], lo[grid_face, 1]), 1)
+    vertex_of_pixel = np.full((h, w), -1, dtype=np.int64)
+    vertex_of_pixel[pixel_of_vertex[:, 0], pixel_of_vertex[:, 1]] = np.arange(len(pixel_of_vertex))
+    bh, bw = (h - 1) // step, (w - 1) // step                   # whole blocks of cells
+    if bh == 0 or bw == 0:
+        return faces.copy()
+    full = (cells[:bh * step, :bw * step] == 2).reshape(bh, step, bw, step).all(axis=(1, 3))
+    ia = vertex_of_pixel[0:bh * step:step, 0:bw * step:step]
+    ib = vertex_of_pixel[0:bh * step:step, step:bw * step + 1:step]
+    ic = vertex_of_pixel[step:bh * step + 1:step, 0:bw * step:step]
+    id_ = vertex_of_pixel[step:bh * step + 1:step, step:bw * step + 1:step]
+    full &= (ia >= 0) & (ib >= 0) & (ic >= 0) & (id_ >= 0)
+    # keep the triangles outside full blocks
+    bv, bu = lo[:, 0] // step, lo[:, 1] // step
+    in_block = grid_face & (bv < bh) & (bu < bw)
+    covered = np.zeros(len(faces), dtype=bool)
+    covered[in_block] = full[bv[in_block], bu[in_block]]
+    # (a, c, b) and (b, c, d): the winding of mesh_from_grid (counter-clockwise seen from the scanner)
+    coarse = np.concatenate([np.stack([ia[full], ic[full], ib[full]], 1),
+                             np.stack([ib[full], ic[full], id_[full]], 1)], 0)
+    return np.concatenate([coarse, faces[~covered]], 0).astype(np.int64)
 
 
 class _StrokeOverlay(QWidget):
@@ -182,7 +246,8 @@ class SurfaceView(QWidget):
     pointPicked = Signal(int, int, object)
     selectionEdited = Signal(object, str)
 
-    def __init__(self, parent: Optional[QWidget] = None, *, shaded: bool = True) -> None:
+    def __init__(self, parent: Optional[QWidget] = None, *, shaded: bool = True,
+                 interaction_lod_faces: int = INTERACTION_LOD_FACES) -> None:
         super().__init__(parent)
         # auto_update=False: no render timer (an always-on timer crashed windows
         # sharing a GL context, pyvistaqt#762); we render when something changes.
@@ -196,6 +261,22 @@ class SurfaceView(QWidget):
         lay.addWidget(self._plotter)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
+
+        # Interaction level of detail: the decimated mesh replaces the full one while the camera moves.
+        self._lod_max_faces = int(interaction_lod_faces)
+        self._lod_actor = None
+        self._lod_poly: Optional[pv.PolyData] = None
+        self._lod_vertex_ids: Optional[np.ndarray] = None
+        self._lod_shown = False
+        self._wheel_step = False
+        self._lod_timer = QTimer(self)
+        self._lod_timer.setObjectName("SurfaceView.lodRestore")
+        self._lod_timer.setSingleShot(True)
+        self._lod_timer.setInterval(LOD_WHEEL_HOLD_MS)
+        self._lod_timer.timeout.connect(self._end_lod)
+        self._style = None
+        self._style_observers: List[int] = []
+        self._watch_interactor_style()
 
         self._picker = vtkCellPicker()
         self._picker.SetTolerance(0.0005)
@@ -298,6 +379,7 @@ class SurfaceView(QWidget):
         self._vertices_t = np.ascontiguousarray(v.T)
         self._caster = None
         self._proj = self._vis = None
+        self._build_lod()
         self._locator = vtkStaticCellLocator()
         # add_mesh renders a copy of `poly`: the picker only uses a locator built on the mapper's own input.
         mapper = self._actor.GetMapper()
@@ -318,10 +400,13 @@ class SurfaceView(QWidget):
 
     def clear(self) -> None:
         """Remove the mesh and every overlay."""
-        for name in ("mesh",) + _OVERLAY_NAMES:
+        for name in ("mesh", "mesh_lod") + _OVERLAY_NAMES:
             self._plotter.remove_actor(name, render=False)
         self._remove_legend()
         self._poly = self._actor = self._vertices = self._faces = self._base_rgb = self._pov = None
+        self._lod_poly = self._lod_actor = self._lod_vertex_ids = None
+        self._lod_shown = False
+        self._lod_timer.stop()
         self._shape = None
         self._region = self._classes = None
         self._caster = self._pitch = self._vertices_t = self._proj = self._vis = None
@@ -348,11 +433,13 @@ class SurfaceView(QWidget):
     def set_shaded(self, shaded: bool) -> None:
         """Shade the mesh with a headlight (True) or show the bare photo colours (False)."""
         self._shaded = bool(shaded)
+        for actor in (self._actor, self._lod_actor):
+            if actor is not None:
+                prop = actor.GetProperty()
+                prop.SetLighting(self._shaded)
+                prop.SetAmbient(0.45 if self._shaded else 1.0)
+                prop.SetDiffuse(0.55 if self._shaded else 0.0)
         if self._actor is not None:
-            prop = self._actor.GetProperty()
-            prop.SetLighting(self._shaded)
-            prop.SetAmbient(0.45 if self._shaded else 1.0)
-            prop.SetDiffuse(0.55 if self._shaded else 0.0)
             self._render()
 
     def marker_radius_mm(self) -> float:
@@ -524,6 +611,7 @@ class SurfaceView(QWidget):
         """Pick at logical widget position ``(x, y)``: ``(v, u, xyz_mm)`` of the nearest vertex, or None."""
         if self._poly is None or self._faces is None or len(self._faces) == 0:
             return None
+        self._end_lod(render=False)   # the picker tests the full mesh's (visible) actor
         dpr = self._plotter.devicePixelRatioF()
         # The same rounding as pyvistaqt's interactor events (VTK's y axis points up).
         dx = round(x * dpr)
@@ -572,6 +660,16 @@ class SurfaceView(QWidget):
         """
         self._ray_caster()
 
+    def interaction_face_count(self) -> int:
+        """Triangles drawn while the camera moves (the full mesh's count when it is not decimated)."""
+        if self._lod_poly is not None:
+            return int(self._lod_poly.n_cells)
+        return 0 if self._faces is None else len(self._faces)
+
+    def interaction_lod_shown(self) -> bool:
+        """Whether the decimated interaction mesh is on screen now (the camera is moving)."""
+        return self._lod_shown
+
     def world_to_widget(self, points_mm) -> np.ndarray:
         """(K, 2) logical widget coordinates of world points (mm) with the current camera."""
         pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
@@ -596,6 +694,7 @@ class SurfaceView(QWidget):
 
     def screenshot(self) -> np.ndarray:
         """(H, W, 3) uint8 image of the render window (the 3D scene, without the Qt selection overlay)."""
+        self._end_lod(render=False)
         self._plotter._render()   # synchronous render (render() may only schedule one)
         img = self._plotter.screenshot(return_img=True, transparent_background=False)
         return np.ascontiguousarray(np.asarray(img)[:, :, :3], dtype=np.uint8)
@@ -614,7 +713,9 @@ class SurfaceView(QWidget):
         if self._closed:
             return
         self._closed = True
+        self._lod_timer.stop()
         self._plotter.removeEventFilter(self)
+        self._unwatch_interactor_style()
         self._picker.InitializePickList()
         self._picker.RemoveAllLocators()
         self._locator = None
@@ -654,6 +755,9 @@ class SurfaceView(QWidget):
         arr = self._poly.point_data["rgb"]
         arr[:] = cols
         self._poly.GetPointData().GetArray("rgb").Modified()
+        if self._lod_poly is not None:
+            self._lod_poly.point_data["rgb"][:] = cols[self._lod_vertex_ids]
+            self._lod_poly.GetPointData().GetArray("rgb").Modified()
         # legend: the classes present and the region
         entries = [(CLASS_NAMES[c], _rgb01(CLASS_COLORS[c])) for c in classes_present(self._classes)]
         if self._region is not None and self._region.any():
@@ -664,6 +768,85 @@ class SurfaceView(QWidget):
                                      size=(0.36, 0.045 * len(entries)), loc="upper right", face="rectangle")
             self._legend_on = True
             self._legend_texts = [e[0] for e in entries]
+        if render:
+            self._render()
+
+    # interaction level of detail ---------------------------------------------------
+    def _build_lod(self) -> None:
+        """The decimated copy drawn while the camera moves (none for a mesh of few triangles)."""
+        self._plotter.remove_actor("mesh_lod", render=False)
+        self._lod_poly = self._lod_actor = self._lod_vertex_ids = None
+        self._lod_shown = False
+        self._lod_timer.stop()
+        n_faces = len(self._faces)
+        if n_faces <= self._lod_max_faces:
+            return
+        step = max(2, int(np.ceil(np.sqrt(n_faces / max(self._lod_max_faces, 1)))))
+        lod_faces = grid_lod_faces(self._faces, self._pov, step)
+        if len(lod_faces) > 0.7 * n_faces:   # not a grid mesh: decimation would gain little
+            return
+        ids, local = np.unique(lod_faces, return_inverse=True)
+        local = local.reshape(-1, 3)
+        cells = np.hstack([np.full((len(local), 1), 3, dtype=np.int64), local]).ravel()
+        poly = pv.PolyData(self._vertices[ids], cells)
+        poly.point_data["Normals"] = self._normals[ids]
+        poly.point_data.active_normals_name = "Normals"
+        poly.point_data["rgb"] = np.asarray(self._poly.point_data["rgb"])[ids]
+        self._lod_poly, self._lod_vertex_ids = poly, ids
+        self._lod_actor = self._plotter.add_mesh(
+            poly, scalars="rgb", rgb=True, name="mesh_lod", show_scalar_bar=False, reset_camera=False,
+            lighting=self._shaded, ambient=0.45 if self._shaded else 1.0, diffuse=0.55 if self._shaded else 0.0,
+            specular=0.0, pickable=False, render=False)
+        self._lod_actor.GetProperty().SetInterpolationToGouraud()
+        self._lod_actor.SetVisibility(False)
+
+    def _watch_interactor_style(self) -> None:
+        """Observe Start/EndInteractionEvent of the current interactor style (pyvista may replace it)."""
+        style = self._plotter.iren.interactor.GetInteractorStyle()
+        if style is self._style:
+            return
+        self._unwatch_interactor_style()
+        self._style = style
+        if style is not None:
+            self._style_observers = [style.AddObserver("StartInteractionEvent", self._on_interaction_start),
+                                     style.AddObserver("EndInteractionEvent", self._on_interaction_end)]
+
+    def _unwatch_interactor_style(self) -> None:
+        if self._style is not None:
+            for tag in self._style_observers:
+                with contextlib.suppress(Exception):
+                    self._style.RemoveObserver(tag)
+        self._style, self._style_observers = None, []
+
+    def _on_interaction_start(self, *_args) -> None:
+        self._lod_timer.stop()
+        if self._lod_actor is None or self._lod_shown or self._closed:
+            return
+        self._actor.SetVisibility(False)
+        self._lod_actor.SetVisibility(True)
+        self._lod_shown = True
+
+    def _on_interaction_end(self, *_args) -> None:
+        if not self._lod_shown:
+            return
+        if self._wheel_step:
+            # a wheel zoom comes in steps: keep the light mesh until they stop
+            self._wheel_step = False
+            self._lod_timer.start()
+            return
+        # The style renders right after this event: that frame shows the full mesh.
+        self._end_lod(render=False)
+
+    def _end_lod(self, render: bool = True) -> None:
+        """Show the full mesh again (after an interaction, or before a pick or screenshot)."""
+        self._lod_timer.stop()
+        if not self._lod_shown:
+            return
+        self._lod_shown = False
+        if self._lod_actor is not None:
+            self._lod_actor.SetVisibility(False)
+        if self._actor is not None:
+            self._actor.SetVisibility(True)
         if render:
             self._render()
 
@@ -832,7 +1015,13 @@ class SurfaceView(QWidget):
             self._overlay.setGeometry(self._plotter.rect())
             return False
         select_tool = self._tool in ("box", "lasso", "brush")
+        if t == QEvent.Type.Wheel:
+            self._watch_interactor_style()
+            self._wheel_step = True   # the interaction the wheel starts ends with this event
+            return False
         if t in (QEvent.Type.MouseButtonPress, QEvent.Type.MouseButtonDblClick):
+            self._watch_interactor_style()
+            self._wheel_step = False
             if ev.button() != Qt.MouseButton.LeftButton:
                 return False
             pos = ev.position()

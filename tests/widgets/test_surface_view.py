@@ -253,6 +253,171 @@ def test_selection_renders_nothing_and_ignores_3d_overlays(qtbot, sview, scan_da
     assert (sview.select_box(100, 80, 380, 280) == box).all() and box.sum() > 1000
 
 
+def test_camera_motion_draws_a_decimated_mesh_and_restores_the_full_one(qtbot, scan_data):
+    m = scan_data["mesh"]
+    view = SurfaceView(shaded=False, interaction_lod_faces=len(m.faces) // 4)
+    view.resize(W, H)
+    qtbot.addWidget(view)
+    view.show()
+    qtbot.waitExposed(view)
+    view.set_mesh(m.vertices_mm, m.faces, scan_data["vertex_rgb"], m.pixel_of_vertex, (120, 160),
+                  viewpoint_mm=scan_data["scan"].viewpoint_mm)
+    n_lod = view.interaction_face_count()
+    assert n_lod < 0.35 * len(m.faces), (n_lod, len(m.faces))
+    full_shot = view.screenshot()
+    region = np.zeros((120, 160), bool)
+    region[40:80, 60:75] = True
+    view.set_region(region)     # colours follow into the decimated mesh
+    shown = []                  # which mesh each frame drew
+    tag = view.plotter.renderer.AddObserver(
+        "StartEvent", lambda *a: shown.append(view.plotter.renderer.actors["mesh_lod"].GetVisibility()))
+    pts = [QPoint(240, 180), QPoint(255, 181), QPoint(270, 183), QPoint(285, 185)]
+    qtbot.mousePress(view.canvas, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, pts[0])
+    assert view.interaction_lod_shown()
+    for p in pts[1:]:
+        qtbot.mouseMove(view.canvas, p)
+    qtbot.mouseRelease(view.canvas, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, pts[-1])
+    qtbot.wait(50)
+    view.plotter.renderer.RemoveObserver(tag)
+    assert not view.interaction_lod_shown()
+    assert 1 in shown, "no frame drew the decimated mesh while rotating"
+    assert shown[-1] == 0, "the last frame after the rotation is not the full mesh"
+    assert view.plotter.renderer.actors["mesh"].GetVisibility()
+    # the decimated mesh covers the same surface as the full one (no holes), in the same colours
+    lod = view._lod_poly
+    assert (np.asarray(lod.point_data["rgb"]) == view.vertex_colors()[view._lod_vertex_ids]).all()
+    view.set_region(None)
+    view.set_camera_state(view.camera_state())   # a render of the full mesh
+    view._on_interaction_start()
+    view.plotter._render()
+    lod_shot = view.plotter.screenshot(return_img=True, transparent_background=False)[:, :, :3]
+    view._end_lod()
+    assert abs(background_fraction(lod_shot) - background_fraction(full_shot)) < 0.01
+    # picking and selection use the full mesh, also straight after a wheel zoom (decimated mesh still shown)
+    # a wheel zoom keeps the decimated mesh until the steps stop, then draws the full one
+    from PySide6.QtCore import QPointF
+    from PySide6.QtGui import QWheelEvent
+    from PySide6.QtWidgets import QApplication
+
+    dist0 = np.linalg.norm(np.subtract(view.camera_state()["position"], view.camera_state()["focal_point"]))
+    at = QPointF(240, 180)
+    ev = QWheelEvent(at, view.canvas.mapToGlobal(at), QPoint(0, 0), QPoint(0, 120), Qt.MouseButton.NoButton,
+                     Qt.KeyboardModifier.NoModifier, Qt.ScrollPhase.NoScrollPhase, False)
+    QApplication.sendEvent(view.canvas, ev)
+    dist1 = np.linalg.norm(np.subtract(view.camera_state()["position"], view.camera_state()["focal_point"]))
+    assert dist1 < dist0 - 1.0, "the wheel did not zoom"
+    assert view.interaction_lod_shown()
+    qtbot.waitUntil(lambda: not view.interaction_lod_shown(), timeout=2000)
+    assert view.plotter.renderer.actors["mesh"].GetVisibility()
+    labels = scan_data["labels"][m.pixel_of_vertex[:, 0], m.pixel_of_vertex[:, 1]]
+    cand = np.flatnonzero(labels == 1)
+    k = cand[len(cand) // 2]
+    v0, u0 = m.pixel_of_vertex[k]
+    x, y = view.world_to_widget(m.vertices_mm[k])[0]
+    view._on_interaction_start()
+    assert view.interaction_lod_shown()
+    res = view.pick_at(x, y)
+    assert res is not None and abs(res[0] - v0) <= 1 and abs(res[1] - u0) <= 1, (res, (v0, u0))
+    assert not view.interaction_lod_shown()
+    view._on_interaction_start()
+    delta = view.select_box(x - 20, y - 20, x + 20, y + 20)
+    assert delta.sum() > 100 and delta[v0, u0]
+
+
+def test_grid_lod_faces_cover_the_grid_and_keep_the_triangles_at_holes():
+    from reflectlab.core.grid_mesh import mesh_from_grid
+    from reflectlab.widgets.surface_view import grid_lod_faces
+
+    h, w = 41, 61
+    vv, uu = np.mgrid[0:h, 0:w].astype(float)
+    pts = np.stack([uu, -vv, np.full_like(uu, -600.0)], -1)
+    valid = np.ones((h, w), bool)
+    valid[10:13, 20:24] = False     # a hole
+    mesh = mesh_from_grid(pts, valid, (0, 0, 20))
+    lod = grid_lod_faces(mesh.faces, mesh.pixel_of_vertex, 2)
+    assert len(lod) < 0.3 * len(mesh.faces)
+
+    def area(f):
+        p = mesh.vertices_mm[f]
+        return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
+
+    assert area(lod) == pytest.approx(area(mesh.faces))   # the same surface, the hole kept open
+    # the same winding (normals towards the viewpoint, +z)
+    p = mesh.vertices_mm[lod]
+    assert (np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])[:, 2] > 0).all()
+    assert (grid_lod_faces(mesh.faces, mesh.pixel_of_vertex, 1) == mesh.faces).all()
+
+
+def test_brush_paints_visible_vertices_near_the_stroke_and_ctrl_subtracts(qtbot, sview, scan_data):
+    m = scan_data["mesh"]
+    sview.set_tool("brush")
+    sview.set_brush_radius_px(10)
+    got = record(sview.selectionEdited)
+    stroke = [(150 + 10 * i, 180 + 2 * i) for i in range(19)]
+    drag(qtbot, sview.canvas, stroke)
+    delta, op = got[0]
+    assert op == "add"
+    x, y = sview.project_vertices()
+    sel = delta[m.pixel_of_vertex[:, 0], m.pixel_of_vertex[:, 1]]
+    s = np.asarray(stroke, float)
+    dmin = np.full(len(x), np.inf)
+    for a, b in zip(s[:-1], s[1:]):
+        ab = b - a
+        t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / (ab @ ab), 0, 1)
+        dmin = np.minimum(dmin, np.hypot(x - a[0] - t * ab[0], y - a[1] - t * ab[1]))
+    assert (dmin < 9).sum() > 300
+    assert sel[dmin < 9].all()
+    assert not sel[dmin > 11].any()
+    drag(qtbot, sview.canvas, stroke[:5], modifier=Qt.KeyboardModifier.ControlModifier)
+    assert got[-1][1] == "subtract"
+    sview.set_mode("subtract")
+    drag(qtbot, sview.canvas, stroke[:5])
+    assert got[-1][1] == "subtract"
+
+
+def test_overlays_legend_markers_cylinders_and_light(qtbot, scan_data, class_map, screenshot_dir):
+    view = make_view(qtbot, shaded=True)
+    m = scan_data["mesh"]
+    view.set_mesh(m.vertices_mm, m.faces, scan_data["vertex_rgb"], m.pixel_of_vertex, (120, 160),
+                  viewpoint_mm=scan_data["scan"].viewpoint_mm)
+    plain = view.screenshot()
+    view.set_classes(class_map)
+    assert view.legend_labels() == ["diffuse-only", "highlight", "unusable"]
+    region = np.zeros((120, 160), bool)
+    region[40:80, 60:75] = True
+    view.set_region(region)
+    assert view.legend_labels()[-1] == "selected region"
+    cols = view.vertex_colors()
+    pov = m.pixel_of_vertex
+    in_region = region[pov[:, 0], pov[:, 1]]
+    assert np.abs(cols[in_region].astype(int) - REGION_COLOR).mean() < np.abs(
+        scan_data["vertex_rgb"][in_region].astype(int) - REGION_COLOR).mean() - 40
+    ends = m.vertices_mm[[m.vertex_of_pixel[30, 50], m.vertex_of_pixel[90, 100]]]
+    view.set_markers(ends)
+    view.set_cylinders([((-35.1, -20.0, -620.0), (0, 1, 0), 35.0, 150.0), ((35.1, -20.0, -620.0), (0, 1, 0), 35.0, 150.0)])
+    light = np.array([-131.8, 40.0, -560.0])
+    view.set_light(light, [(light, ends[0]), (light, ends[1])])
+    img = view.screenshot()
+    assert not (img == plain).all()
+    # class tints (shaded, so loose) and the region tint are on screen
+    assert near_colour(img, CLASS_COLORS[1], 70).sum() > 1000
+    assert near_colour(img, CLASS_COLORS[2], 70).sum() > 1000
+    assert near_colour(img, REGION_COLOR, 70).sum() > 150
+    assert near_colour(img, MARKER_COLOR, 60).sum() > 15
+    assert near_colour(img, LIGHT_COLOR, 40).sum() > 15
+    save_png(screenshot_dir / "surface_view.png", img)
+    # the overlays never hide the surface from a selection
+    vis_with = view.visible_vertices()
+    view.set_cylinders([])
+    view.set_light(None, None)
+    view.set_markers([])
+    assert (view.visible_vertices() == vis_with).all()
+    view.set_classes(None)
+    view.set_region(None)
+    assert view.legend_labels() == []
+    assert (view.vertex_colors() == scan_data["vertex_rgb"]).all()
+
+
 def test_errors_and_clean_close(qtbot, scan_data):
     view = make_view(qtbot)
     m = scan_data["mesh"]
