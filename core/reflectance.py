@@ -113,6 +113,9 @@ class FitSettings:
     scales_px : window radii of the spatial detection test.
     min_cos_alpha, min_cos_view : grazing limits (pixels beyond are unusable).
     min_diffuse, min_highlight : fewest pixels the fit accepts.
+    highlight : bool, fit n and Rs from the highlight (default).  False takes the
+        region as matte (Rs = 0, n = 1 recorded, n_sigma NaN): every usable pixel
+        is diffuse-only whatever its beta, for regions that show no highlight.
     """
 
     beta_threshold_deg: float = 20.0
@@ -124,12 +127,16 @@ class FitSettings:
     min_cos_view: float = 0.6
     min_diffuse: int = 30
     min_highlight: int = 10
+    highlight: bool = True
 
     def to_dict(self) -> dict:
-        return {"beta_threshold_deg": float(self.beta_threshold_deg), "estimator": self.estimator,
-                "interreflection_detection": bool(self.interreflection_detection),
-                "tolerance_sigma": float(self.tolerance_sigma), "scales_px": [int(s) for s in self.scales_px],
-                "min_cos_alpha": float(self.min_cos_alpha), "min_cos_view": float(self.min_cos_view)}
+        d = {"beta_threshold_deg": float(self.beta_threshold_deg), "estimator": self.estimator,
+             "interreflection_detection": bool(self.interreflection_detection),
+             "tolerance_sigma": float(self.tolerance_sigma), "scales_px": [int(s) for s in self.scales_px],
+             "min_cos_alpha": float(self.min_cos_alpha), "min_cos_view": float(self.min_cos_view)}
+        if not self.highlight:
+            d["highlight"] = False       # only recorded when off: documents of highlight fits are unchanged
+        return d
 
 
 @dataclass
@@ -392,9 +399,15 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
         raise FitError(f"the beta threshold must be between 0 and 90 degrees (exclusive), got {beta_t:g}: "
                        "choose it from the size of the highlight (the paper uses 20)")
     cls = base_classes(prep, beta_t, st.min_cos_alpha, st.min_cos_view)
+    if not st.highlight:
+        cls[cls == HIGHLIGHT] = DIFFUSE      # a matte region: no pixel holds highlight
     usable = cls != UNUSABLE
-    high_all = usable & (prep.cos_beta >= np.cos(np.radians(beta_t)))
-    diff_all = usable & ~high_all
+    if not st.highlight:
+        high_all = np.zeros(prep.size, dtype=bool)
+        diff_all = usable.copy()
+    else:
+        high_all = usable & (prep.cos_beta >= np.cos(np.radians(beta_t)))
+        diff_all = usable & ~high_all
     cand = cls == DIFFUSE
     check(cancel)
     n_region = prep.size
@@ -450,6 +463,11 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
                                / np.maximum((a * a).sum(axis=0), 1e-300))
         if not np.all(np.isfinite(sigma)):
             sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
+        if not st.highlight:
+            hl = np.zeros(prep.size, dtype=bool)
+            n_high_sat, s = 0, np.zeros((0, 3))
+            n, rs, n_sigma, rs_sigma, hl_rms = 1.0, np.zeros(3), float("nan"), np.zeros(3), np.zeros(3)
+            break
 
         # highlight: I = L (Rd cos a + Rs cos^n b) is never below the diffuse part, so a pixel far
         # below it (z < -6) misses light the model does not know about (a shadow the mesh missed).
@@ -493,7 +511,13 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
         # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
         # highlight pixels; alternate until the tail, the flags and n settle.
         n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh)
-        lobe_tail = np.where(cand0[:, None], prep.L * rs * (np.clip(prep.cos_beta, 0, 1) ** n)[:, None], 0.0)
+        tail = np.where(cand0[:, None], prep.L * rs * (np.clip(prep.cos_beta, 0, 1) ** n)[:, None], 0.0)
+        diffuse = prep.L[cand0] * rd * prep.cos_alpha[cand0][:, None]
+        if not lobe_tail.any() and np.all(tail[cand0] <= 1e-3 * np.maximum(diffuse, 1e-300)):
+            # The tail is below 0.1 % of the diffuse signal on every diffuse-only pixel (a sharp
+            # lobe): subtracting it would change nothing measurable, so no second round is needed.
+            break
+        lobe_tail = tail
         state = (flagged.copy(), dark.copy(), n)
         if prev is not None and np.array_equal(prev[0], state[0]) and np.array_equal(prev[1], state[1]) \
                 and abs(prev[2] / n - 1) < 1e-4:
@@ -506,7 +530,7 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     ca_t = float(np.median(prep.cos_alpha[kept]))
     tail_share = np.asarray(rs) * np.cos(np.radians(beta_t)) ** n / np.maximum(np.asarray(rd) * ca_t, 1e-300)
 
-    if st.estimator == "default":
+    if st.estimator == "default" and st.highlight:
         # The paper's estimator has no error model for n; it is returned as the paper defines it
         # (``n_at_search_bound`` in the residuals tells when eq. (5) ran to the end of its range).
         _check_lobe(n, n_sigma, rs, rs_sigma, int(hl.sum()), n_high_sat, beta_t)
