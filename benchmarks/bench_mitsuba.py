@@ -376,6 +376,19 @@ def main() -> int:
                 del runs
                 curve.append((sec, e))
                 out(f"  {spp:5d} spp  {sec:7.3f} s  {100 * e:6.3f} %")
+            if sampler == args.sampler:
+                # Mitsuba's time per sample grows beyond ~16 spp at this resolution (larger
+                # wavefronts); a user could average 16-spp renders instead: both enter its front.
+                out(f"  averaged 16-spp renders (a user's workaround), k renders, seconds (sum), error:")
+                for k in (2, 4, 8, 16, 32):
+                    acc, sec = None, 0.0
+                    for r in range(k):
+                        img, t = mitsuba_render(mi, msc, 16, seed=5000 + 100 * k + r)
+                        acc = img if acc is None else acc + img
+                        sec += t
+                    e = relative_rmse(acc / k, ref, mask)
+                    curve.append((sec, e))
+                    out(f"  {k:3d} x 16 = {16 * k:4d} spp  {sec:7.3f} s  {100 * e:6.3f} %")
             curves[f"mitsuba_{sampler}"] = curve
 
     if ref is None:

@@ -987,6 +987,24 @@ class _FastView:
         self.rays_before = caster.rays_cast
         h, w = camera.height_px, camera.width_px
         self.h, self.w = h, w
+        # The light's exitance table (vertex shadow rays) depends on the scene only: build it
+        # in a worker thread while the camera rays and the direct light run here.
+        table_job = None
+        if self.bounces > 0 and scene._face_table is None:
+            pool = ThreadPoolExecutor(max_workers=1)
+            table_job = pool.submit(scene.face_exitance_table, cancel, 1)
+            pool.shutdown(wait=False)
+        try:
+            self._camera_and_direct(scene, camera, caster, cancel)
+        finally:
+            if table_job is not None:
+                table_job.result()
+        if self.bounces == 0:
+            return
+        self._receivers()
+
+    def _camera_and_direct(self, scene, camera, caster, cancel) -> None:
+        h, w = self.h, self.w
         dirs = camera.directions().reshape(-1, 3)
         check(cancel)
         # Camera rays only inside the image box of the projected mesh (misses elsewhere).
@@ -1027,8 +1045,11 @@ class _FastView:
         self.samples_done = 0
         self.glossy_samples_done = 0
         self.calls = 0
-        if self.bounces == 0:
-            return
+        self.sel, self.mi = sel, mi
+
+    def _receivers(self) -> None:
+        scene, h, w = self.scene, self.h, self.w
+        sel, mi, rd0, rs0 = self.sel, self.mi, self.rd0, self.rs0
         # Receivers may sit on any surface pixel with a material (G does not depend on Rd);
         # the diffuse pixels interpolate them.
         self.active = np.zeros(h * w, dtype=bool)
@@ -1043,7 +1064,7 @@ class _FastView:
         self.level = np.full(self.pix.size, self.step, dtype=np.int64)
         self.glossy_pix = sel[(rs0[sel] > 0).any(axis=1) & (mi[sel] >= 0)]
         self.glossy = np.zeros((self.bounces, len(self.glossy_pix), 3))
-        self.gatherer = _UnitGather(scene, self.bounces, self.threads, cancel)
+        self.gatherer = _UnitGather(scene, self.bounces, self.threads, self.cancel)
         self._assign(np.arange(self.pix.size), self.step)
 
     # -- receivers -------------------------------------------------------------
@@ -1083,8 +1104,11 @@ class _FastView:
 
     def _refine(self) -> None:
         """Move the pixels whose corners disagree beyond their noise to finer levels."""
+        # Within a pass the receivers' values do not change, so after the first round only
+        # the pixels just moved to a finer level need a new look.
+        candidates = np.flatnonzero(self.level > 1)
         while True:
-            coarse = np.flatnonzero(self.level > 1)
+            coarse = candidates[self.level[candidates] > 1]
             if coarse.size == 0:
                 return
             y = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)                   # (R,)
@@ -1111,6 +1135,7 @@ class _FastView:
             levels = self.level[sub]
             for lv in np.unique(levels):
                 self._assign(sub[levels == lv], max(1, int(lv) // 2))
+            candidates = sub
 
     def add_pass(self, samples: int, pass_index: int) -> None:
         """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine."""
