@@ -291,6 +291,12 @@ def replay_raw(vertices, faces, batches, threads: int = 2) -> float:
     return time.perf_counter() - t0
 
 
+def _timed(fn, *a) -> float:
+    t0 = time.perf_counter()
+    fn(*a)
+    return time.perf_counter() - t0
+
+
 def memory_probe(step: int, samples: int) -> None:
     """Child process: peak RSS of one 640x480 render (prints one JSON line).
 
@@ -437,6 +443,21 @@ def main() -> int:
         raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(2))
         out(f"  step {step} x {S:4d}: {nrays:8d} rays, renderer {nrays / sec / 1e6:.2f} M rays/s (whole render "
             f"{sec:.3f} s), raw embreex {nrays / raw / 1e6:.2f} M rays/s ({raw:.3f} s): ratio {raw / sec:.2f}")
+        del rec
+
+    out("  the gather loop alone (receivers of a step-4 view, QMC directions, exitance table):")
+    from reflectlab.core.render import _FastView
+    fv = _FastView(fresh(rs), cam, 1, 4, 0, None, None)
+    pts, nrm = fv.hits.points[fv.recv_pix], fv.normals[fv.recv_pix]
+    for S in (64, 256, 1024):
+        sec = min(_timed(fv.gatherer.gather, pts, nrm, S, 0, 0) for _ in range(2))
+        rs.caster.recorder = []
+        fv.gatherer.gather(pts, nrm, S, 0, 0)
+        rec, rs.caster.recorder = rs.caster.recorder, None
+        nrays = sum(len(b[0]) for b in rec)
+        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(2))
+        out(f"  {len(pts)} receivers x {S:4d}: {nrays:8d} rays, gather {nrays / sec / 1e6:.2f} M rays/s, raw "
+            f"embreex {nrays / raw / 1e6:.2f} M rays/s: ratio {raw / sec:.2f}")
         del rec
 
     out("\npeak memory of one 640x480 render (child process):")

@@ -47,6 +47,24 @@ Interreflection, the paper's eq. (7) (``mode="paper"``, one bounce)
     integral (same expectation as ``mode="physical", bounces=1``, sampled over
     area instead of over directions).
 
+Fast views (``render_view(..., receiver_step=s)``, :func:`render_progressive`)
+    The direct term is the same exact eq. (1) per pixel.  The diffuse
+    interreflection of a pixel is its Rd times G, the cosine-weighted mean of
+    the radiance arriving there (a "unit white" gather, all orders), which is
+    smooth over a surface: G is gathered with many QMC samples at every s-th
+    pixel only and interpolated bilinearly from the corners that lie on the
+    same smooth surface (normals within ~26 deg, off the tangent plane by at
+    most 0.25 x the distance); where a cell's corners disagree by more than
+    1 % of the pixel's value and by more than 3 times their noise the pixel
+    moves to a finer level (s/2, ..., its own receiver).  Secondary hits read
+    the diffuse exitance ``Rd L(r) max(cos a, 0) x vertex visibility`` from a
+    per-face table interpolated barycentrically (no shadow ray per hit; the
+    caveat of ``secondary_shadows="vertex"``); glossy emitters add their lobe
+    per hit, glossy receivers (Rs > 0) gather their specular part per pixel
+    with lobe sampling.  :func:`render_progressive` yields
+    :class:`ProgressiveFrame` objects (``total, direct, indirect, samples``)
+    with doubling sample counts; it checks ``cancel`` between ray chunks.
+
 :class:`RenderResult` summary (``to_dict``)::
 
     {"points": N, "mode": "physical", "bounces": 1, "samples": 32, "k": null,
