@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QPoint, Qt
+from PySide6.QtCore import QEvent, QPoint, QPointF, Qt
+from PySide6.QtGui import QMouseEvent
+from PySide6.QtWidgets import QApplication
 
 from reflectlab.core.raycast import RayCaster
 from reflectlab.widgets.overlay_colors import CLASS_COLORS, LIGHT_COLOR, MARKER_COLOR, REGION_COLOR
@@ -42,7 +44,13 @@ def drag(qtbot, widget, points, button=Qt.MouseButton.LeftButton, modifier=Qt.Ke
     pts = [QPoint(int(round(x)), int(round(y))) for x, y in points]
     qtbot.mousePress(widget, button, modifier, pts[0])
     for p in pts[1:]:
-        qtbot.mouseMove(widget, p)
+        # An explicit move event with the button held: QTest.mouseMove takes the
+        # buttons from its own global state, which an earlier test in the same
+        # session can leave behind (seen once in a full CI run: no rotation).
+        pos = QPointF(p)
+        QApplication.sendEvent(widget, QMouseEvent(QEvent.Type.MouseMove, pos, QPointF(widget.mapToGlobal(p)),
+                                                   Qt.MouseButton.NoButton, button, modifier))
+        qtbot.wait(1)
     qtbot.mouseRelease(widget, button, modifier, pts[-1])
 
 
