@@ -437,10 +437,10 @@ def main() -> int:
     out("\nray throughput (same rays replayed through bare embreex, 2 threads, same batches):")
     for step, S in ((8, 64), (4, 256), (4, 1024), (1, 64)):
         # Timed without recording (copies would slow it); the same seed then casts the same rays.
-        sec = min(reflectlab_run(rs, cam, step, S)[1] for _ in range(2))
+        sec = min(reflectlab_run(rs, cam, step, S)[1] for _ in range(3))
         view, _, rec = reflectlab_run(rs, cam, step, S, record=True)
         nrays = sum(len(b[0]) for b in rec)
-        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(2))
+        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(3))
         out(f"  step {step} x {S:4d}: {nrays:8d} rays, renderer {nrays / sec / 1e6:.2f} M rays/s (whole render "
             f"{sec:.3f} s), raw embreex {nrays / raw / 1e6:.2f} M rays/s ({raw:.3f} s): ratio {raw / sec:.2f}")
         del rec
@@ -450,12 +450,12 @@ def main() -> int:
     fv = _FastView(fresh(rs), cam, 1, 4, 0, None, None)
     pts, nrm = fv.hits.points[fv.recv_pix], fv.normals[fv.recv_pix]
     for S in (64, 256, 1024):
-        sec = min(_timed(fv.gatherer.gather, pts, nrm, S, 0, 0) for _ in range(2))
+        sec = min(_timed(fv.gatherer.gather, pts, nrm, S, 0, 0) for _ in range(3))
         rs.caster.recorder = []
         fv.gatherer.gather(pts, nrm, S, 0, 0)
         rec, rs.caster.recorder = rs.caster.recorder, None
         nrays = sum(len(b[0]) for b in rec)
-        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(2))
+        raw = min(replay_raw(rs.vertices_mm, rs.faces, rec) for _ in range(3))
         out(f"  {len(pts)} receivers x {S:4d}: {nrays:8d} rays, gather {nrays / sec / 1e6:.2f} M rays/s, raw "
             f"embreex {nrays / raw / 1e6:.2f} M rays/s: ratio {raw / sec:.2f}")
         del rec

@@ -825,6 +825,21 @@ def _corner_candidates(vv: np.ndarray, uu: np.ndarray, step: int, active: np.nda
     return cpix, wts
 
 
+def _box_directions(camera: PinholeCamera, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+    """Unit ray directions of the pixels of rows r0:r1, columns c0:c1 (row-major), as ``directions()``."""
+    fwd = unit(camera.look_at_mm - camera.eye_mm)
+    right = unit(np.cross(fwd, camera.up))
+    if not np.all(np.isfinite(right)) or np.linalg.norm(right) < 0.5:
+        raise GeometryError("the camera's up vector is parallel to its viewing direction")
+    up = np.cross(right, fwd)
+    f = camera.focal_px
+    uu = (np.arange(camera.width_px) + 0.5 - 0.5 * camera.width_px) / f
+    vv = (np.arange(camera.height_px) + 0.5 - 0.5 * camera.height_px) / f
+    uu, vv = uu[c0:c1], vv[r0:r1]
+    d = fwd[None, None, :] + uu[None, :, None] * right[None, None, :] - vv[:, None, None] * up[None, None, :]
+    return unit(d).reshape(-1, 3)
+
+
 def _projected_box(vertices: np.ndarray, camera: PinholeCamera):
     """(row0, row1, col0, col1): pixel box holding the mesh's image (the whole image if it reaches behind)."""
     h, w = camera.height_px, camera.width_px
@@ -1023,15 +1038,15 @@ class _FastView:
 
     def _camera_and_direct(self, scene, camera, caster, cancel) -> None:
         h, w = self.h, self.w
-        dirs = camera.directions().reshape(-1, 3)
         check(cancel)
         # Camera rays only inside the image box of the projected mesh (misses elsewhere).
-        box = _projected_box(scene.vertices_mm, camera)
-        inside = np.zeros((h, w), dtype=bool)
-        inside[box[0]:box[1], box[2]:box[3]] = True
-        cast = np.flatnonzero(inside.reshape(-1))
-        part = caster.first_hit(np.broadcast_to(camera.eye_mm, (cast.size, 3)), dirs[cast], cancel=cancel,
+        r0, r1, c0, c1 = _projected_box(scene.vertices_mm, camera)
+        cast = (np.arange(r0, r1)[:, None] * w + np.arange(c0, c1)[None, :]).reshape(-1)
+        box_dirs = _box_directions(camera, r0, r1, c0, c1)
+        part = caster.first_hit(np.broadcast_to(camera.eye_mm, (cast.size, 3)), box_dirs, cancel=cancel,
                                 threads=self.threads)
+        dirs = np.zeros((h * w, 3))
+        dirs[cast] = box_dirs
         hits = Hits(np.zeros(h * w, dtype=bool), np.full(h * w, np.inf), np.full(h * w, -1, dtype=np.int64),
                     np.zeros(h * w), np.zeros(h * w), np.full((h * w, 3), np.nan))
         for name in ("hit", "t", "face", "u", "v", "points"):
@@ -1054,7 +1069,7 @@ class _FastView:
         if lit_px.size:
             d = _eq1(hits.points[lit_px], normals[lit_px], scene.light_pos, camera.eye_mm, rd0[lit_px],
                      rs0[lit_px], n0[lit_px], scene.attenuation)
-            lit = d.any(axis=1)
+            lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
             blocked = caster.occluded(hits.points[lit_px[lit]], scene.light_pos, normals[lit_px[lit]],
                                       cancel=cancel, threads=self.threads)
             d[np.flatnonzero(lit)[blocked]] = 0.0
