@@ -45,7 +45,6 @@ from reflectlab.core.material import Material  # noqa: E402
 from reflectlab.core.render import PinholeCamera, RenderScene, render_view  # noqa: E402
 from reflectlab.widgets import vtk_scene  # noqa: E402
 
-pv.OFF_SCREEN = True
 W, H, FOV = 160, 120, 12.0
 CAM = {"eye_mm": [0.0, 0.0, 20.0], "look_at_mm": [0.0, 0.0, -600.0], "up": [0.0, 1.0, 0.0], "fov_y_deg": FOV}
 LIGHT = Light(np.array([-131.8, -41.4, -112.8]), None,
@@ -53,6 +52,17 @@ LIGHT = Light(np.array([-131.8, -41.4, -112.8]), None,
 DIFFUSE = Material([0.6, 0.4, 0.3], [0.0, 0.0, 0.0], 100, "matte")
 GLOSSY = Material([0.6, 0.4, 0.3], [0.3, 0.3, 0.3], 100, "glossy")
 COLOURED = Material([0.6, 0.4, 0.3], [0.3, 0.25, 0.15], 100, "coloured")
+
+
+@pytest.fixture(autouse=True)
+def _off_screen():
+    # Set for these tests only: a process-wide pv.OFF_SCREEN (e.g. at import,
+    # i.e. during collection) leaves every later QtInteractor without an
+    # interactor and broke the GUI tests of a full run.
+    old = pv.OFF_SCREEN
+    pv.OFF_SCREEN = True
+    yield
+    pv.OFF_SCREEN = old
 
 
 @pytest.fixture(scope="module")

@@ -802,6 +802,9 @@ class SurfaceView(QWidget):
 
     def _watch_interactor_style(self) -> None:
         """Observe Start/EndInteractionEvent of the current interactor style (pyvista may replace it)."""
+        if self._plotter.iren is None:
+            raise RuntimeError("the 3D view has no interactor: pyvista.OFF_SCREEN (or PYVISTA_OFF_SCREEN) is set "
+                               "in this process; the SurfaceView needs an on-screen render window")
         style = self._plotter.iren.interactor.GetInteractorStyle()
         if style is self._style:
             return
