@@ -1054,26 +1054,35 @@ class _FastView:
         self.hits = hits
         sel = np.flatnonzero(hits.hit)
         normals = np.full((h * w, 3), np.nan)
-        n = scene.shading_normals(hits.face[sel], hits.u[sel], hits.v[sel])
-        n[np.einsum("ij,ij->i", n, dirs[sel]) > 0] *= -1
-        normals[sel] = n
-        self.normals = normals
         mi = np.full(h * w, -1, dtype=np.int64)
-        mi[sel] = scene.face_material[hits.face[sel]]
         rd0, rs0, n0 = np.zeros((h * w, 3)), np.zeros((h * w, 3)), np.zeros(h * w)
-        rd0[sel], rs0[sel], n0[sel] = scene.material_rows(mi[sel])
-        self.rd0, self.rs0, self.n0 = rd0, rs0, n0
-        # Direct light: eq. (1) with one shadow ray per pixel, exact.
         direct = np.zeros((h * w, 3))
-        lit_px = sel[mi[sel] >= 0]
-        if lit_px.size:
-            d = _eq1(hits.points[lit_px], normals[lit_px], scene.light_pos, camera.eye_mm, rd0[lit_px],
-                     rs0[lit_px], n0[lit_px], scene.attenuation)
+
+        def shade(a: int, b: int) -> None:
+            # Shading normals, materials and the exact direct light (eq. (1) + a shadow ray)
+            # of the hit pixels sel[a:b]; chunks run in parallel (numpy and Embree release the GIL).
+            px = sel[a:b]
+            n = scene.shading_normals(hits.face[px], hits.u[px], hits.v[px])
+            n[np.einsum("ij,ij->i", n, dirs[px]) > 0] *= -1
+            normals[px] = n
+            m = scene.face_material[hits.face[px]]
+            mi[px] = m
+            rd, rs, ne = scene.material_rows(m)
+            rd0[px], rs0[px], n0[px] = rd, rs, ne
+            ok = m >= 0
+            if not ok.any():
+                return
+            lp = px[ok]
+            d = _eq1(hits.points[lp], n[ok], scene.light_pos, camera.eye_mm, rd[ok], rs[ok], ne[ok],
+                     scene.attenuation)
             lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
-            blocked = caster.occluded(hits.points[lit_px[lit]], scene.light_pos, normals[lit_px[lit]],
-                                      cancel=cancel, threads=self.threads)
+            blocked = caster.occluded(hits.points[lp[lit]], scene.light_pos, n[ok][lit])
             d[np.flatnonzero(lit)[blocked]] = 0.0
-            direct[lit_px] = d
+            direct[lp] = d
+
+        caster.map_chunks(shade, sel.size, self.threads, cancel, None, "direct light", chunk=16384)
+        self.normals = normals
+        self.rd0, self.rs0, self.n0 = rd0, rs0, n0
         self.direct = direct
         self.samples_done = 0
         self.glossy_samples_done = 0
@@ -1122,8 +1131,15 @@ class _FastView:
         if sub.size == 0:
             return
         pix = self.pix[sub]
-        cpix, wts = _corner_candidates(pix // self.w, pix % self.w, step, self.active, self.hits.points,
-                                       self.normals, self.w, self.scene.caster.epsilon_mm)
+        cpix = np.zeros((pix.size, 4), dtype=np.int64)
+        wts = np.zeros((pix.size, 4))
+
+        def part(a: int, b: int) -> None:
+            cpix[a:b], wts[a:b] = _corner_candidates(pix[a:b] // self.w, pix[a:b] % self.w, step, self.active,
+                                                     self.hits.points, self.normals, self.w,
+                                                     self.scene.caster.epsilon_mm)
+
+        self.scene.caster.map_chunks(part, pix.size, self.threads, self.cancel, None, "receivers", chunk=32768)
         lone = wts.sum(axis=1) <= 1e-9
         if lone.any():   # pixels no corner can stand for gather themselves
             cpix[lone] = pix[lone, None]
