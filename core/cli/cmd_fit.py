@@ -1,12 +1,27 @@
-"""``reflectlab fit``: reflectance Rd, Rs, n of a uniform region of a scan (METHOD §5)."""
+"""``reflectlab fit``: reflectance Rd, Rs, n of a uniform region of a scan (METHOD §5).
+
+With one ``--region`` and no ``--compensate`` the fit writes ``material.json``
+and its class map, exactly as always.  With several ``--region`` masks, or with
+``--compensate`` (interreflection compensation, METHOD §8, see
+:mod:`reflectlab.core.compensation`), ``-o`` names a ``materials.json``
+(format ``reflectlab.materials``: one material per region, in the order of the
+masks, named by the masks' file stems; a class map per region and, with
+``--compensate``, the per-pixel interreflection estimate beside it).
+"""
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 import numpy as np
 
+from pathlib import Path
+
+from ..compensation import CompensationSettings, fit_regions, save_materials
+from ..errors import FitError
 from ..imageio import read_mask
 from ..light_model import load_light
+from ..material import load_material
 from ..reflectance import FitSettings, class_map_path, fit_reflectance, save_fit
 from ..scan_io import load_scan
 from .terminal import TerminalProgress
@@ -22,7 +37,9 @@ def register(sub) -> None:
         "3 interreflection, 4 saturated, 5 unusable).",
     )
     p.add_argument("scan", metavar="SCAN", help="scan folder")
-    p.add_argument("--region", required=True, metavar="MASK.png", help="mask of the region (same size as the scan)")
+    p.add_argument("--region", required=True, action="append", metavar="MASK.png",
+                   help="mask of a region of uniform reflectance (same size as the scan); repeat for several "
+                   "regions (then -o writes materials.json, one material per region)")
     p.add_argument("--light", required=True, metavar="LIGHT.json", help="light file with position and attenuation")
     p.add_argument("--beta-threshold", type=float, default=20.0, metavar="DEG",
                    help="beta_t: pixels with beta <= DEG hold highlight (default 20)")
@@ -30,7 +47,27 @@ def register(sub) -> None:
                    help="use every unsaturated diffuse-only pixel (the paper's 'without detection')")
     p.add_argument("--estimator", choices=("default", "paper"), default="default",
                    help="default: least squares (Rd) and a joint fit of Rs and n; paper: eqs. (2)-(6) exactly")
-    p.add_argument("--name", default="", help="material name to record")
+    p.add_argument("--name", default="", help="material name to record (one region; several are named by "
+                   "their mask files)")
+    p.add_argument("--matte", action="append", default=[], metavar="MASK.png",
+                   help="a --region that shows no highlight: fit Rd only (Rs = 0); repeatable")
+    p.add_argument("--compensate", action="store_true",
+                   help="interreflection compensation: render the interreflected light from the fitted materials on "
+                   "the scan's mesh, subtract it, refit, until the parameters settle (METHOD section 8)")
+    p.add_argument("--bounces", type=int, default=3, metavar="N", help="orders of interreflection to render, 1-3 "
+                   "(default 3; with --compensate)")
+    p.add_argument("--samples", type=int, default=128, metavar="S",
+                   help="directions per receiver of the interreflection render (default 128; with --compensate)")
+    p.add_argument("--tolerance", type=float, default=1e-4, metavar="T",
+                   help="stop when no parameter changes by more than T relative (default 1e-4; with --compensate)")
+    p.add_argument("--max-iterations", type=int, default=10, metavar="K", help="most compensated refits (default 10)")
+    p.add_argument("--detection-iterations", type=int, default=0, metavar="K",
+                   help="with --compensate, also run the interreflection detection on the compensated scan in the "
+                   "first K iterations (default 0: before compensation only); for regions lit by surfaces the "
+                   "digitizer did not see, e.g. in the crevice between touching objects")
+    p.add_argument("--surroundings", default="fitted", metavar="fitted|none|MATERIAL.json",
+                   help="material of the surfaces outside the regions that light them: fitted from their pixels "
+                   "(default), none (they reflect nothing), or a material file stating it")
     p.add_argument("-o", "--output", required=True, metavar="material.json", help="material file to write")
     p.set_defaults(func=run)
 
@@ -39,9 +76,11 @@ def run(args: argparse.Namespace) -> int:
     light = load_light(args.light)
     light.require_attenuation(args.light)
     scan = load_scan(args.scan)
-    region = read_mask(args.region, scan.shape, "region mask")
     settings = FitSettings(beta_threshold_deg=args.beta_threshold, estimator=args.estimator,
                            interreflection_detection=not args.no_interreflection_detection)
+    if len(args.region) > 1 or args.compensate or args.matte:
+        return _run_regions(args, scan, light, settings)
+    region = read_mask(args.region[0], scan.shape, "region mask")
     with TerminalProgress("fit") as bar:
         fit = fit_reflectance(scan, region, light, settings, progress=bar)
     save_fit(fit, args.output, name=args.name)
@@ -63,4 +102,53 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: the highlight still holds {100 * np.max(share):.0f}% of the diffuse signal at beta_t = "
               f"{args.beta_threshold:g} deg (a broad lobe, n = {fit.n:.0f}); consider a larger --beta-threshold")
     print(f"wrote {args.output} and {class_map_path(args.output).name}")
+    return 0
+
+
+def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -> int:
+    """Several regions and/or interreflection compensation: one materials.json."""
+    unknown = [m for m in args.matte if m not in args.region]
+    if unknown:
+        raise FitError(f"--matte {unknown[0]} is not one of the --region masks: name the same file with --region too")
+    names = [Path(r).stem for r in args.region]
+    if len(set(names)) != len(names):
+        raise FitError(f"two --region masks have the same file name ({', '.join(names)}): the materials are named "
+                       "by their mask files, so give each region its own name")
+    if args.compensate and not 1 <= args.bounces <= 3:
+        raise FitError(f"--bounces must be 1, 2 or 3, got {args.bounces}")
+    if args.surroundings in ("fitted", "none"):
+        surroundings = args.surroundings
+    else:
+        surroundings = load_material(args.surroundings)
+        surroundings.name = surroundings.name or Path(args.surroundings).stem
+    masks = [read_mask(r, scan.shape, f"region mask {r}") for r in args.region]
+    sts = [replace(settings, highlight=r not in args.matte) for r in args.region]
+    cs = CompensationSettings(bounces=args.bounces, samples=args.samples, tolerance=args.tolerance,
+                              max_iterations=args.max_iterations, surroundings=surroundings,
+                              detection_iterations=max(args.detection_iterations, 0))
+    with TerminalProgress("fit") as bar:
+        res = fit_regions(scan, masks, light, sts, compensate=args.compensate, compensation=cs, names=names,
+                          region_masks=[Path(r).name for r in args.region], progress=bar)
+    save_materials(res, args.output)
+    for r in res.regions:
+        f, c = r.fit, r.fit.counts
+        print(f"{r.name}: region {c['region']} px, {c['diffuse_used']} diffuse and {c['highlight_used']} highlight used, "
+              f"{c['interreflection']} interreflection (before compensation {r.initial.counts['interreflection']})")
+        print(f"  Rd [{', '.join(f'{x:.4f}' for x in f.Rd)}]  Rs [{', '.join(f'{x:.4f}' for x in f.Rs)}]  "
+              f"n {'matte' if r.name in [Path(m).stem for m in args.matte] else f'{f.n:.1f}'}")
+        if res.compensated:
+            print(f"  before compensation Rd [{', '.join(f'{x:.4f}' for x in r.initial.Rd)}]; modelled "
+                  f"interreflection {', '.join(f'{100 * x:.2f}%' for x in r.mean_relative)} of the signal, remaining "
+                  f"excess {', '.join(f'{100 * x:+.2f}%' for x in r.remaining_excess_relative)}")
+    if res.compensated:
+        sur = res.surroundings
+        mats = "; ".join(f"{m['name']} Rd [{', '.join(f'{x:.3f}' for x in m['Rd'])}] ({m['pixels']} px)"
+                         for m in sur["materials"])
+        print(f"surroundings ({sur['pixels']} px): {sur['source']}{': ' + mats if mats else ''}")
+        print(f"compensation: {res.iterations} iterations, change per iteration "
+              f"{', '.join(f'{c:.2g}' for c in res.changes)}, {res.seconds:.1f} s")
+        if not res.converged:
+            print(f"note: not converged within {args.max_iterations} iterations (tolerance {args.tolerance:g}); the "
+                  "last materials are written. Raise --max-iterations or --samples")
+    print(f"wrote {args.output}")
     return 0

@@ -1,0 +1,239 @@
+"""Interreflection compensation (issue 8, METHOD §8) on the virtual lab's truth.
+
+Scenes are synthesised at 200x150 (1.5 mm pixels at 620 mm) with the scenes' own
+render settings (3 bounces, 64 samples); the fits use the true light so that the
+figures measure the compensation, not the light calibration.  Regions are the
+objects' masks eroded by 2 pixels (a user's brush stays off the silhouette).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from reflectlab.core.cli import main
+from reflectlab.core.compensation import (CompensationSettings, MATERIALS_FORMAT, fit_regions, load_materials,
+                                          save_materials)
+from reflectlab.core.errors import FitError
+from reflectlab.core.imageio import write_mask
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.material import Material
+from reflectlab.core.reflectance import FitSettings, fit_reflectance
+from reflectlab.core.resources import scene_path
+from reflectlab.core.scene import load_scene
+from reflectlab.core.synth import synthesize
+
+SMALL = {"digitizer": {"width_px": 200, "height_px": 150}}
+MATTE = FitSettings(highlight=False)
+
+
+class Lab:
+    """A synthesised scene: scan, true light, object masks and true materials."""
+
+    def __init__(self, name: str):
+        self.result = synthesize(load_scene(scene_path(name), overrides=SMALL))
+        self.scan = self.result.scan
+        lt = self.result.truth["light"]
+        att = Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc")))
+        self.light = Light(np.asarray(lt["position_mm"], float), None, att, {})
+        self.truth = {o["name"]: o["material"] for o in self.result.truth["objects"]}
+        self.labels = self.result.labels
+
+    def mask(self, name: str) -> np.ndarray:
+        i = self.result.object_names.index(name) + 1
+        return ndimage.binary_erosion(self.labels == i, iterations=2)
+
+    def rel(self, fit_value, name: str, key: str) -> np.ndarray:
+        return np.asarray(fit_value, float) / np.asarray(self.truth[name][key], float) - 1
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return Lab("paper_pair")
+
+
+@pytest.fixture(scope="module")
+def corner():
+    return Lab("corner")
+
+
+@pytest.fixture(scope="module")
+def dark():
+    return Lab("dark_channel")
+
+
+@pytest.fixture(scope="module")
+def pair_result(pair):
+    table = Material(pair.truth["table"]["Rd"], pair.truth["table"]["Rs"], pair.truth["table"]["n"], "black table")
+    return fit_regions(pair.scan, [pair.mask("white_cylinder"), pair.mask("red_cylinder")], pair.light,
+                       FitSettings(), names=["white_cylinder", "red_cylinder"],
+                       # the crevice between the touching cylinders hides surfaces that light both regions
+                       # (not in the model): the detection keeps running on the compensated scan to drop
+                       # what that missing light leaves (without it Rd is 0.5 % high)
+                       compensation=CompensationSettings(bounces=3, surroundings=table, detection_iterations=2))
+
+
+@pytest.fixture(scope="module")
+def corner_result(corner):
+    return fit_regions(corner.scan, [corner.mask("left_plate"), corner.mask("right_plate")], corner.light, MATTE,
+                       names=["left_plate", "right_plate"], compensation=CompensationSettings(bounces=3))
+
+
+def test_paper_pair_at_3_bounces(pair, pair_result):
+    res = pair_result
+    assert res.converged and res.iterations <= 10
+    white, red = res.regions
+    assert np.all(np.abs(pair.rel(white.fit.Rd, "white_cylinder", "Rd")) < 0.005), white.fit.Rd
+    assert np.all(np.abs(pair.rel(white.fit.Rs, "white_cylinder", "Rs")) < 0.03), white.fit.Rs
+    assert np.all(np.abs(pair.rel(red.fit.Rd, "red_cylinder", "Rd")) < 0.01), red.fit.Rd
+    # the loop contracts: every change after the first two is smaller than the first
+    assert all(c < res.changes[0] for c in res.changes[2:])
+    # pixels flagged before compensation come back once their excess is explained
+    assert white.fit.counts["interreflection"] < white.initial.counts["interreflection"]
+    assert white.fit.counts["diffuse_used"] > white.initial.counts["diffuse_used"]
+    # the modelled interreflection is where the truth has it: the red channel most (the red neighbour)
+    assert white.mean_relative[0] > white.mean_relative[1] > 0
+    assert res.surroundings["source"] == "stated"
+    assert np.all(np.abs(white.remaining_excess_relative) < 0.01)
+
+
+def test_corner_compensation_where_detection_fails(corner, corner_result):
+    res = corner_result
+    assert res.converged and res.iterations <= 10
+    for r in res.regions:
+        err = corner.rel(r.fit.Rd, r.name, "Rd")
+        assert np.all(np.abs(err) < 0.01), (r.name, err)
+        # detection alone (the iteration-0 fit, detection on) is biased by more than 5 %
+        assert np.all(corner.rel(r.initial.Rd, r.name, "Rd") > 0.05), (r.name, r.initial.Rd)
+        assert r.initial.settings.interreflection_detection
+        assert np.all(r.mean_relative > 0.05)
+        # without detection after compensation every pixel flagged before comes back
+        assert r.fit.counts["interreflection"] == 0 < r.initial.counts["interreflection"]
+    # the interreflection map covers the regions only
+    m = np.isfinite(res.interreflection_map[..., 0])
+    assert np.array_equal(m, corner.mask("left_plate") | corner.mask("right_plate"))
+
+
+def test_dark_channel_within_1_percent_in_every_channel(dark):
+    target = dark.mask("target")
+    res = fit_regions(dark.scan, [target], dark.light, FitSettings(), names=["target"])
+    assert res.converged and res.iterations <= 10
+    err = dark.rel(res.regions[0].fit.Rd, "target", "Rd")
+    assert np.all(np.abs(err) < 0.01), err
+    # without detection the red channel (dark, beside the red box) is biased by several percent
+    plain = fit_reflectance(dark.scan, target, dark.light, FitSettings(interreflection_detection=False))
+    assert dark.rel(plain.Rd, "target", "Rd")[0] > 0.03
+    # the red box is part of the fitted surroundings, with its red colour
+    sur = res.surroundings
+    assert sur["source"] == "fitted"
+    big = max(sur["materials"], key=lambda m: m["pixels"])
+    assert big["Rd"][0] > 0.6 and big["Rd"][1] < 0.25 and big["Rd"][2] < 0.2
+    # the modelled interreflection is far larger in the dark channel than in the others
+    mr = res.regions[0].mean_relative
+    assert mr[0] > 3 * mr[1]
+
+
+def test_a_plate_alone_models_no_interreflection():
+    lab = Lab("plate_3")
+    name = lab.result.object_names[0]
+    res = fit_regions(lab.scan, [lab.mask(name)], lab.light, MATTE, names=[name],
+                      compensation=CompensationSettings(bounces=2, samples=32))
+    r = res.regions[0]
+    # nothing to reflect onto a flat plate: noise bumps of the scan must not reflect its own light
+    assert np.all(r.mean_relative < 1e-3), r.mean_relative
+    assert res.converged and res.iterations <= 2
+    # the compensated fit is the plain fit of all pixels (the detection runs before compensation only)
+    plain = fit_reflectance(lab.scan, lab.mask(name), lab.light, FitSettings(highlight=False,
+                                                                            interreflection_detection=False))
+    assert np.all(np.abs(r.fit.Rd / plain.Rd - 1) < 1e-3)
+
+
+def test_divergence_stops_with_a_clear_message(corner):
+    att = corner.light.attenuation
+    dim = Light(corner.light.position_mm, None, Attenuation(att.kq * 6, att.kl * 6, att.kc * 6), {})
+    with pytest.raises(FitError, match="compensation diverges.*Reflectances above 1.*recalibrate the light"):
+        fit_regions(corner.scan, [corner.mask("left_plate"), corner.mask("right_plate")], dim, MATTE,
+                    compensation=CompensationSettings(bounces=2, samples=16))
+
+
+def test_overlapping_regions_are_refused(corner):
+    m = corner.mask("left_plate")
+    with pytest.raises(FitError, match="overlap in .* pixels"):
+        fit_regions(corner.scan, [m, m], corner.light, MATTE, names=["a", "b"])
+
+
+def test_materials_document(tmp_path, corner_result):
+    path = tmp_path / "materials.json"
+    save_materials(corner_result, path)
+    doc = json.loads(path.read_text())
+    assert doc["format"] == MATERIALS_FORMAT and doc["version"] == 1
+    assert [m["name"] for m in doc["materials"]] == ["left_plate", "right_plate"]
+    comp = doc["compensation"]
+    assert comp["iterations"] == len(comp["change_per_iteration"]) == corner_result.iterations
+    assert len(comp["history"]) == comp["iterations"] + 1 and comp["history"][0]["change"] is None
+    assert "did not see" in comp["limits"]
+    assert (tmp_path / comp["interreflection_map"]).is_file()
+    for m in doc["materials"]:
+        assert (tmp_path / m["class_map"]).is_file()
+        assert m["settings"]["highlight"] is False and m["Rs"] == [0.0, 0.0, 0.0]
+    mats = load_materials(path)
+    assert np.allclose(mats[0].Rd, corner_result.regions[0].fit.Rd)
+
+
+# ----------------------------------------------------------------------------- CLI
+@pytest.fixture(scope="module")
+def cli_dir(tmp_path_factory, corner):
+    from reflectlab.core.synth import save_synth
+
+    root = tmp_path_factory.mktemp("comp_cli")
+    save_synth(corner.result, root / "scan")
+    write_mask(root / "left.png", corner.mask("left_plate"))
+    write_mask(root / "right.png", corner.mask("right_plate"))
+    write_mask(root / "left_copy.png", corner.mask("left_plate"))
+    (root / "other").mkdir()
+    write_mask(root / "other" / "left.png", corner.mask("right_plate"))
+    corner.light.save(root / "light.json")
+    return root
+
+
+def test_cli_compensate_writes_materials(cli_dir, capsys):
+    r = cli_dir
+    out = r / "out" / "materials.json"
+    argv = ["fit", str(r / "scan"), "--region", str(r / "left.png"), "--region", str(r / "right.png"),
+            "--matte", str(r / "left.png"), "--matte", str(r / "right.png"), "--light", str(r / "light.json"),
+            "--compensate", "--bounces", "1", "--samples", "16", "-o", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "compensation:" in text and "iterations" in text and "before compensation" in text
+    doc = json.loads(out.read_text())
+    assert len(doc["materials"]) == 2 and doc["compensation"]["bounces"] == 1
+    assert (r / "out" / "materials.left.classes.png").is_file()
+    assert (r / "out" / "materials.interreflection.npy").is_file()
+    # several regions without --compensate: independent fits, no compensation record
+    out2 = r / "out" / "plain.json"
+    assert main(argv[:12] + ["-o", str(out2)]) == 0
+    doc2 = json.loads(out2.read_text())
+    assert doc2["compensation"] is None and doc2["materials"][0]["interreflection"] is None
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--matte", "right.png"], "--matte .*right.png is not one of the --region masks"),
+    (["--region", "other/left.png"], "two --region masks have the same file name"),
+    (["--compensate", "--bounces", "5"], "--bounces must be 1, 2 or 3"),
+    (["--compensate", "--surroundings", "missing.json"], "missing.json"),
+    (["--region", "left_copy.png"], "overlap in .* pixels"),
+])
+def test_cli_compensate_errors(cli_dir, capsys, extra, message):
+    import re
+    r = cli_dir
+    out = r / "err" / "materials.json"
+    extra = [str(r / x) if x.endswith(".png") or x.endswith(".json") else x for x in extra]
+    argv = ["fit", str(r / "scan"), "--region", str(r / "left.png"), "--matte", str(r / "left.png"),
+            "--light", str(r / "light.json"), *extra, "-o", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reflectlab: error: ")
+    assert re.search(message, err), err
+    assert not out.exists()
