@@ -37,10 +37,10 @@ from PySide6.QtWidgets import (QFrame, QGraphicsEllipseItem, QGraphicsPathItem, 
 
 from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
 
+from .selection_tools import SelectionToolMixin
 from .overlay_colors import MARKER_COLOR, overlay_rgba, to_display_rgb8
 
 TOOLS = ("none", "box", "lasso", "brush")
-MODES = ("add", "subtract")
 #: A press and release closer than this (widget pixels) is a click, not a drag.
 CLICK_SLOP_PX = 4
 ZOOM_STEP = 1.25
@@ -88,7 +88,7 @@ class _Canvas(QGraphicsView):
         self._owner._on_resize()
 
 
-class PhotoView(QWidget):
+class PhotoView(SelectionToolMixin, QWidget):
     """The colour image with region + class overlays, markers, selection tools, zoom and pan."""
 
     selectionEdited = Signal(object, str)
@@ -217,27 +217,6 @@ class PhotoView(QWidget):
         self._view.viewport().setCursor(Qt.CursorShape.ArrowCursor if tool == "none"
                                         else Qt.CursorShape.CrossCursor)
 
-    def tool(self) -> str:
-        return self._tool
-
-    def set_mode(self, mode: str) -> None:
-        """Default op of a drag: ``"add"`` or ``"subtract"`` (Ctrl at the press turns add into subtract)."""
-        if mode not in MODES:
-            raise ValueError(f"unknown selection mode {mode!r}: use add or subtract")
-        self._mode = mode
-
-    def mode(self) -> str:
-        return self._mode
-
-    def set_brush_radius_px(self, radius_px: float) -> None:
-        """Brush radius in image pixels."""
-        r = float(radius_px)
-        if not np.isfinite(r) or r < 0:
-            raise ValueError(f"brush radius {radius_px!r} is not a non-negative number of pixels")
-        self._brush_radius_px = r
-
-    def brush_radius_px(self) -> float:
-        return self._brush_radius_px
 
     # view state ------------------------------------------------------------
     def zoom(self) -> float:

@@ -76,11 +76,11 @@ from vtkmodules.vtkRenderingCore import vtkCellPicker
 from reflectlab.core.raycast import RayCaster
 from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
 
+from .selection_tools import MODES, SelectionToolMixin
 from .overlay_colors import (AXIS_COLOR, CLASS_COLORS, CLASS_NAMES, LIGHT_COLOR, MARKER_COLOR, REGION_COLOR,
                              blend, classes_present, overlay_rgba)
 
 TOOLS = ("none", "pick", "box", "lasso", "brush")
-MODES = ("add", "subtract")
 CLICK_SLOP_PX = 4
 BACKGROUND = (0.12, 0.12, 0.14)
 _OVERLAY_NAMES = ("markers", "cylinders", "cylinder_axes", "light", "rays")
@@ -229,7 +229,7 @@ class _StrokeOverlay(QWidget):
         p.end()
 
 
-class SurfaceView(QWidget):
+class SurfaceView(SelectionToolMixin, QWidget):
     """The scanned mesh in its colours, with overlays, picking and region selection.
 
     Signals
@@ -583,28 +583,8 @@ class SurfaceView(QWidget):
         if tool in ("box", "lasso", "brush"):
             self.prepare_selection()
 
-    def tool(self) -> str:
-        return self._tool
-
-    def set_mode(self, mode: str) -> None:
-        """Default op of a selection drag: ``"add"`` or ``"subtract"`` (Ctrl at the press subtracts)."""
-        if mode not in MODES:
-            raise ValueError(f"unknown selection mode {mode!r}: use add or subtract")
-        self._mode = mode
-
-    def mode(self) -> str:
-        return self._mode
-
-    def set_brush_radius_px(self, radius_px: float) -> None:
-        """Brush radius in logical screen pixels."""
-        r = float(radius_px)
-        if not np.isfinite(r) or r < 0:
-            raise ValueError(f"brush radius {radius_px!r} is not a non-negative number of pixels")
-        self._brush_radius_px = r
-        self._overlay.radius = r
-
-    def brush_radius_px(self) -> float:
-        return self._brush_radius_px
+    def _brush_radius_changed(self, radius_px: float) -> None:
+        self._overlay.radius = radius_px
 
     # -- picking and selection (public, also used by the mouse handlers) -------------
     def pick_at(self, x: float, y: float) -> Optional[Tuple[int, int, np.ndarray]]:
