@@ -114,6 +114,10 @@ class MainWindow(QMainWindow):
             self.restoreState(state)
         self._update_title()
         self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
+        # A first session starts with the light calibration: say what to do first.
+        self.log("next: press Scan (toolbar, or the Device tab) to scan the three calibration cylinders, then "
+                 "select each with the lasso (L) and estimate the light position (Ctrl+L); README: "
+                 "'A measurement in the workstation'")
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
