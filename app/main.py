@@ -51,16 +51,15 @@ def parse_size(text: Optional[str]):
 
 def create_window(args: argparse.Namespace, confirm_close: bool = True):
     """The main window for parsed arguments (starting the virtual bench if no port is given)."""
-    from .device_panel import VirtualBench, scan_source_for
+    from .device_panel import ProcessBench
     from .main_window import MainWindow
     from .settings import AppSettings
 
     bench = None
     if not args.port:
         w, h = parse_size(args.sim_size)
-        fast = args.sim_quality == "fast"
-        source = scan_source_for(w, h, bounces=1 if fast else None, samples=16 if fast else None)
-        bench = VirtualBench(scene=args.sim_scene, scan_source=source, baud=args.baud)
+        bench = ProcessBench(scene=args.sim_scene, size=(w, h) if w else None, quality=args.sim_quality,
+                             baud=args.baud)
     window = MainWindow(bench=bench, port=args.port or "", settings=AppSettings(args.settings),
                         autosave_dir=args.autosave_dir, session_path=args.session, confirm_close=confirm_close)
     window.device_panel.baud_spin.setValue(args.baud)

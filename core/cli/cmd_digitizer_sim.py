@@ -7,7 +7,8 @@ import sys
 import threading
 
 from ..digitizer.faults import parse_fault_spec
-from ..digitizer.sim import DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, VirtualLab
+from ..digitizer.sim import (DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, VirtualLab,
+                             scan_source_for)
 from ..errors import FormatError
 
 
@@ -34,6 +35,9 @@ def register(sub) -> None:
     p.add_argument("--control", default="127.0.0.1:0", metavar="HOST:PORT",
                    help="lab-control port (default 127.0.0.1 and a free port)")
     p.add_argument("--scan-seconds", type=float, default=2.5, metavar="S", help="busy time of a fine scan (default 2.5)")
+    p.add_argument("--size", metavar="WxH", help="render the lab at this resolution (default: the scenes' own)")
+    p.add_argument("--quality", choices=("full", "fast"), default="full",
+                   help="'fast' renders one bounce with 16 samples instead of the scenes' own")
     p.set_defaults(func=run)
 
 
@@ -59,7 +63,17 @@ def run(args: argparse.Namespace) -> int:
         transport = TcpTransport(host, port)
     else:
         transport = PtyTransport(link=args.link)
-    lab = VirtualLab(scene=args.scene)
+    width = height = None
+    if args.size:
+        try:
+            width, height = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise FormatError(f"--size must be WxH, e.g. 320x240; got {args.size!r}") from None
+        if width < 16 or height < 12:
+            raise FormatError(f"--size {args.size} is too small (at least 16x12)")
+    fast = args.quality == "fast"
+    lab = VirtualLab(scene=args.scene, scan_source=scan_source_for(width, height, bounces=1 if fast else None,
+                                                                   samples=16 if fast else None))
     sim = DigitizerSimulator(transport, lab, baud=args.baud, fault=fault, fine_scan_s=args.scan_seconds)
     try:
         sim.start()

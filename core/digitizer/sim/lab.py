@@ -38,6 +38,30 @@ def synth_scan_source(scene: str, progress=None, cancel=None) -> Scan:
     return synthesize(load_scene(path), progress=progress, cancel=cancel).scan
 
 
+def scan_source_for(width_px=None, height_px=None, bounces=None, samples=None):
+    """A scan source rendering the shipped scenes at another size/quality (``None``: as shipped).
+
+    Used for quicker virtual scans (``reflectlab digitizer-sim --size 320x240 --quality fast``).
+    """
+    if width_px is None and bounces is None and samples is None:
+        return None
+    overrides: dict = {}
+    if width_px is not None:
+        overrides["digitizer"] = {"width_px": int(width_px), "height_px": int(height_px or int(width_px) * 3 // 4)}
+    render = {k: v for k, v in (("bounces", bounces), ("samples", samples)) if v is not None}
+    if render:
+        overrides["render"] = render
+
+    def source(scene: str, progress=None, cancel=None) -> Scan:
+        from ...resources import scene_path
+        from ...scene import load_scene
+        from ...synth import synthesize
+
+        return synthesize(load_scene(scene_path(scene), overrides=overrides), progress=progress, cancel=cancel).scan
+
+    return source
+
+
 def _takes_progress(fn) -> bool:
     try:
         params = inspect.signature(fn).parameters.values()

@@ -1,0 +1,58 @@
+"""The workstation's default virtual digitizer runs as a child process.
+
+Rendering a new placement of the virtual lab happens in the child, so the GUI's
+event loop does not stall while it renders (in-process it did, ~140 ms at
+320x240), and the child is gone when the bench stops.
+"""
+from __future__ import annotations
+
+import time
+
+from PySide6.QtCore import Qt
+
+from reflectlab.app.device_panel import ProcessBench
+from reflectlab.app.main_window import MainWindow
+from reflectlab.core.digitizer import DigitizerDriver
+from test_workstation import StallMeter
+
+
+def test_child_process_bench_speaks_the_protocol_and_the_lab_channel():
+    bench = ProcessBench(scene="calib_cylinders", size=(64, 48), quality="fast", scan_seconds=0.2)
+    try:
+        assert bench.address.startswith("/dev/")
+        assert bench.placement == "calib_cylinders"
+        assert bench.control("plate 2").startswith("ok")
+        assert bench.placement.startswith("plate_2")
+        assert bench.wait_rendered(120).startswith("ok rendered")
+        drv = DigitizerDriver(bench.address)
+        try:
+            drv.connect()
+            assert drv.identify().model
+            scan = drv.acquire()
+            assert scan.shape == (48, 64)
+        finally:
+            drv.close()
+    finally:
+        proc = bench._proc
+        bench.stop()
+    assert proc.poll() is not None
+
+
+def test_placing_an_object_does_not_stall_the_gui(qtbot, app_settings, tmp_path):
+    bench = ProcessBench(scene="calib_cylinders", size=(320, 240), quality="fast", scan_seconds=0.2)
+    w = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "a", confirm_close=False)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitExposed(w)
+    qtbot.wait(1500)  # let the window's first (software-GL) frames pass: start-up is not what is measured
+    with StallMeter() as meter:
+        assert bench.control("object paper_pair").startswith("ok")
+        t0 = time.perf_counter()
+        # the child renders while the GUI keeps ticking
+        while time.perf_counter() - t0 < 1.5:
+            qtbot.wait(20)
+    meter.check("a placement render in the child")
+    assert bench.wait_rendered(120).startswith("ok rendered paper_pair")
+    proc = bench._proc
+    w.close()
+    qtbot.waitUntil(lambda: proc.poll() is not None, timeout=10000)
