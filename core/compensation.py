@@ -117,7 +117,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import FitError, FormatError
-from .grid_mesh import GridNormals, angular_pitch, mesh_from_grid, vertex_normals
+from .grid_mesh import GridNormals, angular_pitch, face_ring_normals, mesh_from_grid, vertex_normals
 from .imageio import write_png
 from .jsonio import atomic_write_bytes, atomic_write_json, read_document
 from .light_model import Light
@@ -677,15 +677,8 @@ def _checked_vertex_normals(mesh, vn: np.ndarray, eye, max_angle_deg: float = 20
     normal of the vertex's triangles (one pixel around it; noisier, but unbiased on average,
     which is what emission needs) replaces a fitted normal more than ``max_angle_deg`` away.
     """
-    tri = mesh.vertices_mm[mesh.faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    acc = np.zeros_like(mesh.vertices_mm)
-    for c in range(3):
-        np.add.at(acc, mesh.faces[:, c], fn)
-    norm = np.linalg.norm(acc, axis=1, keepdims=True)
-    ring = np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), 0.0)
-    ring[np.einsum("ij,ij->i", ring, np.asarray(eye, float) - mesh.vertices_mm) < 0] *= -1
-    has_ring = norm[:, 0] > 0
+    ring = face_ring_normals(mesh, eye)
+    has_ring = np.any(ring != 0, axis=1)
     off = has_ring & (np.einsum("ij,ij->i", vn, ring) < np.cos(np.radians(max_angle_deg)))
     out = vn.copy()
     out[off] = ring[off]

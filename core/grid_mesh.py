@@ -213,25 +213,35 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     return GridNormals(normals, rms, n.astype(np.int64), reliable)
 
 
+def face_ring_normals(mesh: GridMesh, viewpoint_mm) -> np.ndarray:
+    """(N, 3) area-weighted mean normal of each vertex's triangles, facing the viewpoint.
+
+    Zero for a vertex without triangles.
+    """
+    eye = np.asarray(viewpoint_mm, dtype=np.float64)
+    acc = np.zeros_like(mesh.vertices_mm, dtype=np.float64)
+    if len(mesh.faces):
+        tri = mesh.vertices_mm[mesh.faces]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        for c in range(3):
+            np.add.at(acc, mesh.faces[:, c], fn)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    ring = np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), 0.0)
+    ring[np.einsum("ij,ij->i", ring, eye - mesh.vertices_mm) < 0] *= -1
+    return ring
+
+
 def vertex_normals(mesh: GridMesh, grid_normals: GridNormals, viewpoint_mm) -> np.ndarray:
     """(N, 3) unit normals of a grid mesh's vertices, facing the viewpoint.
 
     Each vertex takes its pixel's plane-fit normal; a pixel without one (too
     few same-surface neighbours) takes the area-weighted mean of its faces'
-    normals, so that every vertex of a rendered mesh has a normal.
+    normals (:func:`face_ring_normals`), so that every vertex of a rendered
+    mesh has a normal.
     """
-    eye = np.asarray(viewpoint_mm, dtype=np.float64)
     pv = mesh.pixel_of_vertex
     vn = np.array(grid_normals.normals[pv[:, 0], pv[:, 1]], dtype=np.float64)
     missing = ~np.isfinite(vn).all(axis=1)
     if missing.any() and len(mesh.faces):
-        tri = mesh.vertices_mm[mesh.faces]
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        acc = np.zeros_like(mesh.vertices_mm)
-        for c in range(3):
-            np.add.at(acc, mesh.faces[:, c], fn)
-        norm = np.linalg.norm(acc, axis=1, keepdims=True)
-        acc = np.where(norm > 0, acc / np.where(norm > 0, norm, 1.0), 0.0)
-        acc[np.einsum("ij,ij->i", acc, eye - mesh.vertices_mm) < 0] *= -1
-        vn[missing] = acc[missing]
+        vn[missing] = face_ring_normals(mesh, viewpoint_mm)[missing]
     return vn
