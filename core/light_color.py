@@ -271,6 +271,35 @@ def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, be
     return geo.r_mm[use], geo.cos_alpha[use], intensity, counts, step
 
 
+def usable_plate_pixels(scan: Scan, light_position_mm, region: Optional[np.ndarray] = None,
+                        beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2, index: int = 0):
+    """The plate pixels of one scan that :func:`fit_attenuation` uses (steps 1-2 of the module docstring).
+
+    Parameters
+    ----------
+    scan : Scan of the white plate.
+    light_position_mm : (3,) the light position P.
+    region : (H, W) bool, optional, the plate region (default: every measured pixel).
+    beta_t_deg, min_cos_alpha : exclusion thresholds, as in :func:`fit_attenuation`.
+    index : int, the scan's position in a series (messages say "plate scan index + 1").
+
+    Returns
+    -------
+    r_mm : (N,) distance of each usable pixel from P.
+    cos_alpha : (N,)
+    intensity : (N, 3) linear intensity.
+    counts : dict, the per-scan counts of the module docstring (without ``used``/``outlier``).
+
+    Raises
+    ------
+    CalibrationError
+        No usable plate pixels, with the remedy.
+    """
+    light = np.asarray(light_position_mm, dtype=np.float64).reshape(3)
+    r, ca, inten, counts, _ = _scan_pixels(scan, region, light, beta_t_deg, min_cos_alpha, index)
+    return r, ca, inten, counts
+
+
 def _bin_fit(r, ca, intensity, sigma_i, bin_width_mm, floor, r_ref):
     """Bin pixels by r and fit 1/L = kq r^2 + kl r + kc per channel (relative WLS)."""
     edges_idx = np.floor((r - r.min()) / bin_width_mm).astype(np.int64)
