@@ -263,3 +263,174 @@ def test_calibration_is_a_dataclass_with_the_documented_fields():
     assert cal.created_utc.endswith("Z")
     assert any("P = [" in line for line in cal.summary_lines("2026-11-04T00:00:00Z"))
     assert C.digitizer_identity(None) == {"model": "", "serial_number": "", "firmware": ""}
+
+
+# -- the CLI, end to end on the virtual lab --------------------------------------------------
+from reflectlab.core.cli import main  # noqa: E402
+from reflectlab.core.resources import scene_path  # noqa: E402
+from reflectlab.core.scan_io import save_scan  # noqa: E402
+from reflectlab.core.scene import load_scene  # noqa: E402
+from reflectlab.core.synth import load_truth, save_synth, synthesize  # noqa: E402
+
+SIZE = {"digitizer": {"width_px": 320, "height_px": 240}, "render": {"bounces": 1, "samples": 16}}
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    root = tmp_path_factory.mktemp("calib")
+    t0 = time.perf_counter()
+    save_synth(synthesize(load_scene(scene_path("calib_cylinders"), overrides=SIZE)), root / "cylinders")
+    for i in range(1, 6):
+        save_synth(synthesize(load_scene(scene_path(f"plate_{i}"), overrides=SIZE)), root / f"plate_{i}")
+    # Two cylinders and a plate: segmentation must refuse.
+    objs = json.loads(scene_path("calib_cylinders").read_text())["objects"]
+    plate = json.loads(scene_path("plate_3").read_text())["objects"][0]
+    plate.update(center_mm=[0, 0, -750], normal=[0, 0, 1], size_mm=[400, 300, 8])
+    small = {"digitizer": {"width_px": 160, "height_px": 120}, "render": {"bounces": 1, "samples": 16},
+             "objects": [objs[0], objs[2], plate]}
+    save_synth(synthesize(load_scene(scene_path("calib_cylinders"), overrides=small)), root / "two")
+    # Near-parallel axes (the analytic lab, independent of the synthesiser).
+    import test_light_position as tlp
+
+    par, _, _, _ = render(tlp.layout_a(axes=[(0, 1, 0), (0, 1, 0), (0.02, 1, 0)]))
+    save_scan(par, root / "parallel")
+    return root, time.perf_counter() - t0
+
+
+def _plates(root, which=(1, 2, 3, 4, 5)):
+    return sum((["--plate", str(root / f"plate_{i}")] for i in which), [])
+
+
+def test_cli_calibrate_end_to_end(lab, capsys):
+    root, _ = lab
+    out = root / "calibration.json"
+    t0 = time.perf_counter()
+    code = main(["calibrate", "--cylinders", str(root / "cylinders"), *_plates(root), "--lamp", "halogen 50 W",
+                 "-o", str(out)])
+    elapsed = time.perf_counter() - t0
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert elapsed < 30.0
+    assert "found 3 cylinders" in text and "P = [" in text and "covered: accept" in text
+    assert all(f"{c} " in text for c in "RGB") and "resid %" in text
+    assert f"wrote {out}" in text
+    cal = load_calibration(out)
+    truth = load_truth(root / "cylinders")["light"]
+    P = np.asarray(truth["position_mm"])
+    err = np.linalg.norm(cal.light.position_mm - P)
+    assert err < 3.0, err
+    true_att = Attenuation(truth["attenuation"]["kq"], truth["attenuation"]["kl"], truth["attenuation"]["kc"])
+    lo, hi = cal.working_range_mm
+    assert 300 < lo < 450 and 600 < hi < 800        # the cylinders sit about 500 mm from the lamp
+    r = np.linspace(lo, hi, 100)
+    rel = np.abs(cal.light.attenuation.L(r) / true_att.L(r) - 1.0)
+    assert rel.max() < 0.01, rel.max()
+    assert cal.lamp == "halogen 50 W"
+    assert cal.digitizer["serial_number"] == "VL-0001" and cal.digitizer["model"] == "ReflectLab virtual digitizer"
+    assert [s["kind"] for s in cal.scans] == ["cylinders"] + ["plate"] * 5
+    assert cal.scans[1]["placement"]["virtual_lab_scene"] == "plate_1.json"
+    assert cal.coverage["complete"] is True and len(cal.segmentation["cylinders"]) == 3
+    assert cal.light_position["method"] == "streak"
+    assert calibration_warnings(cal, digitizer=cal.digitizer) == []
+
+
+def test_cli_calibration_info(lab, capsys):
+    root, _ = lab
+    out = root / "info.json"
+    _cal(now=None).save(out)
+    assert main(["calibration-info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "P = [" in text and "halogen 50 W" in text and "no warnings (digitizer not compared" in text
+    assert main(["calibration-info", str(out), "--digitizer-serial", "VL-0002"]) == 0
+    text = capsys.readouterr().out
+    assert "warning: calibrated with VL-0001, connected is VL-0002" in text
+    old = root / "old.json"
+    _cal(now="2020-01-01T00:00:00Z").save(old)
+    assert main(["calibration-info", str(old), "--digitizer-serial", "VL-0001"]) == 0
+    text = capsys.readouterr().out
+    assert "warning: calibrated " in text and "days ago (2020-01-01): lamps age and get moved" in text
+
+
+def test_cli_info_malformed(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "reflectlab.calibration", "version": 1}')
+    assert main(["calibration-info", str(bad)]) == 2
+    assert "reflectlab: error: calibration file" in capsys.readouterr().err
+    bad.write_text('{"format": "reflectlab.calibration", "version": 7}')
+    assert main(["calibration-info", str(bad)]) == 2
+    assert "version 7, written by a newer ReflectLab" in capsys.readouterr().err
+
+
+def test_cli_two_cylinders(lab, capsys):
+    root, _ = lab
+    out = root / "x.json"
+    assert main(["calibrate", "--cylinders", str(root / "two"), *_plates(root), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "reflectlab: error: found 2 cylinders in the scan (need 3)" in err
+    assert "place all three cylinders in the field of view" in err
+    assert not out.exists()
+
+
+def test_cli_parallel_cylinders(lab, capsys):
+    root, _ = lab
+    out = root / "x.json"
+    assert main(["calibrate", "--cylinders", str(root / "parallel"), *_plates(root), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "so that its axis is not parallel to cylinder" in err
+    assert not out.exists()
+
+
+def test_cli_incomplete_coverage(lab, capsys):
+    root, _ = lab
+    out = root / "x.json"
+    args = ["calibrate", "--cylinders", str(root / "cylinders"), *_plates(root, (1, 3, 5)), "-o", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "the plate scans do not yet cover the working range" in err
+    assert "is not covered yet: place the plate about" in err and "--allow-partial-coverage" in err
+    assert not out.exists()
+    # Allowed: written, with the advice as a warning.
+    assert main(args + ["--allow-partial-coverage"]) == 0
+    text = capsys.readouterr().out
+    assert "warning: " in text and "is not covered yet" in text
+    assert load_calibration(out).coverage["complete"] is False
+
+
+def test_cli_plate_without_usable_pixels(lab, tmp_path, capsys):
+    root, _ = lab
+    # A plate scan in which the digitizer measured nothing.
+    from reflectlab.core.scan_io import load_scan
+
+    empty = load_scan(root / "plate_2")
+    empty.points_mm[:] = np.nan
+    save_scan(empty, tmp_path / "empty")
+    out = tmp_path / "x.json"
+    assert main(["calibrate", "--cylinders", str(root / "cylinders"), "--plate", str(root / "plate_1"),
+                 "--plate", str(tmp_path / "empty"), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "reflectlab: error: plate scan 2 has no measured plate pixels" in err
+
+
+def test_cli_other_digitizer_and_missing_folder(lab, tmp_path, capsys):
+    root, _ = lab
+    from reflectlab.core.scan_io import load_scan
+
+    other = load_scan(root / "plate_2")
+    other.meta.serial_number = "VL-0042"
+    save_scan(other, tmp_path / "other")
+    out = tmp_path / "x.json"
+    assert main(["calibrate", "--cylinders", str(root / "cylinders"), "--plate", str(tmp_path / "other"),
+                 "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "was taken with digitizer VL-0042, the cylinder scan with VL-0001" in err
+    assert main(["calibrate", "--cylinders", str(tmp_path / "nope"), "--plate", str(root / "plate_1"),
+                 "-o", str(out)]) == 2
+    assert "reflectlab: error:" in capsys.readouterr().err and not out.exists()
+
+
+def test_cli_requires_plates(lab, capsys):
+    root, _ = lab
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", "--cylinders", str(root / "cylinders"), "-o", "x.json"])
+    assert exc.value.code == 2
+    assert "--plate" in capsys.readouterr().err
