@@ -58,7 +58,7 @@ from scipy.sparse.csgraph import connected_components
 from .cylinder_fit import CylinderFit, fit_cylinder
 from .errors import GeometryError
 from .grid_mesh import normals_from_grid
-from .progress import check, report, sub_progress
+from .progress import check, report
 
 MAX_SLOPE_DEG = 75.0
 MIN_ARC_DEG = 60.0
