@@ -6,6 +6,14 @@ k-sigma tolerance.  Results: Rd, Rs, n with their 1-sigma uncertainties and the
 pixel counts they rest on; plots: I/L(r) against cos(alpha) with the fitted
 line and the flagged pixels, the highlight I_s/L(r) against beta with the
 fitted Rs cos^n(beta), and the light fall-off L(r).
+
+Interreflection compensation (METHOD §8, :mod:`reflectlab.core.compensation`):
+the switch makes Fit region and Fit all fit every region of the scan together,
+rendering the interreflected light from the current materials (1-3 bounces),
+subtracting it and refitting until the parameters settle.  The results then
+read "detection only → compensated"; the convergence tab plots the relative
+parameter change per iteration against the tolerance, and the overlay switch
+shows the per-pixel estimate in the photo and 3D views.
 """
 from __future__ import annotations
 
@@ -13,25 +21,48 @@ from typing import Optional
 
 import numpy as np
 from PySide6.QtCore import Signal
-from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
-                               QPushButton, QTabWidget, QTextBrowser, QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog, QFormLayout, QGroupBox,
+                               QHBoxLayout, QLabel, QPushButton, QSpinBox, QTabWidget, QTextBrowser, QVBoxLayout,
+                               QWidget)
 
+from ..core.compensation import LIMITS, CompensationSettings
+from ..core.errors import ReflectLabError
 from ..core.light_model import Attenuation
+from ..core.material import Material, load_material
 from ..core.reflectance import ESTIMATORS, FitSettings, ReflectanceFit
 from ..core.separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION
-from ..widgets.plots import CosinePlot, FalloffPlot, HighlightPlot
+from ..widgets.plots import ConvergencePlot, CosinePlot, FalloffPlot, HighlightPlot
+
+#: Choices of the surroundings' material (surfaces outside every region that light the regions).
+SURROUNDINGS_CHOICES = ("fitted", "none", "stated")
+#: What the colour bar of the interreflection overlay says.
+OVERLAY_LABEL = "interreflection / observed (%, largest channel)"
 
 
 def _vec(v, digits: int = 3) -> str:
     return "[" + ", ".join(f"{x:.{digits}f}" for x in np.asarray(v, float)) + "]"
 
 
-def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False) -> str:
-    """The fit's figures as a small HTML table (value ± 1 sigma, counts)."""
+def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
+                     compensation: Optional[dict] = None, summary: Optional[dict] = None) -> str:
+    """The fit's figures as a small HTML table (value ± 1 sigma, counts).
+
+    With ``compensation`` (the region's entry of a compensation summary, see core/session.py)
+    and ``summary`` (the whole summary) the table reads "detection only → compensated" and the
+    loop's figures and limits follow.
+    """
     c = fit.counts
-    rows = [("Rd", _vec(fit.Rd), _vec(fit.Rd_sigma, 4)), ("Rs", _vec(fit.Rs), _vec(fit.Rs_sigma, 4)),
-            ("n", f"{fit.n:.1f}", f"{fit.n_sigma:.1f}")]
-    table = "".join(f"<tr><td><b>{k}</b></td><td>{v}</td><td>± {s}</td></tr>" for k, v, s in rows)
+    if compensation is not None:
+        ini = compensation.get("initial") or {}
+        rows = [("Rd", f"{_vec(ini.get('Rd', [np.nan] * 3))} → {_vec(fit.Rd)}", _vec(fit.Rd_sigma, 4)),
+                ("Rs", f"{_vec(ini.get('Rs', [np.nan] * 3))} → {_vec(fit.Rs)}", _vec(fit.Rs_sigma, 4)),
+                ("n", f"{float(ini.get('n', np.nan)):.1f} → {fit.n:.1f}", f"{fit.n_sigma:.1f}")]
+        head = "<tr><td></td><td><i>detection only → compensated</i></td><td></td></tr>"
+    else:
+        rows = [("Rd", _vec(fit.Rd), _vec(fit.Rd_sigma, 4)), ("Rs", _vec(fit.Rs), _vec(fit.Rs_sigma, 4)),
+                ("n", f"{fit.n:.1f}", f"{fit.n_sigma:.1f}")]
+        head = ""
+    table = head + "".join(f"<tr><td><b>{k}</b></td><td>{v}</td><td>± {s}</td></tr>" for k, v, s in rows)
     counts = (f"region {c.get('region', 0)} px → diffuse-only {c.get('diffuse_only', 0)} "
               f"(used {c.get('diffuse_used', 0)}), highlight {c.get('highlight', 0)} "
               f"(used {c.get('highlight_used', 0)}), interreflection {c.get('interreflection', 0)}, "
@@ -40,22 +71,65 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False) -> str
     extra = f"<br>cosine-fit RMS / Rd: {_vec(rms, 4)}" if rms is not None else ""
     warn = "<br><span style='color:#b06000'>the region or settings changed since this fit: fit again</span>" \
         if stale else ""
+    comp = ""
+    if compensation is not None:
+        loop = (summary or {}).get("compensation") or {}
+        sur = (summary or {}).get("surroundings") or {}
+        changes = loop.get("change_per_iteration") or []
+        mr = compensation.get("mean_relative")
+        rem = compensation.get("remaining_excess_relative")
+        comp = (f"<br><b>compensated</b>: {loop.get('bounces')} bounces, {loop.get('iterations')} iterations, "
+                f"{'converged' if loop.get('converged') else '<span style=color:#c03030>not converged</span>'}"
+                f"{' (2-cycle)' if loop.get('cycle') else ''}; last change "
+                f"{changes[-1] if changes else float('nan'):.2g} (tolerance {loop.get('tolerance', float('nan')):g}); "
+                f"surroundings {sur.get('source', '?')} ({sur.get('pixels', 0)} px)"
+                + (f"; {loop.get('seconds', 0):.1f} s" if loop.get("seconds") is not None else "")
+                + (f"<br>modelled interreflection / observed: {_pct(mr)}; remaining excess: {_pct(rem)}"
+                   if mr is not None else "")
+                + f"<br><i>limits: {loop.get('limits') or LIMITS}</i>")
     s = fit.settings
+    if compensation is not None:
+        # the compensated fit runs without detection (flagged pixels come back once their excess is
+        # modelled); what counts is whether it ran before the loop
+        det = (f"{'on' if (compensation.get('initial') or {}).get('detection', True) else 'off'} "
+               "before compensation")
+    else:
+        det = "on" if s.interreflection_detection else "off"
     return (f"<b>{name}</b> — estimator {s.estimator}, β<sub>t</sub> = {s.beta_threshold_deg:g}°, detection "
-            f"{'on' if s.interreflection_detection else 'off'}<table>{table}</table>{counts}{extra}{warn}")
+            f"{det}{'' if s.highlight else ', matte'}"
+            f"<table>{table}</table>{counts}{extra}{comp}{warn}")
+
+
+def _pct(v) -> str:
+    if v is None:
+        return "n/a"
+    return "[" + ", ".join("n/a" if x is None else f"{100 * float(x):.2f}%" for x in v) + "]"
+
+
+def region_changes(history: list) -> dict:
+    """{region name index: (K,) largest relative change of its Rd, Rs, n per iteration} from a summary's
+    history (the same measure as the loop's ``change_per_iteration``, per region)."""
+    out: dict = {}
+    for prev, cur in zip(history[:-1], history[1:]):
+        for j, (a, b) in enumerate(zip(prev["regions"], cur["regions"])):
+            old = np.concatenate([np.asarray(a["Rd"], float), np.asarray(a["Rs"], float), [float(a["n"])]])
+            new = np.concatenate([np.asarray(b["Rd"], float), np.asarray(b["Rs"], float), [float(b["n"])]])
+            out.setdefault(j, []).append(float(np.max(np.abs(new - old) / np.maximum(np.abs(old), 1e-6))))
+    return out
 
 
 class FitPanel(QWidget):
     """Fit settings, results and plots.
 
     Signals: ``settingsEdited(object FitSettings)``, ``fitRequested()``, ``fitAllRequested()``,
-    ``previewRequested()``.
+    ``previewRequested()``, ``overlayToggled(bool)`` (the interreflection overlay switch).
     """
 
     settingsEdited = Signal(object)
     fitRequested = Signal()
     fitAllRequested = Signal()
     previewRequested = Signal()
+    overlayToggled = Signal(bool)
 
     def __init__(self, parent: Optional[QWidget] = None) -> None:
         super().__init__(parent)
@@ -77,13 +151,55 @@ class FitPanel(QWidget):
         form.addRow("Estimator", self.estimator_combo)
         self.detection_check = QCheckBox("detect interreflection")
         self.detection_check.setChecked(True)
-        form.addRow(self.detection_check)
         self.tolerance_spin = QDoubleSpinBox()
         self.tolerance_spin.setRange(0.5, 20.0)
         self.tolerance_spin.setValue(3.0)
         self.tolerance_spin.setSuffix(" σ")
-        form.addRow("Detection tolerance", self.tolerance_spin)
+        self.tolerance_spin.setToolTip("detection tolerance: k of the k-sigma rule")
+        form.addRow(self.detection_check, self.tolerance_spin)
+        self.highlight_check = QCheckBox("fit the highlight (Rs, n)")
+        self.highlight_check.setChecked(True)
+        self.highlight_check.setToolTip("off: the region is matte (Rs = 0): every usable pixel is diffuse-only, "
+                                        "for regions that show no highlight")
+        form.addRow(self.highlight_check)
         lay.addWidget(box)
+        # interreflection compensation (all regions of the scan at once)
+        cbox = QGroupBox("Interreflection compensation (all regions of the scan)")
+        cbox.setToolTip("Fit every region of the scan together: render the interreflected light from the "
+                        "current materials on the scan's mesh, subtract it, refit, until the parameters settle "
+                        f"(METHOD §8).\nLimits: {LIMITS}.")
+        cform = QFormLayout(cbox)
+        self.compensate_check = QCheckBox("compensate interreflection")
+        self.compensate_check.setObjectName("compensateCheck")
+        self.compensate_check.setToolTip("on: Fit region and Fit all fit all regions of this scan together, "
+                                         "with the interreflection modelled and subtracted")
+        self.bounces_spin = QSpinBox()
+        self.bounces_spin.setRange(1, 3)
+        self.bounces_spin.setValue(3)
+        self.bounces_spin.setSuffix(" bounces")
+        self.bounces_spin.setToolTip("orders of interreflection rendered")
+        cform.addRow(self.compensate_check, self.bounces_spin)
+        srow = QHBoxLayout()
+        self.surroundings_combo = QComboBox()
+        self.surroundings_combo.addItems(SURROUNDINGS_CHOICES)
+        self.surroundings_combo.setToolTip("the material of the surfaces outside every region that light the "
+                                           "regions: fitted (from their own pixels), none (they only block light), "
+                                           "or stated (a material file)")
+        self.stated_button = QPushButton("Material…")
+        self.stated_button.setToolTip("load the stated surroundings material (material.json)")
+        self.stated_label = QLabel("")
+        srow.addWidget(self.surroundings_combo, 1)
+        srow.addWidget(self.stated_button)
+        srow.addWidget(self.stated_label, 1)
+        cform.addRow("Surroundings", srow)
+        self.overlay_check = QCheckBox("show the interreflection estimate (overlay)")
+        self.overlay_check.setObjectName("overlayCheck")
+        self.overlay_check.setToolTip("the modelled interreflection per pixel as a share of the observed "
+                                      "intensity, in the photo and 3D views (View ▸ Interreflection overlay)")
+        cform.addRow(self.overlay_check)
+        lay.addWidget(cbox)
+        self._stated: Optional[Material] = None
+        self._set_compensation_enabled(False)
         row = QHBoxLayout()
         self.fit_button = QPushButton("Fit region")
         self.fit_button.setObjectName("fitButton")
@@ -107,12 +223,19 @@ class FitPanel(QWidget):
         self.plots.addTab(self.cosine_plot, "I/L vs cos α")
         self.plots.addTab(self.highlight_plot, "highlight vs β")
         self.plots.addTab(self.falloff_plot, "L(r)")
+        self.convergence_plot = ConvergencePlot()
+        self.plots.addTab(self.convergence_plot, "convergence")
         lay.addWidget(self.plots, 1)
 
         for w in (self.beta_spin, self.tolerance_spin):
             w.valueChanged.connect(self._emit_settings)
         self.estimator_combo.currentTextChanged.connect(self._emit_settings)
         self.detection_check.toggled.connect(self._emit_settings)
+        self.highlight_check.toggled.connect(self._emit_settings)
+        self.compensate_check.toggled.connect(self._set_compensation_enabled)
+        self.surroundings_combo.currentTextChanged.connect(self._on_surroundings)
+        self.stated_button.clicked.connect(self._load_stated_dialog)
+        self.overlay_check.toggled.connect(self.overlayToggled.emit)
         self.fit_button.clicked.connect(self.fitRequested.emit)
         self.fit_all_button.clicked.connect(self.fitAllRequested.emit)
         self.preview_button.clicked.connect(self.previewRequested.emit)
@@ -123,7 +246,65 @@ class FitPanel(QWidget):
         return replace(base or FitSettings(), beta_threshold_deg=self.beta_spin.value(),
                        estimator=self.estimator_combo.currentText(),
                        interreflection_detection=self.detection_check.isChecked(),
-                       tolerance_sigma=self.tolerance_spin.value())
+                       tolerance_sigma=self.tolerance_spin.value(), highlight=self.highlight_check.isChecked())
+
+    # -- compensation ---------------------------------------------------------
+    def compensation_enabled(self) -> bool:
+        return self.compensate_check.isChecked()
+
+    def compensation_settings(self) -> CompensationSettings:
+        """The loop's settings as chosen (raises ReflectLabError for "stated" without a material)."""
+        choice = self.surroundings_combo.currentText()
+        if choice == "stated":
+            if self._stated is None:
+                raise ReflectLabError("the surroundings are to be stated but no material is loaded: press "
+                                      "Material… and choose a material.json, or choose fitted / none")
+            sur = self._stated
+        else:
+            sur = choice
+        return CompensationSettings(bounces=int(self.bounces_spin.value()), surroundings=sur)
+
+    def set_stated_material(self, material: Optional[Material], label: str = "") -> None:
+        """The surroundings' stated material (None: none loaded)."""
+        self._stated = material
+        self.stated_label.setText(f"stated: {label or (material.name if material else '')}" if material else "")
+        if material is not None:
+            self.surroundings_combo.setCurrentText("stated")
+
+    def _load_stated_dialog(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Surroundings material", "", "Material files (*.json)")
+        if not path:
+            return
+        try:
+            self.set_stated_material(load_material(path), path)
+        except ReflectLabError as exc:
+            self.stated_label.setText(f"cannot load: {exc}")
+
+    def _on_surroundings(self, text: str) -> None:
+        self.stated_button.setEnabled(self.compensate_check.isChecked())
+        if text == "stated" and self._stated is None:
+            self.stated_label.setText("press Material… to choose the stated material")
+        elif text != "stated":
+            self.stated_label.setText("")
+
+    def _set_compensation_enabled(self, on: bool) -> None:
+        for w in (self.bounces_spin, self.surroundings_combo, self.stated_button):
+            w.setEnabled(bool(on))
+
+    def show_convergence(self, summary: Optional[dict]) -> None:
+        """Plot a compensation summary's change per iteration (None clears the plot)."""
+        loop = (summary or {}).get("compensation")
+        if not loop or not loop.get("change_per_iteration"):
+            self.convergence_plot.clear_data()
+            self.convergence_plot.setTitle("interreflection compensation: not run on this scan")
+            return
+        names = [(summary.get("regions") or {}).get(str(rid), {}).get("name", f"region {rid}")
+                 for rid in summary.get("region_ids", [])]
+        per = region_changes(loop.get("history") or [])
+        per_region = {names[j] if j < len(names) else f"region {j + 1}": v for j, v in per.items()
+                      if len(v) == len(loop["change_per_iteration"])}
+        self.convergence_plot.set_data(loop["change_per_iteration"], float(loop.get("tolerance", 1e-4)),
+                                       per_region, bool(loop.get("converged")))
 
     def _emit_settings(self, *_):
         if not self._updating:
@@ -136,16 +317,19 @@ class FitPanel(QWidget):
             self.estimator_combo.setCurrentText(s.estimator)
             self.detection_check.setChecked(s.interreflection_detection)
             self.tolerance_spin.setValue(s.tolerance_sigma)
+            self.highlight_check.setChecked(s.highlight)
         finally:
             self._updating = False
 
-    def show_fit(self, name: str, fit: Optional[ReflectanceFit], stale: bool = False) -> None:
+    def show_fit(self, name: str, fit: Optional[ReflectanceFit], stale: bool = False,
+                 compensation: Optional[dict] = None, summary: Optional[dict] = None) -> None:
+        """Show a region's fit; ``compensation``/``summary`` when it is a compensated fit."""
         if fit is None:
             self.results.setHtml(f"<b>{name}</b>: not fitted yet — press Fit")
             self.cosine_plot.clear_data()
             self.highlight_plot.clear_data()
             return
-        self.results.setHtml(fit_summary_html(name, fit, stale))
+        self.results.setHtml(fit_summary_html(name, fit, stale, compensation, summary))
         p = fit.pixels
         diffuse = (p.cls == DIFFUSE) | (p.cls == INTERREFLECTION)
         self.cosine_plot.set_data(p.cos_alpha[diffuse], p.I_over_L[diffuse], p.cls[diffuse] == INTERREFLECTION,

@@ -48,7 +48,8 @@ from .device_panel import DeviceController, DevicePanel, ProgressStrip, VirtualB
 from .fit_panel import FitPanel
 from .settings import AppSettings
 from .undo import AddRegionCommand, EndpointsCommand, RegionMaskCommand, RemoveRegionCommand
-from .workers import TaskManager, display_rgb, mesh_job, render_preview
+from .workers import (TaskManager, compensate_regions, compensation_record, display_rgb, interreflection_fraction,
+                      mesh_job, render_preview)
 
 TOOLS = (("none", "Navigate", "N"), ("box", "Box select", "B"), ("lasso", "Lasso select", "L"),
          ("brush", "Brush", "R"), ("pick", "Pick endpoint", "P"))
@@ -185,6 +186,7 @@ class MainWindow(QMainWindow):
         self.fit_panel.fitRequested.connect(self.fit_region)
         self.fit_panel.fitAllRequested.connect(self.fit_all)
         self.fit_panel.previewRequested.connect(self.preview)
+        self.fit_panel.overlayToggled.connect(self.set_interreflection_overlay)
         # log
         self.log_view = QPlainTextEdit()
         self.log_view.setObjectName("logView")
@@ -314,6 +316,11 @@ class MainWindow(QMainWindow):
             m.addAction(dock.toggleViewAction())
         self._action(m, "Show scan", lambda: self.central_tabs.setCurrentIndex(0), "Ctrl+1")
         self._action(m, "Show preview", lambda: self.central_tabs.setCurrentIndex(1), "Ctrl+2")
+        m.addSeparator()
+        self.act_ir_overlay = self._action(m, "&Interreflection overlay", self.set_interreflection_overlay,
+                                           "Ctrl+Shift+I", checkable=True,
+                                           tip="the compensation's per-pixel interreflection estimate as a share "
+                                               "of the observed intensity, in the photo and 3D views")
 
     def _connect_session(self) -> None:
         s = self.session
@@ -323,13 +330,14 @@ class MainWindow(QMainWindow):
         s.fit_changed.connect(self._on_fit_changed)
         s.light_changed.connect(self._on_light_changed)
         s.preview_changed.connect(self._on_preview_changed)
+        s.compensation_changed.connect(self._on_compensation_changed)
         s.dirty_changed.connect(lambda d: self._update_title())
         s.path_changed.connect(lambda p: self._update_title())
 
     def _disconnect_session(self) -> None:
         for sig in (self.session.scans_changed, self.session.regions_changed, self.session.region_changed,
                     self.session.fit_changed, self.session.light_changed, self.session.preview_changed,
-                    self.session.dirty_changed, self.session.path_changed):
+                    self.session.compensation_changed, self.session.dirty_changed, self.session.path_changed):
             sig.disconnect()
 
     # ------------------------------------------------------------------ helpers
@@ -416,6 +424,7 @@ class MainWindow(QMainWindow):
             self.current_scan = None
             self.photo_view.set_image(None)
             self._select_region(None)
+            self.fit_panel.show_convergence(None)
             return
         rec = self.session.scans[name]
         self.photo_view.set_image(display_rgb(rec.scan.image))
@@ -430,6 +439,9 @@ class MainWindow(QMainWindow):
             self.preview_view.set_metrics(prev.metrics)
         regions = self.session.regions_of(name)
         self._select_region(regions[0].id if regions else None)
+        comp = self._compensation_record(name)
+        self.fit_panel.show_convergence(comp.summary if comp is not None else None)
+        self._update_heatmap()
         if name in self._meshes:
             self._show_mesh(name)
         else:
@@ -453,6 +465,7 @@ class MainWindow(QMainWindow):
         self._surface_overlay = (None, None)
         self._update_region_views()
         self._update_scene_extras()
+        self._update_heatmap()
 
     def _update_scene_extras(self) -> None:
         if self._surface_scan is None or self._surface_scan != self.current_scan:
@@ -479,7 +492,7 @@ class MainWindow(QMainWindow):
         region = self.session.regions.get(region_id) if region_id is not None else None
         if region is not None:
             self.fit_panel.show_settings(region.settings)
-            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+            self._show_fit_in_panel(region)
         self._select_tree_item(("region", region_id) if region_id is not None else None)
 
     def _update_region_views(self) -> None:
@@ -501,6 +514,8 @@ class MainWindow(QMainWindow):
             return
         self.photo_view.set_region(region.mask)
         cmap = region.fit.class_map if region.fit is not None and not region.fit_stale else None
+        if self.interreflection_overlay_on() and self._compensation_record(region.scan_name) is not None:
+            cmap = None   # the heat map replaces the class tint while it is shown
         self.photo_view.set_classes(cmap)
         pts = [(float(u), float(v)) for u, v in region.endpoints_px]
         self.photo_view.set_markers(pts)
@@ -617,7 +632,7 @@ class MainWindow(QMainWindow):
         if region_id == self.active_region:
             self._update_region_views()
             region = self.session.regions[region_id]
-            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+            self._show_fit_in_panel(region)
         self._refresh_tree()
 
     def _on_fit_changed(self, region_id: int) -> None:
@@ -626,6 +641,8 @@ class MainWindow(QMainWindow):
         if region_id == self.active_region:
             region = self.session.regions[region_id]
             cmap = region.fit.class_map if region.fit is not None and not region.fit_stale else None
+            if self.interreflection_overlay_on() and self._compensation_record(region.scan_name) is not None:
+                cmap = None
             QTimer.singleShot(0, self, lambda: self.photo_view.set_classes(cmap))
             QTimer.singleShot(20, self, self._update_region_views)   # the 3D view: one re-render
             QTimer.singleShot(40, self, lambda rid=region_id: self._show_fit_of(rid))
@@ -634,7 +651,13 @@ class MainWindow(QMainWindow):
     def _show_fit_of(self, region_id: int) -> None:
         region = self.session.regions.get(region_id)
         if region is not None and region_id == self.active_region and not self._closed:
-            self.fit_panel.show_fit(region.name, region.fit, region.fit_stale)
+            self._show_fit_in_panel(region)
+
+    def _show_fit_in_panel(self, region) -> None:
+        entry = self.session.compensation_of(region.id)
+        rec = self._compensation_record(region.scan_name)
+        self.fit_panel.show_fit(region.name, region.fit, region.fit_stale, entry,
+                                rec.summary if (rec is not None and entry is not None) else None)
 
     def _on_light_changed(self) -> None:
         self.fit_panel.show_falloff(self.session.attenuation_fit)
@@ -655,7 +678,8 @@ class MainWindow(QMainWindow):
         self.session.set_settings(region.id, replace(region.settings, beta_threshold_deg=settings.beta_threshold_deg,
                                                       estimator=settings.estimator,
                                                       interreflection_detection=settings.interreflection_detection,
-                                                      tolerance_sigma=settings.tolerance_sigma))
+                                                      tolerance_sigma=settings.tolerance_sigma,
+                                                      highlight=settings.highlight))
 
     # ------------------------------------------------------------------ tree
     def _refresh_tree(self) -> None:
@@ -858,6 +882,10 @@ class MainWindow(QMainWindow):
         if region.pixel_count == 0:
             self.error(f"{region.name} is empty: select its pixels first")
             return
+        if self.fit_panel.compensation_enabled():
+            # the compensation fits all regions of the scan together (each one lights the others)
+            self.fit_compensated(region.scan_name)
+            return
         light = self._light_for_fit()
         if light is None:
             return
@@ -886,9 +914,117 @@ class MainWindow(QMainWindow):
     def fit_all(self) -> None:
         if self.current_scan is None:
             return
+        if self.fit_panel.compensation_enabled():
+            self.fit_compensated(self.current_scan)
+            return
         for r in self.session.regions_of(self.current_scan, "material"):
             if r.pixel_count:
                 self.fit_region(r.id)
+
+    def fit_compensated(self, scan_name: str) -> None:
+        """Fit every material region of ``scan_name`` together with interreflection compensation.
+
+        Runs in a worker; on success every region's fit becomes its compensated fit and the
+        session keeps the loop's record (iterations, changes, surroundings, the per-pixel
+        estimate).  On an error or a cancel the previous fits stay as they were.
+        """
+        if self.tasks.running("compensation"):
+            self.error("a compensation is already running: wait for it or press Cancel")
+            return
+        regions = [r for r in self.session.regions_of(scan_name, "material") if r.pixel_count > 0]
+        if not regions:
+            self.error(f"{scan_name} has no material region with pixels: select a region of uniform "
+                       "reflectance first")
+            return
+        light = self._light_for_fit()
+        if light is None:
+            return
+        try:
+            cs = self.fit_panel.compensation_settings()
+        except ReflectLabError as exc:
+            self.error(str(exc))
+            return
+        scan = self.session.scans[scan_name].scan
+        ids = [r.id for r in regions]
+        masks = [r.mask.copy() for r in regions]
+        settings = [replace(r.settings) for r in regions]
+        names = [r.name for r in regions]
+        if len(set(names)) != len(names):
+            names = [f"{r.name} #{r.id}" for r in regions]
+        self.log(f"compensating interreflection on {scan_name}: {len(regions)} region(s) "
+                 f"({', '.join(names)}), {cs.bounces} bounces, surroundings {cs.source()}")
+
+        def work(ctx):
+            return compensate_regions(scan, masks, light, settings, names, cs, ctx=ctx)
+
+        def done(res):
+            alive = [i for i, rid in enumerate(ids) if rid in self.session.regions]
+            if not alive or scan_name not in self.session.scans:
+                return
+            record = compensation_record(scan_name, ids, res)
+            self.session.set_compensation(record, {ids[i]: res.regions[i].fit for i in alive})
+            for i in alive:
+                if not np.array_equal(self.session.regions[ids[i]].mask, masks[i]):
+                    self.session.regions[ids[i]].fit_stale = True
+            ch = ", ".join(f"{c:.2g}" for c in res.changes)
+            self.log(f"compensation of {scan_name}: {res.iterations} iterations, "
+                     f"{'converged' if res.converged else 'NOT converged (iteration limit)'}"
+                     f"{' (2-cycle of the fit choices)' if res.cycle else ''}; change per iteration {ch} "
+                     f"(tolerance {cs.tolerance:g}); surroundings {res.surroundings.get('source')}; "
+                     f"{res.seconds:.1f} s", level="info" if res.converged else "warn")
+            for r in res.regions:
+                self.log(f"  {r.name}: Rd detection only [{', '.join(f'{x:.3f}' for x in r.initial.Rd)}] → "
+                         f"compensated [{', '.join(f'{x:.3f}' for x in r.fit.Rd)}]; modelled interreflection "
+                         f"{', '.join(f'{100 * x:.1f}%' for x in r.mean_relative)} of the observed")
+            from ..core.compensation import LIMITS
+
+            self.log(f"  limits: {LIMITS}")
+
+        def failed(message):
+            self.log(f"compensation of {scan_name} failed, the previous fits are kept: {message}", level="error")
+
+        def cancelled():
+            self.log(f"compensation of {scan_name} cancelled: the previous fits are kept", level="warn")
+
+        self._run("compensation", work, done, on_error=failed, on_cancel=cancelled)
+
+    def _compensation_record(self, scan_name: Optional[str]):
+        return self.session.compensations.get(scan_name) if scan_name else None
+
+    def set_interreflection_overlay(self, on: bool) -> None:
+        """Show (or hide) the compensation's per-pixel interreflection estimate in the photo and 3D views."""
+        on = bool(on)
+        for w in (self.act_ir_overlay, self.fit_panel.overlay_check):
+            if w.isChecked() != on:
+                w.blockSignals(True)
+                w.setChecked(on)
+                w.blockSignals(False)
+        self._update_heatmap()
+        self._update_region_views()
+
+    def interreflection_overlay_on(self) -> bool:
+        return self.act_ir_overlay.isChecked()
+
+    def _update_heatmap(self) -> None:
+        rec = self._compensation_record(self.current_scan)
+        values = None
+        if self.interreflection_overlay_on() and rec is not None and rec.interreflection_map is not None:
+            scan = self.session.scans[self.current_scan].scan
+            values = interreflection_fraction(rec.interreflection_map, scan.intensity())
+        elif self.interreflection_overlay_on() and self.current_scan is not None:
+            self.statusBar().showMessage("no interreflection estimate for this scan: switch the compensation on "
+                                         "and press Fit all", 6000)
+        from .fit_panel import OVERLAY_LABEL
+
+        self.photo_view.set_heatmap(values, OVERLAY_LABEL)
+        if self._surface_scan is not None and self._surface_scan == self.current_scan:
+            self.surface_view.set_heatmap(values, "interreflection / observed (%)")
+
+    def _on_compensation_changed(self, scan_name: str) -> None:
+        if scan_name == self.current_scan:
+            self.fit_panel.show_convergence(self._compensation_record(scan_name).summary
+                                            if self._compensation_record(scan_name) else None)
+            self._update_heatmap()
 
     def preview(self) -> None:
         if self.current_scan is None:

@@ -15,6 +15,9 @@ Session folder (format ``"reflectlab.session"``, version 1)::
       regions/<id>.fit.npz      class map and per-pixel table of the fit (plots)
       light.json                the calibrated light (core.light_model), if any
       previews/<scan>.npz       rendered preview: linear total (H, W, 3) and codes
+      compensation/<scan>.interreflection.npy
+                                the interreflection compensation's per-pixel estimate
+                                (H, W, 3) float32, linear intensity, NaN outside the regions
 
 ``session.json``::
 
@@ -29,7 +32,24 @@ Session folder (format ``"reflectlab.session"``, version 1)::
      "light_position": {...LightPositionResult.to_dict()...} | null,
      "attenuation_fit": {...AttenuationFit.to_dict()...} | null,
      "previews": [{"scan": "paper_pair-1", "file": "previews/paper_pair-1.npz", "metrics": {...}}],
+     "compensations": [{"scan": "corner-1", "map": "compensation/corner-1.interreflection.npy" | null,
+                        "summary": {...}}],      # optional (absent in older sessions)
      "next_region_id": 3}
+
+A compensation ``summary`` (see :class:`CompensationRecord`; the regions' compensated
+fits are their ``fit`` files)::
+
+    {"region_ids": [1, 2],                   # the regions fitted together, in the loop's order
+     "compensation": {...},                  # materials.json's "compensation" (bounces, samples,
+                                             # tolerance, iterations, converged, cycle,
+                                             # change_per_iteration, history, seconds, limits, ...)
+     "surroundings": {...},                  # materials.json's "surroundings"
+     "regions": {"1": {"name": "left", "initial": {"Rd": [...], "Rs": [...], "n": 1.0,
+                                                   "Rd_sigma": [...], "counts": {...}},
+                       "mean_relative": [r, g, b], "remaining_excess_relative": [r, g, b]}}}
+
+A plain fit of a region afterwards drops that region from the summary (its fit is
+then no longer the compensated one).
 
 Saving is atomic: the whole tree is written into a temporary sibling and
 then renamed over the target, so a crash mid-save leaves the previous save.
@@ -155,6 +175,22 @@ class Preview:
     metrics: dict = field(default_factory=dict)
 
 
+@dataclass
+class CompensationRecord:
+    """What the interreflection compensation of one scan's regions left (beside their compensated fits).
+
+    summary : JSON-ready dict (see the module docstring); interreflection_map : (H, W, 3) float32
+    modelled interreflected intensity (linear, as ``Scan.intensity()``), NaN outside the regions.
+    """
+
+    scan_name: str
+    summary: dict
+    interreflection_map: Optional[np.ndarray] = None
+
+    def region_entry(self, region_id: int) -> Optional[dict]:
+        return (self.summary.get("regions") or {}).get(str(region_id))
+
+
 def _utc_now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
 
@@ -170,7 +206,8 @@ class Session:
     Events (all :class:`Signal`): ``scans_changed()``, ``regions_changed()``
     (added/removed/renamed), ``region_changed(region_id)`` (mask, endpoints,
     settings), ``fit_changed(region_id)``, ``light_changed()``,
-    ``preview_changed(scan_name)``, ``dirty_changed(bool)``, ``path_changed(path)``.
+    ``preview_changed(scan_name)``, ``compensation_changed(scan_name)``, ``dirty_changed(bool)``,
+    ``path_changed(path)``.
     """
 
     def __init__(self) -> None:
@@ -180,6 +217,7 @@ class Session:
         self.light_position: Optional[dict] = None
         self.attenuation_fit: Optional[dict] = None
         self.previews: Dict[str, Preview] = {}
+        self.compensations: Dict[str, CompensationRecord] = {}
         self.path: Optional[Path] = None
         self.dirty = False
         self._next_region_id = 1
@@ -189,6 +227,7 @@ class Session:
         self.fit_changed = Signal()
         self.light_changed = Signal()
         self.preview_changed = Signal()
+        self.compensation_changed = Signal()
         self.dirty_changed = Signal()
         self.path_changed = Signal()
 
@@ -229,6 +268,7 @@ class Session:
         for rid in [r.id for r in self.regions.values() if r.scan_name == name]:
             del self.regions[rid]
         self.previews.pop(name, None)
+        self.compensations.pop(name, None)
         self._touch()
         self.scans_changed.emit()
         self.regions_changed.emit()
@@ -311,11 +351,33 @@ class Session:
         self.region_changed.emit(region_id)
 
     def set_fit(self, region_id: int, fit: Optional[ReflectanceFit]) -> None:
+        """Set a region's (plain) fit; it replaces a compensated one (dropped from the scan's record)."""
         region = self.regions[region_id]
         region.fit = fit
         region.fit_stale = False
+        rec = self.compensations.get(region.scan_name)
+        if rec is not None and rec.region_entry(region_id) is not None:
+            rec.summary["regions"].pop(str(region_id))
+            self.compensation_changed.emit(region.scan_name)
         self._touch()
         self.fit_changed.emit(region_id)
+
+    def set_compensation(self, record: CompensationRecord, fits: Dict[int, ReflectanceFit]) -> None:
+        """Set the compensated fits of a scan's regions and the record of the compensation, together."""
+        for rid, fit in fits.items():
+            self.regions[rid].fit = fit
+            self.regions[rid].fit_stale = False
+        self.compensations[record.scan_name] = record
+        self._touch()
+        for rid in fits:
+            self.fit_changed.emit(rid)
+        self.compensation_changed.emit(record.scan_name)
+
+    def compensation_of(self, region_id: int) -> Optional[dict]:
+        """The compensation summary's entry of a region whose fit is compensated, else None."""
+        region = self.regions.get(region_id)
+        rec = self.compensations.get(region.scan_name) if region is not None else None
+        return rec.region_entry(region_id) if rec is not None else None
 
     def regions_of(self, scan_name: str, purpose: Optional[str] = None) -> List[Region]:
         return [r for r in self.regions.values()
@@ -372,6 +434,10 @@ class Session:
             "attenuation_fit": self.attenuation_fit,
             "previews": [{"scan": p.scan_name, "file": f"previews/{_safe_name(p.scan_name)}.npz",
                           "metrics": p.metrics} for p in self.previews.values()],
+            "compensations": [{"scan": c.scan_name, "summary": c.summary,
+                               "map": (f"compensation/{_safe_name(c.scan_name)}.interreflection.npy"
+                                       if c.interreflection_map is not None else None)}
+                              for c in self.compensations.values()],
             "next_region_id": self._next_region_id,
         }
 
@@ -394,6 +460,10 @@ class Session:
         for p in self.previews.values():
             atomic_write_bytes(folder / "previews" / f"{_safe_name(p.scan_name)}.npz",
                                _npz_bytes({"total": p.total.astype(np.float32), "rgb": p.rgb}))
+        for c in self.compensations.values():
+            if c.interreflection_map is not None:
+                atomic_write_bytes(folder / "compensation" / f"{_safe_name(c.scan_name)}.interreflection.npy",
+                                   npy_bytes(np.asarray(c.interreflection_map, np.float32)))
         atomic_write_json(folder / MANIFEST, self.to_manifest())
 
     def save(self, path: PathLike, *, remember: bool = True) -> Path:
@@ -487,6 +557,18 @@ class Session:
         for entry in doc.get("previews", []):
             with np.load(folder / entry["file"], allow_pickle=False) as z:
                 s.previews[entry["scan"]] = Preview(entry["scan"], z["total"], z["rgb"], dict(entry.get("metrics", {})))
+        for entry in doc.get("compensations", []) or []:
+            name = str(entry.get("scan"))
+            if name not in s.scans:
+                raise FormatError(f"session {shown}: a compensation refers to scan {name!r}, which the session "
+                                  "does not hold")
+            imap = None
+            if entry.get("map"):
+                imap = load_npy(folder / entry["map"], "interreflection map")
+                if imap.shape != s.scans[name].scan.shape + (3,):
+                    raise FormatError(f"session {shown}: {entry['map']} has shape {imap.shape}, expected "
+                                      f"{s.scans[name].scan.shape + (3,)} (the scan's pixels, 3 channels)")
+            s.compensations[name] = CompensationRecord(name, dict(entry.get("summary") or {}), imap)
         s._next_region_id = max([int(doc.get("next_region_id", 1))] + [r.id + 1 for r in s.regions.values()])
         return s
 
@@ -501,7 +583,8 @@ def settings_from_dict(d: dict) -> FitSettings:
         tolerance_sigma=float(d.get("tolerance_sigma", base.tolerance_sigma)),
         scales_px=tuple(int(x) for x in d.get("scales_px", base.scales_px)),
         min_cos_alpha=float(d.get("min_cos_alpha", base.min_cos_alpha)),
-        min_cos_view=float(d.get("min_cos_view", base.min_cos_view)))
+        min_cos_view=float(d.get("min_cos_view", base.min_cos_view)),
+        highlight=bool(d.get("highlight", base.highlight)))
 
 
 def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings) -> ReflectanceFit:
@@ -626,5 +709,5 @@ def _patch_manifest(folder: Path, extra: dict) -> None:
     atomic_write_json(path, doc)
 
 
-__all__ = ["Signal", "ScanRecord", "Region", "Preview", "Session", "AutosaveStore", "settings_from_dict",
+__all__ = ["Signal", "ScanRecord", "Region", "Preview", "CompensationRecord", "Session", "AutosaveStore", "settings_from_dict",
            "SESSION_FORMAT", "SESSION_VERSION", "SCAN_KINDS", "PURPOSES"]

@@ -24,6 +24,10 @@ the user did.  Signals:
     after the user zoomed (wheel) or panned; ``state`` is :meth:`view_state`.
     Programmatic :meth:`set_view_state` does not emit, so views synchronised
     through this signal cannot loop.
+
+A heat map (:meth:`set_heatmap`: one float per pixel, NaN = none) is drawn
+over the other overlays in the colours of :func:`heat_rgba`, with a colour
+bar in the view's top-right corner that states what the values are.
 """
 from __future__ import annotations
 
@@ -31,7 +35,8 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from PySide6.QtCore import QPoint, QPointF, QRectF, Qt, Signal
-from PySide6.QtGui import QBrush, QColor, QImage, QPainterPath, QPen, QPixmap, QTransform
+from PySide6.QtGui import (QBrush, QColor, QFont, QFontMetrics, QImage, QLinearGradient, QPainter, QPainterPath, QPen,
+                           QPixmap, QTransform)
 from PySide6.QtWidgets import (QFrame, QGraphicsEllipseItem, QGraphicsPathItem, QGraphicsPixmapItem,
                                QGraphicsScene, QGraphicsView, QVBoxLayout, QWidget)
 
@@ -45,6 +50,83 @@ TOOLS = ("none", "box", "lasso", "brush")
 CLICK_SLOP_PX = 4
 ZOOM_STEP = 1.25
 ZOOM_RANGE = (0.02, 200.0)
+
+
+#: Anchors of the heat map's colour scale (inferno-like: dark purple -> red -> orange -> pale yellow),
+#: far from the region tint and the class colours.
+HEAT_ANCHORS = np.array([(0, 0, 4), (87, 16, 110), (188, 55, 84), (249, 142, 9), (252, 255, 164)], np.float64)
+#: Opacity of the heat map over the photo colours.
+HEAT_ALPHA = 0.85
+
+
+def heat_colors(t: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 colours of values ``t`` in [0, 1] on the heat scale (clipped)."""
+    t = np.clip(np.nan_to_num(np.asarray(t, np.float64)), 0.0, 1.0)
+    x = t * (len(HEAT_ANCHORS) - 1)
+    i = np.minimum(x.astype(np.int64), len(HEAT_ANCHORS) - 2)
+    f = (x - i)[..., None]
+    return np.round(HEAT_ANCHORS[i] * (1 - f) + HEAT_ANCHORS[i + 1] * f).astype(np.uint8)
+
+
+def heat_rgba(values: np.ndarray, vmax: float) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA of a heat map: 0..``vmax`` on the heat scale, NaN transparent."""
+    v = np.asarray(values, np.float64)
+    out = np.zeros(v.shape + (4,), np.uint8)
+    has = np.isfinite(v)
+    out[has, :3] = heat_colors(v[has] / max(float(vmax), 1e-300))
+    out[has, 3] = int(round(255 * HEAT_ALPHA))
+    return out
+
+
+def heat_range(values: np.ndarray) -> float:
+    """The top of the colour scale: the 99th percentile of the finite values (a few hot pixels do not
+    wash out the rest), or 1 without any."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 1.0
+    top = float(np.percentile(v, 99.0))
+    return top if top > 0 else max(float(v.max()), 1e-12)
+
+
+class HeatLegend(QWidget):
+    """The heat map's colour bar: the label (what and in which units) and the scale 0..vmax."""
+
+    def __init__(self, parent: QWidget) -> None:
+        super().__init__(parent)
+        self.label = ""
+        self.vmax = 1.0
+        self.setAttribute(Qt.WidgetAttribute.WA_TransparentForMouseEvents)
+        self.setFixedSize(250, 62)
+
+    def set_scale(self, label: str, vmax: float) -> None:
+        self.label, self.vmax = str(label), float(vmax)
+        font = QFont(self.font())
+        font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
+        self.setFixedSize(max(180, QFontMetrics(font).horizontalAdvance(self.label) + 20), 62)
+        self.update()
+
+    def text(self) -> str:
+        """What the colour bar says (for tests and tooltips)."""
+        return f"{self.label}: 0 - {self.vmax:.3g}"
+
+    def paintEvent(self, ev):  # noqa: N802
+        p = QPainter(self)
+        p.fillRect(self.rect(), QColor(20, 20, 24, 215))
+        p.setPen(QColor(235, 235, 235))
+        font = QFont(self.font())
+        font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
+        p.setFont(font)
+        w = self.width()
+        p.drawText(8, 16, self.label)
+        grad = QLinearGradient(8, 0, w - 8, 0)
+        for k, rgb in enumerate(HEAT_ANCHORS):
+            grad.setColorAt(k / (len(HEAT_ANCHORS) - 1), QColor(*(int(c) for c in rgb)))
+        p.fillRect(8, 22, w - 16, 14, QBrush(grad))
+        p.drawText(8, 52, "0")
+        top = f"{self.vmax:.3g}"
+        p.drawText(w - 8 - p.fontMetrics().horizontalAdvance(top), 52, top)
+        p.end()
 
 
 def rgb_to_qimage(rgb: np.ndarray) -> QImage:
@@ -121,6 +203,10 @@ class PhotoView(SelectionToolMixin, QWidget):
         self._shape: Optional[Tuple[int, int]] = None
         self._region: Optional[np.ndarray] = None
         self._classes: Optional[np.ndarray] = None
+        self._heat: Optional[np.ndarray] = None
+        self._heat_vmax = 1.0
+        self.heat_legend = HeatLegend(self)
+        self.heat_legend.setVisible(False)
         self._tool = "none"
         self._mode = "add"
         self._brush_radius_px = 5.0
@@ -148,6 +234,8 @@ class PhotoView(SelectionToolMixin, QWidget):
             self._image_item.setPixmap(QPixmap())
             self._overlay_item.setPixmap(QPixmap())
             self._shape = None
+            self._heat = None
+            self.heat_legend.setVisible(False)
             return
         img8 = to_display_rgb8(rgb)
         new_shape = img8.shape[:2]
@@ -159,6 +247,9 @@ class PhotoView(SelectionToolMixin, QWidget):
                 self._region = None
             if self._classes is not None and self._classes.shape != self._shape:
                 self._classes = None
+            if self._heat is not None and self._heat.shape != self._shape:
+                self._heat = None
+                self.heat_legend.setVisible(False)
             h, w = self._shape
             # Room to pan well past the edges; the scroll bars are off.
             self._scene.setSceneRect(QRectF(-4.0 * w, -4.0 * h, 9.0 * w, 9.0 * h))
@@ -175,6 +266,29 @@ class PhotoView(SelectionToolMixin, QWidget):
         """Tint the pixels by class code (uint8 (H, W); see overlay_colors.CLASS_COLORS); None hides them."""
         self._classes = None if class_map is None else self._checked(class_map, "class map").astype(np.uint8)
         self._update_overlay()
+
+    def set_heatmap(self, values: Optional[np.ndarray], label: str = "", vmax: Optional[float] = None) -> None:
+        """Draw a heat map of (H, W) float ``values`` (NaN: not drawn) over the other overlays.
+
+        ``label`` says what the values are, with their units (the colour bar shows it);
+        the scale runs from 0 to ``vmax`` (default :func:`heat_range`).  None hides it.
+        """
+        if values is None:
+            self._heat = None
+            self.heat_legend.setVisible(False)
+        else:
+            self._heat = self._checked(values, "heat map").astype(np.float64)
+            self._heat_vmax = float(vmax) if vmax is not None else heat_range(self._heat)
+            self.heat_legend.set_scale(label, self._heat_vmax)
+            self.heat_legend.setVisible(True)
+            self._place_legend()
+        self._update_overlay()
+
+    def heatmap(self) -> Optional[Tuple[np.ndarray, float, str]]:
+        """(values, vmax, label) of the heat map shown, or None."""
+        if self._heat is None:
+            return None
+        return self._heat, self._heat_vmax, self.heat_legend.label
 
     def set_markers(self, points_uv: Sequence[Tuple[float, float]]) -> None:
         """Draw a ring-and-cross marker centred on each pixel ``(u, v)`` (replaces the previous ones)."""
@@ -290,11 +404,23 @@ class PhotoView(SelectionToolMixin, QWidget):
         return a
 
     def _update_overlay(self) -> None:
-        if self._shape is None or (self._region is None and self._classes is None):
+        if self._shape is None or (self._region is None and self._classes is None and self._heat is None):
             self._overlay_item.setPixmap(QPixmap())
             return
         rgba = overlay_rgba(self._shape, self._region, self._classes)
+        if self._heat is not None:
+            heat = heat_rgba(self._heat, self._heat_vmax)
+            on = heat[..., 3] > 0
+            rgba[on] = heat[on]
         self._overlay_item.setPixmap(QPixmap.fromImage(rgb_to_qimage(rgba)))
+
+    def _place_legend(self) -> None:
+        self.heat_legend.move(max(0, self.width() - self.heat_legend.width() - 8), 8)
+        self.heat_legend.raise_()
+
+    def resizeEvent(self, ev):  # noqa: N802
+        super().resizeEvent(ev)
+        self._place_legend()
 
     def _pan_scene(self, dx: float, dy: float) -> None:
         z = self.zoom()

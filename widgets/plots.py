@@ -7,6 +7,9 @@
                    Rs cos^n(beta) per channel.
 ``FalloffPlot``    samples of L(r) against r per channel, with the fitted
                    L(r) = 1 / (kq r^2 + kl r + kc).
+``ConvergencePlot`` the interreflection compensation's largest relative
+                   parameter change per iteration (log scale), per region if
+                   given, with the tolerance line.
 
 Large pixel sets are thinned to ``max_points`` per series for drawing (a
 seeded, reproducible subset; the title says so), the fitted curves use all of
@@ -182,3 +185,72 @@ class FalloffPlot(_FitPlot):
                 self._curve(f"fit_{CHANNEL_NAMES[c]}", xs, fitted[:, c], CHANNEL_COLORS[c],
                             legend=f"L(r) {CHANNEL_NAMES[c]}")
         self.setTitle(f"light falloff: {r.size} samples" + ("" if attenuation is not None else " (no fit)"))
+
+
+REGION_COLORS = ((255, 170, 60), (90, 200, 255), (200, 120, 255), (120, 230, 120), (255, 110, 150), (220, 220, 90))
+
+
+class ConvergencePlot(_FitPlot):
+    """The compensation loop's relative parameter change per iteration (log y) and the tolerance."""
+
+    def __init__(self, parent: Optional[QWidget] = None, **kw) -> None:
+        super().__init__(parent, **kw)
+        self.setLabel("bottom", "iteration")
+        self.setLabel("left", "relative change")
+        self.setLogMode(x=False, y=True)
+        # the values are plain ratios: no SI prefix ("m", "µ") on the log axis
+        self.getAxis("left").enableAutoSIPrefix(False)
+        # one row of legend entries at the bottom left, below the tolerance line (the curves fall from
+        # the top left and cross the line at the right)
+        self.getPlotItem().legend.setOffset((10, -5))
+        self.getPlotItem().legend.setColumnCount(3)
+        self.setTitle("interreflection compensation: not run")
+        #: The tolerance line's value (None before set_data).
+        self.tolerance: Optional[float] = None
+
+    def clear_data(self) -> None:
+        super().clear_data()
+        self.tolerance = None
+
+    def set_data(self, changes, tolerance: float, per_region: Optional[Dict[str, object]] = None,
+                 converged: Optional[bool] = None) -> None:
+        """Show the change of every iteration.
+
+        Parameters
+        ----------
+        changes : (K,) float, the largest relative change of any parameter (all regions and
+            the surroundings) from iteration k-1 to k, k = 1..K.
+        tolerance : float, the loop's relative tolerance (drawn as a horizontal line).
+        per_region : {name: (K,) float}, optional, each region's own largest change.
+        converged : bool, optional, said in the title.
+        """
+        self.clear_data()
+        ch = np.asarray(changes, dtype=np.float64).ravel()
+        k = np.arange(1, ch.size + 1, dtype=np.float64)
+        # a log axis cannot show 0: an exact repeat is drawn at a floor far below the tolerance
+        floor = float(tolerance) * 1e-3 if tolerance > 0 else 1e-12
+        for j, (name, vals) in enumerate((per_region or {}).items()):
+            v = np.asarray(vals, dtype=np.float64).ravel()
+            if v.size != ch.size:
+                raise ValueError(f"region {name!r} has {v.size} changes for {ch.size} iterations")
+            colour = REGION_COLORS[j % len(REGION_COLORS)]
+            self.plot(k, np.maximum(v, floor), pen=pg.mkPen(*colour, width=1.5, style=pg.QtCore.Qt.DashLine),
+                      symbol="o", symbolSize=5, symbolBrush=pg.mkBrush(*colour), symbolPen=None, name=str(name))
+            self.series[f"region_{name}"] = (k.copy(), v)
+        self.plot(k, np.maximum(ch, floor), pen=pg.mkPen(240, 240, 240, width=2.5), symbol="o", symbolSize=8,
+                  symbolBrush=pg.mkBrush(240, 240, 240), symbolPen=None, name="largest change")
+        self.series["change"] = (k.copy(), ch.copy())
+        self.tolerance = float(tolerance)
+        line = pg.InfiniteLine(pos=np.log10(max(float(tolerance), 1e-300)), angle=0,
+                               pen=pg.mkPen(255, 90, 90, width=1.5, style=pg.QtCore.Qt.DotLine),
+                               label=f"tolerance {float(tolerance):g}",
+                               labelOpts={"position": 0.08, "color": (255, 120, 120), "anchors": [(0, 1), (0, 1)]})
+        self.addItem(line)
+        self.series["tolerance"] = (np.array([1.0, max(float(ch.size), 1.0)]), np.full(2, float(tolerance)))
+        state = "" if converged is None else (", converged" if converged else ", NOT converged")
+        self.setTitle(f"interreflection compensation: {ch.size} iterations{state}")
+        if ch.size:
+            self.setXRange(0.5, ch.size + 0.5, padding=0.0)
+            lo = min(float(np.min(np.maximum(ch, floor))), float(tolerance)) / 300.0   # room for the legend
+            hi = max(float(np.max(ch)), float(tolerance)) * 3.0
+            self.setYRange(np.log10(lo), np.log10(hi), padding=0.0)

@@ -295,6 +295,7 @@ class SurfaceView(SelectionToolMixin, QWidget):
         self._viewpoint: Optional[np.ndarray] = None
         self._region: Optional[np.ndarray] = None
         self._classes: Optional[np.ndarray] = None
+        self._heat: Optional[Tuple[np.ndarray, float, str]] = None   # (values (H, W), vmax, label)
         self._legend_on = False
         self._markers = np.zeros((0, 3))
 
@@ -362,6 +363,8 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self._region = None
         if self._classes is not None and self._classes.shape != shape:
             self._classes = None
+        if self._heat is not None and self._heat[0].shape != shape:
+            self._heat = None
 
         cells = np.hstack([np.full((len(f), 1), 3, dtype=np.int64), f]).ravel()
         poly = pv.PolyData(v, cells) if len(f) else pv.PolyData(v)
@@ -408,7 +411,7 @@ class SurfaceView(SelectionToolMixin, QWidget):
         self._lod_shown = False
         self._lod_timer.stop()
         self._shape = None
-        self._region = self._classes = None
+        self._region = self._classes = self._heat = None
         self._caster = self._pitch = self._vertices_t = self._proj = self._vis = None
         self._render()
 
@@ -420,6 +423,19 @@ class SurfaceView(SelectionToolMixin, QWidget):
     def set_classes(self, class_map: Optional[np.ndarray]) -> None:
         """Tint the vertices by the class code of their pixel, with a legend (None: no classes)."""
         self._classes = None if class_map is None else self._checked(class_map, "class map").astype(np.uint8)
+        self._update_colors()
+
+    def set_heatmap(self, values: Optional[np.ndarray], label: str = "", vmax: Optional[float] = None) -> None:
+        """Tint the vertices by an (H, W) float heat map of their pixels (NaN: untinted), on top of the
+        other overlays, in the photo view's heat colours; the legend states ``label`` and the scale
+        0..``vmax`` (default: the photo view's :func:`~reflectlab.widgets.photo_view.heat_range`).  None hides it."""
+        from .photo_view import heat_range
+
+        if values is None:
+            self._heat = None
+        else:
+            v = self._checked(values, "heat map").astype(np.float64)
+            self._heat = (v, float(vmax) if vmax is not None else heat_range(v), str(label))
         self._update_colors()
 
     def vertex_colors(self) -> Optional[np.ndarray]:
@@ -506,6 +522,44 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self._plotter.add_mesh(pv.PolyData(pts, lines=lines), color=_rgb01(LIGHT_COLOR), line_width=2,
                                    opacity=0.8, name="rays", pickable=False, reset_camera=False,
                                    lighting=False, render=False)
+        self._render()
+
+    def set_planes(self, planes) -> None:
+        """Draw planes as translucent quads (the light-position planes PL_i).
+
+        Parameters
+        ----------
+        planes : list of (point_mm (3,), normal (3,), towards_mm (3,) or None)
+            Each quad lies in the plane through ``point_mm``; it reaches from
+            the point to ``towards_mm`` projected into the plane (the light: the
+            planes then visibly meet there), or is a square of the mesh's size.
+        """
+        self._plotter.remove_actor("planes", render=False)
+        quads = []
+        size = 0.5 * float(np.linalg.norm(np.ptp(self._vertices, axis=0))) if self._vertices is not None else 100.0
+        for point, normal, towards in planes:
+            p = np.asarray(point, dtype=np.float64).reshape(3)
+            n = np.asarray(normal, dtype=np.float64).reshape(3)
+            n = n / max(np.linalg.norm(n), 1e-12)
+            if towards is not None:
+                t = np.asarray(towards, dtype=np.float64).reshape(3) - p
+                t -= (t @ n) * n
+                length = float(np.linalg.norm(t))
+            else:
+                t, length = np.zeros(3), 0.0
+            if length < 1e-6:
+                t = np.cross(n, [0.0, 0.0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0.0, 0.0])
+                length = size
+            t = t / np.linalg.norm(t)
+            b = np.cross(n, t)
+            half_w = 0.15 * max(length, size)
+            c = p + 0.5 * length * t
+            corners = [c - 0.55 * length * t - half_w * b, c + 0.55 * length * t - half_w * b,
+                       c + 0.55 * length * t + half_w * b, c - 0.55 * length * t + half_w * b]
+            quads.append(pv.PolyData(np.asarray(corners), faces=np.array([4, 0, 1, 2, 3])))
+        if quads:
+            self._plotter.add_mesh(pv.merge(quads), color=_rgb01(LIGHT_COLOR), opacity=0.22, name="planes",
+                                   pickable=False, reset_camera=False, lighting=False, render=False)
         self._render()
 
     # -- camera -------------------------------------------------------------
@@ -727,10 +781,16 @@ class SurfaceView(SelectionToolMixin, QWidget):
     def _update_colors(self, render: bool = True) -> None:
         if self._poly is None:
             return
-        if self._region is None and self._classes is None:
+        if self._region is None and self._classes is None and self._heat is None:
             cols = self._base_rgb
         else:
             over = overlay_rgba(self._shape, self._region, self._classes)[self._pov[:, 0], self._pov[:, 1]]
+            if self._heat is not None:
+                from .photo_view import heat_rgba
+
+                heat = heat_rgba(self._heat[0][self._pov[:, 0], self._pov[:, 1]], self._heat[1])
+                on = heat[:, 3] > 0
+                over[on] = heat[on]
             cols = blend(self._base_rgb, over)
         arr = self._poly.point_data["rgb"]
         arr[:] = cols
@@ -742,6 +802,10 @@ class SurfaceView(SelectionToolMixin, QWidget):
         entries = [(CLASS_NAMES[c], _rgb01(CLASS_COLORS[c])) for c in classes_present(self._classes)]
         if self._region is not None and self._region.any():
             entries.append(("selected region", _rgb01(REGION_COLOR)))
+        if self._heat is not None:
+            from .photo_view import HEAT_ANCHORS
+
+            entries.append((f"{self._heat[2]} 0-{self._heat[1]:.3g}", _rgb01(HEAT_ANCHORS[3])))
         self._remove_legend()
         if entries:
             self._plotter.add_legend(labels=[list(e) for e in entries], bcolor=(0.08, 0.08, 0.1), border=True,
