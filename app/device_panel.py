@@ -246,6 +246,11 @@ class ProgressStrip(QWidget):
         p.end()
 
 
+def _identity(info) -> dict:
+    return {"model": info.model, "serial_number": info.serial_number, "firmware": info.firmware,
+            "protocol_version": int(info.protocol_version)}
+
+
 class DeviceController(QObject):
     """The driver behind the panel; all its I/O runs in worker tasks.
 
@@ -268,6 +273,9 @@ class DeviceController(QObject):
         self.tasks = tasks
         self.driver: Optional[DigitizerDriver] = None
         self.state = LinkState.DISCONNECTED.value
+        #: The connected digitizer's identity (model, serial_number, firmware, protocol_version), or None.
+        self.identity: Optional[dict] = None
+        self._interrupted = False  # the last scan was cut off by a lost link
         self.busy = False
         self._task = None
         # the driver calls its listeners on the worker thread: hop to the GUI thread
@@ -314,6 +322,7 @@ class DeviceController(QObject):
 
         def ok(result):
             info, settings = result
+            self.identity = _identity(info)
             self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware} · "
                                       f"protocol {info.protocol_version}")
             self.settingsChanged.emit(settings)
@@ -326,6 +335,7 @@ class DeviceController(QObject):
             return
         if self.driver is not None:
             self.driver.close()
+        self.identity = None
         self.identityChanged.emit("")
 
     def reconnect(self) -> bool:
@@ -340,6 +350,7 @@ class DeviceController(QObject):
 
         def ok(result):
             info, settings = result
+            self.identity = _identity(info)
             self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware}")
             self.settingsChanged.emit(settings)
 
@@ -357,11 +368,41 @@ class DeviceController(QObject):
             self.failed.emit("the digitizer is not connected: press Connect (or check the cable and the port)")
             return False
         driver = self.driver
+        interrupted = self._interrupted
 
         def work(ctx):
+            from ..core.digitizer.messages import DeviceState
+            from ..core.digitizer.errors import DeviceError
+            from ..core.progress import sub_progress
+
+            if interrupted:
+                # The link was lost during the last scan: finish that one (the device may still
+                # be scanning, or hold it ready; a kept partial transfer resumes with only the
+                # missing bytes) instead of asking a busy device for a new one.
+                st = driver.status()
+                if st.state is DeviceState.SCANNING:
+                    driver.wait_for_scan(progress=sub_progress(ctx.progress, 0.0, 0.1), cancel=ctx.cancel)
+                    st = driver.status()
+                if st.state is DeviceState.READY:
+                    try:
+                        return driver.fetch_scan(progress=sub_progress(ctx.progress, 0.1, 1.0), cancel=ctx.cancel)
+                    except DeviceError:
+                        pass  # the scan is gone (stale): take a new one
             return driver.acquire(progress=ctx.progress, cancel=ctx.cancel)
 
-        return self._run("scan", work, self.scanned.emit)
+        def got(scan):
+            self._interrupted = False
+            self.scanned.emit(scan)
+
+        def failed(message):
+            # a scan cut off by a lost link is finished by the next Scan
+            if not driver.is_open or self.state in ("error", "disconnected"):
+                self._interrupted = True
+
+        ok = self._run("scan", work, got)
+        if ok and self._task is not None:
+            self._task.failed.connect(failed)
+        return ok
 
     def cancel(self) -> None:
         if self._task is not None:
@@ -408,8 +449,8 @@ class DevicePanel(QWidget):
         row.addWidget(self.refresh_button)
         form.addRow("Port", row)
         self.baud_spin = QSpinBox()
-        self.baud_spin.setRange(9600, 4_000_000)
-        self.baud_spin.setValue(921600)
+        self.baud_spin.setRange(9600, 12_000_000)
+        self.baud_spin.setValue(int(getattr(bench, 'baud', 921600)) if bench is not None else 921600)
         form.addRow("Baud", self.baud_spin)
         buttons = QHBoxLayout()
         self.connect_button = QPushButton("Connect")

@@ -90,6 +90,12 @@ class MainWindow(QMainWindow):
         self._surface_scan: Optional[str] = None  # the scan whose mesh the 3D view holds
         self._surface_overlay = (None, None)  # the region mask and class map the 3D view shows
         self._closed = False
+        #: The calibration wizard's progress (kept, so that a wizard opened again resumes) and,
+        #: while it waits for a scan, where scans go instead of the default handling.
+        self.calibration_state = None
+        self.scan_sink = None
+        self.wizard = None
+        self.loaded_calibration = None
         if autosave_dir is None:
             autosave_dir = Path(self.settings.qs.fileName()).parent / "reflectlab-autosave"
         self.autosave = AutosaveStore(autosave_dir)
@@ -124,6 +130,10 @@ class MainWindow(QMainWindow):
                      "File ▸ Recover autosave restores it", level="warn")
         if session_path:
             self.open_session(session_path)
+        elif self.settings.get("calibration/path"):
+            # a later session starts from the last saved calibration (warned about when old)
+            self.load_calibration(self.settings.get("calibration/path"), quiet_missing=True)
+        self.device.identityChanged.connect(self._check_calibration_device)
         # Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window:
         # move it out of the cyclic collector's reach, so that a full collection triggered by a
         # worker's allocations does not hold the GIL (and the GUI) for tens of milliseconds.
@@ -295,12 +305,17 @@ class MainWindow(QMainWindow):
         tb2.addAction(self.act_scan)
 
         m = mb.addMenu("&Calibrate")
+        self.act_wizard = self._action(m, "Calibration &wizard…", self.open_calibration_wizard, "Ctrl+Shift+W",
+                                       tip="a guided calibration of the light: cylinders, white plate, saved file")
+        self._action(m, "Load calibration…", self.load_calibration_dialog)
+        m.addSeparator()
         self.act_light_pos = self._action(m, "Estimate &light position", self.estimate_light_position, "Ctrl+L",
                                           tip="from the cylinder regions of the current cylinders scan")
         self.act_light_color = self._action(m, "Fit light &colour", self.fit_light_color, "Ctrl+K",
                                             tip="from every white-plate scan of the session")
         self._action(m, "Load light file…", self.load_light_dialog)
         self._action(m, "Save light file…", self.save_light_dialog)
+        tb2.addAction(self.act_wizard)
         tb2.addAction(self.act_light_pos)
         tb2.addAction(self.act_light_color)
 
@@ -388,6 +403,8 @@ class MainWindow(QMainWindow):
 
     # ------------------------------------------------------------------ scans
     def _on_scanned(self, scan) -> None:
+        if self.scan_sink is not None and self.scan_sink(scan):
+            return  # the calibration wizard asked for this scan and files it itself
         placement = self.bench.placement if self.bench is not None else ""
         kind = kind_of_placement(placement) if placement else "object"
         name = self.session.add_scan(scan, kind, placement)
@@ -836,6 +853,58 @@ class MainWindow(QMainWindow):
                      + ", ".join(f"{100 * x:.2f}%" for x in fit.L_relative_uncertainty_max))
 
         self._run("light colour", work, done)
+
+    def open_calibration_wizard(self):
+        """Open the guided calibration (non-modal; the session keeps every scan it makes)."""
+        from .calibration_wizard import CalibrationWizard
+
+        if self.wizard is not None and self.wizard.isVisible():
+            self.wizard.raise_()
+            return self.wizard
+        self.wizard = CalibrationWizard(self)
+        self.wizard.setAttribute(Qt.WA_DeleteOnClose, True)
+        self.wizard.destroyed.connect(lambda *_: setattr(self, "wizard", None))
+        self.wizard.show()
+        return self.wizard
+
+    def load_calibration_dialog(self) -> None:
+        start = str(self.settings.get("calibration/path") or "")
+        path, _ = QFileDialog.getOpenFileName(self, "Load calibration", start, "Calibration files (*.json)")
+        if path:
+            self.load_calibration(path)
+
+    def load_calibration(self, path, quiet_missing: bool = False) -> list:
+        """Use a saved calibration's light in this session; return (and log) its warnings."""
+        from ..core.calibration import calibration_warnings, load_calibration
+
+        if quiet_missing and not Path(path).is_file():
+            return []
+        try:
+            cal = load_calibration(path)
+        except ReflectLabError as exc:
+            self.error(f"{exc}")
+            return []
+        att = dict(cal.attenuation)
+        self.session.set_light(cal.light, light_position=cal.light_position, attenuation_fit=att)
+        self.loaded_calibration = cal
+        self.settings.set("calibration/path", str(path))
+        warnings = calibration_warnings(cal, digitizer=self.device.identity,
+                                        max_age_days=float(self.settings.get("calibration/max_age_days")))
+        self.log(f"calibration loaded from {path} (made {cal.created_utc}): P = "
+                 + "[" + ", ".join(f"{x:.2f}" for x in cal.light.position_mm) + "] mm")
+        for w in warnings:
+            self.log(w, level="warn")
+        return warnings
+
+    def _check_calibration_device(self, _text: str = "") -> None:
+        """When a digitizer connects, say so if the loaded calibration was made with another one."""
+        from ..core.calibration import calibration_warnings
+
+        cal = getattr(self, "loaded_calibration", None)
+        if cal is None or not self.device.identity or self.session.light is not cal.light:
+            return
+        for w in calibration_warnings(cal, digitizer=self.device.identity, max_age_days=float("inf")):
+            self.log(w, level="warn")
 
     def load_light_dialog(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "Load light file", "", "Light files (*.json)")

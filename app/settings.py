@@ -28,6 +28,9 @@ DEFAULTS = {
     "preview/bounces": 1,
     "preview/samples": 16,
     "autosave/interval_s": 60,
+    "calibration/path": "",
+    "calibration/lamp": "",
+    "calibration/max_age_days": 30.0,
 }
 
 

@@ -566,7 +566,7 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
 
 def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,
                       names: Optional[Sequence[str]] = None, detect: bool = True, pick_sigma_px: float = 0.5,
-                      progress=None, cancel=None) -> list:
+                      on_error=None, progress=None, cancel=None) -> list:
     """Fit each cylinder, detect its streak and set its endpoints.
 
     Parameters
@@ -576,6 +576,10 @@ def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[
     endpoints_px : per cylinder ``None`` (detect) or ``[[u1, v1], [u2, v2]]`` (the user's pick).
     names : names used in messages (default "cylinder 1", ...).
     detect : detect the streak even where endpoints are given (needed by the streak method).
+    on_error : optional callable ``on_error(i, exc)``; given, a cylinder that fails
+        (:class:`GeometryError`) is reported to it and its entry is ``None``, so that
+        every cylinder's problem is known at once (the calibration wizard lists them);
+        without it the first failure raises.
 
     Raises
     ------
@@ -591,27 +595,37 @@ def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[
     for i, (mask, name) in enumerate(zip(masks, names)):
         check(cancel)
         sp = sub_progress(progress, i / k, (i + 1) / k)
-        mask = np.asarray(mask, bool)
-        use = mask & valid
-        nrm = gn.normals[use]
-        good = gn.reliable[use]
-        pts = scan.points_mm[use]
-        # Normals near the silhouette and the mask's rim are biased; the axis
-        # direction comes from the reliable ones, the fit uses every point.
-        fit = fit_cylinder(pts, np.where(good[:, None], nrm, np.nan), name=name, viewpoint_mm=scan.viewpoint_mm,
-                           progress=sub_progress(sp, 0.0, 0.2), cancel=cancel)
-        px = cylinder_pixels(scan, mask, fit)
-        streak = None
-        if detect or endpoints_px[i] is None:
-            streak = detect_streak(scan, mask, fit, name=name, pixels=px, progress=sub_progress(sp, 0.2, 1.0),
-                                   cancel=cancel)
-        if endpoints_px[i] is not None:
-            ep = endpoints_from_pixels(scan, mask, fit, endpoints_px[i], name=name, pick_sigma_px=pick_sigma_px,
-                                       pixels=px)
-        else:
-            ep = streak.endpoints
-        out.append(CylinderObservation(name, fit, ep, streak))
+        try:
+            out.append(_observe_one(scan, gn, valid, mask, name, endpoints_px[i], detect, pick_sigma_px, sp, cancel))
+        except GeometryError as exc:
+            if on_error is None:
+                raise
+            on_error(i, exc)
+            out.append(None)
     return out
+
+
+def _observe_one(scan, gn, valid, mask, name, picks, detect, pick_sigma_px, progress, cancel) -> CylinderObservation:
+    """One cylinder of :func:`observe_cylinders`: fit, streak, endpoints."""
+    mask = np.asarray(mask, bool)
+    use = mask & valid
+    nrm = gn.normals[use]
+    good = gn.reliable[use]
+    pts = scan.points_mm[use]
+    # Normals near the silhouette and the mask's rim are biased; the axis
+    # direction comes from the reliable ones, the fit uses every point.
+    fit = fit_cylinder(pts, np.where(good[:, None], nrm, np.nan), name=name, viewpoint_mm=scan.viewpoint_mm,
+                       progress=sub_progress(progress, 0.0, 0.2), cancel=cancel)
+    px = cylinder_pixels(scan, mask, fit)
+    streak = None
+    if detect or picks is None:
+        streak = detect_streak(scan, mask, fit, name=name, pixels=px, progress=sub_progress(progress, 0.2, 1.0),
+                               cancel=cancel)
+    if picks is not None:
+        ep = endpoints_from_pixels(scan, mask, fit, picks, name=name, pick_sigma_px=pick_sigma_px, pixels=px)
+    else:
+        ep = streak.endpoints
+    return CylinderObservation(name, fit, ep, streak)
 
 
 def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,
