@@ -941,7 +941,8 @@ class SummaryPage(_StepPage):
                   if p.r_mm.size]
         return calibration_from(st.light_result, st.attenuation, digitizer=wiz.device.identity or {},
                                 lamp=self.lamp_edit.text().strip(), scans=scans,
-                                working_range_mm=st.working_range_mm)
+                                working_range_mm=st.working_range_mm, coverage=st.coverage,
+                                segmentation=st.segments if hasattr(st.segments, "to_dict") else None)
 
     def initializePage(self) -> None:  # noqa: N802
         st = self.state

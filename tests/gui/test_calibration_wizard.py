@@ -352,3 +352,40 @@ def test_cancelling_the_wizard_keeps_the_scans_and_resumes(qtbot, small_lab):
     qtbot.waitUntil(lambda: wiz.currentId() == PAGE_PLATE, timeout=5000)   # resumes on the plate page
     assert len(wiz.state.plates) == 1 and wiz.state.light_result is not None
     wiz.close()
+
+
+def test_a_later_session_starts_from_the_saved_calibration_and_warns(qtbot, app_settings, tmp_path):
+    """A calibration made 40 days ago with another digitizer: loaded at start, warned about twice."""
+    import datetime as dt
+
+    from reflectlab.core.calibration import Calibration
+    from reflectlab.core.light_model import Attenuation, Light
+
+    made = (dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=40)).strftime("%Y-%m-%dT%H:%M:%SZ")
+    att = Attenuation(np.array([4e-7, 6e-7, 7e-7]), np.array([1.8e-3, 1.9e-3, 2.1e-3]), np.array([2.3, 1.8, 1.8]))
+    light = Light(TRUE_P.copy(), np.eye(3) * 0.04, att, {})
+    cal = Calibration(light, made, {"model": "ReflectLab VD-910 (virtual)", "serial_number": "OTHER-7",
+                                    "firmware": "sim-1.0"}, "lamp A", {"method": "streak"}, {}, [], (400.0, 700.0))
+    path = tmp_path / "calibration.json"
+    cal.save(path)
+    app_settings.set("calibration/path", str(path))
+    window = make_window(qtbot, app_settings, tmp_path, (160, 120))
+    try:
+        assert window.session.light is not None
+        np.testing.assert_allclose(window.session.light.position_mm, TRUE_P)
+        np.testing.assert_allclose(window.session.light.attenuation.kq, att.kq)
+        log = window.log_view.toPlainText()
+        assert f"calibration loaded from {path}" in log and "40 days ago" in log, log
+        assert "OTHER-7" not in log   # no digitizer connected yet: nothing to compare
+        qtbot.mouseClick(window.device_panel.connect_button, Qt.LeftButton)
+        qtbot.waitUntil(lambda: window.device.connected and not window.device.busy, timeout=20000)
+        qtbot.waitUntil(lambda: "OTHER-7" in window.log_view.toPlainText(), timeout=5000)
+        assert "recalibrate with the connected one" in window.log_view.toPlainText()
+        # a damaged file: a clear error, the session's light untouched
+        bad = tmp_path / "bad.json"
+        bad.write_text('{"format": "reflectlab.calibration", "version": 1}')
+        assert window.load_calibration(bad) == []
+        assert "created_utc" in window.log_view.toPlainText()
+        np.testing.assert_allclose(window.session.light.position_mm, TRUE_P)
+    finally:
+        window.close()
