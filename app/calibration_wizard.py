@@ -463,7 +463,11 @@ class CylinderPage(_StepPage):
                         "layout and scan again.")
                 self.say(f"{listed}.{more}", ERROR_STYLE if usable < 3 else WARN_STYLE)
             else:
-                self.say(f"found {len(segments)} cylinders, each with a highlight streak; check the proposed "
+                skipped = list(getattr(segments, "skipped", []))
+                other = (f" ({len(skipped)} other surface{'s' if len(skipped) != 1 else ''} left out: "
+                         + "; ".join(f"{sk.pixel_count} px at u {sk.centroid_uv[0]:.0f}, v {sk.centroid_uv[1]:.0f}: "
+                                     f"{sk.reason}" for sk in skipped[:3]) + ")") if skipped else ""
+                self.say(f"found {len(segments)} cylinders, each with a highlight streak{other}; check the proposed "
                          "endpoints (re-pick any that are off), then press Solve", OK_STYLE)
 
         self.run("finding the cylinders", work, done)

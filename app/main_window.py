@@ -122,9 +122,9 @@ class MainWindow(QMainWindow):
         self._update_title()
         self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
         # A first session starts with the light calibration: say what to do first.
-        self.log("next: press Scan (toolbar, or the Device tab) to scan the three calibration cylinders, then "
-                 "select each with the lasso (L) and estimate the light position (Ctrl+L); README: "
-                 "'A measurement in the workstation'")
+        self.log("next: calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press "
+                 "Scan (toolbar, or the Device tab) to scan the three calibration cylinders, select each with the "
+                 "lasso (L) and estimate the light position (Ctrl+L); README: 'A measurement in the workstation'")
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
@@ -973,8 +973,9 @@ class MainWindow(QMainWindow):
             if not np.array_equal(self.session.regions[rid].mask, mask):
                 self.session.regions[rid].fit_stale = True
             c = fit.counts
-            self.log(f"fit {name}: Rd [{', '.join(f'{x:.3f}' for x in fit.Rd)}], Rs "
-                     f"[{', '.join(f'{x:.3f}' for x in fit.Rs)}], n {fit.n:.1f} ± {fit.n_sigma:.1f} from "
+            spec = (f"Rs [{', '.join(f'{x:.3f}' for x in fit.Rs)}], n {fit.n:.1f} ± {fit.n_sigma:.1f}"
+                    if getattr(fit.settings, "highlight", True) else "matte (Rs = 0, n not fitted)")
+            self.log(f"fit {name}: Rd [{', '.join(f'{x:.3f}' for x in fit.Rd)}], {spec} from "
                      f"{c['diffuse_used']} diffuse and {c['highlight_used']} highlight pixels "
                      f"({c['interreflection']} flagged as interreflection)")
 
@@ -1280,6 +1281,8 @@ class MainWindow(QMainWindow):
             return
         self._closed = True
         self._autosave_timer.stop()
+        if self.wizard is not None:
+            self.wizard.reject()   # its scans are in the session already; this ends its tasks and 3D view
         self.settings.set("window/geometry", self.saveGeometry())
         self.settings.set("window/state", self.saveState())
         self.settings.set("device/port", self.device_panel.port_combo.currentText())

@@ -200,10 +200,6 @@ class ConvergencePlot(_FitPlot):
         self.setLogMode(x=False, y=True)
         # the values are plain ratios: no SI prefix ("m", "µ") on the log axis
         self.getAxis("left").enableAutoSIPrefix(False)
-        # one row of legend entries at the bottom left, below the tolerance line (the curves fall from
-        # the top left and cross the line at the right)
-        self.getPlotItem().legend.setOffset((10, -5))
-        self.getPlotItem().legend.setColumnCount(3)
         self.setTitle("interreflection compensation: not run")
         #: The tolerance line's value (None before set_data).
         self.tolerance: Optional[float] = None
@@ -229,16 +225,19 @@ class ConvergencePlot(_FitPlot):
         k = np.arange(1, ch.size + 1, dtype=np.float64)
         # a log axis cannot show 0: an exact repeat is drawn at a floor far below the tolerance
         floor = float(tolerance) * 1e-3 if tolerance > 0 else 1e-12
+        # the key is in the title: a legend box inside a plot this short covers the curves
+        names: list = []
         for j, (name, vals) in enumerate((per_region or {}).items()):
             v = np.asarray(vals, dtype=np.float64).ravel()
             if v.size != ch.size:
                 raise ValueError(f"region {name!r} has {v.size} changes for {ch.size} iterations")
             colour = REGION_COLORS[j % len(REGION_COLORS)]
             self.plot(k, np.maximum(v, floor), pen=pg.mkPen(*colour, width=1.5, style=pg.QtCore.Qt.DashLine),
-                      symbol="o", symbolSize=5, symbolBrush=pg.mkBrush(*colour), symbolPen=None, name=str(name))
+                      symbol="o", symbolSize=5, symbolBrush=pg.mkBrush(*colour), symbolPen=None)
+            names.append(f"<span style='color:#{colour[0]:02x}{colour[1]:02x}{colour[2]:02x}'>- - {name}</span>")
             self.series[f"region_{name}"] = (k.copy(), v)
         self.plot(k, np.maximum(ch, floor), pen=pg.mkPen(240, 240, 240, width=2.5), symbol="o", symbolSize=8,
-                  symbolBrush=pg.mkBrush(240, 240, 240), symbolPen=None, name="largest change")
+                  symbolBrush=pg.mkBrush(240, 240, 240), symbolPen=None)
         self.series["change"] = (k.copy(), ch.copy())
         self.tolerance = float(tolerance)
         line = pg.InfiniteLine(pos=np.log10(max(float(tolerance), 1e-300)), angle=0,
@@ -248,9 +247,10 @@ class ConvergencePlot(_FitPlot):
         self.addItem(line)
         self.series["tolerance"] = (np.array([1.0, max(float(ch.size), 1.0)]), np.full(2, float(tolerance)))
         state = "" if converged is None else (", converged" if converged else ", NOT converged")
-        self.setTitle(f"interreflection compensation: {ch.size} iterations{state}")
+        key = "  ".join(["<span style='color:#f0f0f0'>— largest change</span>"] + names)
+        self.setTitle(f"compensation: {ch.size} iterations{state}<br><span style='font-size:8pt'>{key}</span>")
         if ch.size:
             self.setXRange(0.5, ch.size + 0.5, padding=0.0)
-            lo = min(float(np.min(np.maximum(ch, floor))), float(tolerance)) / 300.0   # room for the legend
+            lo = min(float(np.min(np.maximum(ch, floor))), float(tolerance)) / 3.0
             hi = max(float(np.max(ch)), float(tolerance)) * 3.0
             self.setYRange(np.log10(lo), np.log10(hi), padding=0.0)

@@ -307,10 +307,17 @@ def test_too_few_plate_distances_say_which_is_missing(qtbot, small_lab):
     assert "mm" in advice and ("three" in advice or "not covered" in advice), advice
     assert not wiz.button(QWizard.NextButton).isEnabled()
     save_page(wiz, "wizard_warning_plates.png")
-    # removing a scan and adding the missing distances completes it
+    # the missing distance completes it
     _scan_plate(qtbot, wiz, page, 2)
     qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
-    assert len(st.coverage.distinct_distances_mm) >= 3
+    assert len(st.coverage.distinct_distances_mm) >= 3 and st.attenuation is not None
+    # redo: a scan taken out again (it stays in the session) brings the refusal back
+    page.table.selectRow(1)
+    click(qtbot, page.remove_button)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    assert len(st.plates) == 2 and st.attenuation is None
+    assert len(small_lab.session.scans_of("plate")) == 3
+    assert not wiz.button(QWizard.NextButton).isEnabled()
     wiz.close()
 
 
@@ -389,3 +396,16 @@ def test_a_later_session_starts_from_the_saved_calibration_and_warns(qtbot, app_
         np.testing.assert_allclose(window.session.light.position_mm, TRUE_P)
     finally:
         window.close()
+
+
+def test_closing_the_workstation_with_the_wizard_open_leaves_nothing_behind(qtbot, small_lab):
+    w = small_lab
+    wiz = open_wizard(qtbot, w)
+    connect(qtbot, wiz)
+    next_page(qtbot, wiz)
+    click(qtbot, wiz.currentPage().place_button)
+    click(qtbot, wiz.currentPage().scan_button)   # closed mid-scan
+    qtbot.waitUntil(lambda: w.device.busy, timeout=5000)
+    w.close()
+    qtbot.waitUntil(lambda: not w.tasks.tasks, timeout=10000)
+    assert w.wizard is None or not w.wizard.isVisible()
