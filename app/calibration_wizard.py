@@ -71,6 +71,8 @@ class PlateScan:
     scan: object
     r_mm: np.ndarray
     error: str = ""
+    r_bins_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    L_bins: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def summary(self) -> tuple:
         if self.r_mm.size == 0:
@@ -105,6 +107,27 @@ class CalibrationState:
     @property
     def light_position_mm(self) -> Optional[np.ndarray]:
         return None if self.light_result is None else np.asarray(self.light_result.position_mm, float)
+
+
+def plate_scan(name: str, scan, light_position_mm, bin_width_mm: float = 5.0) -> PlateScan:
+    """A plate scan's usable pixels: their distances r and the L(r) samples they give before any fit.
+
+    The samples are per ``bin_width_mm`` of r, ``L = sum(I cos a) / sum(cos^2 a)`` (the least-squares L
+    of ``I = L cos a`` in the bin, as the attenuation fit bins them), so the plot shows each new
+    scan's samples at once.  A scan without usable plate pixels comes back with the reason.
+    """
+    from ..core.light_color import usable_plate_pixels
+
+    try:
+        r, ca, inten = usable_plate_pixels(scan, light_position_mm)[:3]
+    except ReflectLabError as exc:
+        return PlateScan(name, scan, np.zeros(0), str(exc))
+    k = np.floor(r / bin_width_mm).astype(np.int64)
+    keys, inv = np.unique(k, return_inverse=True)
+    num = np.stack([np.bincount(inv, weights=inten[:, c] * ca, minlength=keys.size) for c in range(3)], 1)
+    den = np.bincount(inv, weights=ca * ca, minlength=keys.size)
+    rb = np.bincount(inv, weights=r * ca * ca, minlength=keys.size) / den
+    return PlateScan(name, scan, np.asarray(r, float), "", rb, num / den[:, None])
 
 
 def _cylinder_geometry(fit) -> tuple:
@@ -554,6 +577,7 @@ class CylinderPage(_StepPage):
             self.wiz.session.set_light(res.to_light(), light_position=res.to_dict())
             self.wiz.session.attenuation_fit = None
             self._show_state()
+            self.view.reset_camera(extra_points_mm=[res.position_mm])   # the light in view, with the planes
             skipped = [st.segments[i].name for i in st.problems]
             note = f" ({', '.join(skipped)} left out: no streak)" if skipped else ""
             self.say(f"light position solved from {len(masks)} cylinders{note}: press Next for the light colour",
@@ -759,18 +783,17 @@ class PlatePage(_StepPage):
             return
 
         def work(ctx):
-            from ..core.calibration import plate_pixel_distances_mm
-
-            try:
-                return PlateScan(name, scan, plate_pixel_distances_mm(scan, P))
-            except ReflectLabError as exc:  # a scan without usable plate pixels is listed with why
-                return PlateScan(name, scan, np.zeros(0), str(exc))
+            return plate_scan(name, scan, P)   # a scan without usable plate pixels is listed with why
 
         def done(plate):
             self.state.plates.append(plate)
             self.state.plates_light_mm = P
             if plate.error:
                 self.say(f"{plate.name}: {plate.error}", ERROR_STYLE)
+            else:
+                med, (a, b), n = plate.summary()
+                self.say(f"{plate.name}: {n} usable plate pixels at r = {a:.0f}–{b:.0f} mm from the lamp "
+                         f"(median {med:.0f} mm)")
             self.refit()
 
         self.run("measuring the plate's distances", work, done)
@@ -790,15 +813,7 @@ class PlatePage(_StepPage):
         plates = list(st.plates)
 
         def work(ctx):
-            from ..core.calibration import plate_pixel_distances_mm
-
-            out = []
-            for p in plates:
-                try:
-                    out.append(PlateScan(p.name, p.scan, plate_pixel_distances_mm(p.scan, P)))
-                except ReflectLabError as exc:
-                    out.append(PlateScan(p.name, p.scan, np.zeros(0), str(exc)))
-            return out
+            return [plate_scan(p.name, p.scan, P) for p in plates]
 
         def done(out):
             st.plates, st.plates_light_mm = out, P
@@ -900,7 +915,12 @@ class PlatePage(_StepPage):
                                        f"{st.attenuation_error}</span>")
             elif not st.plates:
                 self.fit_label.setText("fall-off: no plate scans yet")
-            self.plot.clear_data()
+            samples = [p for p in st.plates if p.r_bins_mm.size]
+            if samples:   # the samples so far, before the fit can be made
+                self.plot.set_data(np.concatenate([p.r_bins_mm for p in samples]),
+                                   np.concatenate([p.L_bins for p in samples]), None)
+            else:
+                self.plot.clear_data()
         self.completeChanged.emit()
 
 
@@ -1041,7 +1061,6 @@ class CalibrationWizard(QWizard):
         for i, page in enumerate(self.pages):
             self.setPage(i, page)
         self.resize(1200, 820)
-        self.device.scanned.connect(self._on_scanned)
         self.device.failed.connect(self._on_failed)
         self.device.busyChanged.connect(self._on_busy)
         self.device.identityChanged.connect(self._on_identity)
@@ -1106,9 +1125,6 @@ class CalibrationWizard(QWizard):
         page.accept_scan(scan)
         return True
 
-    def _on_scanned(self, scan) -> None:
-        pass  # the main window routes the scan to _sink (one consumer per scan)
-
     def _current_step(self) -> Optional[_StepPage]:
         page = self.currentPage()
         return page if isinstance(page, _StepPage) else None
@@ -1128,9 +1144,6 @@ class CalibrationWizard(QWizard):
     def _on_identity(self, _text: str) -> None:
         self.pages[PAGE_CONNECT].update_identity()
 
-    def initializePage(self, page_id: int) -> None:  # noqa: N802
-        super().initializePage(page_id)
-
     def showEvent(self, ev) -> None:  # noqa: N802
         super().showEvent(ev)
         # resume where the last wizard stopped (the earlier pages stay reachable with Back)
@@ -1141,7 +1154,7 @@ class CalibrationWizard(QWizard):
     def _on_finished(self, _result: int) -> None:
         if getattr(self.main, "scan_sink", None) == self._sink:
             self.main.scan_sink = self._previous_sink
-        for sig, slot in ((self.device.scanned, self._on_scanned), (self.device.failed, self._on_failed),
+        for sig, slot in ((self.device.failed, self._on_failed),
                           (self.device.busyChanged, self._on_busy), (self.device.identityChanged, self._on_identity)):
             try:
                 sig.disconnect(slot)

@@ -162,10 +162,12 @@ class FalloffPlot(_FitPlot):
     def __init__(self, parent: Optional[QWidget] = None, **kw) -> None:
         super().__init__(parent, **kw)
         self.setLabel("bottom", "r", units="mm")
-        self.setLabel("left", "L(r)")
+        self.setLabel("left", "L(r) (linear intensity)")
         self.setTitle("light falloff")
-        # r is in mm already: no SI prefix scaling of the axis ("kmm").
+        # r is in mm already: no SI prefix scaling of the axis ("kmm"); L is a plain linear
+        # intensity ratio, shown as it is (not as "x0.001")
         self.getAxis("bottom").enableAutoSIPrefix(False)
+        self.getAxis("left").enableAutoSIPrefix(False)
 
     def set_data(self, r_mm, L, attenuation=None) -> None:  # noqa: N803
         """Show L(r) samples (B,) x (B, 3) and, if given, the fitted ``Attenuation`` (its ``.L(r)``)."""

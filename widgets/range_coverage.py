@@ -73,7 +73,7 @@ class RangeCoverageBar(QWidget):
         span = hi - lo
         step = 100.0 if span < 1200 else 250.0
         t = step * (int(lo // step) + 1)
-        while t < hi:
+        while t < hi and x(t) < right - 75:   # no tick label under the axis title
             p.drawLine(int(x(t)), int(h - 22), int(x(t)), int(h - 18))
             p.drawText(QRectF(x(t) - 30, h - 18, 60, 16), Qt.AlignHCenter, f"{t:.0f}")
             t += step

@@ -563,11 +563,18 @@ class SurfaceView(SelectionToolMixin, QWidget):
         self._render()
 
     # -- camera -------------------------------------------------------------
-    def reset_camera(self, render: bool = True) -> None:
-        """Look at the whole mesh from the digitizer's side (from ``viewpoint_mm`` or +z), y up."""
+    def reset_camera(self, render: bool = True, extra_points_mm=None) -> None:
+        """Look at the whole mesh from the digitizer's side (from ``viewpoint_mm`` or +z), y up.
+
+        ``extra_points_mm`` (K, 3), optional: points framed with the mesh (the light, say).
+        """
         if self._vertices is None:
             return
-        lo, hi = self._vertices.min(axis=0), self._vertices.max(axis=0)
+        pts = self._vertices
+        if extra_points_mm is not None:
+            extra = np.asarray(extra_points_mm, dtype=np.float64).reshape(-1, 3)
+            pts = np.vstack([pts.min(axis=0), pts.max(axis=0), extra[np.isfinite(extra).all(axis=1)]])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
         c = 0.5 * (lo + hi)
         d = np.array([0.0, 0.0, 1.0]) if self._viewpoint is None else self._viewpoint - c
         d = d / max(np.linalg.norm(d), 1e-12)

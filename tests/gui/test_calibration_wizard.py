@@ -176,7 +176,9 @@ def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, l
         scanned.append(k)
         if len(scanned) == 1:
             save_page(wiz, "wizard_3a_one_plate.png")
-            assert "three" in page.fit_label.text() or st.attenuation is None
+            # one distance: no fit yet, but its L(r) samples are plotted at once
+            assert st.attenuation is None and "three" in page.fit_label.text()
+            assert "samples_G" in page.plot.series and "fit_G" not in page.plot.series
     assert wiz.button(QWizard.NextButton).isEnabled(), page.advice.text() + page.fit_label.text()
     assert st.coverage.complete and st.attenuation is not None
     # the fitted L(r) against the virtual lab's truth over the working range
