@@ -1,0 +1,282 @@
+"""The wizard's light-colour page: the white plate at successive distances until the working range is
+covered, with the live L(r) samples and fit (METHOD §4).
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from dataclasses import replace
+
+import numpy as np
+from PySide6.QtCore import Qt
+from PySide6.QtWidgets import (QAbstractItemView, QDoubleSpinBox, QGridLayout, QHBoxLayout, QHeaderView, QLabel,
+                               QPushButton, QSpinBox, QTableWidget, QTableWidgetItem)
+
+from ..widgets.plots import FalloffPlot
+from ..widgets.range_coverage import RangeCoverageBar
+from .calibration_state import plate_scan
+from .calibration_steps import ERROR_STYLE, OK_STYLE, WARN_STYLE, StepPage
+
+if TYPE_CHECKING:  # the wizard imports the pages
+    from .calibration_wizard import CalibrationWizard
+
+
+class PlatePage(StepPage):
+    """Step 3: the light's colour and fall-off from the white plate at several distances."""
+
+    COLUMNS = ("scan", "median r (mm)", "r range (mm)", "usable pixels")
+
+    def __init__(self, wizard: "CalibrationWizard") -> None:
+        super().__init__(wizard, "3 · Light colour: the white plate at several distances",
+                         "The white plate (Rd = 1) gives L(r) = I / cos α at its pixels' distances r from the "
+                         "lamp (METHOD §4).")
+        grid = QGridLayout(self)
+        text = QLabel(
+            "Put the white reference plate in front of the digitizer, facing the lamp, and scan it; move it to "
+            "the next distance from the lamp and scan again. The bar shows the distances from the lamp this lab "
+            "needs (grey: the working range, from the cylinders' distances, widened 20 %; edit it if your objects "
+            "sit elsewhere), what each scan covers (green) and what is still missing (red).")
+        text.setWordWrap(True)
+        grid.addWidget(text, 0, 0, 1, 2)
+        rng = QHBoxLayout()
+        rng.addWidget(QLabel("working range r"))
+        self.lo_spin = QDoubleSpinBox()
+        self.hi_spin = QDoubleSpinBox()
+        for s in (self.lo_spin, self.hi_spin):
+            s.setRange(10.0, 10000.0)
+            s.setDecimals(0)
+            s.setSingleStep(10.0)
+            s.setSuffix(" mm")
+            rng.addWidget(s)
+        rng.addStretch(1)
+        grid.addLayout(rng, 1, 0, 1, 2)
+        row = QHBoxLayout()
+        self.plate_spin = QSpinBox()
+        self.plate_spin.setRange(1, wizard.plate_count())
+        self.place_button = QPushButton("Place plate (virtual lab)")
+        self.plate_label = QLabel("distance")
+        for w in (self.plate_label, self.plate_spin, self.place_button):
+            w.setVisible(wizard.bench is not None)
+        self.scan_button = QPushButton("Scan plate")
+        self.scan_button.setObjectName("wizardScanPlate")
+        self.remove_button = QPushButton("Remove selected scan")
+        for w in (self.plate_label, self.plate_spin, self.place_button, self.scan_button, self.remove_button):
+            row.addWidget(w)
+        row.addStretch(1)
+        grid.addLayout(row, 2, 0, 1, 2)
+        self.coverage_bar = RangeCoverageBar()
+        grid.addWidget(self.coverage_bar, 3, 0, 1, 2)
+        self.advice = QLabel("")
+        self.advice.setWordWrap(True)
+        self.advice.setObjectName("wizardCoverageAdvice")
+        grid.addWidget(self.advice, 4, 0, 1, 2)
+        self.table = QTableWidget(0, len(self.COLUMNS))
+        self.table.setHorizontalHeaderLabels(self.COLUMNS)
+        self.table.setSelectionBehavior(QAbstractItemView.SelectRows)
+        self.table.setSelectionMode(QAbstractItemView.SingleSelection)
+        self.table.setEditTriggers(QAbstractItemView.NoEditTriggers)
+        self.table.horizontalHeader().setSectionResizeMode(QHeaderView.Stretch)
+        self.table.verticalHeader().setVisible(False)
+        grid.addWidget(self.table, 5, 0)
+        self.plot = FalloffPlot()
+        self.plot.setMinimumHeight(200)
+        grid.addWidget(self.plot, 5, 1)
+        self.fit_label = QLabel("")
+        self.fit_label.setWordWrap(True)
+        self.fit_label.setTextInteractionFlags(Qt.TextSelectableByMouse)
+        self.fit_label.setObjectName("wizardFitResult")
+        grid.addWidget(self.fit_label, 6, 0, 1, 2)
+        grid.addWidget(self.message, 7, 0, 1, 2)
+        grid.addWidget(self.status_row(), 8, 0, 1, 2)
+        grid.setColumnStretch(0, 2)
+        grid.setColumnStretch(1, 3)
+
+        self.place_button.clicked.connect(lambda: self.place(f"plate {self.plate_spin.value()}"))
+        self.scan_button.clicked.connect(self.scan)
+        self.remove_button.clicked.connect(self.remove_selected)
+        self.lo_spin.editingFinished.connect(self._range_edited)
+        self.hi_spin.editingFinished.connect(self._range_edited)
+
+    def initializePage(self) -> None:  # noqa: N802
+        st = self.state
+        P = st.light_position_mm
+        if st.working_range_mm is None and P is not None and st.cylinder_scan is not None:
+            from ..core.calibration import working_range_mm
+
+            masks = [s.mask for s in st.segments] or None
+            st.working_range_mm = tuple(float(x) for x in working_range_mm(st.cylinder_scan, P, masks))
+        if st.working_range_mm is not None:
+            for s, x in zip((self.lo_spin, self.hi_spin), st.working_range_mm):
+                s.blockSignals(True)
+                s.setValue(x)
+                s.blockSignals(False)
+        if P is not None and st.plates and (st.plates_light_mm is None or not np.allclose(P, st.plates_light_mm)):
+            # the light moved (solved again): the plates' distances and the fit follow it
+            self.recompute_all()
+        elif st.coverage is None and st.working_range_mm is not None:
+            self.refit()   # no plate yet: the whole range is missing, and the text says where to start
+        else:
+            self._show_state()
+
+    def cleanupPage(self) -> None:  # noqa: N802
+        pass
+
+    def isComplete(self) -> bool:  # noqa: N802
+        st = self.state
+        return (st.coverage is not None and st.coverage.complete and st.attenuation is not None
+                and self.task is None and not self.wiz.device.busy)
+
+    def kept_text(self) -> str:
+        n = len(self.state.plates)
+        return f"The scans made so far are kept ({n} plate scan{'s' if n != 1 else ''})." if n else \
+            "Nothing already scanned was lost."
+
+    # -- scans ----------------------------------------------------------------------
+    def accept_scan(self, scan) -> None:
+        wiz = self.wiz
+        name = wiz.session.add_scan(scan, "plate", wiz.placement())
+        P = self.state.light_position_mm
+        if P is None:
+            self.say("solve the light position first (Back)", ERROR_STYLE)
+            return
+
+        def work(ctx):
+            return plate_scan(name, scan, P)   # a scan without usable plate pixels is listed with why
+
+        def done(plate):
+            self.state.plates.append(plate)
+            self.state.plates_light_mm = P
+            if plate.error:
+                self.say(f"{plate.name}: {plate.error}", ERROR_STYLE)
+            else:
+                med, (a, b), n = plate.summary()
+                self.say(f"{plate.name}: {n} usable plate pixels at r = {a:.0f}–{b:.0f} mm from the lamp "
+                         f"(median {med:.0f} mm)")
+            self.refit()
+
+        self.run("measuring the plate's distances", work, done)
+
+    def remove_selected(self) -> None:
+        rows = self.table.selectionModel().selectedRows()
+        if not rows:
+            self.say("select a plate scan's row first", WARN_STYLE)
+            return
+        plate = self.state.plates.pop(rows[0].row())
+        self.say(f"{plate.name} left out of the calibration (it stays in the session)")
+        self.refit()
+
+    def recompute_all(self) -> None:
+        st = self.state
+        P = st.light_position_mm
+        plates = list(st.plates)
+
+        def work(ctx):
+            return [plate_scan(p.name, p.scan, P) for p in plates]
+
+        def done(out):
+            st.plates, st.plates_light_mm = out, P
+            self.refit()
+
+        self.run("measuring the plates' distances", work, done)
+
+    def _range_edited(self) -> None:
+        lo, hi = self.lo_spin.value(), self.hi_spin.value()
+        if hi <= lo * 1.05:
+            self.say("the working range's upper end must be above its lower end", ERROR_STYLE)
+            return
+        self.state.working_range_mm = (lo, hi)
+        self.refit()
+
+    def refit(self) -> None:
+        """Update the coverage, and fit the fall-off when the scans allow it."""
+        from ..core.calibration import plate_coverage
+
+        st = self.state
+        usable = [p for p in st.plates if p.r_mm.size]
+        st.attenuation, st.attenuation_error = None, ""
+        if st.working_range_mm is not None:
+            st.coverage = plate_coverage([p.r_mm for p in usable], st.working_range_mm)
+        self._show_state()
+        if len(usable) < 1:
+            return
+        if st.coverage is not None and len(st.coverage.distinct_distances_mm) < 3:
+            self.fit_label.setText("fall-off: needs three or more distinct distances from the lamp")
+            return
+        scans = [p.scan for p in usable]
+        P = st.light_position_mm
+
+        def work(ctx):
+            from ..core.light_color import fit_attenuation
+
+            return fit_attenuation(scans, P, progress=ctx.progress, cancel=ctx.cancel)
+
+        def done(fit):
+            if [id(p.scan) for p in st.plates if p.r_mm.size] != [id(x) for x in scans]:
+                return  # the scan list changed meanwhile; the newer refit decides
+            st.attenuation = fit
+            light = self.wiz.session.light
+            if light is not None:
+                doc = fit.to_dict()
+                new = replace(light, attenuation=fit.attenuation, document=dict(light.document))
+                new.document["attenuation"] = doc
+                shown = dict(doc)
+                shown["r_bins_mm"] = np.asarray(fit.r_bins_mm).tolist()
+                shown["L_bins"] = np.asarray(fit.L_bins).tolist()
+                self.wiz.session.set_light(new, attenuation_fit=shown)
+            self._show_state()
+            if st.coverage is not None and st.coverage.complete:
+                self.say("the working range is covered and the fall-off fitted: press Next", OK_STYLE)
+
+        def failed(message):
+            st.attenuation_error = message
+            self._show_state()
+
+        if self.run("fitting the fall-off", work, done):
+            self.task.failed.connect(failed)
+
+    def _show_state(self) -> None:
+        st = self.state
+        self.table.setRowCount(len(st.plates))
+        for i, p in enumerate(st.plates):
+            med, (a, b), n = p.summary()
+            cells = (p.name, f"{med:.0f}" if n else "—", f"{a:.0f}–{b:.0f}" if n else "—",
+                     str(n) if n else "none: " + p.error)
+            for c, text in enumerate(cells):
+                item = QTableWidgetItem(text)
+                item.setToolTip(text)
+                self.table.setItem(i, c, item)
+        ranges = [p.summary()[1] for p in st.plates if p.r_mm.size]
+        cov = st.coverage
+        self.coverage_bar.set_data(st.working_range_mm, ranges, cov.missing if cov is not None else [])
+        if cov is not None:
+            self.advice.setStyleSheet(OK_STYLE if cov.complete else WARN_STYLE)
+            self.advice.setText(cov.advice)
+        elif st.working_range_mm is None:
+            self.advice.setText("solve the light position first (Back): the distances are measured from the lamp")
+        fit = st.attenuation
+        if fit is not None:
+            att = fit.attenuation
+            unc = fit.uncertainty
+            rows = "".join(
+                f"<tr><td>{ch}</td><td>{att.kq[c]:.3e} ± {unc[c, 0]:.1e}</td><td>{att.kl[c]:.3e} ± {unc[c, 1]:.1e}"
+                f"</td><td>{att.kc[c]:.4f} ± {unc[c, 2]:.4f}</td><td>{100 * fit.residual_rms_relative[c]:.2f} %</td>"
+                f"<td>{100 * fit.L_relative_uncertainty_max[c]:.2f} %</td></tr>"
+                for c, ch in enumerate("RGB"))
+            self.fit_label.setText(
+                "<table cellspacing=4><tr><th></th><th>kq (1/mm²)</th><th>kl (1/mm)</th><th>kc</th>"
+                f"<th>residual RMS</th><th>max σ(L)/L</th></tr>{rows}</table>"
+                f"{fit.used} pixels in {fit.bins} bins over r = {fit.range_mm[0]:.0f}–{fit.range_mm[1]:.0f} mm")
+            self.plot.set_data(np.asarray(fit.r_bins_mm, float), np.asarray(fit.L_bins, float), att)
+        else:
+            if st.attenuation_error:
+                self.fit_label.setText(f"<span style='{ERROR_STYLE}'>fall-off not fitted: "
+                                       f"{st.attenuation_error}</span>")
+            elif not st.plates:
+                self.fit_label.setText("fall-off: no plate scans yet")
+            samples = [p for p in st.plates if p.r_bins_mm.size]
+            if samples:   # the samples so far, before the fit can be made
+                self.plot.set_data(np.concatenate([p.r_bins_mm for p in samples]),
+                                   np.concatenate([p.L_bins for p in samples]), None)
+            else:
+                self.plot.clear_data()
+        self.completeChanged.emit()
