@@ -9,13 +9,13 @@ from dataclasses import replace
 
 import numpy as np
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import (QAbstractItemView, QDoubleSpinBox, QGridLayout, QHBoxLayout, QHeaderView, QLabel,
-                               QPushButton, QSpinBox, QTableWidget, QTableWidgetItem)
+from PySide6.QtWidgets import (QDoubleSpinBox, QGridLayout, QHBoxLayout, QHeaderView, QLabel,
+                               QPushButton, QSpinBox, QTableWidgetItem)
 
 from ..widgets.plots import FalloffPlot
 from ..widgets.range_coverage import RangeCoverageBar
 from .calibration_state import plate_scan
-from .calibration_steps import ERROR_STYLE, OK_STYLE, WARN_STYLE, StepPage
+from .calibration_steps import ERROR_STYLE, OK_STYLE, WARN_STYLE, StepPage, row_table
 
 if TYPE_CHECKING:  # the wizard imports the pages
     from .calibration_wizard import CalibrationWizard
@@ -70,13 +70,8 @@ class PlatePage(StepPage):
         self.advice.setWordWrap(True)
         self.advice.setObjectName("wizardCoverageAdvice")
         grid.addWidget(self.advice, 4, 0, 1, 2)
-        self.table = QTableWidget(0, len(self.COLUMNS))
-        self.table.setHorizontalHeaderLabels(self.COLUMNS)
-        self.table.setSelectionBehavior(QAbstractItemView.SelectRows)
-        self.table.setSelectionMode(QAbstractItemView.SingleSelection)
-        self.table.setEditTriggers(QAbstractItemView.NoEditTriggers)
+        self.table = row_table(self.COLUMNS)
         self.table.horizontalHeader().setSectionResizeMode(QHeaderView.Stretch)
-        self.table.verticalHeader().setVisible(False)
         grid.addWidget(self.table, 5, 0)
         self.plot = FalloffPlot()
         self.plot.setMinimumHeight(200)

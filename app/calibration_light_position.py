@@ -9,12 +9,12 @@ from typing import Optional
 
 import numpy as np
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import (QAbstractItemView, QComboBox, QHBoxLayout, QHeaderView, QLabel, QPushButton,
-                               QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (QComboBox, QHBoxLayout, QHeaderView, QLabel, QPushButton,
+                               QSplitter, QTableWidgetItem, QVBoxLayout, QWidget)
 
 from ..widgets.layout_diagram import CylinderLayoutDiagram
 from ..widgets.surface_view import SurfaceView
-from .calibration_steps import ERROR_STYLE, OK_STYLE, WARN_STYLE, StepPage, _fmt
+from .calibration_steps import ERROR_STYLE, OK_STYLE, WARN_STYLE, StepPage, _fmt, row_table
 from .workers import mesh_job
 
 if TYPE_CHECKING:  # the wizard imports the pages
@@ -65,14 +65,9 @@ class CylinderPage(StepPage):
         row.addWidget(self.place_button)
         row.addWidget(self.scan_button)
         lay.addLayout(row)
-        self.table = QTableWidget(0, len(self.COLUMNS))
-        self.table.setHorizontalHeaderLabels(self.COLUMNS)
-        self.table.setSelectionBehavior(QAbstractItemView.SelectRows)
-        self.table.setSelectionMode(QAbstractItemView.SingleSelection)
-        self.table.setEditTriggers(QAbstractItemView.NoEditTriggers)
+        self.table = row_table(self.COLUMNS)
         self.table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeToContents)
         self.table.horizontalHeader().setStretchLastSection(True)
-        self.table.verticalHeader().setVisible(False)
         self.table.setMinimumHeight(110)
         lay.addWidget(self.table)
         row2 = QHBoxLayout()

@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QHBoxLayout, QLabel, QPushButton, QWidget, QWizardPage
+from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QLabel, QPushButton, QTableWidget, QWidget,
+                               QWizardPage)
 
 from ..core.errors import ReflectLabError
 from .calibration_state import CalibrationState
@@ -24,6 +25,17 @@ OK_STYLE = "color: #1b6e20;"
 
 if TYPE_CHECKING:  # the wizard imports the pages
     from .calibration_wizard import CalibrationWizard
+
+
+def row_table(columns) -> QTableWidget:
+    """A read-only table whose rows are selected whole, one at a time (a page's list of cylinders or scans)."""
+    table = QTableWidget(0, len(columns))
+    table.setHorizontalHeaderLabels(list(columns))
+    table.setSelectionBehavior(QAbstractItemView.SelectRows)
+    table.setSelectionMode(QAbstractItemView.SingleSelection)
+    table.setEditTriggers(QAbstractItemView.NoEditTriggers)
+    table.verticalHeader().setVisible(False)
+    return table
 
 
 def _fmt(v, digits: int = 1) -> str:
