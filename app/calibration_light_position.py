@@ -72,6 +72,9 @@ class CylinderPage(StepPage):
         lay.addWidget(self.table)
         row2 = QHBoxLayout()
         self.repick_button = QPushButton("Re-pick endpoints")
+        self.repick_button.setToolTip("the paper method constructs P from the endpoints; the streak method fits "
+                                      "the whole detected streak and takes the endpoints' construction as its "
+                                      "starting point")
         self.detected_button = QPushButton("Use detected endpoints")
         self.method_combo = QComboBox()
         self.method_combo.addItems(["streak", "paper"])
@@ -144,8 +147,10 @@ class CylinderPage(StepPage):
             mesh = mesh_job(scan)
             segments = segment_cylinders(scan, progress=sub_progress(ctx.progress, 0.0, 0.3), cancel=ctx.cancel)
             problems = {}
+            # the scan's normals (most of the work) are computed once, for all three steps
             obs = observe_cylinders(scan, [s.mask for s in segments], names=[s.name for s in segments],
                                     on_error=lambda i, exc: problems.__setitem__(i, str(exc)),
+                                    normals=segments.normals,
                                     progress=sub_progress(ctx.progress, 0.3, 1.0), cancel=ctx.cancel)
             return mesh, segments, obs, problems
 
@@ -244,12 +249,13 @@ class CylinderPage(StepPage):
         names = [st.segments[i].name for i in good]
         picks = [st.picks.get(i) for i in good]
         method = self.method_combo.currentText()
+        normals = getattr(st.segments, "normals", None)
 
         def work(ctx):
             from ..core.light_position import estimate_light_position
 
-            return estimate_light_position(scan, masks, picks, method=method, names=names, progress=ctx.progress,
-                                           cancel=ctx.cancel)
+            return estimate_light_position(scan, masks, picks, method=method, names=names, normals=normals,
+                                           progress=ctx.progress, cancel=ctx.cancel)
 
         def done(res):
             if scan is not st.cylinder_scan:

@@ -62,22 +62,15 @@ class CalibrationState:
         return None if self.light_result is None else np.asarray(self.light_result.position_mm, float)
 
 
-def plate_scan(name: str, scan, light_position_mm, bin_width_mm: float = 5.0) -> PlateScan:
-    """A plate scan's usable pixels: their distances r and the L(r) samples they give before any fit.
+def plate_scan(name: str, scan, light_position_mm) -> PlateScan:
+    """A plate scan's usable pixels and its L(r) samples (:func:`~reflectlab.core.calibration.plate_samples`).
 
-    The samples are per ``bin_width_mm`` of r, ``L = sum(I cos a) / sum(cos^2 a)`` (the least-squares L
-    of ``I = L cos a`` in the bin, as the attenuation fit bins them), so the plot shows each new
-    scan's samples at once.  A scan without usable plate pixels comes back with the reason.
+    A scan without usable plate pixels comes back with the reason instead (the page lists it).
     """
-    from ..core.light_color import usable_plate_pixels
+    from ..core.calibration import plate_samples
 
     try:
-        r, ca, inten = usable_plate_pixels(scan, light_position_mm)[:3]
+        smp = plate_samples(scan, light_position_mm)
     except ReflectLabError as exc:
         return PlateScan(name, scan, np.zeros(0), str(exc))
-    k = np.floor(r / bin_width_mm).astype(np.int64)
-    keys, inv = np.unique(k, return_inverse=True)
-    num = np.stack([np.bincount(inv, weights=inten[:, c] * ca, minlength=keys.size) for c in range(3)], 1)
-    den = np.bincount(inv, weights=ca * ca, minlength=keys.size)
-    rb = np.bincount(inv, weights=r * ca * ca, minlength=keys.size) / den
-    return PlateScan(name, scan, np.asarray(r, float), "", rb, num / den[:, None])
+    return PlateScan(name, scan, smp.r_mm, "", smp.r_bins_mm, smp.L_bins)

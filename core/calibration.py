@@ -367,6 +367,45 @@ def plate_pixel_distances_mm(scan, light_position_mm, region=None, beta_t_deg: f
     return np.asarray(r, dtype=np.float64)
 
 
+@dataclass
+class PlateSamples:
+    """What one plate scan says about L(r) before any fit.
+
+    Attributes
+    ----------
+    r_mm : (N,) distances from P of its usable pixels.
+    r_bins_mm : (B,) mean distance of each ``bin_width_mm`` bin of r (weighted by cos^2 alpha).
+    L_bins : (B, 3) L per bin and channel, linear intensity: ``sum(I cos a) / sum(cos^2 a)``, the
+        least-squares L of ``I = L cos a`` in the bin (as :func:`~reflectlab.core.light_color.fit_attenuation`
+        bins the pixels), so that the samples of every new scan can be plotted at once.
+    pixel_counts : (B,) usable pixels per bin.
+    """
+
+    r_mm: np.ndarray
+    r_bins_mm: np.ndarray
+    L_bins: np.ndarray
+    pixel_counts: np.ndarray
+
+
+def plate_samples(scan, light_position_mm, region=None, beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2,
+                  bin_width_mm: float = 5.0, index: int = 0) -> PlateSamples:
+    """The L(r) samples of one white-plate scan (its usable pixels binned by r), without a fit.
+
+    Raises
+    ------
+    CalibrationError
+        The scan has no usable plate pixels (the message says why and what to do).
+    """
+    r, ca, inten, _ = usable_plate_pixels(scan, light_position_mm, region, beta_t_deg, min_cos_alpha, index)
+    r = np.asarray(r, dtype=np.float64)
+    keys, inv = np.unique(np.floor(r / float(bin_width_mm)).astype(np.int64), return_inverse=True)
+    w = ca * ca
+    den = np.bincount(inv, weights=w, minlength=keys.size)
+    num = np.stack([np.bincount(inv, weights=inten[:, c] * ca, minlength=keys.size) for c in range(3)], axis=1)
+    r_b = np.bincount(inv, weights=r * w, minlength=keys.size) / den
+    return PlateSamples(r, r_b, num / den[:, None], np.bincount(inv, minlength=keys.size))
+
+
 def working_range_mm(cylinder_scan, light_position_mm, masks=None) -> Tuple[float, float]:
     """The distances from P at which objects sit in this lab (see "The working range" above).
 

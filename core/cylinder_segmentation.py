@@ -115,11 +115,13 @@ class CylinderSegments(list):
     pixel_pitch_rad : float, the grid's angular pitch.
     min_pixels : int, the size threshold used.
     surface_count : int, surfaces of at least ``min_pixels``.
+    normals : GridNormals of the scan (for :func:`~reflectlab.core.light_position.estimate_light_position`).
     """
 
     def __init__(self, items=(), *, skipped=(), range_noise_mm=float("nan"), pixel_pitch_rad=float("nan"),
-                 min_pixels=0, surface_count=0):
+                 min_pixels=0, surface_count=0, normals=None):
         super().__init__(items)
+        self.normals = normals   # the scan's GridNormals (not serialised)
         self.skipped = list(skipped)
         self.range_noise_mm = float(range_noise_mm)
         self.pixel_pitch_rad = float(pixel_pitch_rad)
@@ -221,7 +223,7 @@ def _fit(scan, gn, mask, name, cancel):
                         viewpoint_mm=scan.viewpoint_mm, cancel=cancel)
 
 
-def segment_cylinders(scan, *, min_pixels: Optional[int] = None, max_count: int = 8, progress=None,
+def segment_cylinders(scan, *, min_pixels: Optional[int] = None, max_count: int = 8, normals=None, progress=None,
                       cancel=None) -> List[CylinderSegment]:
     """Find the cylinders of a calibration scan and fit each one.
 
@@ -236,6 +238,10 @@ def segment_cylinders(scan, *, min_pixels: Optional[int] = None, max_count: int 
     max_count : int
         At most this many cylinders are returned (the largest ones); the
         others are listed in ``skipped``.
+    normals : GridNormals, optional
+        :func:`~reflectlab.core.grid_mesh.normals_from_grid` of the scan, if the
+        caller has it (it is most of the time this takes); kept as ``.normals``
+        of the result, so that the light-position estimate need not compute it again.
     progress, cancel : see :mod:`reflectlab.core.progress`.
 
     Returns
@@ -260,7 +266,7 @@ def segment_cylinders(scan, *, min_pixels: Optional[int] = None, max_count: int 
     check(cancel)
     sizes = np.bincount(labels[labels >= 0]) if (labels >= 0).any() else np.zeros(0, int)
     order = [int(k) for k in np.argsort(-sizes) if sizes[k] >= min_pixels]
-    gn = normals_from_grid(scan.points_mm, valid, scan.viewpoint_mm)
+    gn = normals if normals is not None else normals_from_grid(scan.points_mm, valid, scan.viewpoint_mm)
     report(progress, 0.15, f"{len(order)} surfaces: fitting cylinders")
     points = scan.points_mm.astype(np.float64)
     eye = np.asarray(scan.viewpoint_mm, float)
@@ -325,7 +331,7 @@ def segment_cylinders(scan, *, min_pixels: Optional[int] = None, max_count: int 
         name = f"cylinder {i + 1}"
         fit.name = name
         segs.append(CylinderSegment(name, mask, fit, int(mask.sum()), cuv))
-    out = CylinderSegments(segs, skipped=skipped, range_noise_mm=noise, pixel_pitch_rad=pitch_rad,
+    out = CylinderSegments(segs, normals=gn, skipped=skipped, range_noise_mm=noise, pixel_pitch_rad=pitch_rad,
                            min_pixels=min_pixels, surface_count=len(order))
     if len(segs) < REQUIRED_CYLINDERS:
         raise GeometryError(_too_few_message(out))

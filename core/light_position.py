@@ -566,7 +566,7 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
 
 def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,
                       names: Optional[Sequence[str]] = None, detect: bool = True, pick_sigma_px: float = 0.5,
-                      on_error=None, progress=None, cancel=None) -> list:
+                      on_error=None, normals=None, progress=None, cancel=None) -> list:
     """Fit each cylinder, detect its streak and set its endpoints.
 
     Parameters
@@ -580,6 +580,7 @@ def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[
         (:class:`GeometryError`) is reported to it and its entry is ``None``, so that
         every cylinder's problem is known at once (the calibration wizard lists them);
         without it the first failure raises.
+    normals : GridNormals, optional; :func:`normals_from_grid` of the scan if the caller has it.
 
     Raises
     ------
@@ -590,7 +591,7 @@ def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[
     names = list(names) if names is not None else [f"cylinder {i + 1}" for i in range(k)]
     endpoints_px = list(endpoints_px) if endpoints_px is not None else [None] * k
     valid = scan.valid()
-    gn = normals_from_grid(scan.points_mm, valid, scan.viewpoint_mm)
+    gn = normals if normals is not None else normals_from_grid(scan.points_mm, valid, scan.viewpoint_mm)
     out = []
     for i, (mask, name) in enumerate(zip(masks, names)):
         check(cancel)
@@ -629,7 +630,7 @@ def _observe_one(scan, gn, valid, mask, name, picks, detect, pick_sigma_px, prog
 
 
 def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,
-                            method: str = "streak", names: Optional[Sequence[str]] = None,
+                            method: str = "streak", names: Optional[Sequence[str]] = None, normals=None,
                             progress=None, cancel=None) -> LightPositionResult:
     """The light position from a scan of three or more cylinders.
 
@@ -639,6 +640,8 @@ def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Opt
     masks : (H, W) bool mask per cylinder (at least three).
     endpoints_px : optional per-cylinder endpoint picks ``[[u1, v1], [u2, v2]]`` or ``None``.
     method : "streak" (default, whole streaks) or "paper" (the three-plane construction).
+    normals : GridNormals, optional; :func:`normals_from_grid` of the scan if the caller has it
+        (for instance ``segment_cylinders(scan).normals``).
 
     Returns
     -------
@@ -650,7 +653,7 @@ def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Opt
     if len(masks) < 3:
         check_layout(np.zeros((len(masks), 3)), names, [])
     report(progress, 0.0, "fitting cylinders")
-    obs = observe_cylinders(scan, masks, endpoints_px, names=names, detect=(method == "streak"),
+    obs = observe_cylinders(scan, masks, endpoints_px, names=names, detect=(method == "streak"), normals=normals,
                             progress=sub_progress(progress, 0.0, 0.7), cancel=cancel)
     if method == "paper":
         res = light_position_paper(obs, scan.viewpoint_mm, progress=sub_progress(progress, 0.7, 1.0), cancel=cancel)

@@ -178,6 +178,22 @@ def test_plate_pixel_distances_match_geometry():
         plate_pixel_distances_mm(scan, P_TRUE, region=region)
 
 
+def test_plate_samples_are_L_of_r_before_any_fit():
+    """Each 5 mm bin of a plate scan's usable pixels gives L(r) (independent analytic render, Rd = 1)."""
+    scan = _plate_scan(-500, seed=3)
+    smp = C.plate_samples(scan, P_TRUE)
+    truth = Lab()
+    L_true = 1.0 / (np.asarray(truth.kq) * smp.r_bins_mm[:, None] ** 2 + np.asarray(truth.kl) * smp.r_bins_mm[:, None]
+                    + np.asarray(truth.kc))
+    full = smp.pixel_counts >= 30
+    assert full.sum() >= 5 and smp.pixel_counts.sum() == smp.r_mm.size
+    np.testing.assert_allclose(smp.L_bins[full], L_true[full], rtol=0.01)
+    assert np.all(np.diff(smp.r_bins_mm) > 0)
+    np.testing.assert_allclose(smp.r_mm, plate_pixel_distances_mm(scan, P_TRUE))
+    with pytest.raises(CalibrationError, match="no measured plate pixels"):
+        C.plate_samples(scan, P_TRUE, region=np.zeros(scan.shape, bool))
+
+
 def test_working_range():
     scan = _plate_scan(-600)
     pts = scan.points_mm[scan.valid()].astype(float)

@@ -142,3 +142,16 @@ def test_range_noise_estimate_tracks_the_noise():
         scan, _, _, _ = render(Lab(objects=[plane], width=160, height=120, range_noise_mm=sigma, seed=2))
         est = range_noise_mm(scan.points_mm, scan.valid(), scan.viewpoint_mm)
         assert abs(est / sigma - 1) < 0.15
+
+
+def test_the_scans_normals_computed_once_give_the_same_light_position():
+    """segment_cylinders keeps the scan's normals; passing them on changes nothing but the time."""
+    from reflectlab.core.light_position import estimate_light_position
+
+    scan = _synth(w=320, h=240).scan
+    segs = segment_cylinders(scan)
+    assert segs.normals is not None and segs.normals.normals.shape == scan.points_mm.shape
+    a = estimate_light_position(scan, segs.masks, names=segs.names)
+    b = estimate_light_position(scan, segs.masks, names=segs.names, normals=segs.normals)
+    np.testing.assert_array_equal(a.position_mm, b.position_mm)
+    np.testing.assert_array_equal(a.covariance_mm2, b.covariance_mm2)
