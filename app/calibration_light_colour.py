@@ -219,6 +219,9 @@ class PlatePage(StepPage):
                 shown["L_bins"] = np.asarray(fit.L_bins).tolist()
                 self.wiz.session.set_light(new, attenuation_fit=shown)
             self._show_state()
+            self.wiz.main.log(f"calibration wizard: fall-off fitted from {len(scans)} plate scans, {fit.used} pixels "
+                              f"over r = {fit.range_mm[0]:.0f}-{fit.range_mm[1]:.0f} mm; largest 1σ error of L "
+                              + ", ".join(f"{100 * x:.2f} %" for x in fit.L_relative_uncertainty_max))
             if st.coverage is not None and st.coverage.complete:
                 self.say("the working range is covered and the fall-off fitted: press Next", OK_STYLE)
 

@@ -269,6 +269,9 @@ class CylinderPage(StepPage):
             note = f" ({', '.join(skipped)} left out: no streak)" if skipped else ""
             self.say(f"light position solved from {len(masks)} cylinders{note}: press Next for the light colour",
                      OK_STYLE)
+            self.wiz.main.log(f"calibration wizard: light position {_fmt(res.position_mm, 2)} mm ± "
+                              f"{_fmt(res.uncertainty_mm, 2)} mm (1σ, {res.method} method, {res.sample_count} streak "
+                              f"samples) from {', '.join(names)} of {st.cylinder_scan_name}")
 
         if self.run("solving for the light position", work, done):
             st.light_error = ""

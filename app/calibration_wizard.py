@@ -247,6 +247,8 @@ class CalibrationWizard(QWizard):
         self.setOption(QWizard.NoCancelButtonOnLastPage, False)
         self.setButtonText(QWizard.CancelButton, "Close")
         self._scan_page: Optional[StepPage] = None
+        #: The session names of the scans this wizard filed, in order.
+        self.filed: list = []
         self.pages = [ConnectPage(self), CylinderPage(self), PlatePage(self), SummaryPage(self)]
         for i, page in enumerate(self.pages):
             self.setPage(i, page)
@@ -312,7 +314,13 @@ class CalibrationWizard(QWizard):
             return False
         self._scan_page = None
         page.say("scan received")
+        before = set(self.session.scans)
         page.accept_scan(scan)
+        for name in set(self.session.scans) - before:
+            rec = self.session.scans[name]
+            self.filed.append(name)
+            self.main.log(f"calibration wizard: scan {name} received ({rec.kind}, {scan.shape[1]}x{scan.shape[0]} "
+                          f"px, {int(scan.valid().sum())} measured points)")
         return True
 
     def _current_step(self) -> Optional[StepPage]:
@@ -355,3 +363,10 @@ class CalibrationWizard(QWizard):
                 page.task.cancel()
         view = self.pages[PAGE_CYLINDERS].view
         view.close()
+        # the workstation shows what the wizard measured (the last scan it filed) unless the user
+        # is looking at a scan of their own there
+        if self.filed and not self.main._closed and (self.main.current_scan is None
+                                                      or self.main.current_scan in self.filed):
+            last = next((n for n in reversed(self.filed) if n in self.session.scans), None)
+            if last is not None:
+                self.main.show_scan(last)

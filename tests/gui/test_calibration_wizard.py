@@ -213,6 +213,11 @@ def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, l
     qtbot.waitUntil(lambda: not wiz.isVisible(), timeout=5000)
     doc = json.loads(path.read_text())
     assert doc["format"] == "reflectlab.calibration"
+    # the workstation's log has what the wizard did, and its views show the last scan it made
+    log = w.log_view.toPlainText()
+    assert f"calibration wizard: scan {st.cylinder_scan_name} received" in log
+    assert "calibration wizard: light position [" in log and "calibration wizard: fall-off fitted" in log
+    assert w.current_scan == st.plates[-1].name
     assert w.settings.get("calibration/path") == str(path)
     assert w.session.light.attenuation is not None
 
