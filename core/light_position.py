@@ -147,6 +147,16 @@ def check_layout(normals: np.ndarray, names: Sequence[str], axes: Sequence[np.nd
         j = int(np.argmin(ang[iu]))
         a, b = int(iu[0][j]), int(iu[1][j])
         if ang[a, b] < min_plane_angle_deg:
+            axis_deg = _axis_angle_deg(axes[a], axes[b]) if len(axes) == k else 0.0
+            if axis_deg >= 15.0:
+                # The axes differ, yet both planes hold the lamp and nearly coincide: the lamp lies
+                # (nearly) on the line where the two cylinders' planes meet.
+                raise GeometryError(
+                    f"the light planes of {names[a]} and {names[b]} are within {ang[a, b]:.1f} degrees of each "
+                    f"other although their axes are {axis_deg:.0f} degrees apart (the lamp is nearly in line with "
+                    f"both), so they cannot locate the light: move {names[b]} sideways or in depth, or tilt it the "
+                    f"other way, so that its plane turns away from {names[a]}'s"
+                )
             raise GeometryError(
                 f"the light planes of {names[a]} and {names[b]} are within {ang[a, b]:.1f} degrees of each "
                 f"other, so they cannot locate the light: turn {names[b]} so that its axis is not parallel to "
@@ -660,4 +670,48 @@ def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Opt
     else:
         res = light_position_streak(obs, scan.viewpoint_mm, progress=sub_progress(progress, 0.7, 1.0), cancel=cancel)
     res.scan_id = scan.meta.scan_id
+    check_determined(res, obs, scan.viewpoint_mm)
     return res
+
+
+#: Largest 1-sigma uncertainty of P accepted, as a fraction of the cylinders' distance from the digitizer.
+MAX_RELATIVE_UNCERTAINTY = 0.25
+
+
+def check_determined(res: LightPositionResult, observations: Sequence[CylinderObservation], eye_mm,
+                     max_relative_uncertainty: float = MAX_RELATIVE_UNCERTAINTY) -> None:
+    """Raise :class:`GeometryError` for an estimate the layout leaves undetermined.
+
+    The planes can pass the angle and conditioning tests of :func:`check_layout`
+    and still meet far from where they should: when they nearly share one
+    direction, small errors of the streaks move their intersection along it
+    without bound (metres, in the cases seen).  The covariance says so; an
+    estimate whose largest 1-sigma uncertainty is above
+    ``max_relative_uncertainty`` (25 %) of the cylinders' distance from the
+    digitizer, or which is not finite, is refused with the direction it is
+    loose along and what to change.  (Coarse hand-picked endpoints with the
+    paper's construction reach about 20 % on a compact layout: accepted, with
+    that uncertainty.)
+    """
+    eye = np.asarray(eye_mm, dtype=np.float64)
+    centres = np.array([o.fit.axis_point_mm for o in observations], dtype=np.float64)
+    scale = float(np.median(np.linalg.norm(centres - eye, axis=1)))
+    P = np.asarray(res.position_mm, dtype=np.float64)
+    cov = np.asarray(res.covariance_mm2, dtype=np.float64)
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(cov))):
+        raise GeometryError("the light-position solve did not converge to a finite point: check that each cylinder "
+                            "region holds one whole cylinder with its streak, then spread the cylinders apart "
+                            "(sideways and in depth) and tilt them differently")
+    w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+    sigma = float(np.sqrt(max(w[-1], 0.0)))
+    if sigma > max_relative_uncertainty * scale:
+        d = v[:, -1] * (1.0 if v[np.argmax(np.abs(v[:, -1])), -1] >= 0 else -1.0)
+        raise GeometryError(
+            f"the cylinders do not locate the light: P = [{P[0]:.0f}, {P[1]:.0f}, {P[2]:.0f}] mm is uncertain by "
+            f"±{sigma:.0f} mm (1 sigma) along [{d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}], more than "
+            f"{100 * max_relative_uncertainty:.0f} % of the cylinders' distance ({scale:.0f} mm): their highlight "
+            "planes nearly share that direction, so they meet in a line rather than a point; spread the cylinders "
+            "farther apart (sideways and in depth), tilt them differently (about 20 degrees, not all in one plane) "
+            "or bring the lamp closer"
+            + ("; the endpoints picked by hand are coarse: pick them more precisely (zoom in) or use the streak "
+               "method" if any(o.endpoints.source == "user" for o in observations) else ""))

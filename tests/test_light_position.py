@@ -301,3 +301,37 @@ def test_weak_direction_note_names_the_loose_direction():
     assert "+-5.0 mm" in text and "from the digitizer to the lamp" in text and "spread the cylinders" in text
     assert "[1.00, 0.00, 0.00]" in weak_direction_note(np.diag([9.0, 0.1, 0.1]), [0, 0, -100], [0, 0, 20])
     assert weak_direction_note(np.diag([0.1, 0.2, 0.3]), [0, 0, -100], [0, 0, 20]) == ""
+
+
+def _upper_left_lamp_layout(light, seed=2):
+    """Three cylinders (one upright, two tilted about 20 degrees) and a lamp up to the left, near the digitizer."""
+    s20, c20 = np.sin(np.radians(20)), np.cos(np.radians(20))
+    objs = [Cyl((-110, -60, -620), (0, 1, 0), 12, 110, Rd=(0.3, 0.3, 0.3), Rs=(0.7, 0.7, 0.7), n=150),
+            Cyl((-10, -55, -580), (s20, c20, 0), 20, 110, Rd=(0.4, 0.35, 0.3), Rs=(0.7, 0.7, 0.7), n=80),
+            Cyl((100, -50, -660), (-s20, c20, 0.15), 16, 110, Rd=(0.3, 0.4, 0.35), Rs=(0.7, 0.7, 0.7), n=200)]
+    lab = Lab(width=320, height=240, fov_y_deg=22.0, objects=objs, light=light, exposure=3.0, range_noise_mm=0.1,
+              intensity_noise=0.002, seed=seed)
+    scan, labels, _, _ = render(lab)
+    return scan, [labels == i for i in (1, 2, 3)]
+
+
+def test_a_layout_that_leaves_the_light_undetermined_is_refused_with_the_loose_direction():
+    # The planes pass the angle and conditioning tests but meet metres away, uncertain by metres:
+    # an estimate like that must not come back as a light position.
+    scan, masks = _upper_left_lamp_layout((-300.0, 150.0, 0.0))
+    for method in ("paper", "streak"):
+        with pytest.raises(GeometryError, match=r"do not locate the light: .* uncertain by .* along \[") as exc:
+            estimate_light_position(scan, masks, method=method)
+        assert "spread the cylinders farther apart" in str(exc.value)
+
+
+def test_coinciding_planes_of_non_parallel_axes_say_to_move_not_to_turn():
+    from reflectlab.core.light_position import check_layout
+
+    n = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.999, 0.02]])
+    axes = [np.array([0.0, 1.0, 0.0]), np.array([0.34, 0.94, 0.0]), np.array([-0.34, 0.94, 0.0])]
+    with pytest.raises(GeometryError, match="although their axes are 40 degrees apart") as exc:
+        check_layout(n, ["cylinder 1", "cylinder 2", "cylinder 3"], axes)
+    assert "move cylinder 3 sideways or in depth" in str(exc.value)
+    with pytest.raises(GeometryError, match="turn cylinder 3 so that its axis is not parallel"):
+        check_layout(n, ["cylinder 1", "cylinder 2", "cylinder 3"], [axes[0], axes[1], axes[1]])
