@@ -20,7 +20,6 @@ Run: ``python benchmarks/bench_calibration.py``
 """
 from __future__ import annotations
 
-import time
 import tracemalloc
 
 import numpy as np
@@ -33,17 +32,9 @@ from reflectlab.core.light_position import estimate_light_position, observe_cyli
 from reflectlab.core.resources import scene_path
 from reflectlab.core.scene import load_scene
 from reflectlab.core.synth import synthesize
+from timing import best_of
 
 OVERRIDES = {"digitizer": {"width_px": 640, "height_px": 480}, "render": {"bounces": 1, "samples": 16}}
-
-
-def best_of(fn, repeats=3):
-    times, out = [], None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main() -> int:

@@ -11,7 +11,6 @@ Run: ``python benchmarks/bench_fit.py``
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from analytic_lab import Cyl, Lab, render  # noqa: E402
+from timing import best_of  # noqa: E402
 
 from reflectlab.core.light_model import Attenuation, Light  # noqa: E402
 from reflectlab.core.reflectance import FitSettings, fit_prepared, fit_reflectance  # noqa: E402
@@ -38,16 +38,6 @@ def scene():
     region[v[:100_000], u[:100_000]] = True
     light = Light(np.array(lab.light), None, Attenuation(lab.kq, lab.kl, lab.kc))
     return scan, region, light
-
-
-def best_of(fn, repeats=3):
-    times = []
-    out = None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
 
 
 def main() -> int:

@@ -38,9 +38,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import resource
-import struct
 import sys
 import time
 import tracemalloc
@@ -51,7 +49,6 @@ import numpy as np
 from scipy import ndimage
 
 from reflectlab.core.light_model import Attenuation
-from reflectlab.core.material import Material
 from reflectlab.core.render import RenderScene, render_progressive, render_view
 from reflectlab.core.resources import scene_path
 from reflectlab.core.scene import load_scene
@@ -385,7 +382,7 @@ def main() -> int:
             if sampler == args.sampler:
                 # Mitsuba's time per sample grows beyond ~16 spp at this resolution (larger
                 # wavefronts); a user could average 16-spp renders instead: both enter its front.
-                out(f"  averaged 16-spp renders (a user's workaround), k renders, seconds (sum), error:")
+                out("  averaged 16-spp renders (a user's workaround), k renders, seconds (sum), error:")
                 for k in (2, 4, 8, 16, 32):
                     acc, sec = None, 0.0
                     for r in range(k):

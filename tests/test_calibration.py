@@ -66,6 +66,28 @@ def test_round_trip_full_precision(tmp_path):
     assert light_doc["attenuation"]["counts"]["used"] == 5000
 
 
+def test_every_light_option_takes_a_calibration_file(tmp_path):
+    from reflectlab.core.light_model import load_light
+
+    cal = _cal()
+    path = tmp_path / "calibration.json"
+    cal.save(path)
+    light = load_light(path)
+    np.testing.assert_array_equal(light.position_mm, cal.light.position_mm)
+    np.testing.assert_array_equal(light.position_covariance_mm2, cal.light.position_covariance_mm2)
+    for k in ("kq", "kl", "kc"):
+        np.testing.assert_array_equal(getattr(light.attenuation, k), getattr(cal.light.attenuation, k))
+    # other formats still get the light file's message; a damaged calibration file its own
+    other = tmp_path / "material.json"
+    other.write_text('{"format": "reflectlab.material", "version": 1}')
+    with pytest.raises(FormatError, match="is not a light file"):
+        load_light(other)
+    bad = tmp_path / "bad_calibration.json"
+    bad.write_text('{"format": "reflectlab.calibration", "version": 1}')
+    with pytest.raises(FormatError, match="created_utc"):
+        load_light(bad)
+
+
 def test_age_days():
     cal = _cal()
     assert cal.age_days("2026-11-13T09:12:00Z") == pytest.approx(10.0)
