@@ -129,8 +129,12 @@ class CylinderPage(StepPage):
         name = wiz.session.add_scan(scan, "cylinders", wiz.placement())
         st = self.state
         st.cylinder_scan_name, st.cylinder_scan = name, scan
-        st.segments, st.observations, st.problems, st.picks, st.region_ids = [], [], {}, {}, {}
+        st.segments, st.observations, st.problems, st.picks, st.picked_mm, st.region_ids = [], [], {}, {}, {}, {}
         st.light_result, st.light_error, st.mesh = None, "", None
+        # the plates' working range came from the old cylinders' distances: the next page recomputes it
+        st.working_range_mm, st.coverage = None, None
+        self._picking, self._pending = None, []
+        self.view.set_tool("none")
         self._show_state()
         self.find_cylinders()
 
@@ -210,8 +214,7 @@ class CylinderPage(StepPage):
             self._show_markers()
             return
         st.picks[i] = [p for p, _ in self._pending]
-        self._picked_mm = getattr(self, "_picked_mm", {})
-        self._picked_mm[i] = np.array([x for _, x in self._pending])
+        st.picked_mm[i] = np.array([x for _, x in self._pending])
         self._picking, self._pending = None, []
         self.view.set_tool("none")
         if i in st.region_ids and st.region_ids[i] in self.wiz.session.regions:
@@ -227,7 +230,7 @@ class CylinderPage(StepPage):
             self.say("select a cylinder whose endpoints you re-picked", WARN_STYLE)
             return
         st.picks.pop(i)
-        getattr(self, "_picked_mm", {}).pop(i, None)
+        st.picked_mm.pop(i, None)
         if i in st.region_ids and st.region_ids[i] in self.wiz.session.regions:
             self.wiz.session.set_endpoints(st.region_ids[i], [])
         st.light_result = None
@@ -281,8 +284,8 @@ class CylinderPage(StepPage):
         st = self.state
         pts = []
         for i, ob in enumerate(st.observations):
-            if i in getattr(self, "_picked_mm", {}):
-                pts.extend(self._picked_mm[i])
+            if i in st.picked_mm:
+                pts.extend(st.picked_mm[i])
             elif ob is not None and (self._picking != i):
                 pts.extend(np.asarray(ob.endpoints.points_mm, float))
         pts.extend(x for _, x in self._pending)

@@ -44,6 +44,7 @@ class CalibrationState:
     observations: list = field(default_factory=list)   # CylinderObservation or None, per segment
     problems: Dict[int, str] = field(default_factory=dict)  # segment index -> what is wrong
     picks: Dict[int, list] = field(default_factory=dict)    # segment index -> [[u, v], [u, v]] (the user's)
+    picked_mm: Dict[int, np.ndarray] = field(default_factory=dict)  # the picks' surface points (2, 3), mm
     region_ids: Dict[int, int] = field(default_factory=dict)  # segment index -> session region id
     mesh: object = None
     light_result: object = None

@@ -133,6 +133,7 @@ class MainWindow(QMainWindow):
         elif self.settings.get("calibration/path"):
             # a later session starts from the last saved calibration (warned about when old)
             self.load_calibration(self.settings.get("calibration/path"), quiet_missing=True)
+            self.session.mark_clean()   # nothing of the user's yet: closing need not ask
         self.device.identityChanged.connect(self._check_calibration_device)
         # Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window:
         # move it out of the cyclic collector's reach, so that a full collection triggered by a
@@ -900,7 +901,7 @@ class MainWindow(QMainWindow):
         """When a digitizer connects, say so if the loaded calibration was made with another one."""
         from ..core.calibration import calibration_warnings
 
-        cal = getattr(self, "loaded_calibration", None)
+        cal = self.loaded_calibration
         if cal is None or not self.device.identity or self.session.light is not cal.light:
             return
         for w in calibration_warnings(cal, digitizer=self.device.identity, max_age_days=float("inf")):

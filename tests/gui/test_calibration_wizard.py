@@ -391,6 +391,7 @@ def test_a_later_session_starts_from_the_saved_calibration_and_warns(qtbot, app_
         log = window.log_view.toPlainText()
         assert f"calibration loaded from {path}" in log and "40 days ago" in log, log
         assert "OTHER-7" not in log   # no digitizer connected yet: nothing to compare
+        assert not window.session.dirty   # a loaded calibration is not an unsaved change
         qtbot.mouseClick(window.device_panel.connect_button, Qt.LeftButton)
         qtbot.waitUntil(lambda: window.device.connected and not window.device.busy, timeout=20000)
         qtbot.waitUntil(lambda: "OTHER-7" in window.log_view.toPlainText(), timeout=5000)
@@ -416,3 +417,33 @@ def test_closing_the_workstation_with_the_wizard_open_leaves_nothing_behind(qtbo
     w.close()
     qtbot.waitUntil(lambda: not w.tasks.tasks, timeout=10000)
     assert w.wizard is None or not w.wizard.isVisible()
+
+
+def test_scanning_the_cylinders_again_redoes_the_step_and_the_plates_follow(qtbot, small_lab):
+    w = small_lab
+    wiz, page = _to_plates(qtbot, w)
+    _scan_plate(qtbot, wiz, page, 3)
+    st = wiz.state
+    first_P = st.light_position_mm.copy()
+    first_scan = st.cylinder_scan_name
+    click(qtbot, wiz.button(QWizard.BackButton))
+    cyl_page = wiz.currentPage()
+    cyl_page.table.selectRow(0)
+    click(qtbot, cyl_page.repick_button)          # a pick begun, then the cylinders scanned again
+    click(qtbot, cyl_page.place_button)
+    scan_cylinders(qtbot, wiz)
+    assert st.cylinder_scan_name != first_scan and st.light_result is None and st.picks == {}
+    assert cyl_page._picking is None and st.working_range_mm is None
+    assert not wiz.button(QWizard.NextButton).isEnabled()
+    cyl_page.method_combo.setCurrentText("paper")      # a solve that moves P a little
+    click(qtbot, cyl_page.solve_button)
+    qtbot.waitUntil(lambda: idle(wiz) and st.light_result is not None, timeout=60000)
+    assert st.light_result.method == "paper" and not np.allclose(st.light_position_mm, first_P)
+    next_page(qtbot, wiz)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    # the plate scan is kept and measured again from the new light position
+    assert len(st.plates) == 1 and np.allclose(st.plates_light_mm, st.light_position_mm)
+    assert st.working_range_mm is not None and st.coverage is not None
+    assert len(w.session.scans_of("cylinders")) == 2      # the first cylinder scan stays in the session
+    assert np.linalg.norm(st.light_position_mm - first_P) < 5.0
+    wiz.close()
