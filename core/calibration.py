@@ -245,6 +245,10 @@ def calibration_from(light_position_result, attenuation_fit, *, digitizer, lamp:
     """
     lp = light_position_result.to_dict()
     att = attenuation_fit.to_dict()
+    if getattr(attenuation_fit, "r_bins_mm", None) is not None:
+        # the binned samples the fit rests on, so that a later session can plot L(r) with its curve
+        att["r_bins_mm"] = np.asarray(attenuation_fit.r_bins_mm, float).tolist()
+        att["L_bins"] = np.asarray(attenuation_fit.L_bins, float).tolist()
     light = Light(np.asarray(light_position_result.position_mm, float),
                   np.asarray(light_position_result.covariance_mm2, float),
                   attenuation_fit.attenuation, {"light_position": lp, "attenuation": att})

@@ -213,6 +213,7 @@ def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, l
     qtbot.waitUntil(lambda: not wiz.isVisible(), timeout=5000)
     doc = json.loads(path.read_text())
     assert doc["format"] == "reflectlab.calibration"
+    assert len(doc["attenuation"]["r_bins_mm"]) == len(doc["attenuation"]["L_bins"]) > 50
     # the workstation's log has what the wizard did, and its views show the last scan it made
     log = w.log_view.toPlainText()
     assert f"calibration wizard: scan {st.cylinder_scan_name} received" in log
@@ -234,6 +235,8 @@ def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, l
     warnings = w.load_calibration(old)
     assert any("days" in x for x in warnings) and any("OTHER-7" in x for x in warnings), warnings
     assert "OTHER-7" in w.log_view.toPlainText()
+    # the loaded calibration's L(r) samples and fitted curves are in the fit panel's plot
+    assert "samples_G" in w.fit_panel.falloff_plot.series and "fit_G" in w.fit_panel.falloff_plot.series
 
 
 @pytest.fixture
