@@ -237,10 +237,9 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
     import numpy as np
 
     from ..core.errors import FitError
-    from ..core.grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
     from ..core.imageio import encode_intensity
     from ..core.progress import check, sub_progress
-    from ..core.render import render_points, render_scene_from_grid
+    from ..core.render import render_points, scan_render_scene
     from ..core.session import Preview
 
     att = light.require_attenuation()
@@ -251,11 +250,6 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
     valid = scan.valid()
     eye = scan.viewpoint_mm
     h, w = scan.shape
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
-    gn = normals_from_grid(scan.points_mm, valid, eye)
-    check(cancel)
-    pv = mesh.pixel_of_vertex
-    vn = vertex_normals(mesh, gn, eye)
     index = np.full((h, w), -1, np.int64)
     materials = []
     covered = np.zeros((h, w), bool)
@@ -264,15 +258,10 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
         index[m] = i
         covered |= m
         materials.append(material)
-    has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
-    vmat = index[pv[:, 0], pv[:, 1]]
-    vmat[~has_normal] = -1
-    fmat = vmat[mesh.faces[:, 0]]
-    rms = gn.plane_rms_mm[valid]
-    rms = rms[np.isfinite(rms)]
-    extent = float(np.max(np.ptp(mesh.vertices_mm, axis=0)))
-    eps = max(1e-3, 2e-5 * extent, 3.0 * float(np.median(rms)) if rms.size else 0.0)
-    scene = render_scene_from_grid(mesh, vn, fmat, materials, light.position_mm, att, eps)
+    setup = scan_render_scene(scan, index, materials, light.position_mm, att)
+    check(cancel)
+    mesh, vn, vmat, scene = setup.mesh, setup.vertex_normals, setup.vertex_material, setup.scene
+    pv = mesh.pixel_of_vertex
     total = np.zeros((h, w, 3))
     done = np.zeros((h, w), bool)
     groups = [(0, 0), (1, 1), (0, 1), (1, 0)] if passes == 4 else [None]

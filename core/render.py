@@ -234,6 +234,66 @@ def render_scene_from_grid(grid_mesh, vertex_normals: np.ndarray, face_material:
                        light_pos, attenuation, epsilon_mm)
 
 
+@dataclass
+class ScanRenderScene:
+    """A scan's own surface ready to render (:func:`scan_render_scene`).
+
+    Attributes
+    ----------
+    scene : RenderScene
+    mesh : GridMesh of the scan (``pixel_of_vertex`` maps the results back to pixels).
+    vertex_normals : (V, 3) shading normals (NaN where the grid gave none).
+    vertex_material : (V,) material index per vertex (-1: no material, or no normal).
+    """
+
+    scene: RenderScene
+    mesh: object
+    vertex_normals: np.ndarray
+    vertex_material: np.ndarray
+
+
+def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Material], light_pos,
+                      attenuation: Attenuation) -> ScanRenderScene:
+    """The scan's surface as a render scene, with a material index per pixel.
+
+    The mesh is the scan's grid mesh with its same-surface normals; a vertex
+    without a reliable normal takes no material (it still blocks light).  Rays
+    start ``max(1e-3, 2e-5 x extent, 3 x median plane-fit RMS)`` mm off the
+    surface: the range noise's bumps must not shadow the surface itself.
+
+    Parameters
+    ----------
+    scan : Scan
+    material_index : (H, W) int, index into ``materials`` per pixel (-1: none).
+    materials, light_pos, attenuation : see :class:`RenderScene`.
+
+    Raises
+    ------
+    GeometryError
+        The scan has no surface (no neighbouring measured pixels).
+    """
+    from .grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
+
+    valid = scan.valid()
+    eye = scan.viewpoint_mm
+    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    if len(mesh.faces) == 0:
+        raise GeometryError("the scan has no surface to render (no neighbouring measured pixels)")
+    gn = normals_from_grid(scan.points_mm, valid, eye)
+    pv = mesh.pixel_of_vertex
+    vn = vertex_normals(mesh, gn, eye)
+    has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
+    vmat = np.asarray(material_index)[pv[:, 0], pv[:, 1]].astype(np.int64)
+    vmat[~has_normal] = -1
+    rms = gn.plane_rms_mm[valid]
+    rms = rms[np.isfinite(rms)]
+    lift = 3.0 * float(np.median(rms)) if rms.size else 0.0
+    extent = float(np.max(np.ptp(mesh.vertices_mm, axis=0)))
+    epsilon = max(1e-3, 2e-5 * extent, lift)
+    scene = render_scene_from_grid(mesh, vn, vmat[mesh.faces[:, 0]], materials, light_pos, attenuation, epsilon)
+    return ScanRenderScene(scene, mesh, vn, vmat)
+
+
 # -- results --------------------------------------------------------------
 @dataclass
 class RenderResult:

@@ -7,13 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError
-from ..grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
+from ..errors import FormatError, GeometryError
 from ..imageio import encode_intensity, read_mask, write_png
 from ..jsonio import atomic_write_bytes
 from ..light_model import load_light
 from ..material import load_material
-from ..render import render_points, render_scene_from_grid
+from ..render import render_points, scan_render_scene
 from ..scan_io import load_scan, npy_bytes
 from .terminal import TerminalProgress
 
@@ -103,24 +102,13 @@ def run(args: argparse.Namespace) -> int:
     materials, index = pixel_materials(args.material, scan.shape)
 
     t0 = time.perf_counter()
-    valid = scan.valid()
     eye = scan.viewpoint_mm
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
-    gn = normals_from_grid(scan.points_mm, valid, eye)
-    if len(mesh.faces) == 0:
-        raise FormatError(f"scan {args.scan} has no surface to render (no neighbouring measured pixels)")
+    try:
+        setup = scan_render_scene(scan, index, materials, light.position_mm, attenuation)
+    except GeometryError:
+        raise FormatError(f"scan {args.scan} has no surface to render (no neighbouring measured pixels)") from None
+    mesh, vn, vertex_material, scene = setup.mesh, setup.vertex_normals, setup.vertex_material, setup.scene
     pv = mesh.pixel_of_vertex
-    vn = vertex_normals(mesh, gn, eye)
-    has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
-    vertex_material = index[pv[:, 0], pv[:, 1]]
-    vertex_material[~has_normal] = -1
-    face_material = vertex_material[mesh.faces[:, 0]]
-    rms = gn.plane_rms_mm[valid]
-    rms = rms[np.isfinite(rms)]
-    lift = 3.0 * float(np.median(rms)) if rms.size else 0.0
-    extent = float(np.max(np.ptp(mesh.vertices_mm, axis=0)))
-    epsilon = max(1e-3, 2e-5 * extent, lift)
-    scene = render_scene_from_grid(mesh, vn, face_material, materials, light.position_mm, attenuation, epsilon)
     with TerminalProgress("render") as bar:
         res = render_points(scene, mesh.vertices_mm, vn, vertex_material, eye, bounces=args.bounces,
                             samples=args.samples, mode=args.mode, k=args.k, seed=args.seed, progress=bar)
@@ -145,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
                   f"mean indirect {np.round(ind, 4).tolist()}")
         else:
             print(f"  {m.name or i}: no measured pixels")
-    black = int(valid.sum() - rendered.sum())
+    black = int(scan.valid().sum() - rendered.sum())
     if black:
         print(f"  {black} measured pixels have no material (or no normal) and render black")
     return 0
