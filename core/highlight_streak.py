@@ -182,6 +182,9 @@ class HighlightStreak:
     saturated : (K,) bool, the lobe window held saturated pixels.
     pixel_count : (K,) pixels used by each lobe fit.
     lobe_exponent : (K,) fitted m of cos(x)^m (the material's n for a Phong lobe).
+    lobe_amplitude, lobe_amplitude_sigma : (K,) the lobe's peak above the diffuse
+        background, summed over the channels, and its 1-sigma (linear intensity).
+    lobe_log_m_sigma : (K,) 1-sigma of ln(lobe_exponent).
     endpoints : StreakEndpoints, proposed from the smooth curve.
     """
 
@@ -201,6 +204,9 @@ class HighlightStreak:
     rejected_bins: int = 0
     theta_rms_residual_rad: float = 0.0
     curve: dict = field(default_factory=dict)
+    lobe_amplitude: Optional[np.ndarray] = None
+    lobe_amplitude_sigma: Optional[np.ndarray] = None
+    lobe_log_m_sigma: Optional[np.ndarray] = None
 
     @property
     def sample_count(self) -> int:
@@ -304,7 +310,14 @@ def _robust_curve(s: np.ndarray, theta: np.ndarray, weights: Optional[np.ndarray
 
 # -- refined centre: censored Phong-lobe fit --------------------------------------
 def _lobe_fit(x: np.ndarray, obs: np.ndarray, sat: np.ndarray, sat_lin: np.ndarray, half: float):
-    """Fit per channel b0 + b1 x + b2 x^2 + a cos(x - delta)^m; return (delta, sigma, m, ok)."""
+    """Fit per channel b0 + b1 x + b2 x^2 + a cos(x - delta)^m.
+
+    Returns ``(delta, sigma, m, ok, lobe)`` with ``lobe`` a dict of the lobe's
+    amplitude summed over the channels, ``amplitude`` and its 1-sigma
+    ``amplitude_sigma`` (linear intensity), and ``log_m_sigma``, the 1-sigma of
+    ln m: the streak's intensity along the axis, which the full streak model of
+    :mod:`.light_position` fits.
+    """
     nch = obs.shape[1]
     m0 = float(np.clip(0.5 / max(half, 1e-3) ** 2, 4.0, 2e4))
     lin = np.column_stack([np.ones_like(x), x, x * x])
@@ -343,21 +356,24 @@ def _lobe_fit(x: np.ndarray, obs: np.ndarray, sat: np.ndarray, sat_lin: np.ndarr
     try:
         sol = least_squares(resid, p0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200)
     except (ValueError, np.linalg.LinAlgError):
-        return 0.0, np.inf, m0, False
+        return 0.0, np.inf, m0, False, {}
     r = sol.fun
     J = sol.jac
     dof = max(r.size - sol.x.size, 1)
     var = float(r @ r / dof)
+    lobe = {"amplitude": float(np.sum(sol.x[2:2 + nch])), "amplitude_sigma": np.inf, "log_m_sigma": np.inf}
     try:
         JTJ = J.T @ J
         cov = np.linalg.pinv(JTJ) * var
         sigma = float(np.sqrt(max(cov[0, 0], 0.0)))
+        lobe["amplitude_sigma"] = float(np.sqrt(max(np.sum(cov[2:2 + nch, 2:2 + nch]), 0.0)))
+        lobe["log_m_sigma"] = float(np.sqrt(max(cov[1, 1], 0.0)))
     except np.linalg.LinAlgError:
         sigma = np.inf
     at_bound = abs(sol.x[0] - lo[0]) < 1e-6 or abs(sol.x[0] - hi[0]) < 1e-6
     amp = sol.x[2:2 + nch]
     ok = bool(sol.success or sol.status > 0) and np.isfinite(sigma) and not at_bound and amp.max() > 0
-    return float(sol.x[0]), sigma, float(np.exp(sol.x[1])), ok
+    return float(sol.x[0]), sigma, float(np.exp(sol.x[1])), ok, lobe
 
 
 def detect_streak(scan, mask: np.ndarray, fit: CylinderFit, *, name: Optional[str] = None,
@@ -431,13 +447,15 @@ def detect_streak(scan, mask: np.ndarray, fit: CylinderFit, *, name: Optional[st
         if near.size < 12:
             continue
         x = px.theta_rad[near] - th_c
-        delta, sigma, m, ok = _lobe_fit(x, px.intensity[near], px.saturated[near], px.saturation_linear, half)
+        delta, sigma, m, ok, lobe = _lobe_fit(x, px.intensity[near], px.saturated[near], px.saturation_linear,
+                                              half)
         if not ok:
             continue
         theta_k = th_c + delta
         core = near[np.abs(px.theta_rad[near] - theta_k) <= 2 * half]
         s_k = float(px.s_mm[core].mean()) if core.size else float(px.s_mm[near].mean())
-        samples.append((s_k, theta_k, sigma, bool(px.saturated[near].any()), int(near.size), m))
+        samples.append((s_k, theta_k, sigma, bool(px.saturated[near].any()), int(near.size), m,
+                        lobe["amplitude"], lobe["amplitude_sigma"], lobe["log_m_sigma"]))
         if j % 8 == 0:
             check(cancel)
             report(progress, 0.3 + 0.65 * j / max(len(kept_bins), 1), f"{name}: measuring the streak")
@@ -482,6 +500,7 @@ def detect_streak(scan, mask: np.ndarray, fit: CylinderFit, *, name: Optional[st
     report(progress, 1.0, f"{name}: streak found")
     return HighlightStreak(name, s_k, th_k, sg_k, pts, nrm, rays, uv, arr[:, 3].astype(bool),
                            arr[:, 4].astype(np.int64), arr[:, 5], endpoints, bins_examined=nb,
+                           lobe_amplitude=arr[:, 6], lobe_amplitude_sigma=arr[:, 7], lobe_log_m_sigma=arr[:, 8],
                            rejected_bins=int(rejected), theta_rms_residual_rad=float(np.sqrt(np.mean(r_f ** 2))),
                            curve={"coefficients": coef_f.tolist(), "s_mid_mm": mid2, "s_half_mm": half2})
 

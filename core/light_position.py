@@ -574,6 +574,288 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
                "paper_position_uncertainty_mm": paper.uncertainty_mm.tolist()})
 
 
+# -- the full streak model: angles, intensities and lobe widths -------------------------
+#: Samples whose lobe amplitude is known worse than this (relative 1 sigma) carry no intensity information.
+MAX_AMPLITUDE_RELATIVE_SIGMA = 0.5
+AMPLITUDE_RELATIVE_FLOOR = 0.01
+WIDTH_RELATIVE_FLOOR = 0.02
+
+
+@dataclass
+class _StreakData:
+    """One cylinder's streak samples in the form the full model needs (measured; P-independent)."""
+
+    s: np.ndarray
+    theta: np.ndarray
+    theta_sigma: np.ndarray
+    log_amplitude: np.ndarray      # NaN where unusable
+    log_amplitude_sigma: np.ndarray
+    log_m: np.ndarray
+    log_m_sigma: np.ndarray
+
+
+def _streak_data(fit: CylinderFit, st: HighlightStreak, eye) -> _StreakData:
+    pts, hit = fit.intersect_rays(eye, st.rays)
+    s, th, _ = fit.cylinder_coordinates(np.where(hit[:, None], pts, st.points_mm))
+    k = st.sample_count
+    amp = st.lobe_amplitude if st.lobe_amplitude is not None else np.full(k, np.nan)
+    amp_sig = st.lobe_amplitude_sigma if st.lobe_amplitude_sigma is not None else np.full(k, np.inf)
+    lm_sig = st.lobe_log_m_sigma if st.lobe_log_m_sigma is not None else np.full(k, np.inf)
+    # A saturated sample's lobe is censored: its height and width rest on the lobe's assumed shape far into
+    # the flanks, so it carries angle information only.
+    clear = ~np.asarray(st.saturated, bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = amp_sig / amp
+        good = clear & np.isfinite(rel) & (amp > 0) & (rel < MAX_AMPLITUDE_RELATIVE_SIGMA)
+        la = np.where(good, np.log(np.where(amp > 0, amp, 1.0)), np.nan)
+        lm_good = clear & np.isfinite(lm_sig) & (lm_sig < 0.5)
+    # Floors: the lobe fit's statistical errors leave out the pixel sampling of a lobe a few pixels wide and
+    # the lobe's departure from cos^n; 1 % (height) and 2 % (width) are what those amount to on clean scans.
+    return _StreakData(s, th, st.theta_sigma_rad, la,
+                       np.where(good, np.hypot(rel, AMPLITUDE_RELATIVE_FLOOR), np.inf),
+                       np.where(lm_good, np.log(st.lobe_exponent), np.nan),
+                       np.where(lm_good, np.hypot(lm_sig, WIDTH_RELATIVE_FLOOR), np.inf))
+
+
+def _model_geometry(P, fits, data, eye):
+    """Per cylinder, for a light at P: (theta*, ln cos beta at theta*, ln q, ln r) of every streak sample."""
+    out = []
+    e = 2e-3
+    for f, d in zip(fits, data):
+        ts = _peak_theta(f, d.s, d.theta, P, eye)
+        c0 = _cos_beta(f, d.s, ts, P, eye)
+        cp = _cos_beta(f, d.s, ts + e, P, eye)
+        cm = _cos_beta(f, d.s, ts - e, P, eye)
+        c0c = np.clip(c0, 1e-9, 1.0)
+        q = np.clip(-(cp - 2 * c0 + cm) / (e * e) / c0c, 1e-6, None)
+        r = np.linalg.norm(P - f.surface_point(d.s, ts), axis=-1)
+        out.append((ts, np.log(c0c), np.log(q), np.log(r)))
+    return out
+
+
+def _model_blocks(params, fits, data, eye, r_ref, geometry=None):
+    """Residual blocks (angles, log amplitudes, log lobe widths) of the full streak model.
+
+    ``params`` = [P (3), kappa, then per cylinder ln A_i, ln n_i].  Model per
+    sample k of cylinder i, with theta* the angle where cos(beta) peaks on the
+    cross-section at s_k (for the light at P) and c_k = cos(beta) there:
+
+        theta_k   = theta*                              (the streak's centre)
+        a_k       = A_i (r_k / r_ref)^-kappa c_k^n_i     (its peak above the diffuse level)
+        m_k       = n_i q_k,  q_k = -(d^2 cos beta / d theta^2) / cos beta at theta*
+
+    a_k: eq. (1)'s specular term at the peak, Rs L(r) cos^n(beta), with L(r)
+    locally a power of r (kappa shared by the cylinders: one lamp); m_k: the
+    width of the lobe across the cylinder, whose curvature in theta is n_i q_k
+    (q_k is 1 up to the surface's motion relative to the light and the eye).
+    """
+    P = np.asarray(params[:3], float)
+    kappa = float(params[3])
+    geo = geometry if geometry is not None else _model_geometry(P, fits, data, eye)
+    out_t, out_a, out_m = [], [], []
+    for i, (d, (ts, lc, lq, lr)) in enumerate(zip(data, geo)):
+        log_A, log_n = params[4 + 2 * i], params[5 + 2 * i]
+        out_t.append((d.theta - ts) / d.theta_sigma)
+        pred_a = log_A - kappa * (lr - np.log(r_ref)) + np.exp(log_n) * lc
+        out_a.append(np.where(np.isfinite(d.log_amplitude), (d.log_amplitude - pred_a) / d.log_amplitude_sigma, 0.0))
+        out_m.append(np.where(np.isfinite(d.log_m), (d.log_m - log_n - lq) / d.log_m_sigma, 0.0))
+    return np.concatenate(out_t), np.concatenate(out_a), np.concatenate(out_m)
+
+
+def _model_jacobian(params, fits, data, eye, r_ref, weights, step_mm: float = 1e-3):
+    """Jacobian of the weighted residuals: central differences in P, closed form in the lobe parameters."""
+    params = np.asarray(params, float)
+    k = len(fits)
+    geo = _model_geometry(params[:3], fits, data, eye)
+    n_t = sum(d.s.size for d in data)
+    rows = 3 * n_t
+    J = np.zeros((rows, params.size))
+    for j in range(3):
+        h = np.zeros(params.size)
+        h[j] = step_mm
+        bp = _model_blocks(params + h, fits, data, eye, r_ref)
+        bm = _model_blocks(params - h, fits, data, eye, r_ref)
+        J[:, j] = np.concatenate([(a - b) * w for a, b, w in zip(bp, bm, weights)]) / (2 * step_mm)
+    off = 0
+    for i, (d, (ts, lc, lq, lr)) in enumerate(zip(data, geo)):
+        m = d.s.size
+        sl_a = slice(n_t + off, n_t + off + m)
+        sl_m = slice(2 * n_t + off, 2 * n_t + off + m)
+        ok_a = np.isfinite(d.log_amplitude)
+        ok_m = np.isfinite(d.log_m)
+        inv_a = np.where(ok_a, weights[1] / d.log_amplitude_sigma, 0.0)
+        J[sl_a, 3] = inv_a * (lr - np.log(r_ref))
+        J[sl_a, 4 + 2 * i] = -inv_a
+        J[sl_a, 5 + 2 * i] = -inv_a * np.exp(params[5 + 2 * i]) * lc
+        J[sl_m, 5 + 2 * i] = -np.where(ok_m, weights[2] / d.log_m_sigma, 0.0)
+        off += m
+    return J
+
+
+def _model_initial(P, fits, data, eye, r_ref):
+    """Per-cylinder ln A_i, ln n_i for a light at P (kappa = 1): closed form from the samples."""
+    out = [1.0]
+    for f, d in zip(fits, data):
+        ts = _peak_theta(f, d.s, d.theta, P, eye)
+        c0 = np.clip(_cos_beta(f, d.s, ts, P, eye), 1e-9, 1.0)
+        r = np.linalg.norm(P - f.surface_point(d.s, ts), axis=-1)
+        lm = d.log_m[np.isfinite(d.log_m)]
+        log_n = float(np.median(lm)) if lm.size else np.log(100.0)
+        la = d.log_amplitude + np.log(r / r_ref) - np.exp(log_n) * np.log(c0)
+        la = la[np.isfinite(la)]
+        out += [float(np.median(la)) if la.size else 0.0, log_n]
+    return np.asarray(out)
+
+
+def light_position_streak_model(observations: Sequence[CylinderObservation], eye_mm, *, reason: str = "",
+                                progress=None, cancel=None) -> LightPositionResult:
+    """The light position from everything the streaks show: their angles, intensities and widths.
+
+    For layouts whose three highlight planes meet in a line (the construction
+    of METHOD §3 is ill-conditioned), the streaks still locate the light: along
+    each streak the highlight is brightest where the half vector is orthogonal
+    to the axis, and it fades on both sides at a rate set by the distances to
+    the light and the eye and by the lobe's sharpness n, which the lobe's width
+    across the cylinder measures.  The parameters are P, one shared exponent
+    kappa of L(r) ~ r^-kappa and, per cylinder, the lobe's amplitude and n;
+    residuals are those of :func:`_model_blocks` (soft-L1 against stray
+    samples).  Each block's weights are scaled by its reduced chi-square (never
+    below 1), so a lobe that is not quite Phong widens the uncertainty instead
+    of biasing the estimate confidently; the covariance is Gauss-Newton on the
+    scaled blocks plus the cylinder fits' covariances propagated linearly.
+
+    Parameters
+    ----------
+    observations : per-cylinder fit and detected streak (all required).
+    eye_mm : (3,) viewpoint E.
+    reason : why this model was chosen (recorded in the result).
+
+    Raises
+    ------
+    GeometryError
+        Fewer than three cylinders, a cylinder without a streak, a singular fit.
+    """
+    eye = np.asarray(eye_mm, dtype=np.float64)
+    obs = list(observations)
+    names = [o.name for o in obs]
+    if len(obs) < 3:
+        check_layout(np.zeros((len(obs), 3)), names, [])
+    for o in obs:
+        if o.streak is None:
+            raise GeometryError(f"{o.name} has no detected highlight streak; the streak model needs one on every "
+                                "cylinder")
+    fits = [o.fit for o in obs]
+    streaks = [o.streak for o in obs]
+    planes = _paper_planes(obs, eye)
+    nrm = np.array([p.normal for p in planes])
+    ang = plane_angles_deg(nrm)
+    sv = np.linalg.svd(nrm, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
+    P_paper = intersect_planes(nrm, np.array([p.point_mm for p in planes]))
+    centres = np.array([f.axis_point_mm for f in fits])
+    scale = float(np.median(np.linalg.norm(centres - eye, axis=1)))
+    if not np.all(np.isfinite(P_paper)) or np.linalg.norm(P_paper - eye) > 20 * scale:
+        P_paper = eye + 0.5 * (centres.mean(axis=0) - eye)
+    report(progress, 0.1, "streak model: fitting the streak angles")
+    check(cancel)
+    ang_sol = least_squares(_streak_residuals, P_paper, args=(fits, streaks, eye), loss="soft_l1", f_scale=3.0,
+                            x_scale=np.full(3, 10.0), diff_step=1e-6)
+    P0 = ang_sol.x
+    data = [_streak_data(f, st, eye) for f, st in zip(fits, streaks)]
+    r_ref = float(np.median(np.linalg.norm(centres - P0, axis=1)))
+    weights = np.ones(3)
+
+    def resid(p, fits_=fits, w=weights):
+        blocks = _model_blocks(p, fits_, data, eye, r_ref)
+        return np.concatenate([b * wi for b, wi in zip(blocks, w)])
+
+    def jac(p):
+        return _model_jacobian(p, fits, data, eye, r_ref, weights)
+
+    k = len(obs)
+    lo = np.concatenate([np.full(3, -np.inf), [0.0], np.tile([-np.inf, np.log(1.0)], k)])
+    hi = np.concatenate([np.full(3, np.inf), [4.0], np.tile([np.inf, np.log(1e5)], k)])
+    x0 = np.concatenate([P0, _model_initial(P0, fits, data, eye, r_ref)])
+    x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
+    xs = np.concatenate([np.full(3, 10.0), [0.1], np.full(2 * k, 0.1)])
+    chi2 = np.ones(3)
+    for rnd in range(3):
+        check(cancel)
+        report(progress, 0.2 + 0.15 * rnd, "streak model: fitting angles, intensities and widths")
+        sol = least_squares(resid, x0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=3.0, x_scale=xs)
+        x0 = sol.x
+        blocks = _model_blocks(x0, fits, data, eye, r_ref)
+        used = [np.abs(b) > 0 for b in blocks]
+        new = np.array([max(1.0, float(np.median(b[u] ** 2) / 0.455)) if u.sum() > 3 else 1.0
+                        for b, u in zip(blocks, used)])
+        # the median of chi-square(1) is 0.455: a robust reduced chi-square per block
+        if np.allclose(new, chi2, rtol=0.05):
+            chi2 = new
+            break
+        chi2 = new
+        weights[:] = 1.0 / np.sqrt(chi2)
+    x = x0
+    r = resid(x)
+    scale_r = 1.4826 * np.median(np.abs(r[np.abs(r) > 0]))
+    inl = np.abs(r) <= max(4.0 * scale_r, 4.0)
+    J = jac(x)
+    # A cylinder whose streak is saturated throughout has no intensity samples: its lobe parameters do not
+    # enter the residuals (zero columns) and are left out of the covariance, so P rests on what remains.
+    live = np.abs(J[inl]).sum(axis=0) > 0
+    live[:3] = True
+    Ji = J[inl][:, live]
+    JTJ = Ji.T @ Ji
+    try:
+        JTJ_inv_l = np.linalg.inv(JTJ)
+    except np.linalg.LinAlgError:
+        JTJ_inv_l = np.full(JTJ.shape, np.inf)
+    JTJ_inv = np.zeros((x.size, x.size))
+    JTJ_inv[np.ix_(live, live)] = JTJ_inv_l
+    Ji = J[inl]
+    cov = JTJ_inv.copy()
+    report(progress, 0.8, "streak model: propagating the cylinder fits' uncertainty")
+    for i, f in enumerate(fits):
+        check(cancel)
+        Jc = np.zeros((r.size, 5))
+        for kk in range(5):
+            h = np.zeros(5)
+            step = max(float(np.sqrt(max(f.covariance[kk, kk], 0.0))), 1e-6)
+            h[kk] = step
+            fp, fm = list(fits), list(fits)
+            fp[i], fm[i] = f.perturbed(h), f.perturbed(-h)
+            Jc[:, kk] = (resid(x, fp) - resid(x, fm)) / (2 * step)
+        G = -JTJ_inv @ Ji.T @ Jc[inl]
+        cov = cov + G @ f.covariance @ G.T
+    P = x[:3]
+    cov_P = cov[:3, :3]
+    t_blk, a_blk, m_blk = _model_blocks(x, fits, data, eye, r_ref)
+    counts = [st.sample_count for st in streaks]
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    dist = np.array([pl.normal @ (P - pl.point_mm) for pl in planes])
+    per_cyl_rms = [float(np.sqrt(np.mean((t_blk[offsets[i]:offsets[i + 1]] * streaks[i].theta_sigma_rad) ** 2)))
+                   for i in range(k)]
+    reports = [CylinderReport(o, pl, float(dd), rr) for o, pl, dd, rr in zip(obs, planes, dist, per_cyl_rms)]
+    sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    lobes = [{"name": names[i], "n": float(np.exp(x[5 + 2 * i])),
+              "n_sigma": float(np.exp(x[5 + 2 * i]) * sig[5 + 2 * i]),
+              "amplitude": float(np.exp(x[4 + 2 * i])),
+              "intensity_samples": int(np.isfinite(data[i].log_amplitude).sum()),
+              "width_samples": int(np.isfinite(data[i].log_m).sum())} for i in range(k)]
+    report(progress, 1.0, "streak model done")
+    return LightPositionResult(
+        P, cov_P, "streak-model", cond, ang, float(np.sqrt(np.mean(t_blk[used[0]] ** 2))),
+        "standard errors of the streak centres (normalised angular residual)", int(inl.sum()), int((~inl).sum()),
+        P_paper,
+        "Gauss-Newton covariance of the full streak model (angles, intensities, lobe widths; each block scaled by "
+        "its robust reduced chi-square, at least 1), plus the cylinder fits' covariances propagated linearly",
+        reports, eye,
+        extra={"model_reason": reason, "model_lobes": lobes, "model_L_exponent": float(x[3]),
+               "model_L_exponent_sigma": float(sig[3]),
+               "model_block_reduced_chi2": {"angles": float(chi2[0]), "intensities": float(chi2[1]),
+                                            "widths": float(chi2[2])},
+               "angles_only_position_mm": P0.tolist()})
+
+
 def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,
                       names: Optional[Sequence[str]] = None, detect: bool = True, pick_sigma_px: float = 0.5,
                       on_error=None, normals=None, progress=None, cancel=None) -> list:
@@ -665,12 +947,29 @@ def estimate_light_position(scan, masks: Sequence[np.ndarray], endpoints_px: Opt
     report(progress, 0.0, "fitting cylinders")
     obs = observe_cylinders(scan, masks, endpoints_px, names=names, detect=(method == "streak"), normals=normals,
                             progress=sub_progress(progress, 0.0, 0.7), cancel=cancel)
+    eye = scan.viewpoint_mm
     if method == "paper":
-        res = light_position_paper(obs, scan.viewpoint_mm, progress=sub_progress(progress, 0.7, 1.0), cancel=cancel)
-    else:
-        res = light_position_streak(obs, scan.viewpoint_mm, progress=sub_progress(progress, 0.7, 1.0), cancel=cancel)
+        try:
+            res = light_position_paper(obs, eye, progress=sub_progress(progress, 0.7, 1.0), cancel=cancel)
+            check_determined(res, obs, eye)
+        except GeometryError as exc:
+            if any(o.streak is None for o in obs) or "at least three cylinders" in str(exc):
+                raise
+            raise GeometryError(f"{exc}. (The default method, streak, fits the full streak model for such layouts: "
+                                "run without --method paper)") from None
+        res.scan_id = scan.meta.scan_id
+        return res
+    try:
+        res = light_position_streak(obs, eye, progress=sub_progress(progress, 0.7, 0.85), cancel=cancel)
+        check_determined(res, obs, eye)
+    except GeometryError as exc:
+        # The three planes meet in a line (or the angles alone leave P loose): the streaks' intensities
+        # and widths still locate the light along that line.  Refuse only if they do not either.
+        reason = str(exc)
+        res = light_position_streak_model(obs, eye, reason=reason, progress=sub_progress(progress, 0.85, 1.0),
+                                          cancel=cancel)
+        check_determined(res, obs, eye, model=True)
     res.scan_id = scan.meta.scan_id
-    check_determined(res, obs, scan.viewpoint_mm)
     return res
 
 
@@ -679,7 +978,7 @@ MAX_RELATIVE_UNCERTAINTY = 0.25
 
 
 def check_determined(res: LightPositionResult, observations: Sequence[CylinderObservation], eye_mm,
-                     max_relative_uncertainty: float = MAX_RELATIVE_UNCERTAINTY) -> None:
+                     max_relative_uncertainty: float = MAX_RELATIVE_UNCERTAINTY, model: bool = False) -> None:
     """Raise :class:`GeometryError` for an estimate the layout leaves undetermined.
 
     The planes can pass the angle and conditioning tests of :func:`check_layout`
@@ -691,7 +990,9 @@ def check_determined(res: LightPositionResult, observations: Sequence[CylinderOb
     digitizer, or which is not finite, is refused with the direction it is
     loose along and what to change.  (Coarse hand-picked endpoints with the
     paper's construction reach about 20 % on a compact layout: accepted, with
-    that uncertainty.)
+    that uncertainty.)  ``model``: the estimate is the full streak model's
+    (:func:`light_position_streak_model`), and the message says that even the
+    streaks' intensities leave P loose.
     """
     eye = np.asarray(eye_mm, dtype=np.float64)
     centres = np.array([o.fit.axis_point_mm for o in observations], dtype=np.float64)
@@ -706,6 +1007,15 @@ def check_determined(res: LightPositionResult, observations: Sequence[CylinderOb
     sigma = float(np.sqrt(max(w[-1], 0.0)))
     if sigma > max_relative_uncertainty * scale:
         d = v[:, -1] * (1.0 if v[np.argmax(np.abs(v[:, -1])), -1] >= 0 else -1.0)
+        if model:
+            raise GeometryError(
+                f"the cylinders do not locate the light: the three highlight planes meet in a line, and even the full "
+                f"streak model (the streaks' angles, intensities and widths) leaves P = [{P[0]:.0f}, {P[1]:.0f}, "
+                f"{P[2]:.0f}] mm uncertain by ±{sigma:.0f} mm (1 sigma) along [{d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}], "
+                f"more than {100 * max_relative_uncertainty:.0f} % of the cylinders' distance ({scale:.0f} mm): "
+                "move the lamp sideways, away from that line (or bring it closer), or tilt one cylinder the other "
+                "way (about 20 degrees, so that the axes are not all in one plane), so that the streaks cross the "
+                "cylinders at different heights")
         raise GeometryError(
             f"the cylinders do not locate the light: P = [{P[0]:.0f}, {P[1]:.0f}, {P[2]:.0f}] mm is uncertain by "
             f"±{sigma:.0f} mm (1 sigma) along [{d[0]:.2f}, {d[1]:.2f}, {d[2]:.2f}], more than "

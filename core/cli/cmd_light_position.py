@@ -60,7 +60,8 @@ def register(sub) -> None:
                    help="a cylinder's mask (non-zero = cylinder) and optional streak endpoints; "
                    "give three or more")
     p.add_argument("--method", choices=("streak", "paper"), default="streak",
-                   help="streak: least squares on whole streaks (default); paper: the three-plane construction")
+                   help="streak: least squares on whole streaks (default; when their planes meet in a line, the full "
+                   "streak model of their angles, intensities and widths); paper: the three-plane construction")
     p.add_argument("-o", "--output", required=True, metavar="LIGHT.json", help="light file to write")
     p.set_defaults(func=run)
 
@@ -90,6 +91,11 @@ def run(args: argparse.Namespace) -> int:
               f"{d['point_count']} points; endpoints ({d['endpoints_source']}) "
               f"({e[0, 0]:.1f}, {e[0, 1]:.1f}) - ({e[1, 0]:.1f}, {e[1, 1]:.1f}); streak samples "
               f"{d['streak_sample_count']} ({d['saturated_sample_count']} saturated)")
+    if res.method == "streak-model":
+        lobes = ", ".join(f"{lb['name']} n {lb['n']:.0f}±{lb['n_sigma']:.0f}" for lb in res.extra["model_lobes"])
+        print(f"  decided: the three-plane construction and the streak angles alone do not locate the light "
+              f"({res.extra['model_reason']}); P comes from the full streak model (angles, intensities and widths "
+              f"of the streaks; fitted lobes: {lobes}; L(r) ~ r^-{res.extra['model_L_exponent']:.2f})")
     note = weak_direction_note(res.covariance_mm2, res.position_mm, scan.viewpoint_mm)
     if note:
         print(note)
