@@ -512,8 +512,10 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
     streaks = [o.streak for o in obs]
     report(progress, 0.3, "fitting the light to the streaks")
     check(cancel)
+    # bounded: a solve that has not settled in 200 evaluations is wandering along a loose direction, which the
+    # covariance then shows (and estimate_light_position falls back to the full streak model)
     sol = least_squares(_streak_residuals, P0, args=(fits, streaks, eye), loss="soft_l1", f_scale=3.0,
-                        x_scale=np.full(3, 10.0), diff_step=1e-6)
+                        x_scale=np.full(3, 10.0), diff_step=1e-6, max_nfev=200)
     check(cancel)
     P = sol.x
     r = _streak_residuals(P, fits, streaks, eye)
@@ -758,8 +760,9 @@ def light_position_streak_model(observations: Sequence[CylinderObservation], eye
         P_paper = eye + 0.5 * (centres.mean(axis=0) - eye)
     report(progress, 0.1, "streak model: fitting the streak angles")
     check(cancel)
+    # (bounded work: on a layout the streaks do not determine, the solve wanders along the loose direction)
     ang_sol = least_squares(_streak_residuals, P_paper, args=(fits, streaks, eye), loss="soft_l1", f_scale=3.0,
-                            x_scale=np.full(3, 10.0), diff_step=1e-6)
+                            x_scale=np.full(3, 10.0), diff_step=1e-6, max_nfev=100)
     P0 = ang_sol.x
     data = [_streak_data(f, st, eye) for f, st in zip(fits, streaks)]
     r_ref = float(np.median(np.linalg.norm(centres - P0, axis=1)))
@@ -782,7 +785,8 @@ def light_position_streak_model(observations: Sequence[CylinderObservation], eye
     for rnd in range(3):
         check(cancel)
         report(progress, 0.2 + 0.15 * rnd, "streak model: fitting angles, intensities and widths")
-        sol = least_squares(resid, x0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=3.0, x_scale=xs)
+        sol = least_squares(resid, x0, jac=jac, bounds=(lo, hi), loss="soft_l1", f_scale=3.0, x_scale=xs,
+                            max_nfev=60)
         x0 = sol.x
         blocks = _model_blocks(x0, fits, data, eye, r_ref)
         used = [np.abs(b) > 0 for b in blocks]

@@ -1,0 +1,94 @@
+"""Ordinary setups measured, not refused (issue 12, item 3), driven through the CLI.
+
+Scenes come from ``tests/analytic_lab.py`` (the independent generator):
+
+- a cylinder layout with the lamp above and beside the digitizer and two
+  cylinders tilted 35 degrees, whose three highlight planes meet in a line
+  (condition number about 240): the full streak model locates the light;
+- the same with parallel axes and streaks saturated from end to end: nothing
+  locates the light along the axes, and the refusal names what to move.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from analytic_lab import Cyl, Lab, render
+from reflectlab.core.cli import main
+from reflectlab.core.errors import GeometryError
+from reflectlab.core.imageio import write_mask
+from reflectlab.core.light_position import estimate_light_position
+from reflectlab.core.scan_io import save_scan
+
+
+def _axis(tilt_deg, azimuth_deg):
+    t, a = np.radians(tilt_deg), np.radians(azimuth_deg)
+    return (np.sin(t) * np.cos(a), np.cos(t), np.sin(t) * np.sin(a))
+
+
+def line_layout(light=(128.0, 196.0, 73.0), seed=1):
+    """One upright cylinder between two tilted 35 degrees; the lamp up and to the right, near the digitizer."""
+    objs = [Cyl((-100, -50, -600), _axis(35, 345), 15, 100, Rd=(0.35, 0.35, 0.38), Rs=(0.8, 0.8, 0.8), n=120),
+            Cyl((0, -50, -620), (0, 1, 0), 15, 100, Rd=(0.38, 0.35, 0.33), Rs=(0.8, 0.8, 0.8), n=120),
+            Cyl((100, -50, -600), _axis(35, 180), 15, 100, Rd=(0.33, 0.37, 0.35), Rs=(0.8, 0.8, 0.8), n=120)]
+    return Lab(width=320, height=240, objects=objs, light=light, exposure=3.0, range_noise_mm=0.05,
+               intensity_noise=0.003, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def line_folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("line_layout")
+    lab = line_layout()
+    scan, labels, _, _ = render(lab)
+    save_scan(scan, root / "scan")
+    for i in (1, 2, 3):
+        write_mask(root / f"c{i}.png", labels == i)
+    return root, np.asarray(lab.light)
+
+
+def _cyl_args(root):
+    return sum((["--cylinder", str(root / f"c{i}.png")] for i in (1, 2, 3)), [])
+
+
+def test_cli_locates_the_light_when_the_planes_meet_in_a_line(line_folder, capsys):
+    root, P = line_folder
+    out = root / "light.json"
+    assert main(["light-position", str(root / "scan"), *_cyl_args(root), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "light position (streak-model)" in text
+    assert "decided: the three-plane construction and the streak angles alone do not locate the light" in text
+    assert "meet in a line" in text and "full streak model" in text
+    doc = json.loads(out.read_text())["light_position"]
+    assert doc["method"] == "streak-model" and "condition number" in doc["model_reason"]
+    est, sig = np.array(doc["position_mm"]), np.array(doc["position_uncertainty_mm"])
+    assert np.linalg.norm(est - P) < 10.0
+    assert np.all(np.abs(est - P) < 3 * sig)
+    assert np.max(sig) < 20.0                       # useful, not merely accepted
+    for lobe in doc["model_lobes"]:                 # each cylinder's lobe is part of the model
+        assert abs(lobe["n"] / 120.0 - 1) < 0.05 and lobe["intensity_samples"] > 10
+
+
+def test_cli_paper_method_still_refuses_and_points_at_the_default(line_folder, capsys):
+    root, _ = line_folder
+    out = root / "paper.json"
+    assert main(["light-position", str(root / "scan"), *_cyl_args(root), "--method", "paper", "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "meet in a line, not a point" in err and "run without --method paper" in err
+    assert not out.exists()
+
+
+def test_streak_model_refuses_only_when_its_own_covariance_is_loose():
+    # Parallel axes and streaks saturated from end to end: no intensity along the streaks, and the angles
+    # cannot fix the light along the common axis direction.
+    cyls = [Cyl(b, (0, 1, 0), 15.0, 100.0, (0.35, 0.35, 0.38), (0.8, 0.8, 0.8), 120)
+            for b in [(-100, -50, -600), (-45.06, -42.61, -647.52), (100.06, -42.61, -562.48)]]
+    lab = Lab(objects=cyls, width=200, height=150, range_noise_mm=0.05, intensity_noise=0.003, exposure=15.0,
+              light=(-131.8, -41.4, -112.8), seed=0)
+    scan, labels, _, _ = render(lab)
+    with pytest.raises(GeometryError) as exc:
+        estimate_light_position(scan, [labels == i for i in (1, 2, 3)])
+    msg = str(exc.value)
+    assert "do not locate the light" in msg
+    assert ("even the full streak model" in msg and "move the lamp sideways" in msg) or "finite point" in msg
