@@ -355,7 +355,7 @@ def calibration_warnings(cal: Calibration, *, digitizer=None, now=None, max_age_
 
 
 # -- distances ---------------------------------------------------------------------------
-def plate_pixel_distances_mm(scan, light_position_mm, region=None, beta_t_deg: float = 20.0,
+def plate_pixel_distances_mm(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None,
                              min_cos_alpha: float = 0.2, index: int = 0) -> np.ndarray:
     """Distances r from P (mm) of the plate pixels of one scan that the attenuation fit can use.
 
@@ -391,7 +391,7 @@ class PlateSamples:
     pixel_counts: np.ndarray
 
 
-def plate_samples(scan, light_position_mm, region=None, beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2,
+def plate_samples(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None, min_cos_alpha: float = 0.2,
                   bin_width_mm: float = 5.0, index: int = 0) -> PlateSamples:
     """The L(r) samples of one white-plate scan (its usable pixels binned by r), without a fit.
 

@@ -16,10 +16,18 @@ Steps, per scan
    0.05 mm), so the plate's stand, the wall behind and mixed pixels at its rim
    drop out.  The plate normal is the plane's normal (not per-pixel normals,
    which carry the range noise), and every point is projected onto the plane.
-2. Pixels are excluded when they are highlight (beta <= beta_t, the same
-   threshold semantics as the reflectance fit), saturated in any channel, or
+2. Pixels are excluded when they are highlight, saturated in any channel, or
    grazing (cos alpha < ``min_cos_alpha``, where a small normal error is a
-   large relative error of cos alpha).
+   large relative error of cos alpha).  Highlight is decided from the data
+   (:func:`detect_plate_lobe`): each scan is tested for an excess of
+   I / cos(alpha) that rises toward beta = 0 above a smooth L(r); only when a
+   lobe is detected (more than ``LOBE_T_THRESHOLD`` = 6 standard errors and
+   more than 0.1 % of the signal at its peak) are the pixels where it holds
+   more than 0.05 % of the signal excluded.  A matte plate is used whole at
+   any orientation (also facing the digitizer with the lamp beside it, beta <
+   20 degrees everywhere); the decision and its reason are recorded per scan
+   (``counts.per_scan[i].lobe``).  With ``beta_t_deg`` given, the paper's
+   separation instead: pixels with beta <= beta_t are excluded, untested.
 
 Weighting (and why)
 -------------------
@@ -63,13 +71,16 @@ Schema of :meth:`AttenuationFit.to_dict` (the ``"attenuation"`` object of
      "noise_sigma": [...],                 # sigma_I, linear intensity units
      "range_mm": [r_min, r_max],
      "counts": {"used": N, "bins": B, "per_scan": [{...}, ...]},
-     "beta_threshold_deg": 20.0, "bin_width_mm": 5.0,
+     "beta_threshold_deg": null,           # or the beta_t given (then no lobe test)
+     "highlight_exclusion": "lobe test per scan ...", "bin_width_mm": 5.0,
      "relative_floor": 0.002, "weighting": "..."}
 
 Each ``per_scan`` entry holds ``region``, ``off_plane``, ``grazing``,
 ``highlight``, ``saturated``, ``outlier``, ``used`` (pixel counts; every region
 pixel is in exactly one of the six), ``median_r_mm``, ``r_range_mm``,
-``plane_normal``, ``plane_rms_mm`` and ``scan_id``.
+``plane_normal``, ``plane_rms_mm``, ``scan_id`` and ``lobe`` (``detected``,
+``t``, ``n``, ``peak_share``, ``beta_range_deg``, ``reason``, ``decision`` and,
+when detected, ``excluded_beta_max_deg``).
 """
 from __future__ import annotations
 
@@ -133,7 +144,7 @@ class AttenuationFit:
     per_scan: list
     used: int
     bins: int
-    beta_threshold_deg: float
+    beta_threshold_deg: Optional[float]
     bin_width_mm: float
     relative_floor: float
     r_bins_mm: np.ndarray = field(repr=False, default=None)
@@ -156,7 +167,9 @@ class AttenuationFit:
             "noise_sigma": self.noise_sigma.tolist(),
             "range_mm": self.range_mm.tolist(),
             "counts": {"used": int(self.used), "bins": int(self.bins), "per_scan": self.per_scan},
-            "beta_threshold_deg": float(self.beta_threshold_deg),
+            "beta_threshold_deg": None if self.beta_threshold_deg is None else float(self.beta_threshold_deg),
+            "highlight_exclusion": ("lobe test per scan (counts.per_scan[i].lobe)" if self.beta_threshold_deg is None
+                                    else f"beta <= {self.beta_threshold_deg:g} deg"),
             "bin_width_mm": float(self.bin_width_mm),
             "relative_floor": float(self.relative_floor),
             "weighting": WEIGHTING,
@@ -217,6 +230,116 @@ def fit_plane(points_mm: np.ndarray, viewpoint_mm, tolerance_mm: Optional[float]
     return PlaneFit(n, float(n @ best_c), rms, inl)
 
 
+#: A lobe is "detected" when its fitted amplitude exceeds this many standard errors (the test scans n over
+#: a grid, so the threshold is above the usual 3 to keep the false-detection rate of a matte plate low) ...
+LOBE_T_THRESHOLD = 6.0
+#: ... and its peak share of the diffuse signal exceeds this (a smaller lobe changes L less than the 0.2 %
+#: floor); pixels where the detected lobe holds more than half this share are excluded.
+LOBE_SHARE_THRESHOLD = 1e-3
+_LOBE_N_GRID = np.geomspace(2.0, 5000.0, 48)
+
+
+@dataclass
+class PlateLobe:
+    """Whether a plate scan shows a specular lobe, decided from its pixels (see :func:`detect_plate_lobe`).
+
+    Attributes
+    ----------
+    detected : bool
+    t : float, the fitted lobe amplitude in standard errors (best n).
+    n : float, the exponent of the best-fitting lobe cos^n(beta).
+    peak_share : float, that lobe's largest share of the diffuse signal over the plate.
+    beta_min_deg, beta_max_deg : range of beta over the plate pixels tested.
+    reason : str, the decision in words.
+    """
+
+    detected: bool
+    t: float
+    n: float
+    peak_share: float
+    beta_min_deg: float
+    beta_max_deg: float
+    reason: str
+    share: Optional[np.ndarray] = field(default=None, repr=False)   # per tested pixel, the lobe's share
+
+    def to_dict(self) -> dict:
+        return {"detected": bool(self.detected), "t": float(self.t), "n": float(self.n),
+                "peak_share": float(self.peak_share), "beta_range_deg": [float(self.beta_min_deg),
+                                                                         float(self.beta_max_deg)],
+                "reason": self.reason}
+
+
+def detect_plate_lobe(r_mm: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.ndarray,
+                      intensity: np.ndarray) -> PlateLobe:
+    """Test one plate scan's pixels for a specular lobe (an excess of I / cos alpha rising toward beta = 0).
+
+    Within one scan the diffuse plate gives ``I / cos alpha = L(r)``, smooth in
+    r; a lobe adds ``L(r) rho cos^n(beta) / cos alpha``.  For each n of a grid
+    (2-5000), ``ln(I / cos alpha)`` is fitted by weighted least squares with a
+    cubic in r (any L(r)) plus ``rho cos^n(beta) / cos alpha`` (weights I^2:
+    sensor noise constant in I); the residual scatter gives the standard error
+    of rho.  The lobe is detected when, at the best n, rho exceeds
+    ``LOBE_T_THRESHOLD`` standard errors *and* its peak share of the signal
+    exceeds ``LOBE_SHARE_THRESHOLD``.  A matte plate (Rs = 0) is then used
+    whole, whatever beta is, including a plate that faces the digitizer with
+    the lamp beside it (beta small everywhere).
+
+    Parameters
+    ----------
+    r_mm, cos_alpha, cos_beta : (N,) per pixel (unsaturated, not grazing).
+    intensity : (N, 3) linear intensity.
+    """
+    g = np.asarray(intensity, float).sum(axis=1)
+    ok = g > 0
+    r, ca, cb, g = r_mm[ok], cos_alpha[ok], np.clip(cos_beta[ok], 0.0, 1.0), g[ok]
+    beta = np.degrees(np.arccos(cb)) if cb.size else np.zeros(0)
+    if r.size < 20:
+        return PlateLobe(False, 0.0, float("nan"), 0.0, float(beta.min(initial=0)), float(beta.max(initial=0)),
+                         f"too few pixels ({r.size}) to test for a lobe: none assumed", np.zeros(cos_beta.size))
+    y = np.log(g / ca)
+    span = max(float(np.ptp(r)), 1e-6)
+    x = (r - r.mean()) / span
+    w = g * g / np.mean(g * g)
+    base = np.stack([np.ones_like(x), x, x * x, x ** 3], 1)
+    best = (-np.inf, float("nan"), 0.0, None)
+    for n in _LOBE_N_GRID:
+        f = cb ** n / ca
+        if np.ptp(f) < 1e-9:
+            continue
+        A = np.column_stack([base, f])
+        sw = np.sqrt(w)
+        coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
+        res = (y - A @ coef) * sw
+        s2 = float(res @ res) / max(r.size - A.shape[1], 1)
+        try:
+            var = np.linalg.inv((A * w[:, None]).T @ A)[-1, -1] * s2
+        except np.linalg.LinAlgError:
+            continue
+        t = coef[-1] / np.sqrt(max(var, 1e-300))
+        if t > best[0]:
+            best = (float(t), float(n), float(coef[-1]), f)
+    t, n, rho, f = best
+    if f is None:
+        return PlateLobe(False, 0.0, float("nan"), 0.0, float(beta.min()), float(beta.max()),
+                         "the plate's beta does not vary enough to test for a lobe: none assumed",
+                         np.zeros(cos_beta.size))
+    share = np.zeros(cos_beta.size)
+    share[np.nonzero(ok)[0]] = np.maximum(rho, 0.0) * f
+    peak = float(share.max())
+    detected = t > LOBE_T_THRESHOLD and peak > LOBE_SHARE_THRESHOLD
+    b0, b1 = float(beta.min()), float(beta.max())
+    if detected:
+        reason = (f"specular lobe detected: I/cos(alpha) rises toward beta = 0 by up to {100 * peak:.1f} % "
+                  f"(best lobe cos^{n:.0f}(beta), {t:.0f} standard errors above none)")
+    elif t > LOBE_T_THRESHOLD:
+        reason = (f"no lobe that matters: the best lobe (cos^{n:.0f}) is significant ({t:.1f} standard errors) but at "
+                  f"most {100 * peak:.3f} % of the signal, below {100 * LOBE_SHARE_THRESHOLD:.1f} %")
+    else:
+        reason = (f"no specular lobe: I/cos(alpha) shows no excess toward beta = 0 (best lobe {max(t, 0.0):.1f} "
+                  f"standard errors, threshold {LOBE_T_THRESHOLD:g}); every pixel used, beta {b0:.0f}-{b1:.0f} deg")
+    return PlateLobe(bool(detected), t, n, peak, b0, b1, reason, share)
+
+
 def _round_mm(x: float, step: float = 50.0) -> int:
     return int(max(step, step * round(x / step)))
 
@@ -245,34 +368,62 @@ def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, be
     # Project onto the plane: the plane carries the shape, the pixel only its place.
     proj = pts - ((pts @ plane.normal) - plane.offset_mm)[:, None] * plane.normal
     geo = shading_geometry(proj, np.broadcast_to(plane.normal, proj.shape), light, scan.viewpoint_mm)
-    cos_t = np.cos(np.radians(beta_t_deg))
     grazing = on & (geo.cos_alpha < min_cos_alpha)
-    highlight = on & ~grazing & (geo.cos_beta >= cos_t)
     sat = scan.saturated()[sel]
+    intensity_all = scan.intensity()[sel]
+    if beta_t_deg is None:
+        # Decide from the data: exclude only where a detected lobe holds a measurable share of the signal.
+        test = on & ~grazing & ~sat
+        lobe = detect_plate_lobe(geo.r_mm[test], geo.cos_alpha[test], geo.cos_beta[test], intensity_all[test])
+        highlight = np.zeros_like(on)
+        if lobe.detected:
+            highlight[np.nonzero(test)[0][lobe.share > 0.5 * LOBE_SHARE_THRESHOLD]] = True
+            # saturated pixels near the highlight are highlight too (they are counted as such)
+            cb_edge = float(np.min(geo.cos_beta[highlight])) if highlight.any() else 1.0
+            highlight |= on & ~grazing & sat & (geo.cos_beta >= cb_edge)
+        lobe_doc = lobe.to_dict()
+        if lobe.detected and highlight.any():
+            lobe_doc["excluded_beta_max_deg"] = float(np.degrees(np.arccos(np.clip(
+                np.min(geo.cos_beta[highlight]), -1, 1))))
+        lobe_doc["decision"] = ("excluded where the lobe holds > 0.05 % of the signal" if lobe.detected
+                                else "no exclusion by beta")
+    else:
+        cos_t = np.cos(np.radians(beta_t_deg))
+        highlight = on & ~grazing & (geo.cos_beta >= cos_t)
+        lobe_doc = {"detected": None, "decision": f"excluded beta <= {beta_t_deg:g} deg (threshold given)",
+                    "reason": f"--beta-threshold {beta_t_deg:g} given: pixels with beta <= {beta_t_deg:g} deg are "
+                              "excluded without testing for a lobe (the paper's separation)"}
     saturated = on & ~grazing & ~highlight & sat
     use = on & ~grazing & ~highlight & ~sat
     counts.update(off_plane=int((~on).sum()), grazing=int(grazing.sum()), highlight=int(highlight.sum()),
                   saturated=int(saturated.sum()))
+    counts["lobe"] = lobe_doc
     if not use.any():
         worst = max(("grazing", "highlight", "saturated", "off_plane"), key=lambda k: counts[k])
         remedy = {
             "grazing": "turn the plate to face the lamp",
-            "highlight": "turn the plate so that the highlight covers only part of it",
+            "highlight": ("the plate is glossy and its lobe covers all of it (dividing a fitted lobe out is not "
+                          "accurate enough: 1-10 % errors in L measured): turn the plate away from the mirror "
+                          "direction so that the highlight covers only part of it, or use a matte plate"
+                          if beta_t_deg is None else
+                          f"turn the plate so that the highlight covers only part of it, or leave out "
+                          f"--beta-threshold so that the plate is tested for a lobe instead of excluding beta <= "
+                          f"{beta_t_deg:g} deg"),
             "saturated": "lower the exposure (or the lamp power) and rescan",
             "off_plane": "select the plate region (--region) so that the plate is the dominant plane",
         }[worst]
         raise CalibrationError(
             f"plate scan {index + 1} has no usable plate pixels ({counts['region']} in the region: "
             f"{counts['highlight']} highlight, {counts['saturated']} saturated, {counts['grazing']} grazing, "
-            f"{counts['off_plane']} off the plate plane): {remedy}")
-    intensity = scan.intensity()[sel][use]
+            f"{counts['off_plane']} off the plate plane; {lobe_doc['reason']}): {remedy}")
+    intensity = intensity_all[use]
     step = 1.0 / (scan.max_code * float(scan.meta.exposure))
     counts.update(plane_normal=plane.normal.tolist(), plane_rms_mm=plane.rms_mm)
     return geo.r_mm[use], geo.cos_alpha[use], intensity, counts, step
 
 
 def usable_plate_pixels(scan: Scan, light_position_mm, region: Optional[np.ndarray] = None,
-                        beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2, index: int = 0):
+                        beta_t_deg: Optional[float] = None, min_cos_alpha: float = 0.2, index: int = 0):
     """The plate pixels of one scan that :func:`fit_attenuation` uses (steps 1-2 of the module docstring).
 
     Parameters
@@ -280,7 +431,8 @@ def usable_plate_pixels(scan: Scan, light_position_mm, region: Optional[np.ndarr
     scan : Scan of the white plate.
     light_position_mm : (3,) the light position P.
     region : (H, W) bool, optional, the plate region (default: every measured pixel).
-    beta_t_deg, min_cos_alpha : exclusion thresholds, as in :func:`fit_attenuation`.
+    beta_t_deg, min_cos_alpha : exclusion thresholds, as in :func:`fit_attenuation` (``beta_t_deg`` None:
+        test for a lobe, :func:`detect_plate_lobe`).
     index : int, the scan's position in a series (messages say "plate scan index + 1").
 
     Returns
@@ -343,7 +495,7 @@ def _bin_fit(r, ca, intensity, sigma_i, bin_width_mm, floor, r_ref):
 
 
 def fit_attenuation(plate_scans: Sequence[Scan], light_position_mm, regions: Optional[Sequence] = None,
-                    beta_t_deg: float = 20.0, min_cos_alpha: float = 0.2, bin_width_mm: float = 5.0,
+                    beta_t_deg: Optional[float] = None, min_cos_alpha: float = 0.2, bin_width_mm: float = 5.0,
                     relative_floor: float = 0.002, min_range_ratio: float = 1.5,
                     progress=None, cancel=None) -> AttenuationFit:
     """Fit kq, kl, kc per channel from white-plate scans (METHOD §4).
@@ -357,8 +509,12 @@ def fit_attenuation(plate_scans: Sequence[Scan], light_position_mm, regions: Opt
     regions : sequence of (H, W) bool or None, optional
         Plate region per scan; ``None`` (or a ``None`` entry) uses every
         measured pixel and lets the plane fit find the plate.
-    beta_t_deg : float
-        Highlight threshold: pixels with beta <= beta_t are excluded.
+    beta_t_deg : float or None
+        None (default): each scan is tested for a specular lobe
+        (:func:`detect_plate_lobe`) and pixels are excluded only where a
+        detected lobe holds a measurable share of the signal, so a matte plate
+        is used whole at any orientation.  A number: the paper's separation,
+        pixels with beta <= beta_t are excluded without a test.
     min_cos_alpha : float
         Pixels lit more obliquely than this are excluded.
     bin_width_mm, relative_floor : float
@@ -383,7 +539,7 @@ def fit_attenuation(plate_scans: Sequence[Scan], light_position_mm, regions: Opt
     regions = list(regions)
     if len(regions) != len(scans):
         raise CalibrationError(f"{len(regions)} plate regions for {len(scans)} plate scans: give one region per scan")
-    if not (0.0 < beta_t_deg < 90.0):
+    if beta_t_deg is not None and not (0.0 < beta_t_deg < 90.0):
         raise CalibrationError(f"the highlight threshold must be between 0 and 90 degrees, got {beta_t_deg}")
     light = np.asarray(light_position_mm, dtype=np.float64).reshape(3)
     rs, cas, ints, per_scan, steps, medians = [], [], [], [], [], []
@@ -467,5 +623,6 @@ def fit_attenuation(plate_scans: Sequence[Scan], light_position_mm, regions: Opt
     return AttenuationFit(
         attenuation=att, covariance=cov, residual_rms_relative=res_rel, pixel_residual_rms_relative=pix_rel,
         L_relative_uncertainty_max=rel_unc, noise_sigma=sigma_i, range_mm=np.array([r_min, r_max]),
-        per_scan=per_scan, used=int(keep.sum()), bins=int(r_b.size), beta_threshold_deg=float(beta_t_deg),
+        per_scan=per_scan, used=int(keep.sum()), bins=int(r_b.size),
+        beta_threshold_deg=None if beta_t_deg is None else float(beta_t_deg),
         bin_width_mm=float(bin_width_mm), relative_floor=float(relative_floor), r_bins_mm=r_b, L_bins=L_b)

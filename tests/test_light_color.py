@@ -71,7 +71,10 @@ def test_highlight_and_saturated_pixels_are_excluded():
     lab = Lab(width=160, height=120, fov_y_deg=30, look_at=tuple(ctr), exposure=1.5,
               objects=[Plane(tuple(ctr), tuple(nrm / np.linalg.norm(nrm)), 100, Rd=(1, 1, 1), Rs=(0.3,) * 3, n=30)])
     shiny, _, _, _ = render(lab)
-    fit2 = fit_attenuation([shiny] + [plate_scan(d, seed=i)[0] for i, d in enumerate([250, 700])], P)
+    # (a beta_t given: the paper's separation, untested; without it the lobe test finds this cos^30 lobe's
+    # tail beyond 20 degrees and excludes it too, see tests/test_ordinary_setups.py)
+    fit2 = fit_attenuation([shiny] + [plate_scan(d, seed=i)[0] for i, d in enumerate([250, 700])], P,
+                           beta_t_deg=20.0)
     assert fit2.per_scan[0]["highlight"] > 100
     r = np.linspace(*fit2.range_mm, 100)
     assert np.abs(fit2.attenuation.L(r) / TRUTH.L(r) - 1).max() < 0.01

@@ -151,11 +151,16 @@ def test_user_endpoints_drive_the_paper_planes():
     assert np.all(np.abs(res.position_mm - P) < 3 * res.uncertainty_mm)
 
 
-def test_parallel_axes_are_refused_with_what_to_turn():
+def test_parallel_axes_are_refused_by_the_paper_and_measured_by_the_streak_model():
     lab = layout_a(axes=[(0, 1, 0), (0, 1, 0), (0.02, 1, 0)])
-    scan, masks, _ = rendered(("parallel",), lab)
+    scan, masks, P = rendered(("parallel",), lab)
     with pytest.raises(GeometryError, match=r"turn cylinder \d so that its axis is not parallel to cylinder \d's"):
-        estimate_light_position(scan, masks)
+        estimate_light_position(scan, masks, method="paper")
+    # the streaks' intensities (unsaturated ends) still locate the light along the common axis direction
+    res = estimate_light_position(scan, masks)
+    assert res.method == "streak-model" and "not parallel" in res.extra["model_reason"]
+    assert np.all(np.abs(res.position_mm - P) < 4 * res.uncertainty_mm + 0.1)
+    assert np.linalg.norm(res.position_mm - P) < 5.0
 
 
 def test_fewer_than_three_cylinders_and_cancel():
@@ -269,9 +274,10 @@ def test_cli_cylinder_without_highlight(scan_folder, capsys):
 
 def test_cli_near_parallel_layout(scan_folder, capsys):
     root, _ = scan_folder
-    assert main(["light-position", str(root / "parallel"), *_cyl_args(root, "p"), "-o", str(root / "x.json")]) == 2
+    assert main(["light-position", str(root / "parallel"), *_cyl_args(root, "p"), "--method", "paper",
+                 "-o", str(root / "x.json")]) == 2
     err = capsys.readouterr().err
-    assert "so that its axis is not parallel to cylinder" in err
+    assert "so that its axis is not parallel to cylinder" in err and "run without --method paper" in err
     assert not (root / "x.json").exists()
 
 
@@ -319,10 +325,13 @@ def test_a_layout_that_leaves_the_light_undetermined_is_refused_with_the_loose_d
     # The planes pass the angle and conditioning tests but meet metres away, uncertain by metres:
     # an estimate like that must not come back as a light position.
     scan, masks = _upper_left_lamp_layout((-300.0, 150.0, 0.0))
-    for method in ("paper", "streak"):
-        with pytest.raises(GeometryError, match=r"do not locate the light: .* uncertain by .* along \[") as exc:
-            estimate_light_position(scan, masks, method=method)
-        assert "spread the cylinders farther apart" in str(exc.value)
+    with pytest.raises(GeometryError, match=r"do not locate the light: .* uncertain by .* along \[") as exc:
+        estimate_light_position(scan, masks, method="paper")
+    assert "spread the cylinders farther apart" in str(exc.value)
+    # the default falls back to the full streak model, whose intensities fix the light along that line
+    res = estimate_light_position(scan, masks)
+    assert res.method == "streak-model" and "uncertain by" in res.extra["model_reason"]
+    assert np.all(np.abs(res.position_mm - np.array([-300.0, 150.0, 0.0])) < 3 * res.uncertainty_mm)
 
 
 def test_coinciding_planes_of_non_parallel_axes_say_to_move_not_to_turn():

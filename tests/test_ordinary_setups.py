@@ -15,7 +15,7 @@ import json
 import numpy as np
 import pytest
 
-from analytic_lab import Cyl, Lab, render
+from analytic_lab import Cyl, Lab, Plane, render
 from reflectlab.core.cli import main
 from reflectlab.core.errors import GeometryError
 from reflectlab.core.imageio import write_mask
@@ -92,3 +92,70 @@ def test_streak_model_refuses_only_when_its_own_covariance_is_loose():
     msg = str(exc.value)
     assert "do not locate the light" in msg
     assert ("even the full streak model" in msg and "move the lamp sideways" in msg) or "finite point" in msg
+
+
+# -- light colour: plates facing the digitizer with the lamp beside it ------------------------------
+PLATE_LAMP = np.array([60.0, 40.0, 10.0])     # 60 mm beside, 40 mm above the digitizer
+TRUTH = Lab()                                  # the paper's kq, kl, kc
+
+
+def facing_plate(d_mm, Rs=0.0, n=30.0, seed=0):
+    """A white plate square to the digitizer's view, ``d_mm`` in front of it: beta < 35 degrees everywhere."""
+    ctr = np.array([0.0, 0.0, 20.0 - d_mm])
+    r = np.linalg.norm(PLATE_LAMP - ctr)
+    exposure = 0.6 / float(TRUTH.L(r).max() * (1 + Rs))
+    lab = Lab(width=160, height=120, fov_y_deg=30, look_at=tuple(ctr), light=tuple(PLATE_LAMP), exposure=exposure,
+              objects=[Plane(tuple(ctr), (0, 0, 1.0), 80.0, Rd=(1, 1, 1), Rs=(Rs,) * 3, n=n)],
+              range_noise_mm=0.1, intensity_noise=0.003, seed=seed)
+    return render(lab)[0]
+
+
+def _plate_cli(tmp_path, scans, extra=()):
+    from reflectlab.core.light_model import Light
+    light = tmp_path / "light.json"
+    Light(PLATE_LAMP, np.eye(3) * 0.01).save(light)
+    paths = []
+    for i, s in enumerate(scans):
+        save_scan(s, tmp_path / f"plate_{i}")
+        paths.append(str(tmp_path / f"plate_{i}"))
+    out = tmp_path / "out.json"
+    return main(["light-color", "--light", str(light), *paths, *extra, "-o", str(out)]), out
+
+
+@pytest.mark.parametrize("Rs,n", [(0.0, 30.0), (0.02, 200.0)])
+def test_cli_light_color_measures_plates_facing_the_digitizer(tmp_path, capsys, Rs, n):
+    scans = [facing_plate(d, Rs, n, seed=i) for i, d in enumerate([200, 330, 500, 700])]
+    code, out = _plate_cli(tmp_path, scans)
+    text = capsys.readouterr().out
+    assert code == 0
+    att = json.loads(out.read_text())["attenuation"]
+    r = np.linspace(*att["range_mm"], 100)
+    L = 1.0 / (np.array(att["kq"]) * r[:, None] ** 2 + np.array(att["kl"]) * r[:, None] + np.array(att["kc"]))
+    assert np.abs(L / TRUTH.L(r) - 1).max() < 0.01
+    lobes = [c["lobe"] for c in att["counts"]["per_scan"]]
+    assert att["beta_threshold_deg"] is None
+    if Rs == 0:
+        # matte: no lobe, every plate pixel used although beta < 20 degrees nearly everywhere
+        assert all(not lb["detected"] for lb in lobes) and "no specular lobe" in text
+        assert all(c["highlight"] == 0 for c in att["counts"]["per_scan"])
+    else:
+        # glossy: the lobe is found and only where it matters excluded (its extent from the data)
+        assert all(lb["detected"] for lb in lobes) and "specular lobe detected" in text
+        assert all(5.0 < lb["excluded_beta_max_deg"] < 20.0 for lb in lobes)
+        assert all(abs(lb["n"] / n - 1) < 0.3 for lb in lobes)
+
+
+def test_cli_light_color_beta_threshold_given_is_the_papers_blind_exclusion(tmp_path, capsys):
+    scans = [facing_plate(d, seed=i) for i, d in enumerate([330, 500, 700])]
+    code, out = _plate_cli(tmp_path, scans, ["--beta-threshold", "20"])
+    assert code == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert "plate scan 2 has no usable plate pixels" in err or "plate scan 3 has no usable plate pixels" in err
+    assert "leave out --beta-threshold" in err
+
+
+def test_a_plate_whose_broad_lobe_covers_it_is_refused_naming_the_lobe(tmp_path, capsys):
+    scans = [facing_plate(d, 0.05, 30.0, seed=i) for i, d in enumerate([200, 330, 500])]
+    code, _ = _plate_cli(tmp_path, scans)
+    err = capsys.readouterr().err
+    assert code == 2 and "specular lobe detected" in err and "use a matte plate" in err

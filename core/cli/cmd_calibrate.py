@@ -42,8 +42,9 @@ def register(sub) -> None:
     p.add_argument("--lamp", default="", metavar="TEXT", help="what the lamp is (type, bulb, notes)")
     p.add_argument("--method", choices=("streak", "paper"), default="streak",
                    help="light-position method: streak (default, whole streaks) or paper (three planes)")
-    p.add_argument("--beta-threshold", type=float, default=20.0, metavar="DEG",
-                   help="plate pixels with beta <= DEG are highlight and excluded (default 20)")
+    p.add_argument("--beta-threshold", type=float, default=None, metavar="DEG",
+                   help="exclude plate pixels with beta <= DEG untested (the paper's separation); default: test each "
+                   "plate scan for a specular lobe and exclude only where one is detected")
     p.add_argument("--allow-partial-coverage", action="store_true",
                    help="write the calibration even if the plate scans leave part of the working range uncovered")
     p.add_argument("-o", "--output", required=True, metavar="CALIBRATION.json", help="calibration file to write")

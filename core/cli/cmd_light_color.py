@@ -26,8 +26,9 @@ def register(sub) -> None:
     p.add_argument("--region", action="append", metavar="MASK.png",
                    help="plate region mask: once for every scan, or once per scan in order "
                         "(default: the dominant plane of each scan)")
-    p.add_argument("--beta-threshold", type=float, default=20.0, metavar="DEG",
-                   help="pixels with beta <= DEG are highlight and excluded (default 20)")
+    p.add_argument("--beta-threshold", type=float, default=None, metavar="DEG",
+                   help="exclude pixels with beta <= DEG untested (the paper's separation); default: test each plate "
+                   "scan for a specular lobe and exclude only where one is detected")
     p.add_argument("-o", "--output", required=True, metavar="LIGHT.json",
                    help="light file to write (may be the --light file)")
     p.set_defaults(func=run)
@@ -61,5 +62,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  scan {i + 1}: {c['used']} used of {c['region']} (highlight {c['highlight']}, saturated "
               f"{c['saturated']}, grazing {c['grazing']}, off plane {c['off_plane']}, outliers {c['outlier']}), "
               f"r = {c['r_range_mm'][0]:.0f}-{c['r_range_mm'][1]:.0f} mm")
+        lobe = c.get("lobe", {})
+        extra = (f"; excluded beta <= {lobe['excluded_beta_max_deg']:.1f} deg"
+                 if lobe.get("excluded_beta_max_deg") is not None else "")
+        print(f"    highlight: {lobe.get('reason', '')}{extra}")
     print(f"wrote {args.output}")
     return 0
