@@ -17,6 +17,8 @@ shows the per-pixel estimate in the photo and 3D views.
 """
 from __future__ import annotations
 
+import html
+
 from typing import Optional
 
 import numpy as np
@@ -65,6 +67,9 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
     if not getattr(fit.settings, "highlight", True):
         # a matte region: its highlight was not fitted, so Rs and n are not measurements
         rows = rows[:1] + [("Rs, n", "not fitted: matte region (Rs = 0)", "—")]
+    elif getattr(fit, "undetermined", None):
+        # the highlight did not determine the lobe: Rd is measured, Rs and n are not
+        rows = rows[:1] + [("Rs, n", f"undetermined: {html.escape(fit.undetermined['reason'])}", "—")]
     table = head + "".join(f"<tr><td><b>{k}</b></td><td>{v}</td><td>± {s}</td></tr>" for k, v, s in rows)
     counts = (f"region {c.get('region', 0)} px → diffuse-only {c.get('diffuse_only', 0)} "
               f"(used {c.get('diffuse_used', 0)}), highlight {c.get('highlight', 0)} "

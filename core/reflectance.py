@@ -189,8 +189,22 @@ class ReflectanceFit:
     r_range_mm: np.ndarray = None
     scan_id: str = ""
     light_position_mm: np.ndarray = None
+    undetermined: Optional[dict] = None
+
+    @property
+    def lobe_determined(self) -> bool:
+        """False when the highlight did not determine Rs and n (see :attr:`undetermined`)."""
+        return self.undetermined is None
 
     def to_dict(self) -> dict:
+        d = self._to_dict()
+        if self.undetermined is not None:
+            d["undetermined"] = dict(self.undetermined)
+            d["uncertainty"]["Rs"] = None
+            d["uncertainty"]["n"] = None
+        return d
+
+    def _to_dict(self) -> dict:
         return {
             "Rd": np.asarray(self.Rd).tolist(), "Rs": np.asarray(self.Rs).tolist(), "n": float(self.n),
             "uncertainty": {"Rd": np.asarray(self.Rd_sigma).tolist(), "Rs": np.asarray(self.Rs_sigma).tolist(),
@@ -358,8 +372,16 @@ def joint_fit(I: np.ndarray, L: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.
     return rd, rs, n, sig[:3], sig[3:6], float(sig[6])
 
 
-#: n (and Rs) are refused when the relative 1-sigma uncertainty of n, or of Rs in any channel, exceeds this.
+#: n (and Rs) are undetermined when the relative 1-sigma uncertainty of n, or of Rs in any channel, exceeds this.
 MAX_LOBE_RELATIVE_SIGMA = 0.10
+
+
+class LobeUndetermined(FitError):
+    """The region's highlight does not determine Rs and n (out of view, too faint, clipped).
+
+    :func:`fit_prepared` catches it, fits Rd alone and reports Rs and n as
+    undetermined with this message as the reason.
+    """
 
 
 def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: int, beta_t: float) -> None:
@@ -371,7 +393,7 @@ def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: in
     if at_bound or not rel <= MAX_LOBE_RELATIVE_SIGMA or not rel_rs <= MAX_LOBE_RELATIVE_SIGMA:
         why = (f"n reached the end of its search range {N_RANGE[0]:g}-{N_RANGE[1]:g}" if at_bound
                else f"n = {n:.0f} +- {n_sigma:.0f} ({100 * rel:.0f} %), Rs known to {100 * rel_rs:.0f} %")
-        raise FitError(
+        raise LobeUndetermined(
             f"the highlight does not determine the sharpness n and Rs ({why}, from {used} unsaturated highlight pixels, "
             f"{saturated} saturated): the highlight is too small, too faint or clipped for this region; scan "
             "closer or at a higher resolution so that the highlight covers more pixels, lower the exposure if it "
@@ -382,12 +404,59 @@ def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: in
 def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None) -> ReflectanceFit:
     """Classify, detect interreflection and fit Rd, n, Rs on a prepared region.
 
+    A region whose highlight does not determine the lobe (none in view, too
+    few or only saturated highlight pixels, n or Rs too uncertain) is not
+    refused: Rd is fitted from its diffuse-only pixels (beta > beta_t, no lobe
+    tail subtracted: none is known), Rs and n are recorded as 0 and 1 (no lobe
+    rendered) with NaN uncertainties, and ``ReflectanceFit.undetermined`` holds
+    the reason (``"undetermined"`` in the material document).
+
     Raises
     ------
     FitError
-        Bad settings, too few diffuse pixels, no usable highlight pixel.
+        Bad settings, too few diffuse pixels.
     """
     st = settings or FitSettings()
+    try:
+        return _fit_prepared(prep, st, cancel)
+    except LobeUndetermined as exc:
+        if not st.highlight:
+            raise
+        fit = _fit_prepared(prep, st, cancel, lobe=False)
+        fit.undetermined = {"parameters": ["Rs", "n"], "reason": str(exc)}
+        fit.Rs_sigma = np.full(3, np.nan)
+        fit.n_sigma = float("nan")
+        _note_lobe_tail(prep, fit)
+        return fit
+
+
+def _note_lobe_tail(prep: PreparedRegion, fit: ReflectanceFit) -> None:
+    """With the lobe undetermined, test the diffuse-only pixels for a lobe's tail (it would bias Rd high).
+
+    The test of :func:`~reflectlab.core.light_color.detect_plate_lobe` on
+    I / (L Rd): an excess rising toward beta = 0 above the cosine curve.  When
+    one is found, its median share of the signal over the pixels used is added
+    to Rd's uncertainty (in quadrature, type B) and the reason says so.
+    """
+    from .light_color import detect_plate_lobe
+
+    kept = fit.pixels.cls == DIFFUSE
+    if kept.sum() < 20:
+        return
+    y = prep.intensity[kept] / prep.L[kept] / np.maximum(np.asarray(fit.Rd), 1e-12)
+    lobe = detect_plate_lobe(prep.r_mm[kept], prep.cos_alpha[kept], prep.cos_beta[kept], y)
+    fit.undetermined["lobe_tail"] = lobe.to_dict()
+    if lobe.detected:
+        share = float(np.median(lobe.share))
+        fit.Rd_sigma = np.hypot(np.asarray(fit.Rd_sigma, float), share * np.asarray(fit.Rd, float))
+        fit.undetermined["reason"] += (
+            f"; the diffuse-only pixels show a lobe's tail (up to {100 * lobe.peak_share:.1f} % of the signal, "
+            f"median {100 * share:.2f} %, best cos^{lobe.n:.0f}): Rd may be high by about that much, which its "
+            "uncertainty now includes")
+
+
+def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool = True) -> ReflectanceFit:
+    """:func:`fit_prepared`; ``lobe`` False: Rd only, highlight pixels kept out (the lobe undetermined)."""
     if st.estimator not in ESTIMATORS:
         raise FitError(f"unknown estimator {st.estimator!r}: choose one of {', '.join(ESTIMATORS)}")
     beta_t = st.beta_threshold_deg
@@ -421,7 +490,7 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     diff0 = diff_all.copy()
     cls0 = cls.copy()
     lobe_tail = np.zeros((prep.size, 3))
-    rounds = 6 if st.estimator == "default" else 1
+    rounds = 6 if st.estimator == "default" and lobe else 1
     prev = None
     for rnd in range(rounds):
         cls = cls0.copy()
@@ -463,9 +532,9 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
                                / np.maximum((a * a).sum(axis=0), 1e-300))
         if not np.all(np.isfinite(sigma)):
             sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
-        if not st.highlight:
+        if not st.highlight or not lobe:
             hl = np.zeros(prep.size, dtype=bool)
-            n_high_sat, s = 0, np.zeros((0, 3))
+            n_high_sat, s = int((high_all & prep.saturated).sum()), np.zeros((0, 3))
             n, rs, n_sigma, rs_sigma, hl_rms = 1.0, np.zeros(3), float("nan"), np.zeros(3), np.zeros(3)
             break
 
@@ -483,16 +552,16 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
         n_high_sat = int((high_all & prep.saturated).sum())
         if hl.sum() == 0:
             if high_all.sum() == 0:
-                raise FitError(
+                raise LobeUndetermined(
                     f"the region shows no highlight (no usable pixel with beta <= {beta_t:g} deg): n and Rs cannot "
                     "be fitted; include the highlight in the region (or raise --beta-threshold)")
-            raise FitError(
+            raise LobeUndetermined(
                 f"all {n_high_sat} highlight pixels of the region are saturated: n and Rs cannot be fitted; "
                 "lower the exposure (or the lamp power) and rescan, so that the highlight is not clipped")
         Ih, Lh, cah, cbh = prep.intensity[hl], prep.L[hl], prep.cos_alpha[hl], prep.cos_beta[hl]
         s = (Ih - Lh * rd * cah[:, None]) / Lh
         if hl.sum() < st.min_highlight or not (s.sum(axis=1) > 0).any():
-            raise FitError(
+            raise LobeUndetermined(
                 f"only {int(hl.sum())} unsaturated highlight pixels ({n_high_sat} saturated); at least "
                 f"{st.min_highlight} with a visible highlight are needed to fit n and Rs: lower the exposure so "
                 "that the highlight is not clipped, or include more of the highlight in the region")
@@ -530,7 +599,7 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     ca_t = float(np.median(prep.cos_alpha[kept]))
     tail_share = np.asarray(rs) * np.cos(np.radians(beta_t)) ** n / np.maximum(np.asarray(rd) * ca_t, 1e-300)
 
-    if st.estimator == "default" and st.highlight:
+    if st.estimator == "default" and st.highlight and lobe:
         # The paper's estimator has no error model for n; it is returned as the paper defines it
         # (``n_at_search_bound`` in the residuals tells when eq. (5) ran to the end of its range).
         _check_lobe(n, n_sigma, rs, rs_sigma, int(hl.sum()), n_high_sat, beta_t)

@@ -159,3 +159,33 @@ def test_a_plate_whose_broad_lobe_covers_it_is_refused_naming_the_lobe(tmp_path,
     code, _ = _plate_cli(tmp_path, scans)
     err = capsys.readouterr().err
     assert code == 2 and "specular lobe detected" in err and "use a matte plate" in err
+
+
+# -- fit: a weak, broad lobe out of view ------------------------------------------------------------
+def test_cli_fit_of_a_region_whose_broad_lobe_is_out_of_view(tmp_path, capsys):
+    from reflectlab.core.light_model import Attenuation, Light
+    from reflectlab.core.separation import prepare_region
+
+    rd = np.array([0.6, 0.5, 0.4])
+    lab = Lab(width=200, height=150, fov_y_deg=20.0,
+              objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, Rd=tuple(rd), Rs=(0.03,) * 3, n=10)],
+              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=3)
+    scan, labels, _, _ = render(lab)
+    light = Light(np.array(lab.light), None, Attenuation(lab.kq, lab.kl, lab.kc))
+    prep = prepare_region(scan, labels == 1, light.position_mm, light.attenuation)
+    region = np.zeros(scan.shape, bool)
+    far = prep.beta_deg > 25                       # the highlight and its core out of the region
+    region[prep.v[far], prep.u[far]] = True
+    save_scan(scan, tmp_path / "scan")
+    write_mask(tmp_path / "region.png", region)
+    light.save(tmp_path / "light.json")
+    out = tmp_path / "material.json"
+    assert main(["fit", str(tmp_path / "scan"), "--region", str(tmp_path / "region.png"), "--light",
+                 str(tmp_path / "light.json"), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Rs, n: undetermined" in text and "lobe's tail" in text
+    doc = json.loads(out.read_text())
+    assert doc["undetermined"]["lobe_tail"]["detected"]
+    rd_fit, rd_sig = np.array(doc["Rd"]), np.array(doc["uncertainty"]["Rd"])
+    # the tail biases Rd high (about 0.7 %); the uncertainty says so
+    assert np.all(np.abs(rd_fit - rd) < 3 * rd_sig) and np.all(np.abs(rd_fit / rd - 1) < 0.015)

@@ -282,9 +282,6 @@ def test_cli_fit_writes_material(cli_files, capsys):
     (dict(region="small.png"), "is 10x10 pixels but the scan is 240x180"),
     (dict(light="no_att.json"), "has a light position but no attenuation: run 'reflectlab light-color"),
     (dict(region="few.png"), "unsaturated diffuse-only pixels .* at least 30 are needed: enlarge the region"),
-    (dict(region="nohl.png"), "the region shows no highlight .*n and Rs cannot be fitted; include the highlight"),
-    (dict(scan="sat_scan"), "highlight pixels of the region are saturated: n and Rs cannot be fitted; lower the "
-                            "exposure"),
     (dict(beta="95"), "beta threshold must be between 0 and 90 degrees"),
     (dict(beta="0"), "beta threshold must be between 0 and 90 degrees"),
 ])
@@ -325,3 +322,24 @@ def test_clean_cylinders_are_rarely_flagged_even_on_their_dim_side(case):
                           Light(np.array(light), None, Attenuation(lab.kq, lab.kl, lab.kc)), FitSettings())
     assert fit.counts["interreflection"] < 0.02 * fit.counts["diffuse_only"]
     assert np.all(np.abs(fit.Rd / np.array(rd) - 1) < 0.005)
+
+
+@pytest.mark.parametrize("case, reason", [
+    (dict(region="nohl.png"), "the region shows no highlight"),
+    (dict(scan="sat_scan"), "highlight pixels of the region are saturated: n and Rs cannot be fitted; lower the "
+                            "exposure"),
+])
+def test_cli_fit_without_a_usable_highlight_fits_rd_and_says_rs_n_undetermined(cli_files, capsys, case, reason):
+    r = cli_files
+    out = r / "undet" / "material.json"
+    argv = ["fit", str(r / case.get("scan", "scan")), "--region", str(r / case.get("region", "region.png")),
+            "--light", str(r / "light.json"), "-o", str(out)]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "Rs, n: undetermined" in text and reason in text
+    doc = json.loads(out.read_text())
+    assert doc["undetermined"]["parameters"] == ["Rs", "n"] and reason in doc["undetermined"]["reason"]
+    assert doc["uncertainty"]["Rs"] is None and doc["uncertainty"]["n"] is None
+    assert doc["Rs"] == [0.0, 0.0, 0.0] and doc["n"] == 1.0          # no lobe rendered
+    assert np.all(rel(doc["Rd"], RD) < 0.01)
+    assert load_material(out).Rs.sum() == 0

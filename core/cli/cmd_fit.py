@@ -88,12 +88,21 @@ def run(args: argparse.Namespace) -> int:
     print(f"region {c['region']} px: {c['diffuse_only']} diffuse-only, {c['highlight']} highlight, "
           f"{c['interreflection']} interreflection, {c['saturated']} saturated, {c['unusable']} unusable "
           f"(used: {c['diffuse_used']} diffuse, {c['highlight_used']} highlight)")
-    print(f"{'':3} {'Rd':>16} {'Rs':>16}")
-    for k, ch in enumerate("RGB"):
-        print(f"{ch:3} {fit.Rd[k]:8.4f} ±{fit.Rd_sigma[k]:6.4f} {fit.Rs[k]:8.4f} ±{fit.Rs_sigma[k]:6.4f}")
-    n_unc = f" ±{fit.n_sigma:.1f}" if fit.n_sigma == fit.n_sigma else ""
-    print(f"n = {fit.n:.1f}{n_unc}   (estimator {args.estimator}, beta_t {args.beta_threshold:g} deg, "
-          f"interreflection detection {'off' if args.no_interreflection_detection else 'on'})")
+    setup = (f"estimator {args.estimator}, beta_t {args.beta_threshold:g} deg, "
+             f"interreflection detection {'off' if args.no_interreflection_detection else 'on'}")
+    if not fit.lobe_determined:
+        print(f"{'':3} {'Rd':>16}")
+        for k, ch in enumerate("RGB"):
+            print(f"{ch:3} {fit.Rd[k]:8.4f} ±{fit.Rd_sigma[k]:6.4f}")
+        print(f"Rs, n: undetermined ({setup}): {fit.undetermined['reason']}")
+        print("  Rd comes from the diffuse-only pixels (beta > beta_t); the material file records Rs = 0, n = 1 "
+              "(no lobe) and lists Rs and n under \"undetermined\"")
+    else:
+        print(f"{'':3} {'Rd':>16} {'Rs':>16}")
+        for k, ch in enumerate("RGB"):
+            print(f"{ch:3} {fit.Rd[k]:8.4f} ±{fit.Rd_sigma[k]:6.4f} {fit.Rs[k]:8.4f} ±{fit.Rs_sigma[k]:6.4f}")
+        n_unc = f" ±{fit.n_sigma:.1f}" if fit.n_sigma == fit.n_sigma else ""
+        print(f"n = {fit.n:.1f}{n_unc}   ({setup})")
     print(f"cosine-fit RMS {', '.join(f'{100 * x:.2f}%' for x in fit.residuals['cosine_fit_rms_relative'])} of Rd")
     share = fit.residuals.get("lobe_share_at_beta_t")
     if share is not None and np.all(np.isfinite(share)) and np.max(share) > 0.05:
@@ -134,8 +143,11 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
         f, c = r.fit, r.fit.counts
         print(f"{r.name}: region {c['region']} px, {c['diffuse_used']} diffuse and {c['highlight_used']} highlight used, "
               f"{c['interreflection']} interreflection (before compensation {r.initial.counts['interreflection']})")
-        print(f"  Rd [{', '.join(f'{x:.4f}' for x in f.Rd)}]  Rs [{', '.join(f'{x:.4f}' for x in f.Rs)}]  "
-              f"n {'matte' if r.name in [Path(m).stem for m in args.matte] else f'{f.n:.1f}'}")
+        if r.name not in [Path(m).stem for m in args.matte] and not f.lobe_determined:
+            print(f"  Rd [{', '.join(f'{x:.4f}' for x in f.Rd)}]  Rs, n undetermined: {f.undetermined['reason']}")
+        else:
+            print(f"  Rd [{', '.join(f'{x:.4f}' for x in f.Rd)}]  Rs [{', '.join(f'{x:.4f}' for x in f.Rs)}]  "
+                  f"n {'matte' if r.name in [Path(m).stem for m in args.matte] else f'{f.n:.1f}'}")
         if res.compensated:
             print(f"  before compensation Rd [{', '.join(f'{x:.4f}' for x in r.initial.Rd)}]; modelled "
                   f"interreflection {', '.join(f'{100 * x:.2f}%' for x in r.mean_relative)} of the signal, remaining "
