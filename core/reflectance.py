@@ -90,6 +90,7 @@ from .errors import FitError
 from .imageio import write_png
 from .light_model import Light
 from .material import Material
+from .plausibility import plausibility
 from .progress import check, report, sub_progress
 from .scan import Scan
 from .separation import (CLASS_NAMES, DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE,
@@ -196,8 +197,18 @@ class ReflectanceFit:
         """False when the highlight did not determine Rs and n (see :attr:`undetermined`)."""
         return self.undetermined is None
 
+    def lit_incidence_deg(self) -> Optional[np.ndarray]:
+        """Angles of incidence alpha (degrees) of the pixels the fit used (None without a pixel table)."""
+        p = self.pixels
+        if p is None or p.cls is None:
+            return None
+        used = (np.asarray(p.cls) == DIFFUSE) | (np.asarray(p.cls) == HIGHLIGHT)
+        return np.degrees(np.arccos(np.clip(np.asarray(p.cos_alpha, float)[used], -1.0, 1.0)))
+
     def to_dict(self) -> dict:
         d = self._to_dict()
+        d["plausibility"] = plausibility(self.Rd, self.Rs, self.n, self.lit_incidence_deg(),
+                                         determined=self.undetermined is None and self.settings.highlight)
         if self.undetermined is not None:
             d["undetermined"] = dict(self.undetermined)
             d["uncertainty"]["Rs"] = None
@@ -210,7 +221,7 @@ class ReflectanceFit:
             "uncertainty": {"Rd": np.asarray(self.Rd_sigma).tolist(), "Rs": np.asarray(self.Rs_sigma).tolist(),
                             "n": float(self.n_sigma)},
             "counts": dict(self.counts),
-            "residuals": {k: np.asarray(v).tolist() for k, v in self.residuals.items()},
+            "residuals": {k: (v if isinstance(v, dict) else np.asarray(v).tolist()) for k, v in self.residuals.items()},
             "settings": self.settings.to_dict(),
             "r_range_mm": np.asarray(self.r_range_mm).tolist() if self.r_range_mm is not None else None,
             "scan_id": self.scan_id,
@@ -261,6 +272,119 @@ def paper_highlight(s: np.ndarray, cos_beta: np.ndarray):
     n = float(fine[int(np.argmin(obj_f))])
     rs = np.mean(s / (cb ** n)[:, None], axis=0)
     return n, rs
+
+
+#: Bins of the paper's estimator: each bin's mean s is known to this relative standard error (at least) ...
+PAPER_BIN_RELATIVE_ERROR = 0.02
+#: ... and spans at least this much beta (the angular error of the estimated normals blurs narrower bins).
+PAPER_BIN_MIN_WIDTH_DEG = 0.5
+#: The paper's n is called unstable when two halves of the highlight pixels give n this far apart (relative).
+PAPER_N_UNSTABLE = 0.10
+
+
+def paper_bins(beta_deg: np.ndarray, s: np.ndarray, s_sigma: np.ndarray) -> np.ndarray:
+    """Bin index of each highlight pixel for the paper's estimator (-1: not used).
+
+    The pixels, sorted by beta, are gathered from beta = 0 outward into bins
+    that close once the bin's mean highlight (s summed over the channels) is
+    known to ``PAPER_BIN_RELATIVE_ERROR`` (2 %) and the bin spans at least
+    ``PAPER_BIN_MIN_WIDTH_DEG``; the bins stop where the highlight sinks into
+    the noise (a bin that cannot reach that precision, or whose mean is below
+    3 standard errors).  The width therefore follows the data: narrow where
+    the highlight is bright and pixels are many, wide in its tail.
+    """
+    order = np.argsort(beta_deg, kind="stable")
+    g = s.sum(axis=1)[order]
+    var = (s_sigma ** 2).sum(axis=1)[order]
+    b = beta_deg[order]
+    out = np.full(beta_deg.size, -1, dtype=np.int64)
+    k, start, acc, acc_var = 0, 0, 0.0, 0.0
+    for i in range(g.size):
+        acc += g[i]
+        acc_var += var[i]
+        m = i - start + 1
+        mean, se = acc / m, np.sqrt(acc_var) / m
+        if mean > 0 and se <= PAPER_BIN_RELATIVE_ERROR * mean and b[i] - b[start] >= PAPER_BIN_MIN_WIDTH_DEG:
+            out[order[start:i + 1]] = k
+            k += 1
+            start, acc, acc_var = i + 1, 0.0, 0.0
+    # the remainder (the faint tail) forms a last bin only if it holds a highlight above the noise
+    m = g.size - start
+    if m > 0 and acc > 3.0 * np.sqrt(acc_var):
+        out[order[start:]] = k
+    return out
+
+
+def _paper_binned_objective(n_values, s_bin, cb_pixels, bin_of, nb):
+    """Eq. (5) on bin means, summed over channels: sum_i |p_i - <cos^n b>_{i+1} / <cos^n b>_i| per n."""
+    total = np.zeros(len(n_values))
+    lc = np.log(np.clip(cb_pixels, 1e-12, 1.0))
+    counts = np.bincount(bin_of, minlength=nb).astype(float)
+    for j, n in enumerate(n_values):
+        f = np.bincount(bin_of, weights=np.exp(n * lc), minlength=nb) / counts
+        ratio = f[1:] / np.maximum(f[:-1], 1e-300)
+        for ch in range(s_bin.shape[1]):
+            s0, s1 = s_bin[:-1, ch], s_bin[1:, ch]
+            ok = (s0 > 0) & (s1 > 0)
+            total[j] += np.abs(s1[ok] / s0[ok] - ratio[ok]).sum()
+    return total
+
+
+def _paper_binned_n(s, cb, bin_of, nb):
+    counts = np.bincount(bin_of, minlength=nb).astype(float)
+    s_bin = np.stack([np.bincount(bin_of, weights=s[:, c], minlength=nb) for c in range(3)], 1) / counts[:, None]
+    grid = np.geomspace(*N_RANGE, 160)
+    obj = _paper_binned_objective(grid, s_bin, cb, bin_of, nb)
+    j = int(np.argmin(obj))
+    fine = np.linspace(grid[max(j - 1, 0)], grid[min(j + 1, grid.size - 1)], 81)
+    n = float(fine[int(np.argmin(_paper_binned_objective(fine, s_bin, cb, bin_of, nb)))])
+    return n, s_bin, counts
+
+
+def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndarray, seed: int = 0):
+    """Eqs. (4)-(6) on beta-binned means of s = I_s / L (see :func:`paper_bins`).
+
+    Eq. (4): p_i = s_{i+1} / s_i between neighbouring bins (bin means, sorted
+    by beta); eq. (5): n minimises sum_i |p_i - <cos^n beta>_{i+1} /
+    <cos^n beta>_i| over n in [1, 2000] (each bin's mean of cos^n beta, not
+    cos^n of its mean beta, which a bin of finite width would bias); eq. (6):
+    Rs = mean over the bins of s_bin / <cos^n beta>_bin.  On dense data the
+    per-pixel ratios of eq. (4) compare neighbours of nearly equal beta and are
+    noise; bin means restore the fall-off the paper meant them to measure.
+
+    Returns (n, Rs, info) with info: ``bins``, ``pixels_binned``,
+    ``bin_width_deg`` [min, median, max], ``n_split_half`` (n from two random
+    halves of the pixels), ``n_unstable`` (True when those differ by more than
+    ``PAPER_N_UNSTABLE`` or n is at the end of its range) and ``rule`` (text).
+    """
+    beta = np.degrees(np.arccos(np.clip(cos_beta, -1, 1)))
+    bin_of = paper_bins(beta, s, s_sigma)
+    use = bin_of >= 0
+    nb = int(bin_of.max()) + 1 if use.any() else 0
+    info = {"rule": (f"bins from beta = 0 outward, each closed once its mean highlight is known to "
+                     f"{100 * PAPER_BIN_RELATIVE_ERROR:g} % and it spans >= {PAPER_BIN_MIN_WIDTH_DEG:g} deg"),
+            "bins": nb, "pixels_binned": int(use.sum())}
+    if nb < 3:
+        info.update(n_unstable=True, bin_width_deg=[], n_split_half=[])
+        return float("nan"), np.full(3, np.nan), info
+    n, s_bin, counts = _paper_binned_n(s[use], cos_beta[use], bin_of[use], nb)
+    f = np.bincount(bin_of[use], weights=np.clip(cos_beta[use], 0, 1) ** n, minlength=nb) / counts
+    rs = np.mean(s_bin / np.maximum(f, 1e-300)[:, None], axis=0)
+    widths = np.array([np.ptp(beta[bin_of == k]) for k in range(nb)])
+    # stability: the same estimator on two random halves of the highlight pixels
+    rng = np.random.default_rng(seed)
+    half = rng.random(s.shape[0]) < 0.5
+    ns = []
+    for part in (half, ~half):
+        b2 = paper_bins(beta[part], s[part], s_sigma[part])
+        u2 = b2 >= 0
+        nb2 = int(b2.max()) + 1 if u2.any() else 0
+        ns.append(_paper_binned_n(s[part][u2], cos_beta[part][u2], b2[u2], nb2)[0] if nb2 >= 3 else float("nan"))
+    spread = abs(ns[0] - ns[1]) / n if np.all(np.isfinite(ns)) else np.inf
+    at_bound = n <= 1.02 * N_RANGE[0] or n >= 0.98 * N_RANGE[1]
+    info.update(bin_width_deg=[float(widths.min()), float(np.median(widths)), float(widths.max())],
+                n_split_half=[float(x) for x in ns], n_unstable=bool(at_bound or not spread <= PAPER_N_UNSTABLE))
+    return n, rs, info
 
 
 def _profiles(logn: np.ndarray, cl: np.ndarray, A: np.ndarray, B: np.ndarray, c0: np.ndarray):
@@ -490,6 +614,7 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
     diff0 = diff_all.copy()
     cls0 = cls.copy()
     lobe_tail = np.zeros((prep.size, 3))
+    paper_info = None
     rounds = 6 if st.estimator == "default" and lobe else 1
     prev = None
     for rnd in range(rounds):
@@ -567,14 +692,25 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
                 "that the highlight is not clipped, or include more of the highlight in the region")
         check(cancel)
         if st.estimator == "paper":
-            n, rs = paper_highlight(s, cbh)
+            s_sig = np.broadcast_to(np.maximum(sigma, prep.noise_floor) / Lh, s.shape)
+            n, rs, paper_info = paper_highlight_binned(s, cbh, s_sig)
+            if not np.isfinite(n):
+                raise LobeUndetermined(
+                    f"the paper's estimator finds fewer than 3 beta bins with a highlight above the noise "
+                    f"({paper_info['pixels_binned']} of {int(hl.sum())} highlight pixels binned): n and Rs "
+                    "cannot be fitted; include more of the highlight in the region")
             f = np.clip(cbh, 0, 1) ** n
             resid = s - rs * f[:, None]
-            # statistical spread of eq. (6)'s terms; n has no error model in the paper
-            terms = s / np.maximum(f, 1e-300)[:, None]
-            rs_sigma = (terms.std(axis=0, ddof=1) / np.sqrt(max(terms.shape[0], 1)) if terms.shape[0] > 1
-                        else np.full(3, np.nan))
-            n_sigma = float("nan")
+            # n has no error model in the paper: its split-half spread stands for it; Rs's from the bins' spread
+            bin_of = paper_bins(np.degrees(np.arccos(np.clip(cbh, -1, 1))), s, s_sig)
+            terms = []
+            for k in range(paper_info["bins"]):
+                m = bin_of == k
+                terms.append(s[m].mean(axis=0) / max(float(f[m].mean()), 1e-300))
+            terms = np.array(terms)
+            rs_sigma = terms.std(axis=0, ddof=1) / np.sqrt(terms.shape[0])
+            ns = paper_info.get("n_split_half") or []
+            n_sigma = float(abs(ns[0] - ns[1]) / 2) if len(ns) == 2 and np.all(np.isfinite(ns)) else float("nan")
             hl_rms = np.sqrt(np.mean(resid ** 2, axis=0))
             break
         # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
@@ -628,6 +764,8 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
     residuals = {"cosine_fit_rms": cos_rms, "cosine_fit_rms_relative": cos_rms / np.maximum(np.abs(rd), 1e-300),
                  "highlight_fit_rms": hl_rms, "noise_sigma": sigma, "lobe_share_at_beta_t": tail_share,
                  "n_at_search_bound": bool(n <= 1.02 * N_RANGE[0] or n >= 0.98 * N_RANGE[1])}
+    if paper_info is not None:
+        residuals["paper_bins"] = paper_info
     return ReflectanceFit(rd, rs, float(n), rd_sigma, np.asarray(rs_sigma), float(n_sigma), counts, residuals, st,
                           cmap, pixels, np.array([prep.r_mm[used].min(), prep.r_mm[used].max()]), prep.scan_id,
                           None)

@@ -599,12 +599,15 @@ def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings) -> Ref
         class_map = z["class_map"]
     rr = doc.get("r_range_mm")
     lp = doc.get("light_position_mm")
-    return ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
-                          np.asarray(unc.get("Rd", [np.nan] * 3), float), np.asarray(unc.get("Rs", [np.nan] * 3), float),
-                          float(unc.get("n", np.nan) if unc.get("n") is not None else np.nan),
-                          dict(doc.get("counts", {})), dict(doc.get("residuals", {})), settings, class_map, pixels,
-                          np.asarray(rr, float) if rr is not None else None, str(doc.get("scan_id", "")),
-                          np.asarray(lp, float) if lp is not None else None)
+    fit = ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
+                         np.asarray(unc.get("Rd") or [np.nan] * 3, float),
+                         np.asarray(unc.get("Rs") or [np.nan] * 3, float),   # None: undetermined
+                         float(unc.get("n", np.nan) if unc.get("n") is not None else np.nan),
+                         dict(doc.get("counts", {})), dict(doc.get("residuals", {})), settings, class_map, pixels,
+                         np.asarray(rr, float) if rr is not None else None, str(doc.get("scan_id", "")),
+                         np.asarray(lp, float) if lp is not None else None)
+    fit.undetermined = doc.get("undetermined")
+    return fit
 
 
 def _npz_bytes(arrays: dict) -> bytes:

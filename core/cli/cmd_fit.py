@@ -22,6 +22,7 @@ from ..errors import FitError
 from ..imageio import read_mask
 from ..light_model import load_light
 from ..material import load_material
+from ..plausibility import REFERENCE_NOTE
 from ..reflectance import FitSettings, class_map_path, fit_reflectance, save_fit
 from ..scan_io import load_scan
 from .terminal import TerminalProgress
@@ -104,6 +105,15 @@ def run(args: argparse.Namespace) -> int:
         n_unc = f" ±{fit.n_sigma:.1f}" if fit.n_sigma == fit.n_sigma else ""
         print(f"n = {fit.n:.1f}{n_unc}   ({setup})")
     print(f"cosine-fit RMS {', '.join(f'{100 * x:.2f}%' for x in fit.residuals['cosine_fit_rms_relative'])} of Rd")
+    pl = fit.to_dict()["plausibility"]
+    print(f"reference: {pl['reference']}")
+    if fit.residuals.get("paper_bins", {}).get("n_unstable"):
+        pb = fit.residuals["paper_bins"]
+        print(f"warning: the paper's n is unstable: two halves of the highlight pixels give n = "
+              f"{', '.join(f'{x:.0f}' for x in pb.get('n_split_half', []))} ({pb['bins']} beta bins); prefer the "
+              "default estimator's n")
+    for w in pl["warnings"]:
+        print(f"warning: {w}")
     share = fit.residuals.get("lobe_share_at_beta_t")
     if share is not None and np.all(np.isfinite(share)) and np.max(share) > 0.05:
         # The paper's separation assumes no highlight beyond beta_t; the default
@@ -141,6 +151,8 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
     save_materials(res, args.output)
     for r in res.regions:
         f, c = r.fit, r.fit.counts
+        for w in f.to_dict()["plausibility"]["warnings"]:
+            print(f"warning: {r.name}: {w}")
         print(f"{r.name}: region {c['region']} px, {c['diffuse_used']} diffuse and {c['highlight_used']} highlight used, "
               f"{c['interreflection']} interreflection (before compensation {r.initial.counts['interreflection']})")
         if r.name not in [Path(m).stem for m in args.matte] and not f.lobe_determined:
@@ -162,5 +174,6 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
         if not res.converged:
             print(f"note: not converged within {args.max_iterations} iterations (tolerance {args.tolerance:g}); the "
                   "last materials are written. Raise --max-iterations or --samples")
+    print(f"reference: {REFERENCE_NOTE}")
     print(f"wrote {args.output}")
     return 0

@@ -13,6 +13,9 @@ Files written by :func:`write_report` into a folder::
      "software": {"name": "ReflectLab", "version": "0.1.0"},
      "material": {"name", "Rd", "Rs", "n"},
      "uncertainty": {"Rd", "Rs", "n"},           # 1 sigma, from the fit
+     "reference": "Rd and Rs are relative to the white plate ...",
+     "plausibility": {...the material's energy check, see core/plausibility.py...},
+     "undetermined": {...} | null,               # Rs, n not determined by the highlight (and why)
      "estimator": "default" | "paper",
      "thresholds": {"beta_threshold_deg", "tolerance_sigma", "min_cos_alpha", "min_cos_view",
                     "interreflection_detection", "scales_px"},
@@ -48,6 +51,7 @@ from ..errors import FormatError
 from ..imageio import write_png
 from ..jsonio import atomic_write_bytes, atomic_write_json
 from ..material import Material
+from ..plausibility import REFERENCE_NOTE
 from ..separation import CLASS_NAMES, DIFFUSE, HIGHLIGHT, INTERREFLECTION, SATURATED
 
 PathLike = Union[str, os.PathLike]
@@ -198,7 +202,8 @@ def cosine_plot(pixels, material: Material) -> Plot:
             if sel.any():
                 plot.series.append(Series(pixels.cos_alpha[sel], pixels.I_over_L[sel, k], col, "points",
                                           f"{ch} {CLASS_MARKERS[code]} ({int(sel.sum())})" if k == 0 else "", hollow))
-        plot.series.append(Series(grid, material.Rd[k] * grid, col, "line", f"{ch}: Rd = {material.Rd[k]:.4g}"))
+        plot.series.append(Series(grid, material.Rd[k] * grid, col, "line",
+                                  f"{ch}: Rd = {material.Rd[k]:.4g} (rel. to plate)"))
     return plot
 
 
@@ -249,6 +254,9 @@ def report_dict(material: Material, class_map: Optional[np.ndarray] = None, scan
         "material": {"name": material.name, "Rd": material.Rd.tolist(), "Rs": material.Rs.tolist(),
                      "n": float(material.n)},
         "uncertainty": doc.get("uncertainty"),
+        "reference": REFERENCE_NOTE,
+        "plausibility": doc.get("plausibility"),
+        "undetermined": doc.get("undetermined"),
         "estimator": settings.get("estimator"),
         "thresholds": {k: settings.get(k) for k in ("beta_threshold_deg", "tolerance_sigma", "min_cos_alpha",
                                                     "min_cos_view", "interreflection_detection", "scales_px")},
