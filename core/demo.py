@@ -93,7 +93,7 @@ class DemoReport:
         """The report as JSON-able data (written to ``demo_report.json``)."""
         def fit_doc(f: ReflectanceFit) -> dict:
             d = f.to_dict()
-            return {k: d[k] for k in ("Rd", "Rs", "n", "uncertainty", "counts")}
+            return {k: d[k] for k in ("Rd", "Rs", "n", "uncertainty", "counts", "undetermined") if k in d}
 
         return {
             "format": "reflectlab.demo-report", "version": 1,
@@ -271,11 +271,19 @@ def format_report(rep: DemoReport) -> str:
     add("")
     add("White cylinder (region of uniform reflectance), paper's scene with interreflection (3 bounces)")
     add(f"  {'':28s} {'Rd':24s} {'Rd error':24s} {'Rs':24s} {'n':>7s}")
+    notes = []
     for label, f in rep.fits.items():
-        add(f"  {label:28s} {_rgb(f.Rd):24s} {_pct(f.Rd, t['Rd']):24s} {_rgb(f.Rs):24s} {f.n:7.1f}")
+        if f.undetermined is not None:
+            add(f"  {label:28s} {_rgb(f.Rd):24s} {_pct(f.Rd, t['Rd']):24s} {'Rs, n undetermined (*)':>32s}")
+            notes.append(f"  (*) {label}: {f.undetermined['reason']}")
+            continue
+        unstable = (f.residuals.get("paper_bins") or {}).get("n_unstable")
+        add(f"  {label:28s} {_rgb(f.Rd):24s} {_pct(f.Rd, t['Rd']):24s} {_rgb(f.Rs):24s} {f.n:7.1f}"
+            + ("  (n unstable)" if unstable else ""))
     add(f"  {'measured alone':28s} {_rgb(rep.alone.Rd):24s} {_pct(rep.alone.Rd, t['Rd']):24s} "
         f"{_rgb(rep.alone.Rs):24s} {rep.alone.n:7.1f}")
     add(f"  {'truth':28s} {_rgb(t['Rd']):24s} {'':24s} {_rgb(t['Rs']):24s} {float(t['n']):7.1f}")
+    lines.extend(notes)
     add("  paper's table (real lamp): Rd without detection [0.852, 0.902, 0.936], with [0.809, 0.844, 0.884],")
     add("  alone [0.813, 0.841, 0.881]; Rs [0.084, 0.192, 0.112], n 103")
     c = rep.fits["default, detection"].counts

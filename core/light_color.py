@@ -23,7 +23,9 @@ Steps, per scan
    I / cos(alpha) that rises toward beta = 0 above a smooth L(r); only when a
    lobe is detected (more than ``LOBE_T_THRESHOLD`` = 6 standard errors and
    more than 0.1 % of the signal at its peak) are the pixels where it holds
-   more than 0.05 % of the signal excluded.  A matte plate is used whole at
+   more than 0.5 % of the signal excluded, and the fitted lobe divided out of
+   the others (a correction below 0.5 %, so an error of a fifth in it costs
+   under 0.1 % of L).  A matte plate is used whole at
    any orientation (also facing the digitizer with the lamp beside it, beta <
    20 degrees everywhere); the decision and its reason are recorded per scan
    (``counts.per_scan[i].lobe``).  With ``beta_t_deg`` given, the paper's
@@ -234,8 +236,11 @@ def fit_plane(points_mm: np.ndarray, viewpoint_mm, tolerance_mm: Optional[float]
 #: a grid, so the threshold is above the usual 3 to keep the false-detection rate of a matte plate low) ...
 LOBE_T_THRESHOLD = 6.0
 #: ... and its peak share of the diffuse signal exceeds this (a smaller lobe changes L less than the 0.2 %
-#: floor); pixels where the detected lobe holds more than half this share are excluded.
+#: floor).
 LOBE_SHARE_THRESHOLD = 1e-3
+#: Where a detected lobe holds more than this share of the signal the pixels are excluded; below it the
+#: fitted lobe is divided out (a 20 % error of that small correction is under 0.1 % of L).
+LOBE_EXCLUDE_SHARE = 5e-3
 _LOBE_N_GRID = np.geomspace(2.0, 5000.0, 48)
 
 
@@ -376,8 +381,10 @@ def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, be
         test = on & ~grazing & ~sat
         lobe = detect_plate_lobe(geo.r_mm[test], geo.cos_alpha[test], geo.cos_beta[test], intensity_all[test])
         highlight = np.zeros_like(on)
+        lobe_factor = np.ones(on.shape)
         if lobe.detected:
-            highlight[np.nonzero(test)[0][lobe.share > 0.5 * LOBE_SHARE_THRESHOLD]] = True
+            highlight[np.nonzero(test)[0][lobe.share > LOBE_EXCLUDE_SHARE]] = True
+            lobe_factor[np.nonzero(test)[0]] = 1.0 + lobe.share
             # saturated pixels near the highlight are highlight too (they are counted as such)
             cb_edge = float(np.min(geo.cos_beta[highlight])) if highlight.any() else 1.0
             highlight |= on & ~grazing & sat & (geo.cos_beta >= cb_edge)
@@ -385,9 +392,10 @@ def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, be
         if lobe.detected and highlight.any():
             lobe_doc["excluded_beta_max_deg"] = float(np.degrees(np.arccos(np.clip(
                 np.min(geo.cos_beta[highlight]), -1, 1))))
-        lobe_doc["decision"] = ("excluded where the lobe holds > 0.05 % of the signal" if lobe.detected
-                                else "no exclusion by beta")
+        lobe_doc["decision"] = (f"excluded where the lobe holds > {100 * LOBE_EXCLUDE_SHARE:g} % of the signal, "
+                                "the fitted lobe divided out of the rest" if lobe.detected else "no exclusion by beta")
     else:
+        lobe_factor = np.ones(on.shape)
         cos_t = np.cos(np.radians(beta_t_deg))
         highlight = on & ~grazing & (geo.cos_beta >= cos_t)
         lobe_doc = {"detected": None, "decision": f"excluded beta <= {beta_t_deg:g} deg (threshold given)",
@@ -416,7 +424,7 @@ def _scan_pixels(scan: Scan, region: Optional[np.ndarray], light: np.ndarray, be
             f"plate scan {index + 1} has no usable plate pixels ({counts['region']} in the region: "
             f"{counts['highlight']} highlight, {counts['saturated']} saturated, {counts['grazing']} grazing, "
             f"{counts['off_plane']} off the plate plane; {lobe_doc['reason']}): {remedy}")
-    intensity = intensity_all[use]
+    intensity = intensity_all[use] / lobe_factor[use][:, None]
     step = 1.0 / (scan.max_code * float(scan.meta.exposure))
     counts.update(plane_normal=plane.normal.tolist(), plane_rms_mm=plane.rms_mm)
     return geo.r_mm[use], geo.cos_alpha[use], intensity, counts, step

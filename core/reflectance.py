@@ -282,7 +282,7 @@ PAPER_BIN_MIN_WIDTH_DEG = 0.5
 PAPER_N_UNSTABLE = 0.10
 
 
-def paper_bins(beta_deg: np.ndarray, s: np.ndarray, s_sigma: np.ndarray) -> np.ndarray:
+def paper_bins(beta_deg: np.ndarray, s: np.ndarray, s_sigma: np.ndarray, floor: float = 0.0) -> np.ndarray:
     """Bin index of each highlight pixel for the paper's estimator (-1: not used).
 
     The pixels, sorted by beta, are gathered from beta = 0 outward into bins
@@ -290,8 +290,12 @@ def paper_bins(beta_deg: np.ndarray, s: np.ndarray, s_sigma: np.ndarray) -> np.n
     known to ``PAPER_BIN_RELATIVE_ERROR`` (2 %) and the bin spans at least
     ``PAPER_BIN_MIN_WIDTH_DEG``; the bins stop where the highlight sinks into
     the noise (a bin that cannot reach that precision, or whose mean is below
-    3 standard errors).  The width therefore follows the data: narrow where
-    the highlight is bright and pixels are many, wide in its tail.
+    3 standard errors) or below ``floor`` (s summed over the channels: the
+    level at which the diffuse part that eq. (3) subtracts is uncertain, see
+    :func:`paper_highlight_floor`), where the ratio of neighbours would measure
+    that error rather than the lobe's fall-off.  The width therefore follows
+    the data: narrow where the highlight is bright and pixels are many, wide in
+    its tail.
     """
     order = np.argsort(beta_deg, kind="stable")
     g = s.sum(axis=1)[order]
@@ -312,7 +316,28 @@ def paper_bins(beta_deg: np.ndarray, s: np.ndarray, s_sigma: np.ndarray) -> np.n
     m = g.size - start
     if m > 0 and acc > 3.0 * np.sqrt(acc_var):
         out[order[start:]] = k
+    if floor > 0 and out.max() >= 0:
+        # keep the bins from beta = 0 out to the first one whose highlight is below the floor
+        means = np.array([s[out == j].sum(axis=1).mean() for j in range(int(out.max()) + 1)])
+        below = np.nonzero(means < floor)[0]
+        if below.size:
+            out[out >= below[0]] = -1
     return out
+
+
+def paper_highlight_floor(I_over_L_excess_flagged: np.ndarray, cosine_fit_rms: np.ndarray) -> float:
+    """The highlight level (s summed over the channels) below which eq. (3)'s subtraction is unsure.
+
+    The larger of three times the cosine fit's residual RMS (the diffuse
+    model's scatter on the pixels it was fitted to) and the median excess of
+    the pixels flagged as interreflection (the interreflected light present in
+    the region, which detection cannot flag on highlight pixels, where it adds
+    to I_s).
+    """
+    rms = 3.0 * float(np.sum(cosine_fit_rms))
+    ex = np.asarray(I_over_L_excess_flagged, float)
+    flagged = float(np.median(ex.sum(axis=1))) if ex.size else 0.0
+    return max(rms, flagged, 0.0)
 
 
 def _paper_binned_objective(n_values, s_bin, cb_pixels, bin_of, nb):
@@ -341,7 +366,8 @@ def _paper_binned_n(s, cb, bin_of, nb):
     return n, s_bin, counts
 
 
-def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndarray, seed: int = 0):
+def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndarray, seed: int = 0,
+                           floor: float = 0.0):
     """Eqs. (4)-(6) on beta-binned means of s = I_s / L (see :func:`paper_bins`).
 
     Eq. (4): p_i = s_{i+1} / s_i between neighbouring bins (bin means, sorted
@@ -358,12 +384,14 @@ def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndar
     ``PAPER_N_UNSTABLE`` or n is at the end of its range) and ``rule`` (text).
     """
     beta = np.degrees(np.arccos(np.clip(cos_beta, -1, 1)))
-    bin_of = paper_bins(beta, s, s_sigma)
+    bin_of = paper_bins(beta, s, s_sigma, floor)
     use = bin_of >= 0
     nb = int(bin_of.max()) + 1 if use.any() else 0
     info = {"rule": (f"bins from beta = 0 outward, each closed once its mean highlight is known to "
-                     f"{100 * PAPER_BIN_RELATIVE_ERROR:g} % and it spans >= {PAPER_BIN_MIN_WIDTH_DEG:g} deg"),
-            "bins": nb, "pixels_binned": int(use.sum())}
+                     f"{100 * PAPER_BIN_RELATIVE_ERROR:g} % and it spans >= {PAPER_BIN_MIN_WIDTH_DEG:g} deg, out to "
+                     f"where the highlight falls below {floor:.4g} (I_s/L summed over channels: the level at which "
+                     "the subtracted diffuse part is uncertain)"),
+            "bins": nb, "pixels_binned": int(use.sum()), "highlight_floor": float(floor)}
     if nb < 3:
         info.update(n_unstable=True, bin_width_deg=[], n_split_half=[])
         return float("nan"), np.full(3, np.nan), info
@@ -376,7 +404,7 @@ def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndar
     half = rng.random(s.shape[0]) < 0.5
     ns = []
     for part in (half, ~half):
-        b2 = paper_bins(beta[part], s[part], s_sigma[part])
+        b2 = paper_bins(beta[part], s[part], s_sigma[part], floor)
         u2 = b2 >= 0
         nb2 = int(b2.max()) + 1 if u2.any() else 0
         ns.append(_paper_binned_n(s[part][u2], cos_beta[part][u2], b2[u2], nb2)[0] if nb2 >= 3 else float("nan"))
@@ -693,16 +721,23 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
         check(cancel)
         if st.estimator == "paper":
             s_sig = np.broadcast_to(np.maximum(sigma, prep.noise_floor) / Lh, s.shape)
-            n, rs, paper_info = paper_highlight_binned(s, cbh, s_sig)
+            y_k = I / L
+            cos_rms_k = np.sqrt(np.mean((y_k - rd * ca[:, None]) ** 2, axis=0))
+            excess = prep.intensity[flagged] / prep.L[flagged] - rd * prep.cos_alpha[flagged][:, None]
+            floor = paper_highlight_floor(excess, cos_rms_k)
+            n, rs, paper_info = paper_highlight_binned(s, cbh, s_sig, floor=floor)
             if not np.isfinite(n):
                 raise LobeUndetermined(
-                    f"the paper's estimator finds fewer than 3 beta bins with a highlight above the noise "
-                    f"({paper_info['pixels_binned']} of {int(hl.sum())} highlight pixels binned): n and Rs "
-                    "cannot be fitted; include more of the highlight in the region")
+                    f"the paper's estimator finds fewer than 3 beta bins whose highlight stands above the noise and "
+                    f"above {floor:.3g} (I_s/L summed over channels), the level at which the diffuse part eq. (3) "
+                    f"subtracts is uncertain (3x the cosine fit's RMS, or the interreflection detection flagged); "
+                    f"{paper_info['pixels_binned']} of {int(hl.sum())} highlight pixels binned: n and Rs cannot be "
+                    "read from the fall-off; turn interreflection detection on, include more of the highlight, or "
+                    "use the default estimator")
             f = np.clip(cbh, 0, 1) ** n
             resid = s - rs * f[:, None]
             # n has no error model in the paper: its split-half spread stands for it; Rs's from the bins' spread
-            bin_of = paper_bins(np.degrees(np.arccos(np.clip(cbh, -1, 1))), s, s_sig)
+            bin_of = paper_bins(np.degrees(np.arccos(np.clip(cbh, -1, 1))), s, s_sig, floor)
             terms = []
             for k in range(paper_info["bins"]):
                 m = bin_of == k

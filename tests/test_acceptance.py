@@ -49,10 +49,15 @@ def test_n_and_rs_of_the_default_estimator(demo):
     t = demo.truth_material
     assert abs(fit.n / t["n"] - 1) < 0.10
     assert np.all(np.abs(fit.Rs / np.asarray(t["Rs"]) - 1) < 0.05)
-    # the default estimator beats the paper's eqs. (4)-(6) on the same data
+    # the paper's eqs. (4)-(6), applied to beta-binned means, read n within 10 % and Rs within 20 % (issue 12;
+    # measured: n 101.8, Rs [0.084, 0.191, 0.112]); without detection the interreflection leaves the subtracted
+    # diffuse part too uncertain, and Rs, n are reported undetermined instead of a number
     paper = demo.fits["paper, detection"]
-    assert abs(fit.n - t["n"]) < abs(paper.n - t["n"])
-    assert np.abs(fit.Rs - t["Rs"]).max() < np.abs(paper.Rs - t["Rs"]).max()
+    assert abs(paper.n / t["n"] - 1) < 0.10 and not paper.residuals["paper_bins"]["n_unstable"]
+    assert np.all(np.abs(paper.Rs / np.asarray(t["Rs"]) - 1) < 0.20)
+    nodet = demo.fits["paper, no detection"]
+    assert nodet.undetermined is not None or (abs(nodet.n / t["n"] - 1) < 0.10
+                                              and np.all(np.abs(nodet.Rs / np.asarray(t["Rs"]) - 1) < 0.20))
 
 
 def test_without_interreflection_detection_flags_under_2_percent(demo):
