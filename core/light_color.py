@@ -241,7 +241,11 @@ LOBE_SHARE_THRESHOLD = 1e-3
 #: Where a detected lobe holds more than this share of the signal the pixels are excluded; below it the
 #: fitted lobe is divided out (a 20 % error of that small correction is under 0.1 % of L).
 LOBE_EXCLUDE_SHARE = 5e-3
-_LOBE_N_GRID = np.geomspace(2.0, 5000.0, 48)
+#: Lobes broader than cos^10 (half width above 21 degrees) are not tested for: across one plate they look like
+#: the geometry's own errors (a 1 mm error of P changes cos(alpha) by about 0.5 % over a plate 250 mm from the
+#: lamp, which a cos^3 "lobe" fits at 19 standard errors on the virtual lab); a plate that broad is a
+#: non-Lambertian diffuser, which the calibration assumes it is not.
+_LOBE_N_GRID = np.geomspace(10.0, 5000.0, 40)
 
 
 @dataclass
@@ -280,7 +284,7 @@ def detect_plate_lobe(r_mm: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.ndar
 
     Within one scan the diffuse plate gives ``I / cos alpha = L(r)``, smooth in
     r; a lobe adds ``L(r) rho cos^n(beta) / cos alpha``.  For each n of a grid
-    (2-5000), ``ln(I / cos alpha)`` is fitted by weighted least squares with a
+    (10-5000), ``ln(I / cos alpha)`` is fitted by weighted least squares with a
     cubic in r (any L(r)) plus ``rho cos^n(beta) / cos alpha`` (weights I^2:
     sensor noise constant in I); the residual scatter gives the standard error
     of rho.  The lobe is detected when, at the best n, rho exceeds
