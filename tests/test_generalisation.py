@@ -394,13 +394,16 @@ def test_whole_chain_with_estimated_light(tmp_path):
 
 
 # ----------------------------------------------------------------------------- out of reach: clear refusals
-def test_fit_refuses_a_highlight_too_small_for_n(tmp_path, capsys):
+def test_fit_of_a_highlight_too_small_for_n_reports_rs_n_undetermined(tmp_path, capsys):
+    # issue 12: not refused; Rd is measured and Rs, n are reported undetermined with the reason
     case = replace(FIT_CASE, D=1000, size=(320, 240), intensity_noise=0.01)
     light = truth_light(case, tmp_path / "truth.json")
     mat = Material((0.5, 0.5, 0.5), (0.05, 0.05, 0.05), 1500.0)
     doc, text, _ = run_fit(case, tmp_path, light, mat, 10, capsys=capsys)
-    assert doc is None
-    assert "reflectlab: error:" in text and "does not determine the sharpness n and Rs" in text, text
+    assert doc is not None, text
+    assert "Rs, n: undetermined" in text and "does not determine the sharpness n and Rs" in text, text
+    assert "does not determine the sharpness n and Rs" in doc["undetermined"]["reason"]
+    assert np.all(np.abs(np.asarray(doc["Rd"]) / np.asarray(mat.Rd) - 1) < 0.01)
 
 
 def test_light_position_refuses_coplanar_axes_far_lamp(tmp_path, capsys):
@@ -411,7 +414,18 @@ def test_light_position_refuses_coplanar_axes_far_lamp(tmp_path, capsys):
     for i in range(3):
         write_mask_png(tmp_path / f"m{i}.png", labels == i + 1)
         specs += ["--cylinder", tmp_path / f"m{i}.png"]
-    code, text = cli(["light-position", folder, *specs, "-o", tmp_path / "l.json"], capsys)
+    code, text = cli(["light-position", folder, *specs, "--method", "paper", "-o", tmp_path / "l.json"], capsys)
     assert code == 2
     assert "nearly share the direction" in text and "spread the cylinders farther apart" in text, text
     assert not (tmp_path / "l.json").exists()
+    # issue 12: the default (streak) method falls back to the full streak model; it either locates the lamp
+    # within its stated uncertainty or refuses naming what to move
+    code, text = cli(["light-position", folder, *specs, "-o", tmp_path / "l.json"], capsys)
+    if code == 0:
+        doc = json.loads((tmp_path / "l.json").read_text())["light_position"]
+        assert doc["method"] == "streak-model", text
+        err = np.asarray(doc["position_mm"]) - case.frame(case.light)
+        print("coplanar far lamp: streak model error", err, "sigma", doc["position_uncertainty_mm"])
+        assert np.all(np.abs(err) < 4 * np.asarray(doc["position_uncertainty_mm"]) + 0.5), (err, doc)
+    else:
+        assert code == 2 and "even the full streak model" in text, text
