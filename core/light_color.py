@@ -305,29 +305,42 @@ def detect_plate_lobe(r_mm: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.ndar
     if r.size < 20:
         return PlateLobe(False, 0.0, float("nan"), 0.0, float(beta.min(initial=0)), float(beta.max(initial=0)),
                          f"too few pixels ({r.size}) to test for a lobe: none assumed", np.zeros(cos_beta.size))
+    # the test on at most 40 000 pixels (an even stride: deterministic); the share then on every pixel
+    full_cb, full_ca = cb, ca
+    if r.size > 40000:
+        pick = np.linspace(0, r.size - 1, 40000).astype(np.int64)
+        r, ca, cb, g = r[pick], ca[pick], cb[pick], g[pick]
     y = np.log(g / ca)
     span = max(float(np.ptp(r)), 1e-6)
     x = (r - r.mean()) / span
     w = g * g / np.mean(g * g)
     base = np.stack([np.ones_like(x), x, x * x, x ** 3], 1)
-    best = (-np.inf, float("nan"), 0.0, None)
+    # normal equations: the cubic's block is the same for every n, only the lobe's column changes
+    Bw = base * w[:, None]
+    BB, By, yy = base.T @ Bw, Bw.T @ y, float((w * y) @ y)
+    lcb, lca = np.log(np.maximum(cb, 1e-300)), np.log(ca)
+    best = (-np.inf, float("nan"), 0.0)
     for n in _LOBE_N_GRID:
-        f = cb ** n / ca
+        f = np.exp(n * lcb - lca)
         if np.ptp(f) < 1e-9:
             continue
-        A = np.column_stack([base, f])
-        sw = np.sqrt(w)
-        coef, *_ = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)
-        res = (y - A @ coef) * sw
-        s2 = float(res @ res) / max(r.size - A.shape[1], 1)
+        fw = f * w
+        N = np.empty((5, 5))
+        N[:4, :4] = BB
+        N[:4, 4] = N[4, :4] = base.T @ fw
+        N[4, 4] = float(f @ fw)
+        rhs = np.append(By, float(fw @ y))
         try:
-            var = np.linalg.inv((A * w[:, None]).T @ A)[-1, -1] * s2
+            Ninv = np.linalg.inv(N)
         except np.linalg.LinAlgError:
             continue
-        t = coef[-1] / np.sqrt(max(var, 1e-300))
-        if t > best[0]:
-            best = (float(t), float(n), float(coef[-1]), f)
-    t, n, rho, f = best
+        coef = Ninv @ rhs
+        s2 = max(yy - float(coef @ rhs), 0.0) / max(r.size - 5, 1)
+        t = coef[-1] / np.sqrt(max(Ninv[-1, -1] * s2, 1e-300))
+        if np.isfinite(t) and t > best[0]:
+            best = (float(t), float(n), float(coef[-1]))
+    t, n, rho = best
+    f = None if not np.isfinite(n) else np.exp(n * np.log(np.maximum(full_cb, 1e-300)) - np.log(full_ca))
     if f is None:
         return PlateLobe(False, 0.0, float("nan"), 0.0, float(beta.min()), float(beta.max()),
                          "the plate's beta does not vary enough to test for a lobe: none assumed",

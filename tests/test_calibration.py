@@ -412,10 +412,22 @@ def test_cli_two_cylinders(lab, capsys):
 def test_cli_parallel_cylinders(lab, capsys):
     root, _ = lab
     out = root / "x.json"
-    assert main(["calibrate", "--cylinders", str(root / "parallel"), *_plates(root), "-o", str(out)]) == 2
+    assert main(["calibrate", "--cylinders", str(root / "parallel"), *_plates(root), "--method", "paper",
+                 "-o", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "so that its axis is not parallel to cylinder" in err
+    assert "so that its axis is not parallel to cylinder" in err and "run without --method paper" in err
     assert not out.exists()
+    # issue 12: the default method measures the layout with the full streak model (the lamp of the analytic
+    # lab's parallel layout is not the virtual lab plates' lamp, so only the light position is checked here)
+    from reflectlab.core.light_position import estimate_light_position
+    from reflectlab.core.scan_io import load_scan
+    import test_light_position as tlp
+
+    lab_ = tlp.layout_a(axes=[(0, 1, 0), (0, 1, 0), (0.02, 1, 0)])
+    _, labels, _, _ = render(lab_)
+    res = estimate_light_position(load_scan(root / "parallel"), [labels == i for i in (1, 2, 3)])
+    assert res.method == "streak-model"
+    assert np.all(np.abs(res.position_mm - np.asarray(lab_.light)) < 4 * res.uncertainty_mm + 0.1)
 
 
 def test_cli_incomplete_coverage(lab, capsys):
