@@ -233,18 +233,24 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
     assert w.session.compensations[scan_name] is rec
     assert "cancelled: the previous fits are kept" in w.log_view.toPlainText()
 
-    # 5. a region that cannot be fitted: a clear message, nothing lost
+    # 5. a highlight asked of a plate that shows none: fitted, Rs and n reported undetermined with the reason
+    #    (issue 12: measured, not refused); then matte again, and the loop's record is that refit's
     w._select_region(ids[1])
     toggle(qtbot, w.fit_panel.highlight_check)           # ask for a highlight the plate does not have
     assert w.session.regions[ids[1]].settings.highlight
     click(qtbot, w.fit_panel.fit_button)                 # Fit region: compensates all regions of the scan
     wait_idle(qtbot, w)
-    log = w.log_view.toPlainText()
-    assert "compensation of corner-1 failed, the previous fits are kept" in log
-    assert f"region '{names[1]}'" in log and "no highlight" in log
-    assert "no highlight" in w.statusBar().currentMessage()
-    assert all(w.session.regions[rid].fit is comp[rid] for rid in ids)
+    f1 = w.session.regions[ids[1]].fit
+    assert f1.undetermined is not None and "no highlight" in f1.undetermined["reason"]
+    assert "Rs, n\tundetermined: the region shows no highlight" in w.fit_panel.results.toPlainText() or \
+        "undetermined: the region shows no highlight" in w.fit_panel.results.toPlainText()
+    assert "failed" not in w.log_view.toPlainText().split("cancelled: the previous fits are kept")[-1]
     toggle(qtbot, w.fit_panel.highlight_check)
+    click(qtbot, w.fit_panel.fit_button)
+    wait_idle(qtbot, w)
+    rec = w.session.compensations[scan_name]
+    loop = rec.summary["compensation"]
+    comp = {rid: w.session.regions[rid].fit for rid in ids}
     # a stated surroundings material without a file says what to do
     w.fit_panel.surroundings_combo.setCurrentText("stated")
     click(qtbot, w.fit_panel.fit_all_button)
