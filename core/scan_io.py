@@ -17,6 +17,7 @@ Arrays are read with ``allow_pickle=False``.
 from __future__ import annotations
 
 import io
+import math
 import os
 import shutil
 import tempfile
@@ -147,6 +148,51 @@ def manifest_of(scan: Scan, extra_files: Optional[list] = None) -> dict:
     }
 
 
+def validate_scan_metadata(fields: Mapping, max_code: int, source: str) -> ScanMeta:
+    """A :class:`ScanMeta` from raw metadata values, checked by the rules every scan source applies.
+
+    The scan loader and the digitizer driver (a device's scan payload) both
+    call this, so a scan the loader would refuse is refused where it enters,
+    not saved and then refused by every later command.
+
+    Parameters
+    ----------
+    fields : mapping
+        Keys of :class:`ScanMeta`; a missing key takes its default (the
+        saturation level: ``max_code``).
+    max_code : int
+        255 for an 8-bit image, 65535 for 16 bit.
+    source : str
+        What the values came from, for the messages.
+
+    Raises
+    ------
+    FormatError
+        Naming the source and the field: a saturation level that is not a
+        whole code in 1..max_code, an exposure that is not a finite positive
+        number, an unknown encoding, ``extra`` not an object.
+    """
+    saturation = fields.get("saturation_level", max_code)
+    if (isinstance(saturation, bool) or not isinstance(saturation, (int, float)) or not math.isfinite(saturation)
+            or saturation != int(saturation) or not (0 < saturation <= max_code)):
+        raise FormatError(f"{source}: saturation_level must be a code in 1..{max_code}, found {saturation!r}")
+    exposure = fields.get("exposure", 1.0)
+    if (isinstance(exposure, bool) or not isinstance(exposure, (int, float)) or not math.isfinite(exposure)
+            or not exposure > 0):
+        raise FormatError(f"{source}: exposure must be a finite positive number, found {exposure!r}")
+    encoding = fields.get("encoding", "linear")
+    if not isinstance(encoding, str):
+        raise FormatError(f"{source}: encoding must be text (linear, srgb or gamma:G), found {encoding!r}")
+    extra = fields.get("extra") or {}
+    if not isinstance(extra, dict):
+        raise FormatError(f"{source}: extra must be an object, found {type(extra).__name__}")
+    base = ScanMeta()
+    return ScanMeta(device=str(fields.get("device", base.device)), serial_number=str(fields.get("serial_number", "")),
+                    acquired_utc=str(fields.get("acquired_utc", base.acquired_utc)),
+                    encoding=parse_encoding(encoding), saturation_level=int(saturation), exposure=float(exposure),
+                    scan_id=str(fields.get("scan_id", "")) or base.scan_id, extra=extra)
+
+
 def load_scan(folder: PathLike) -> Scan:
     """Read a scan folder written by :func:`save_scan` (or by hand to the format).
 
@@ -189,23 +235,17 @@ def load_scan(folder: PathLike) -> Scan:
     if doc.get("width_px", points.shape[1]) != points.shape[1] or doc.get("height_px", points.shape[0]) != points.shape[0]:
         raise FormatError(f"{path}: width_px/height_px disagree with the point grid {points.shape[1]}x{points.shape[0]}")
     max_code = 255 if image.dtype == np.uint8 else 65535
-    saturation = image_spec.get("saturation_level", max_code)
-    if not isinstance(saturation, (int, float)) or not (0 < saturation <= max_code):
-        raise FormatError(f"{path}: saturation_level must be a code in 1..{max_code}, found {saturation!r}")
-    exposure = image_spec.get("exposure", 1.0)
-    if not isinstance(exposure, (int, float)) or not (exposure > 0):
-        raise FormatError(f"{path}: exposure must be a positive number, found {exposure!r}")
     device = doc.get("device") or {}
-    meta = ScanMeta(
-        device=str(device.get("model", "unknown")) if isinstance(device, dict) else "unknown",
-        serial_number=str(device.get("serial_number", "")) if isinstance(device, dict) else "",
-        acquired_utc=str(doc.get("acquired_utc", "")),
-        encoding=parse_encoding(image_spec.get("encoding", "linear")),
-        saturation_level=int(saturation),
-        exposure=float(exposure),
-        scan_id=str(doc.get("scan_id", "")) or folder.name,
-        extra=doc.get("extra") if isinstance(doc.get("extra"), dict) else {},
-    )
+    meta = validate_scan_metadata({
+        "device": str(device.get("model", "unknown")) if isinstance(device, dict) else "unknown",
+        "serial_number": str(device.get("serial_number", "")) if isinstance(device, dict) else "",
+        "acquired_utc": str(doc.get("acquired_utc", "")),
+        "encoding": image_spec.get("encoding", "linear"),
+        "saturation_level": image_spec.get("saturation_level", max_code),
+        "exposure": image_spec.get("exposure", 1.0),
+        "scan_id": str(doc.get("scan_id", "")) or folder.name,
+        "extra": doc.get("extra") if isinstance(doc.get("extra"), dict) else {},
+    }, max_code, str(path))
     return Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
 
 

@@ -11,12 +11,23 @@ thread running the driver).
 Every read has a deadline; every request is retried a bounded number of
 times (with the same request id, so a device that did answer only repeats
 its reply); long operations take ``progress`` and ``cancel``.  When the link
-goes away during a transfer (a read or write fails, or nothing arrives for
-``(retries + 1) * silence_s``), the state becomes ``DISCONNECTED`` at once;
-with ``reconnect_timeout_s > 0`` the driver keeps reopening the port, and
-once the device answers again the transfer resumes with only the byte
-ranges still missing.  The partial transfer is also kept when the caller
+goes away during a transfer (a read or write fails, or no new byte of the
+requested ranges arrives for ``stall_s``), the state becomes ``DISCONNECTED``
+at once; with ``reconnect_timeout_s > 0`` the driver keeps reopening the
+port, and once the device answers again the transfer resumes with only the
+byte ranges still missing.  The partial transfer is also kept when the caller
 gives up, so a later :meth:`DigitizerDriver.fetch_scan` resumes it.
+
+Nothing the device says is trusted (docs/security.md, "Devices"): its
+declared limits are clamped to sane maxima, a scan size above
+``max_scan_bytes`` is refused before anything is allocated, only bytes of
+the requested ranges count as progress (frames of other request ids, DATA
+outside its range or longer than asked are ignored), a transfer that brings
+less than ``min_rate_fraction`` of the line rate over ``rate_window_s``
+counts as stalled, reconnects are bounded (``max_reconnects``), the whole
+transfer has a deadline derived from its size and the line rate, the wait
+for a scan has one (``scan_timeout_s``), and the received scan's metadata
+must pass the scan loader's own checks.
 
 Example
 -------
@@ -39,9 +50,17 @@ from .messages import (SETTINGS_BY_NAME, Abort, AbortReply, Data, DeviceInfo, De
                        ErrorCode, ErrorReply, GetSettings, Identify, MessageError, Read, ReadDone, SetSettings,
                        SetSettingsReply, SettingsReply, StartScan, StartScanReply, Status, StatusReply,
                        decode_message, encode_message)
-from .payload import payload_to_scan
-from .protocol import PROTOCOL_VERSION, Frame, FrameDecoder
-from .transfer import DATA_OVERHEAD, BulkReceiver, TransferStats
+from ..errors import FormatError
+from .payload import MAGIC, payload_to_scan
+from .protocol import MAX_PAYLOAD, PROTOCOL_VERSION, Frame, FrameDecoder
+from .transfer import DATA_OVERHEAD, INITIAL_CHUNK, BulkReceiver, TransferStats
+
+#: Default largest scan payload accepted (a 14-Mpx scan; 46 min at 921600 baud).
+MAX_SCAN_BYTES = 256 << 20
+#: Most READs kept queued on the device, whatever it announces.
+MAX_QUEUE = 64
+#: Smallest DATA chunk a device may announce as its limit.
+MIN_CHUNK = 16
 
 #: The device status as STATUS reports it.
 DeviceStatus = StatusReply
@@ -91,12 +110,32 @@ class DigitizerDriver:
         How long a transfer keeps trying to reopen a vanished port (0: give up at once).
     opener : callable, optional
         ``opener(url) -> serial-like`` instead of :func:`serial.serial_for_url` (tests).
+    max_scan_bytes : int
+        Largest scan payload accepted; a device announcing more is refused
+        before any allocation.
+    stall_s : float, optional
+        A transfer bringing no new byte of the requested ranges for this long
+        counts as a lost link; default ``(retries + 1) * silence_s``.
+    rate_window_s, min_rate_fraction : float
+        Progress watchdog: each ``rate_window_s`` of a transfer must bring at
+        least ``min_rate_fraction`` of the line rate in new bytes (a trickle
+        that keeps the line busy is a stalled link).
+    max_reconnects : int
+        Reconnects one transfer may make before it gives up.
+    deadline_factor, deadline_margin_s : float
+        The transfer's deadline: ``deadline_margin_s + deadline_factor`` x the
+        line time of the scan's bytes (time spent reconnecting not counted).
+    scan_timeout_s : float
+        Longest wait for a scan to finish (``wait_for_scan``, ``acquire``).
     """
 
     def __init__(self, url: str, *, baudrate: int = 921600, timeout_s: float = 0.5, retries: int = 3,
                  listener: Optional[Listener] = None, chunk: Optional[int] = None, max_chunk: int = 2048,
                  window_bytes: int = 65536, silence_s: Optional[float] = None, reconnect_timeout_s: float = 10.0,
-                 opener: Optional[Callable[[str], object]] = None) -> None:
+                 opener: Optional[Callable[[str], object]] = None, max_scan_bytes: int = MAX_SCAN_BYTES,
+                 stall_s: Optional[float] = None, rate_window_s: float = 10.0, min_rate_fraction: float = 0.02,
+                 max_reconnects: int = 5, deadline_factor: float = 4.0, deadline_margin_s: float = 30.0,
+                 scan_timeout_s: float = 600.0) -> None:
         self.url = url
         self.baudrate = int(baudrate)
         self.timeout_s = float(timeout_s)
@@ -107,6 +146,15 @@ class DigitizerDriver:
         frame_s = (self.max_chunk + DATA_OVERHEAD) * 10.0 / self.baudrate
         self.silence_s = float(silence_s) if silence_s is not None else max(0.25, 4.0 * frame_s)
         self.reconnect_timeout_s = float(reconnect_timeout_s)
+        self.max_scan_bytes = int(max_scan_bytes)
+        self.stall_s = float(stall_s) if stall_s is not None else (self.retries + 1) * self.silence_s
+        self.rate_window_s = float(rate_window_s)
+        self.min_rate_fraction = float(min_rate_fraction)
+        self.max_reconnects = int(max_reconnects)
+        self.deadline_factor = float(deadline_factor)
+        self.deadline_margin_s = float(deadline_margin_s)
+        self.scan_timeout_s = float(scan_timeout_s)
+        self._announced_scan_s: Optional[float] = None
         self.poll_s = 0.02
         self._opener = opener
         self._listeners: List[Listener] = [listener] if listener else []
@@ -287,16 +335,30 @@ class DigitizerDriver:
         return info
 
     def _handshake(self) -> DeviceInfo:
-        info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo)
-        if info.protocol_version != PROTOCOL_VERSION:
-            raise ProtocolError(f"digitizer at {self.url} speaks protocol {info.protocol_version}; this driver "
-                                f"speaks {PROTOCOL_VERSION}; update the driver or the device firmware")
+        info = self._checked_info(self._transact(Identify(PROTOCOL_VERSION), DeviceInfo))
         self.device_info = info
         status = self._transact(Status(), StatusReply)
         self._set_state(LinkState.SCANNING if status.state is DeviceState.SCANNING else
                         LinkState.ERROR if status.state is DeviceState.ERROR else LinkState.IDLE,
                         status.state.name.lower())
         return info
+
+    def _checked_info(self, info: DeviceInfo) -> DeviceInfo:
+        """``info`` if its version and limits make sense (ProtocolError otherwise)."""
+        if info.protocol_version != PROTOCOL_VERSION:
+            raise ProtocolError(f"digitizer at {self.url} speaks protocol {info.protocol_version}; this driver "
+                                f"speaks {PROTOCOL_VERSION}; update the driver or the device firmware")
+        if info.max_chunk < MIN_CHUNK or info.max_queue < 1:
+            raise ProtocolError(f"digitizer at {self.url} announces max_chunk {info.max_chunk} and max_queue "
+                                f"{info.max_queue} in IDENTIFY; a device must accept chunks of at least "
+                                f"{MIN_CHUNK} bytes and one queued READ: its firmware is faulty")
+        return info
+
+    def _chunk_limit(self) -> int:
+        """Longest DATA chunk to ask for: this driver's, the device's, the frame's limit."""
+        info = self.device_info
+        device = info.max_chunk if info else self.max_chunk
+        return max(MIN_CHUNK, min(self.max_chunk, device, MAX_PAYLOAD - 4))
 
     def close(self) -> None:
         """Close the port (a partial transfer is kept for a later resume)."""
@@ -329,7 +391,7 @@ class DigitizerDriver:
                 self._open_port()
                 info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo, timeout_s=min(self.timeout_s, 0.3),
                                       retries=0)
-                self.device_info = info
+                self.device_info = self._checked_info(info)
                 self._set_state(LinkState.IDLE, "reconnected")
                 return info
             except (NoDeviceError, LinkTimeout, Disconnected) as exc:
@@ -348,7 +410,7 @@ class DigitizerDriver:
     def identify(self) -> DeviceInfo:
         """IDENTIFY: model, serial number, firmware, protocol version, capabilities."""
         self._require_open()
-        self.device_info = self._transact(Identify(PROTOCOL_VERSION), DeviceInfo)
+        self.device_info = self._checked_info(self._transact(Identify(PROTOCOL_VERSION), DeviceInfo))
         return self.device_info
 
     def get_settings(self) -> Dict[str, float]:
@@ -375,6 +437,7 @@ class DigitizerDriver:
         """START_SCAN: begin a scan; the device is busy for ``duration_ms``."""
         self._require_open()
         reply = self._transact(StartScan(), StartScanReply)
+        self._announced_scan_s = reply.duration_ms / 1000.0
         self._set_state(LinkState.SCANNING, f"scan {reply.scan_number}")
         return reply
 
@@ -387,19 +450,25 @@ class DigitizerDriver:
         return state
 
     def _drain(self, quiet_s: float = 0.05) -> None:
-        """Discard frames still in flight until the line is quiet."""
-        while self._read_frames(quiet_s):
+        """Discard frames still in flight until the line is quiet (or for at most a few timeouts:
+        a device that never stops talking must not hold the driver here)."""
+        until = time.monotonic() + max(0.5, 2.0 * self.timeout_s)
+        while self._read_frames(quiet_s) and time.monotonic() < until:
             self.stale_frames += 1
 
     def wait_for_scan(self, progress=None, cancel: Optional[CancelToken] = None,
-                      timeout_s: float = 600.0) -> DeviceStatus:
+                      timeout_s: Optional[float] = None) -> DeviceStatus:
         """Poll STATUS until the scan is READY; return that status.
 
         Cancelling aborts the scan on the device.  Raises :class:`DeviceError`
-        if the scan failed, :class:`LinkError` if it was aborted.
+        if the scan failed, :class:`LinkError` if it was aborted,
+        :class:`LinkTimeout` (after aborting it) if it is not ready within
+        ``timeout_s`` (default: the ``scan_timeout_s`` setting).
         """
         self._require_open()
-        deadline = time.monotonic() + timeout_s
+        timeout_s = self.scan_timeout_s if timeout_s is None else float(timeout_s)
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
         while True:
             if cancel is not None and cancel.cancelled:
                 self._abort_quietly()
@@ -420,7 +489,13 @@ class DigitizerDriver:
             self._set_state(LinkState.SCANNING, f"{st.progress_pct}%")
             report(progress, st.progress_pct / 100.0, f"scanning {st.progress_pct}%")
             if time.monotonic() > deadline:
-                raise LinkTimeout(f"the scan did not finish within {timeout_s:g} s")
+                self._abort_quietly()
+                announced = (f"it announced {self._announced_scan_s:g} s" if self._announced_scan_s is not None
+                             else "no duration announced")
+                raise LinkTimeout(f"the digitizer at {self.url} was still scanning ({st.progress_pct}%) after "
+                                  f"{time.monotonic() - t0:.0f} s ({announced}), so the scan was aborted; if its "
+                                  f"scans take longer, raise the scan timeout (reflectlab scan --scan-timeout S, "
+                                  f"or the driver's scan_timeout_s, now {timeout_s:g} s), otherwise check the device")
             time.sleep(0.1)
 
     def _abort_quietly(self) -> None:
@@ -430,6 +505,23 @@ class DigitizerDriver:
             pass
 
     # -- bulk transfer ------------------------------------------------------
+    def transfer_deadline_s(self, size: int) -> float:
+        """Longest a transfer of ``size`` payload bytes may take (reconnect waits not counted)."""
+        wire = size * (1.0 + (DATA_OVERHEAD + 1) / INITIAL_CHUNK) * 10.0 / self.baudrate
+        return self.deadline_margin_s + self.deadline_factor * wire
+
+    def _checked_status(self, st: StatusReply) -> StatusReply:
+        """``st`` if the scan it announces is one this driver will read (ProtocolError otherwise)."""
+        if st.scan_size > self.max_scan_bytes:
+            raise ProtocolError(f"the digitizer at {self.url} announces a scan of {st.scan_size} bytes, more than "
+                                f"the {self.max_scan_bytes} bytes this driver accepts (max_scan_bytes); if the "
+                                "device's scans really are that large, raise the limit, otherwise its firmware is "
+                                "faulty")
+        if 0 < st.scan_size < len(MAGIC) + 4:
+            raise ProtocolError(f"the digitizer at {self.url} announces a scan of {st.scan_size} bytes, too small "
+                                "to be a scan payload; its firmware is faulty")
+        return st
+
     def fetch_scan(self, progress=None, cancel: Optional[CancelToken] = None) -> Scan:
         """Read the scan in the device's buffer; resume a kept partial transfer of it.
 
@@ -440,33 +532,45 @@ class DigitizerDriver:
         ChecksumError
             If the whole-scan SHA-256 fails ``retries + 1`` times.
         Disconnected
-            If the link went away and did not come back within ``reconnect_timeout_s``.
+            If the link went away (or stalled) and did not come back within
+            ``reconnect_timeout_s``, or more than ``max_reconnects`` times.
+        LinkTimeout
+            If the transfer passed its deadline (:meth:`transfer_deadline_s`).
+        ProtocolError
+            If the device announces a scan larger than ``max_scan_bytes``, or
+            sends one whose contents the scan loader would refuse.
         Cancelled
             Through ``cancel``; the partial transfer is kept.
         """
         self._require_open()
-        st = self._transact(Status(), StatusReply)
+        st = self._checked_status(self._transact(Status(), StatusReply))
         if st.state is not DeviceState.READY or st.scan_size == 0:
             raise DeviceError(f"the digitizer holds no finished scan (state {st.state.name.lower()}); "
                               "start a scan first", int(ErrorCode.NO_SCAN), "NO_SCAN", "no scan in the buffer")
         rx = self.partial
         if rx is None or not rx.matches(st.scan_number, st.scan_size, st.scan_sha256):
             info = self.device_info
-            rx = BulkReceiver(st.scan_number, st.scan_size, st.scan_sha256,
-                              max_chunk=min(self.max_chunk, info.max_chunk if info else self.max_chunk),
-                              max_queue=info.max_queue if info else 4, chunk=self.chunk,
+            rx = BulkReceiver(st.scan_number, st.scan_size, st.scan_sha256, max_chunk=self._chunk_limit(),
+                              max_queue=min(MAX_QUEUE, info.max_queue) if info else 4, chunk=self.chunk,
                               window_bytes=self.window_bytes)
             self.partial = rx
         self.last_stats = rx.stats
         payload = self._run_transfer(rx, progress, cancel)
         self.partial = None
+        try:
+            scan = payload_to_scan(payload)
+        except FormatError as exc:
+            self._set_state(LinkState.ERROR, "invalid scan")
+            raise ProtocolError(f"the digitizer at {self.url} sent scan {rx.scan_number} intact (SHA-256 verified) "
+                                f"but it is not a valid scan: {exc}; nothing was kept. The device's firmware or "
+                                "settings are faulty: rescan, and report it to the device's maker") from None
         self._set_state(LinkState.IDLE, "scan received")
-        return payload_to_scan(payload)
+        return scan
 
     def _run_transfer(self, rx: BulkReceiver, progress, cancel) -> bytes:
         self._set_state(LinkState.TRANSFERRING, f"scan {rx.scan_number}: {rx.size} bytes")
         t0 = time.monotonic()
-        last_rx = last_ask = time.monotonic()
+        watch = _Watchdog(self, rx, t0)
         checksum_attempts = 0
         last_report = -1.0
         while True:
@@ -479,31 +583,12 @@ class DigitizerDriver:
                     self._write(encode_message(Read(rx.scan_number, offset, length, chunk), rid))
                     rx.sent(rid, offset, length, chunk)
                 frames = self._read_frames(self.poll_s)
-            except Disconnected:
-                self._resume_after_loss(rx, cancel)
-                last_rx = last_ask = time.monotonic()
+            except Disconnected as exc:
+                self._resume_counted(rx, cancel, watch, str(exc))
                 continue
             now = time.monotonic()
-            if frames:
-                last_rx = last_ask = now
             for frame in frames:
-                self._on_transfer_frame(rx, frame)
-            quiet = now - last_rx
-            if not frames and quiet > (self.retries + 1) * self.silence_s:
-                try:
-                    raise self._lost(f"no data for {quiet:.1f} s")
-                except Disconnected:
-                    self._resume_after_loss(rx, cancel)
-                    last_rx = last_ask = time.monotonic()
-                    continue
-            # What is outstanding should stream in at the line rate; if nothing came for
-            # twice that long (a lost request, a lost tail), ask again; a long silence
-            # repeats this every silence_s until the link counts as lost.
-            if not frames and rx.outstanding:
-                due = 2.0 * rx.in_flight_wire_bytes() * 10.0 / self.baudrate + 0.05
-                if now - last_ask > min(due, self.silence_s):
-                    last_ask = now
-                    rx.on_silence()
+                watch.saw(self._on_transfer_frame(rx, frame), now)
             if rx.fraction - last_report >= 0.002 or rx.complete:
                 last_report = rx.fraction
                 report(progress, rx.fraction, f"{rx.received.total}/{rx.size} bytes")
@@ -520,26 +605,69 @@ class DigitizerDriver:
                                         "faulty: rescan, and check the cable")
                 self._drain()
                 rx.restart()
+                watch.restart(time.monotonic())
+                continue
+            if watch.past_deadline(now):
+                self._set_state(LinkState.ERROR, "transfer deadline passed")
+                raise LinkTimeout(f"the transfer of scan {rx.scan_number} ({rx.size} bytes) from {self.url} did not "
+                                  f"finish within its deadline of {watch.deadline_s:.0f} s ({self.deadline_factor:g} x "
+                                  f"the line time at {self.baudrate} baud + {self.deadline_margin_s:g} s); "
+                                  f"{rx.received.total} bytes are kept, fetch again to resume; check the cable "
+                                  "and the baud rate")
+            why = watch.stalled(now)
+            if why:
+                try:
+                    raise self._lost(why)
+                except Disconnected as exc:
+                    self._resume_counted(rx, cancel, watch, str(exc))
+                    continue
+            # What is outstanding should stream in at the line rate; if nothing for it came for
+            # twice that long (a lost request, a lost tail), ask again.  Frames that are not
+            # about our requests do not count: a chatty device must not hide a lost request.
+            if rx.outstanding and now - watch.last_useful > min(
+                    2.0 * rx.in_flight_wire_bytes() * 10.0 / self.baudrate + 0.05, self.silence_s):
+                watch.last_useful = now
+                rx.on_silence()
 
-    def _on_transfer_frame(self, rx: BulkReceiver, frame: Frame) -> None:
+    def _on_transfer_frame(self, rx: BulkReceiver, frame: Frame) -> str:
+        """Handle one frame of a transfer; return ``"new"`` (new bytes of a requested range),
+        ``"useful"`` (about a request in flight) or ``""`` (nothing to do with the transfer)."""
         try:
             msg = decode_message(frame)
         except MessageError:
             self.stale_frames += 1
-            return
+            return ""
         if isinstance(msg, Data):
-            rx.on_data(frame.request_id, msg.offset, msg.data)
-        elif isinstance(msg, ReadDone):
+            if rx.on_data(frame.request_id, msg.offset, msg.data):
+                return "new"
+            return ""
+        if isinstance(msg, ReadDone):
             rx.on_done(frame.request_id, msg.end_offset)
-        elif isinstance(msg, ErrorReply):
+            return "useful"
+        if isinstance(msg, ErrorReply):
             if msg.code in (ErrorCode.QUEUE_FULL, ErrorCode.BUSY):
                 rx.on_rejected(frame.request_id)
-            else:
-                self.partial = None if msg.code in (ErrorCode.NO_SCAN, ErrorCode.STALE_SCAN) else self.partial
-                self._set_state(LinkState.ERROR, msg.text)
-                raise _device_error(msg, "READ")
-        else:
-            self.stale_frames += 1
+                return "useful"
+            self.partial = None if msg.code in (ErrorCode.NO_SCAN, ErrorCode.STALE_SCAN) else self.partial
+            self._set_state(LinkState.ERROR, msg.text)
+            raise _device_error(msg, "READ")
+        self.stale_frames += 1
+        return ""
+
+    def _resume_counted(self, rx: BulkReceiver, cancel, watch: "_Watchdog", why: str) -> None:
+        """A lost link during a transfer: resume, unless it was lost too often."""
+        watch.reconnects += 1
+        if watch.reconnects > self.max_reconnects:
+            self._set_state(LinkState.DISCONNECTED, "too many reconnects")
+            raise Disconnected(f"digitizer at {self.url}: the transfer was lost {watch.reconnects} times ({why}); "
+                               f"gave up after {self.max_reconnects} reconnects (max_reconnects); "
+                               f"{rx.received.total} of {rx.size} bytes are kept, fetch again to resume; check the "
+                               "cable and the device")
+        t = time.monotonic()
+        try:
+            self._resume_after_loss(rx, cancel)
+        finally:
+            watch.paused(time.monotonic() - t)
 
     def _resume_after_loss(self, rx: BulkReceiver, cancel) -> None:
         """The link is gone (state already DISCONNECTED): reopen, check the scan, continue."""
@@ -551,7 +679,7 @@ class DigitizerDriver:
         except Disconnected as exc:
             raise Disconnected(f"{exc}; {rx.received.total} of {rx.size} bytes are kept, fetch again to "
                                "resume") from None
-        st = self._transact(Status(), StatusReply)
+        st = self._checked_status(self._transact(Status(), StatusReply))
         if not rx.matches(st.scan_number, st.scan_size, st.scan_sha256) or st.state is not DeviceState.READY:
             self.partial = None
             raise LinkError(f"after reconnecting, the digitizer no longer holds scan {rx.scan_number}; "
@@ -563,10 +691,11 @@ class DigitizerDriver:
         self._set_state(LinkState.TRANSFERRING, f"resuming at {rx.received.total}/{rx.size} bytes")
 
     def acquire(self, settings: Optional[Mapping[str, Union[float, str]]] = None, progress=None,
-                cancel: Optional[CancelToken] = None, scan_timeout_s: float = 600.0) -> Scan:
+                cancel: Optional[CancelToken] = None, scan_timeout_s: Optional[float] = None) -> Scan:
         """Connect if needed, apply ``settings``, scan, wait and fetch: one scan.
 
-        Progress: 0..0.1 scanning, 0.1..1 transfer.
+        Progress: 0..0.1 scanning, 0.1..1 transfer.  ``scan_timeout_s``
+        (default: the driver's setting) bounds the wait for the scan.
         """
         if self._port is None:
             self.connect()
@@ -575,6 +704,58 @@ class DigitizerDriver:
         self.start_scan()
         self.wait_for_scan(progress=sub_progress(progress, 0.0, 0.1), cancel=cancel, timeout_s=scan_timeout_s)
         return self.fetch_scan(progress=sub_progress(progress, 0.1, 1.0), cancel=cancel)
+
+
+class _Watchdog:
+    """The clocks of one transfer: progress, usefulness, rate window, deadline, reconnects.
+
+    Only new bytes of the requested ranges count as progress; the deadline
+    counts time outside reconnect waits.
+    """
+
+    def __init__(self, driver: DigitizerDriver, rx: BulkReceiver, now: float) -> None:
+        self.driver = driver
+        self.rx = rx
+        self.deadline_s = driver.transfer_deadline_s(rx.size)
+        self.start = now
+        self.paused_s = 0.0
+        self.reconnects = 0
+        self.restart(now)
+
+    def restart(self, now: float) -> None:
+        """New clocks (after a reconnect or a checksum retry); the deadline stays."""
+        self.last_progress = self.last_useful = now
+        self.window_start, self.window_bytes = now, self.rx.received.total
+
+    def paused(self, seconds: float) -> None:
+        self.paused_s += seconds
+        self.restart(time.monotonic())
+
+    def saw(self, kind: str, now: float) -> None:
+        if kind == "new":
+            self.last_progress = self.last_useful = now
+        elif kind == "useful":
+            self.last_useful = now
+
+    def past_deadline(self, now: float) -> bool:
+        return now - self.start - self.paused_s > self.deadline_s
+
+    def stalled(self, now: float) -> str:
+        """Why the transfer counts as stalled (``""``: it does not)."""
+        d = self.driver
+        quiet = now - self.last_progress
+        if quiet > d.stall_s:
+            return f"no new scan data for {quiet:.1f} s"
+        span = now - self.window_start
+        if span >= d.rate_window_s:
+            got = self.rx.received.total - self.window_bytes
+            left = self.rx.size - self.window_bytes
+            need = min(left, d.min_rate_fraction * d.baudrate / 10.0 * span)
+            self.window_start, self.window_bytes = now, self.rx.received.total
+            if got < need:
+                return (f"only {got} new bytes in {span:.1f} s, less than {100 * d.min_rate_fraction:g} % of "
+                        f"the line rate ({need:.0f} bytes)")
+        return ""
 
 
 def encode_settings(settings: Mapping[str, Union[float, str]]) -> Dict[int, float]:

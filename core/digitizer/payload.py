@@ -38,6 +38,12 @@ from ..scan import Scan, ScanMeta
 
 MAGIC = b"RLSCAN\x00\x01"
 _LEN = struct.Struct("<I")
+#: Longest JSON header accepted (a scan's is a few hundred bytes plus its ``extra``).
+MAX_HEADER_BYTES = 1 << 20
+#: Deepest nesting of lists/objects accepted in the header.
+MAX_HEADER_DEPTH = 32
+#: Largest width or height of a scan grid, pixels.
+MAX_DIMENSION = 65535
 
 
 def scan_to_payload(scan: Scan) -> bytes:
@@ -78,32 +84,52 @@ def payload_sha256(payload: bytes) -> bytes:
 
 
 def payload_to_scan(payload: bytes) -> Scan:
-    """Rebuild the :class:`Scan` from payload bytes.
+    """Rebuild the :class:`Scan` from payload bytes, checking everything in them.
+
+    The header's numbers are bounded before anything is sized from them, and
+    the metadata passes :func:`~reflectlab.core.scan_io.validate_scan_metadata`,
+    the scan loader's own rules: a payload the device's SHA-256 vouches for
+    but that would make a scan folder every later command refuses (exposure
+    NaN, saturation level 1e12) is refused here.
 
     Raises
     ------
     FormatError
-        If the bytes are not a scan payload of a known version.
+        If the bytes are not a scan payload of a known version, or hold a
+        value the scan loader would refuse (naming it).
     """
+    from ..scan_io import validate_scan_metadata
+
     header, sections = _split(payload)
     try:
-        h, w = int(header["height"]), int(header["width"])
+        h, w = _dimension(header, "height"), _dimension(header, "width")
         dtype = {"uint8": np.dtype("u1"), "uint16": np.dtype("<u2")}[header["image_dtype"]]
         meta_doc = header["meta"]
+        if not isinstance(meta_doc, dict):
+            raise ValueError("meta is not an object")
+        for name, itemsize in (("points", 12), ("image", 3 * dtype.itemsize), ("mask", 1)):
+            if name in sections and len(sections[name]) != h * w * itemsize:
+                raise ValueError(f"section {name} holds {len(sections[name])} bytes; a {w}x{h} scan needs "
+                                 f"{h * w * itemsize}")
         points = np.frombuffer(sections["points"], dtype="<f4").reshape(h, w, 3).astype(np.float32)
         image = np.frombuffer(sections["image"], dtype=dtype).reshape(h, w, 3)
         image = image.astype(np.uint8 if dtype.itemsize == 1 else np.uint16)
         mask = None
         if "mask" in sections:
             mask = np.frombuffer(sections["mask"], dtype=np.uint8).reshape(h, w).astype(bool)
-        meta = ScanMeta(device=str(meta_doc["device"]), serial_number=str(meta_doc["serial_number"]),
-                        acquired_utc=str(meta_doc["acquired_utc"]), encoding=str(meta_doc["encoding"]),
-                        saturation_level=int(meta_doc["saturation_level"]), exposure=float(meta_doc["exposure"]),
-                        scan_id=str(meta_doc["scan_id"]), extra=dict(meta_doc.get("extra") or {}))
         viewpoint = np.asarray(header["viewpoint_mm"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise FormatError(f"scan payload header is inconsistent with its sections ({exc})") from None
+    meta = validate_scan_metadata(meta_doc, 255 if dtype.itemsize == 1 else 65535, "the scan payload's metadata")
     return Scan(points_mm=points, image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+
+
+def _dimension(header: dict, key: str) -> int:
+    """A grid dimension from the header: a whole number in 1..MAX_DIMENSION."""
+    value = header[key]
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_DIMENSION:
+        raise ValueError(f"{key} must be a whole number of pixels in 1..{MAX_DIMENSION}, found {value!r}")
+    return value
 
 
 def _split(payload: bytes) -> Tuple[dict, dict]:
@@ -114,15 +140,39 @@ def _split(payload: bytes) -> Tuple[dict, dict]:
         raise FormatError("scan payload is truncated before its header")
     (n,) = _LEN.unpack_from(payload, len(MAGIC))
     start = len(MAGIC) + _LEN.size
+    if n > MAX_HEADER_BYTES:
+        raise FormatError(f"scan payload header is {n} bytes long, more than the {MAX_HEADER_BYTES} a scan's "
+                          "header may have")
     if start + n > len(payload):
         raise FormatError("scan payload is truncated inside its header")
     try:
+        # NaN/Infinity parse as floats: the checks of each field below name the one holding them
         header = json.loads(payload[start:start + n].decode("utf-8"))
+        if not isinstance(header, dict):
+            raise ValueError("the header is not a JSON object")
+        _check_depth(header, MAX_HEADER_DEPTH)
         sections = {}
         for name, offset, length in header["sections"]:
-            if offset < start + n or offset + length > len(payload):
+            if not all(isinstance(x, int) and not isinstance(x, bool) for x in (offset, length)):
+                raise ValueError(f"section {name!r} has an offset or length that is not a whole number")
+            if offset < start + n or length < 0 or offset + length > len(payload):
                 raise ValueError(f"section {name} at {offset}+{length} is outside the payload")
             sections[str(name)] = payload[offset:offset + length]
+    except RecursionError:
+        raise FormatError("scan payload header is nested too deeply to read") from None
     except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise FormatError(f"scan payload header is malformed ({exc})") from None
     return header, sections
+
+
+def _check_depth(node, max_depth: int) -> None:
+    """Refuse lists/objects nested deeper than ``max_depth`` (iteratively: no recursion limit)."""
+    stack = [(node, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if depth > max_depth:
+            raise ValueError(f"the header is nested more than {max_depth} levels deep")
+        if isinstance(item, dict):
+            stack.extend((v, depth + 1) for v in item.values())
+        elif isinstance(item, list):
+            stack.extend((v, depth + 1) for v in item)

@@ -25,6 +25,12 @@ read, not stop-and-wait:
 Only bytes not yet received are ever written into the buffer, so a late
 duplicate can never overwrite good data; every DATA frame has passed the
 frame CRC, and the whole payload must match the SHA-256 before it is used.
+
+Nothing a device says is trusted for memory: the buffer grows with the bytes
+that actually arrive inside requested ranges (a STATUS announcing 4 GB
+allocates nothing), and a DATA frame of a request this receiver did not
+issue, outside its request's range or longer than the chunk asked for is
+ignored and counted (:attr:`TransferStats.ignored_frames`), never progress.
 """
 from __future__ import annotations
 
@@ -106,6 +112,7 @@ class TransferStats:
     timeouts: int = 0              # silent periods with requests outstanding
     reconnects: int = 0
     checksum_failures: int = 0
+    ignored_frames: int = 0        # DATA of no issued request, outside its range, or longer than asked
     chunks_received_per_link: List[int] = field(default_factory=lambda: [0])
     chunk_size: int = 0
     elapsed_s: float = 0.0
@@ -154,10 +161,11 @@ class BulkReceiver:
         self.chunk = min(self.max_chunk, int(chunk)) if chunk else min(self.max_chunk, INITIAL_CHUNK)
         self.window_bytes = int(window_bytes)
         self.chunks_per_request = int(chunks_per_request)
-        self.buffer = bytearray(self.size)
+        # grows with what arrives (see _reserve), so a size claim alone allocates nothing
+        self.buffer = bytearray()
         self.received = RangeSet()
         self._queue: Deque[_Request] = deque()
-        self._issued: Dict[int, Tuple[int, int]] = {}
+        self._issued: Dict[int, Tuple[int, int, int]] = {}
         self._hold = False  # the device refused a READ: wait for frames before asking again
         self.stats = TransferStats(size_bytes=self.size, chunk_size=self.chunk)
         # loss estimate of device->host frames, for the chunk size
@@ -211,7 +219,7 @@ class BulkReceiver:
 
     def verify(self) -> bool:
         """Whether the assembled payload matches the device's SHA-256."""
-        ok = hashlib.sha256(self.buffer).digest() == self.sha256
+        ok = len(self.buffer) == self.size and hashlib.sha256(self.buffer).digest() == self.sha256
         if not ok:
             self.stats.checksum_failures += 1
         return ok
@@ -244,7 +252,7 @@ class BulkReceiver:
     def sent(self, request_id: int, offset: int, length: int, chunk: int) -> None:
         """Record a READ put on the wire."""
         self._queue.append(_Request(request_id, offset, offset + length, chunk, offset))
-        self._issued[request_id] = (offset, offset + length)
+        self._issued[request_id] = (offset, offset + length, chunk)
         self.stats.requests_sent += 1
 
     # -- receiving ----------------------------------------------------------
@@ -256,11 +264,14 @@ class BulkReceiver:
         """
         span = self._issued.get(request_id)
         end = offset + len(data)
-        self._hold = False
-        if span is None or not data or offset < span[0] or end > span[1] or end > self.size:
+        if (span is None or not data or offset < span[0] or end > span[1] or end > self.size
+                or len(data) > span[2]):
+            self.stats.ignored_frames += 1
             return False
+        self._hold = False
         self._advance(request_id, offset, end)
         new = False
+        self._reserve(end)
         for s, e in self.received.missing(offset, end):
             self.buffer[s:e] = data[s - offset:e - offset]
             self.received.add(s, e)
@@ -275,9 +286,16 @@ class BulkReceiver:
 
     def on_done(self, request_id: int, end_offset: int) -> None:
         """Accept a READ_DONE: the request is finished; whatever of it is missing is a gap."""
-        if request_id not in self._issued:
+        span = self._issued.get(request_id)
+        if span is None:
             return
+        end_offset = min(max(int(end_offset), span[0]), span[1])
         self._advance(request_id, end_offset, end_offset, done=True)
+
+    def _reserve(self, end: int) -> None:
+        """Grow the buffer to hold ``[0, end)`` (``end`` is within the payload's size)."""
+        if end > len(self.buffer):
+            self.buffer.extend(bytes(end - len(self.buffer)))
 
     def on_rejected(self, request_id: int) -> None:
         """The device refused a READ (queue full, busy): request it again once frames flow."""
