@@ -164,6 +164,31 @@ class Trickle(ScriptedDevice):
         return encode_message(Data(off, self.payload[off:off + 1]), rid)
 
 
+class Slow(ScriptedDevice):
+    """Serves every requested byte correctly, at ``rate`` bytes/s (above the rate watchdog's floor)."""
+
+    def __init__(self, payload, rate):
+        super().__init__(payload)
+        self.rate = rate
+        self.queue = []
+
+    def serve_read(self, rid, read):
+        self.queue.append([rid, read.offset, read.offset + read.length, read.chunk])
+        return b""
+
+    def idle(self, now):
+        if not self.queue or now < getattr(self, "next_t", 0.0):
+            return b""
+        rid, off, end, chunk = self.queue[0]
+        if off >= end:
+            self.queue.pop(0)
+            return encode_message(ReadDone(end), rid)
+        n = min(64, chunk, end - off)
+        self.next_t = now + n / self.rate
+        self.queue[0][1] += n
+        return encode_message(Data(off, self.payload[off:off + n]), rid)
+
+
 class QueueFullForever(ScriptedDevice):
     """Refuses every READ with QUEUE_FULL."""
 
@@ -221,13 +246,17 @@ PAYLOAD = scan_to_payload(small_scan())
 #: name -> (the case, what must happen: "error" with words the message must hold, or "scan")
 CASES = {
     "status_scan_size_4GB": (lambda: fetch_with(HugeSize(PAYLOAD)), ("ProtocolError", "4294967295 bytes")),
-    "silent_after_status": (lambda: fetch_with(SilentAfterStatus(PAYLOAD)), ("Disconnected", "reconnect")),
-    "foreign_request_id_flood": (lambda: fetch_with(ForeignIdFlood(PAYLOAD)), ("Disconnected", "")),
-    "data_outside_the_range": (lambda: fetch_with(OutOfRangeData(PAYLOAD)), ("Disconnected", "")),
-    "chunks_longer_than_asked": (lambda: fetch_with(OversizeChunks(PAYLOAD)), ("Disconnected", "")),
-    "one_byte_trickle": (lambda: fetch_with(Trickle(PAYLOAD)), ("Disconnected", "")),
-    "queue_full_forever": (lambda: fetch_with(QueueFullForever(PAYLOAD)), ("Disconnected", "")),
-    "garbage_flood": (lambda: fetch_with(GarbageFlood(PAYLOAD)), ("Disconnected", "")),
+    "silent_after_status": (lambda: fetch_with(SilentAfterStatus(PAYLOAD)),
+                            ("Disconnected", "gave up after 2 reconnects")),
+    "foreign_request_id_flood": (lambda: fetch_with(ForeignIdFlood(PAYLOAD)), ("Disconnected", "no new scan data")),
+    "data_outside_the_range": (lambda: fetch_with(OutOfRangeData(PAYLOAD)), ("Disconnected", "no new scan data")),
+    "chunks_longer_than_asked": (lambda: fetch_with(OversizeChunks(PAYLOAD)), ("Disconnected", "no new scan data")),
+    "one_byte_trickle": (lambda: fetch_with(Trickle(PAYLOAD), max_reconnects=0), ("Disconnected", "line rate")),
+    # 6 % of the line rate passes the rate watchdog (5 %) but not the deadline (0.5 s + 4 x line time)
+    "slower_than_the_deadline": (lambda: fetch_with(Slow(PAYLOAD, 0.06 * 92160), deadline_margin_s=0.5),
+                                 ("LinkTimeout", "deadline")),
+    "queue_full_forever": (lambda: fetch_with(QueueFullForever(PAYLOAD)), ("Disconnected", "no new scan data")),
+    "garbage_flood": (lambda: fetch_with(GarbageFlood(PAYLOAD)), ("Disconnected", ("did not come back", "gave up after"))),
     "stays_scanning": (lambda: fetch_with(StaysScanning(PAYLOAD), call="acquire"),
                        ("LinkTimeout", "scan timeout")),
     "exposure_nan": (lambda: fetch_with(ScriptedDevice(crafted_payload(lambda d: d["meta"].update(exposure=float("nan")))
@@ -254,7 +283,8 @@ def test_hostile_device_ends_quickly_within_memory(name):
         return
     error, words = expected
     assert got["outcome"] == "raised" and got["error"] == error, f"{name}: {got}"
-    assert words.lower() in got["message"].lower(), f"{name}: {got['message']}"
+    alternatives = (words,) if isinstance(words, str) else words
+    assert any(w.lower() in got["message"].lower() for w in alternatives), f"{name}: {got['message']}"
     assert "Traceback" not in got["message"]
 
 
@@ -263,3 +293,20 @@ def test_the_bound_itself_catches_a_hang_and_a_memory_bomb():
     assert run_bounded(lambda: time.sleep(30), 1.0, MEMORY_MB)["outcome"] == "hung"
     got = run_bounded(lambda: bytearray(4 << 30), 5.0, MEMORY_MB)
     assert got["outcome"] == "raised" and got["error"] == "MemoryError"
+
+
+@pytest.mark.parametrize("device, words", [
+    (lambda: StaysScanning(PAYLOAD), "raise the scan timeout"),
+    (lambda: HugeSize(PAYLOAD), "announces a scan of 4294967295 bytes"),
+    (lambda: ScriptedDevice(crafted_payload(_meta("saturation_level", 10 ** 12))), "saturation_level"),
+])
+def test_reflectlab_scan_refuses_a_hostile_device_with_a_message_and_writes_nothing(device, words, tmp_path, capsys):
+    from reflectlab.core.cli import main
+
+    with PtyDevice(device()) as pty:
+        rc = main(["scan", "--port", pty.path, "--timeout", "0.2", "--retries", "1", "--scan-timeout", "1",
+                   "-o", str(tmp_path / "s")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists()

@@ -30,6 +30,11 @@ def register(sub) -> None:
     p.add_argument("--retries", type=int, default=3, help="extra attempts per request (default 3)")
     p.add_argument("--reconnect", type=float, default=10.0, metavar="S",
                    help="how long to wait for an unplugged device to come back during a transfer (default 10 s)")
+    p.add_argument("--scan-timeout", type=float, default=600.0, metavar="S",
+                   help="longest wait for the device to finish scanning (default 600 s)")
+    p.add_argument("--max-scan-mb", type=float, default=256.0, metavar="MB",
+                   help="largest scan the device may announce, MiB (default 256; a device claiming more is refused "
+                   "before anything is allocated)")
     p.add_argument("-o", "--output", required=True, metavar="SCAN_DIR", help="scan folder to write")
     p.set_defaults(func=run)
 
@@ -48,6 +53,8 @@ def parse_settings(items) -> dict:
 def run(args: argparse.Namespace) -> int:
     if args.timeout <= 0 or args.retries < 0 or args.baud <= 0:
         raise FormatError("--timeout and --baud must be positive and --retries 0 or more")
+    if not (0 < args.scan_timeout < float("inf")) or not (0 < args.max_scan_mb <= 4096):
+        raise FormatError("--scan-timeout must be positive and --max-scan-mb in (0, 4096]")
     settings = parse_settings(args.setting)
     port = args.port
     if args.usb:
@@ -55,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
         vid, pid = parse_usb_id(ident)
         port = find_port(vid, pid, serial_number or None)
     driver = DigitizerDriver(port, baudrate=args.baud, timeout_s=args.timeout, retries=args.retries,
-                             reconnect_timeout_s=args.reconnect)
+                             reconnect_timeout_s=args.reconnect, scan_timeout_s=args.scan_timeout,
+                             max_scan_bytes=int(args.max_scan_mb * (1 << 20)))
     t0 = time.monotonic()
     try:
         info = driver.connect()

@@ -137,8 +137,8 @@ def expected_protocol(exchanges: Sequence[Exchange], **driver_kwargs) -> Iterato
 class ScriptedDevice:
     """A minimal well-behaved digitizer, meant to be subclassed into a hostile one.
 
-    It answers IDENTIFY, STATUS (a finished scan of ``payload``), ABORT and
-    READ (DATA frames of the asked chunk in order, then READ_DONE).  A test
+    It answers IDENTIFY, START_SCAN (done at once), STATUS (a finished scan
+    of ``payload``), ABORT and READ (DATA frames of the asked chunk in order, then READ_DONE).  A test
     overrides :meth:`identify_reply`, :meth:`status_reply`, :meth:`serve_read`
     or :meth:`idle` to make it lie, flood, trickle or fall silent.  Every
     method returns the wire bytes to send (``b""``: nothing).
@@ -193,8 +193,8 @@ class ScriptedDevice:
 
     # -- dispatch -------------------------------------------------------------
     def on_frame(self, frame) -> bytes:
-        from .messages import Abort, AbortReply, DeviceState, Identify, MessageError, Read, Status, decode_message
-        from .messages import encode_message
+        from .messages import (Abort, AbortReply, DeviceState, Identify, MessageError, Read, StartScan,
+                               StartScanReply, Status, decode_message, encode_message)
 
         try:
             msg = decode_message(frame)
@@ -205,6 +205,8 @@ class ScriptedDevice:
             return self.identify_reply(frame.request_id)
         if isinstance(msg, Status):
             return self.status_reply(frame.request_id)
+        if isinstance(msg, StartScan):
+            return encode_message(StartScanReply(self.scan_number, 0), frame.request_id)
         if isinstance(msg, Abort):
             return encode_message(AbortReply(DeviceState.READY), frame.request_id)
         if isinstance(msg, Read):
