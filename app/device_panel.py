@@ -67,14 +67,18 @@ class ProcessBench:
     size : (W, H) or None, render resolution (None: the scenes' own).
     quality : "full" or "fast" (one bounce, 16 samples).
     baud : int; scan_seconds : float, busy time of a fine scan.
+    scene_dir : path, optional, a folder of scene files the lab-control channel may place by name.
     """
 
     def __init__(self, scene: str = "calib_cylinders", size=None, quality: str = "full", baud: int = 921600,
-                 scan_seconds: float = 2.5, start_timeout_s: float = 60.0) -> None:
+                 scan_seconds: float = 2.5, start_timeout_s: float = 60.0, scene_dir=None) -> None:
+        import secrets
         import subprocess
         import sys
         import tempfile
         import time
+
+        from ..core.digitizer.sim import TOKEN_ENV
 
         self._log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
         cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", "--pty", "--scene", scene,
@@ -82,11 +86,17 @@ class ProcessBench:
                "--quality", quality]
         if size is not None:
             cmd += ["--size", f"{int(size[0])}x{int(size[1])}"]
+        if scene_dir is not None:
+            cmd += ["--scene-dir", str(scene_dir)]
+        # the lab-control port's per-run token: handed to the child in its environment (not on
+        # its command line, which every local user can read), sent on every control connection
+        self._token = secrets.token_urlsafe(24)
+        env = {**os.environ, TOKEN_ENV: self._token}
         # stdout to a file, not a pipe: nobody reads it after start-up, and a full pipe would block the child.
         # The child renders at a lower priority: on a 2-core machine its render threads would
         # otherwise take the cores from the GUI, which must stay responsive.
         self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      preexec_fn=_child_setup if hasattr(os, "nice") else None)
+                                      env=env, preexec_fn=_child_setup if hasattr(os, "nice") else None)
         self.baud = baud
         self._address = self._control = ""
         deadline = time.monotonic() + start_timeout_s
@@ -120,11 +130,11 @@ class ProcessBench:
         from ..core.digitizer.sim import lab_control
 
         try:
-            reply = lab_control(self._control, command, timeout_s=30.0)
+            reply = lab_control(self._control, command, timeout_s=30.0, token=self._token)
         except OSError as exc:
             return f"error the virtual digitizer's lab-control channel did not answer ({exc})"
         if reply.startswith("ok"):
-            scene = lab_control(self._control, "scene", timeout_s=10.0)
+            scene = lab_control(self._control, "scene", timeout_s=10.0, token=self._token)
             if scene.startswith("ok "):
                 self._placement = "" if scene[3:].strip() == "-" else scene[3:].strip()
         return reply
@@ -133,7 +143,8 @@ class ProcessBench:
         """Block until the current placement is rendered (``ok rendered SCENE`` or an error)."""
         from ..core.digitizer.sim import lab_control
 
-        return lab_control(self._control, f"wait-rendered {timeout_s:g}", timeout_s=timeout_s + 30.0)
+        return lab_control(self._control, f"wait-rendered {timeout_s:g}", timeout_s=timeout_s + 30.0,
+                           token=self._token)
 
     def stop(self) -> None:
         proc = getattr(self, "_proc", None)
@@ -162,13 +173,14 @@ class VirtualBench:
     scan_source : optional callable, see :class:`~reflectlab.core.digitizer.sim.VirtualLab`.
     baud : int, line rate the simulator paces its output to.
     scan_seconds : float, busy time of a fine scan.
+    scene_dir : path, optional, a folder of scene files placeable by name.
     """
 
     def __init__(self, scene: str = "calib_cylinders", scan_source: Optional[Callable] = None, baud: int = 921600,
-                 scan_seconds: float = 2.5) -> None:
+                 scan_seconds: float = 2.5, scene_dir=None) -> None:
         from ..core.digitizer.sim import DigitizerSimulator, PtyTransport, VirtualLab
 
-        self.lab = VirtualLab(scan_source=scan_source, scene=scene)
+        self.lab = VirtualLab(scan_source=scan_source, scene=scene, scene_dir=scene_dir)
         self.sim = DigitizerSimulator(PtyTransport(), self.lab, baud=baud, fine_scan_s=scan_seconds,
                                       fast_scan_s=min(0.5, scan_seconds))
         self.sim.start()

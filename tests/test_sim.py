@@ -357,22 +357,24 @@ def test_lab_control_channel():
     with DigitizerSimulator(TcpTransport(), VirtualLab(source, scene="lab"), baud=921600) as sim:
         ctl = LabControlServer(sim)
         try:
-            addr = ctl.address
-            assert lab_control(addr, "scene") == "ok lab"
-            assert lab_control(addr, "cylinders") == "ok placed calib_cylinders"
-            assert lab_control(addr, "plate 3") == "ok placed plate_3"
-            assert lab_control(addr, "wait-rendered 5") == "ok rendered plate_3"
-            assert lab_control(addr, "object paper_pair") == "ok placed paper_pair"
-            assert lab_control(addr, "plate three").startswith("error usage: plate K")
-            assert lab_control(addr, "fly").startswith("error unknown command 'fly'")
-            assert lab_control(addr, "fault corrupt=1e-4,seed=2") == "ok fault corrupt=1e-4,seed=2"
-            assert lab_control(addr, "fault zap=1").startswith("error fault specification")
-            assert lab_control(addr, "unplug") == "ok unplugged"
-            doc = json.loads(lab_control(addr, "status")[3:])
+            def ctl_(command):
+                return lab_control(ctl.address, command, token=ctl.token)
+
+            assert ctl_("scene") == "ok lab"
+            assert ctl_("cylinders") == "ok placed calib_cylinders"
+            assert ctl_("plate 3") == "ok placed plate_3"
+            assert ctl_("wait-rendered 5") == "ok rendered plate_3"
+            assert ctl_("object paper_pair") == "ok placed paper_pair"
+            assert ctl_("plate three").startswith("error usage: plate K")
+            assert ctl_("fly").startswith("error unknown command 'fly'")
+            assert ctl_("fault corrupt=1e-4,seed=2") == "ok fault corrupt=1e-4,seed=2"
+            assert ctl_("fault zap=1").startswith("error fault specification")
+            assert ctl_("unplug") == "ok unplugged"
+            doc = json.loads(ctl_("status")[3:])
             assert doc["plugged"] is False and doc["scene"] == "paper_pair"
-            assert lab_control(addr, "plug").startswith("ok plugged socket://127.0.0.1:")
-            assert lab_control(addr, "clear") == "ok cleared"
-            assert lab_control(addr, "wait-rendered") == "error nothing is placed"
+            assert ctl_("plug").startswith("ok plugged socket://127.0.0.1:")
+            assert ctl_("clear") == "ok cleared"
+            assert ctl_("wait-rendered") == "error nothing is placed"
         finally:
             ctl.close()
     assert seen[:3] == ["lab", "calib_cylinders", "plate_3"]

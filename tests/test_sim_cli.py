@@ -149,11 +149,14 @@ def test_scan_against_digitizer_sim_pty_equals_synth(tmp_path, capsys):
                              "--scene", str(scene), "--scan-seconds", "0.3"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        lines = [proc.stdout.readline() for _ in range(3)]
+        lines = [proc.stdout.readline() for _ in range(4)]
         assert lines[0].startswith("digitizer-sim: serving on PTY /dev/pts/"), lines
         pty_path = lines[0].split()[4]
         control = lines[1].split()[-1]
-        assert lab_control(control, "wait-rendered 120") == f"ok rendered {scene}"
+        assert lines[2].startswith("digitizer-sim: lab-control token "), lines
+        token = lines[2].split()[-1]
+        # the scene given on the simulator's own command line is placed under its file name
+        assert lab_control(control, "wait-rendered 120", token=token) == f"ok rendered {scene.name}"
         assert main(["scan", "--port", pty_path, "-o", str(tmp_path / "scanned")]) == 0
         assert main(["synth", str(scene), "-o", str(tmp_path / "synth")]) == 0
     finally:

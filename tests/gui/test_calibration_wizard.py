@@ -30,7 +30,7 @@ FAST_BAUD = 12_000_000
 def make_window(qtbot, app_settings, tmp_path, size, scene="calib_cylinders"):
     bench = VirtualBench(scene=scene, scan_source=scan_source_for(width_px=size[0], height_px=size[1], bounces=1,
                                                                   samples=16),
-                         baud=FAST_BAUD, scan_seconds=0.3)
+                         baud=FAST_BAUD, scan_seconds=0.3, scene_dir=SCENES)
     window = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
     qtbot.addWidget(window)
     window.resize(1300, 900)
@@ -252,7 +252,7 @@ def _to_cylinders(qtbot, window, scene: str):
     next_page(qtbot, wiz)
     page = wiz.currentPage()
     # what the user does by hand at the bench: this lab-control command puts the bad layout there
-    assert window.bench.control(f"place {SCENES / scene}").startswith("ok")
+    assert window.bench.control(f"place {scene}").startswith("ok")  # a scene file of the bench's scene folder
     scan_cylinders(qtbot, wiz)
     return wiz, page
 

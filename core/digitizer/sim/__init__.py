@@ -2,8 +2,8 @@
 lab bench in front of it (``lab``), and its pty/TCP server with the simulator-only
 lab-control channel (``server``)."""
 from .device import VirtualDigitizer
-from .lab import VirtualLab, scan_source_for, synth_scan_source
-from .server import DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, lab_control
+from .lab import SceneCatalog, VirtualLab, scan_source_for, synth_scan_source
+from .server import TOKEN_ENV, DigitizerSimulator, LabControlServer, PtyTransport, TcpTransport, lab_control
 
-__all__ = ["VirtualDigitizer", "VirtualLab", "scan_source_for", "synth_scan_source", "DigitizerSimulator", "LabControlServer",
-           "PtyTransport", "TcpTransport", "lab_control"]
+__all__ = ["VirtualDigitizer", "VirtualLab", "SceneCatalog", "scan_source_for", "synth_scan_source",
+           "DigitizerSimulator", "LabControlServer", "PtyTransport", "TcpTransport", "lab_control", "TOKEN_ENV"]

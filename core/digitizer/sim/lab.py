@@ -15,10 +15,14 @@ the default renders the shipped scene with the virtual lab's synthesiser.
 from __future__ import annotations
 
 import inspect
+import os
+import re
 import threading
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Dict, Optional
 
+from ...errors import FormatError, ReflectLabError
 from ...progress import CancelToken
 from ...scan import Scan
 from ..payload import payload_sha256, scan_to_payload
@@ -26,20 +30,107 @@ from ..payload import payload_sha256, scan_to_payload
 ScanSource = Callable[..., Scan]
 
 
-def synth_scan_source(scene: str, progress=None, cancel=None) -> Scan:
-    """Render the shipped scene ``scene`` (or a scene file path) with the virtual lab."""
-    from pathlib import Path
+#: A placeable scene name: letters, digits, ``_ . -``, not starting with a dot, at most 64 characters.
+_SCENE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
-    from ...resources import scene_path
+
+class SceneCatalog:
+    """The scenes the lab-control channel may place: the shipped ones and ``*.json`` in one folder.
+
+    A name is looked up, never used as a path: ``../x``, ``/etc/x.json`` or a
+    symlink leading out of the folder are refused, so a lab-control client can
+    only make the simulator read the scene files its user chose to offer.
+
+    Parameters
+    ----------
+    folder : path, optional
+        The configured scene folder (``reflectlab digitizer-sim --scene-dir``).
+    """
+
+    def __init__(self, folder: Optional[os.PathLike] = None) -> None:
+        self.folder = Path(folder).resolve() if folder else None
+
+    def names(self) -> list:
+        """Every placeable name, shipped scenes first."""
+        from ...resources import scenes_dir
+
+        out = sorted(p.stem for p in scenes_dir().glob("*.json"))
+        if self.folder is not None and self.folder.is_dir():
+            out += sorted(p.name for p in self.folder.glob("*.json") if self._inside(p))
+        return out
+
+    def resolve(self, name: str) -> Path:
+        """The scene file placing ``name`` reads.
+
+        Raises
+        ------
+        FormatError
+            If ``name`` is not a shipped scene nor a ``*.json`` file in the folder.
+        """
+        from ...resources import scenes_dir
+
+        name = str(name)
+        if not _SCENE_NAME.fullmatch(name):
+            raise FormatError(f"{name[:80]!r} is not a scene name (letters, digits, _ . -; no paths): place a "
+                              "shipped scene or a scene file of the scene folder by its name")
+        stem = name[:-5] if name.endswith(".json") else name
+        shipped = scenes_dir() / f"{stem}.json"
+        if shipped.is_file():
+            return shipped
+        if self.folder is not None:
+            for cand in (self.folder / name, self.folder / f"{name}.json"):
+                if cand.name.endswith(".json") and cand.is_file() and self._inside(cand):
+                    return cand.resolve()
+        where = f" or in the scene folder {self.folder}" if self.folder is not None else \
+            " (start the simulator with --scene-dir DIR to offer your own scene files)"
+        raise FormatError(f"no scene named {name!r} among the shipped scenes{where}; shipped: "
+                          + ", ".join(n for n in self.names() if not n.endswith(".json")))
+
+    def _inside(self, path: Path) -> bool:
+        try:
+            return path.resolve().parent == self.folder
+        except OSError:
+            return False
+
+
+def _render_scene_quietly(path: str, overrides=None, progress=None, cancel=None) -> Scan:
+    """Load and render a scene file; a failure is reported without the file's contents.
+
+    The error goes back over the lab-control channel and in the device's
+    STATUS text; a scene file's values (quoted by the loader's messages) must
+    not travel with it.  The full message goes to this process's stderr.
+    """
+    import sys
+
+    from ...progress import Cancelled
     from ...scene import load_scene
     from ...synth import synthesize
 
-    path = Path(scene) if scene.endswith(".json") and Path(scene).is_file() else scene_path(scene)
-    return synthesize(load_scene(path), progress=progress, cancel=cancel).scan
+    try:
+        scene = load_scene(Path(path), overrides=overrides) if overrides else load_scene(Path(path))
+        return synthesize(scene, progress=progress, cancel=cancel).scan
+    except Cancelled:
+        raise
+    except Exception as exc:
+        print(f"digitizer-sim: scene {Path(path).name} could not be scanned: {exc}", file=sys.stderr, flush=True)
+        raise SceneLoadError(f"the scene file {Path(path).name} could not be scanned ({type(exc).__name__}); "
+                             "the simulator's console (stderr) says why") from None
+
+
+class SceneLoadError(ReflectLabError):
+    """A scene file of the virtual lab could not be loaded (details on the simulator's stderr)."""
+
+
+def synth_scan_source(scene: str, progress=None, cancel=None) -> Scan:
+    """Render the scene file ``scene`` (a path :class:`SceneCatalog` resolved) with the virtual lab."""
+    return _render_scene_quietly(scene, progress=progress, cancel=cancel)
+
+
+synth_scan_source.takes_scene_paths = True
 
 
 def scan_source_for(width_px=None, height_px=None, bounces=None, samples=None):
-    """A scan source rendering the shipped scenes at another size/quality (``None``: as shipped).
+    """A scan source rendering the scenes at another size/quality (``None``: as shipped).
 
     Used for quicker virtual scans (``reflectlab digitizer-sim --size 320x240 --quality fast``).
     """
@@ -53,12 +144,9 @@ def scan_source_for(width_px=None, height_px=None, bounces=None, samples=None):
         overrides["render"] = render
 
     def source(scene: str, progress=None, cancel=None) -> Scan:
-        from ...resources import scene_path
-        from ...scene import load_scene
-        from ...synth import synthesize
+        return _render_scene_quietly(scene, overrides, progress=progress, cancel=cancel)
 
-        return synthesize(load_scene(scene_path(scene), overrides=overrides), progress=progress, cancel=cancel).scan
-
+    source.takes_scene_paths = True
     return source
 
 
@@ -83,8 +171,9 @@ class Rendered:
 class RenderJob:
     """The (possibly still running) rendering of one placement."""
 
-    def __init__(self, scene: str, source: ScanSource, background: bool) -> None:
+    def __init__(self, scene: str, source: ScanSource, background: bool, target: Optional[str] = None) -> None:
         self.scene = scene
+        self.target = scene if target is None else target  # what the source is given (a resolved path)
         self.fraction = 0.0
         self.result: Optional[Rendered] = None
         self.error: Optional[str] = None
@@ -104,9 +193,9 @@ class RenderJob:
     def _run(self) -> None:
         try:
             if _takes_progress(self._source):
-                scan = self._source(self.scene, progress=self._progress, cancel=self._cancel)
+                scan = self._source(self.target, progress=self._progress, cancel=self._cancel)
             else:
-                scan = self._source(self.scene)
+                scan = self._source(self.target)
             payload = scan_to_payload(scan)
             self.result = Rendered(self.scene, scan, payload, payload_sha256(payload))
         except Exception as exc:  # the device reports it as SCAN_FAILED with this text
@@ -140,25 +229,41 @@ class VirtualLab:
         Initial placement.
     background : bool
         Render in a background thread (the server) or inline (state-machine tests).
+    scene_dir : path, optional
+        Folder of scene files a placement may name besides the shipped scenes
+        (for the scan sources that read scene files; see :class:`SceneCatalog`).
     """
 
     def __init__(self, scan_source: Optional[ScanSource] = None, scene: Optional[str] = None,
-                 background: bool = True) -> None:
+                 background: bool = True, scene_dir: Optional[os.PathLike] = None) -> None:
         self.scan_source = scan_source or synth_scan_source
+        self.catalog = SceneCatalog(scene_dir)
         self.background = background
         self._lock = threading.Lock()
         self._jobs: Dict[str, RenderJob] = {}
         self.scene: Optional[str] = None
         if scene:
-            self.place(scene)
+            # the initial placement comes from the simulator's own command line: a file path is fine
+            path = (Path(scene) if getattr(self.scan_source, "takes_scene_paths", False)
+                    and str(scene).endswith(".json") and Path(scene).is_file() else None)
+            self.place(Path(scene).name if path is not None else scene, path)
 
-    def place(self, scene: str) -> None:
-        """Put ``scene`` in front of the digitizer; start rendering it if not cached."""
+    def place(self, scene: str, path: Optional[os.PathLike] = None) -> None:
+        """Put ``scene`` in front of the digitizer; start rendering it if not cached.
+
+        For a scan source reading scene files, ``scene`` is looked up in
+        :attr:`catalog` (FormatError if it is not there) unless ``path`` names
+        the file (the simulator's own command line, which the user typed).
+        """
+        scene = str(scene)
+        target = None
+        if getattr(self.scan_source, "takes_scene_paths", False):
+            target = str(Path(path)) if path is not None else str(self.catalog.resolve(scene))
         with self._lock:
-            self.scene = str(scene)
+            self.scene = scene
             job = self._jobs.get(self.scene)
             if job is None or (job.done() and job.error is not None):
-                self._jobs[self.scene] = RenderJob(self.scene, self.scan_source, self.background)
+                self._jobs[self.scene] = RenderJob(self.scene, self.scan_source, self.background, target)
 
     def clear(self) -> None:
         """Take everything away: the next scan sees nothing."""

@@ -10,10 +10,14 @@ would take).  Optional seeded faults (:mod:`..faults`) act on the wire bytes.
 The **lab-control channel** is separate and simulator-only: a line-based
 text service on its own TCP port (:class:`LabControlServer`) through which a
 test or the GUI says what a person would do by hand in the lab.  It never
-shares the device's wire.  Commands (one per line, reply ``ok ...`` or
-``error ...``)::
+shares the device's wire.  Every connection starts with ``token TOKEN`` (the
+per-run token the simulator prints at start; :func:`lab_control` sends it);
+a connection that does not, that speaks HTTP, sends a line longer than
+:data:`MAX_LINE` bytes or idles, is closed; at most :data:`MAX_CLIENTS` are
+served at once (docs/security.md, "The virtual lab's ports").  Commands (one
+per line, reply ``ok ...`` or ``error ...``)::
 
-    place SCENE        put a shipped scene (or scene file) in front of the digitizer
+    place SCENE        put a shipped scene, or a scene file of the --scene-dir folder, by name
     cylinders          = place calib_cylinders
     plate K            = place plate_K (the white plate at distance K)
     object NAME        = place NAME
@@ -28,8 +32,12 @@ shares the device's wire.  Commands (one per line, reply ``ok ...`` or
 from __future__ import annotations
 
 import errno
+import hmac
+import ipaddress
 import json
 import os
+import re
+import secrets
 import select
 import socket
 import threading
@@ -50,6 +58,19 @@ from .lab import VirtualLab
 _STUCK_S = 1.0
 #: Lateness of the I/O loop that the pacing may make good (the transmit FIFO's worth).
 _FIFO_S = 0.004
+#: Longest lab-control line, bytes (a command is a few dozen).
+MAX_LINE = 1024
+#: Lab-control connections served at once.
+MAX_CLIENTS = 8
+#: A lab-control connection must authenticate within this many seconds, and is closed after
+#: this long without a byte.
+AUTH_S = 5.0
+IDLE_S = 120.0
+#: Longest wait-rendered accepted, seconds.
+MAX_WAIT_S = 3600.0
+#: The environment variable through which a parent process (the GUI) hands the simulator its token.
+TOKEN_ENV = "REFLECTLAB_LAB_TOKEN"
+_HTTP = re.compile(rb"^[A-Z]{3,10} \S+ HTTP/\d|^HTTP/\d|^[A-Za-z-]+: ")
 
 
 class PtyTransport:
@@ -141,6 +162,16 @@ class TcpTransport:
         self.port = int(port)
         self.listener: Optional[socket.socket] = None
         self.conn: Optional[socket.socket] = None
+        self.refused = 0  # connections refused while a host was connected
+
+    def _conn_alive(self) -> bool:
+        """Whether the current host connection is still open (not closed by its peer)."""
+        try:
+            return self.conn.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b""
+        except BlockingIOError:
+            return True
+        except OSError:
+            return False
 
     def plug(self) -> None:
         s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -182,7 +213,16 @@ class TcpTransport:
                 conn, _ = self.listener.accept()
             except BlockingIOError:
                 return b"", False
-            self._drop_conn()  # a new host replaces the old one, as a re-opened port would
+            if self.conn is not None and self._conn_alive():
+                # One host at a time: a second connection (any local process) must not kick
+                # the host off mid-scan.  It is refused; the host's own reconnect works
+                # because its old connection is closed first.
+                self.refused += 1
+                try:
+                    conn.close()
+                finally:
+                    return b"", False
+            self._drop_conn()
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.conn = conn
@@ -337,6 +377,9 @@ class DigitizerSimulator:
             if cmd in ("place", "object"):
                 if not arg:
                     return f"error usage: {cmd} SCENE"
+                if not _SCENE_ARG.fullmatch(arg):
+                    return (f"error {arg[:80]!r} is not a scene name (letters, digits, _ . -; no paths): place a "
+                            "shipped scene or a scene file of the --scene-dir folder by its name")
                 self.lab.place(arg)
                 return f"ok placed {arg}"
             if cmd == "cylinders":
@@ -356,11 +399,17 @@ class DigitizerSimulator:
                 job = self.lab.job()
                 if job is None:
                     return "error nothing is placed"
-                if not job.join(float(arg) if arg else 600.0):
+                wait = float(arg) if arg else 600.0
+                if not 0 <= wait <= MAX_WAIT_S:
+                    return f"error usage: wait-rendered [S] with S in 0..{MAX_WAIT_S:g}"
+                if not job.join(wait):
                     return "error still rendering"
                 return f"ok rendered {job.scene}" if job.result is not None else f"error {job.error}"
             if cmd == "unplug":
-                self.unplug(float(arg) if arg else None)
+                seconds = float(arg) if arg else None
+                if seconds is not None and not 0 <= seconds <= MAX_WAIT_S:
+                    return f"error usage: unplug [S] with S in 0..{MAX_WAIT_S:g}"
+                self.unplug(seconds)
                 return "ok unplugged"
             if cmd == "plug":
                 self.plug()
@@ -376,7 +425,7 @@ class DigitizerSimulator:
                 return "ok " + json.dumps(doc, sort_keys=True)
             return f"error unknown command {cmd!r}"
         except Exception as exc:  # a bad command must not kill the channel
-            return f"error {exc}"
+            return "error " + " ".join(str(exc).split())[:300]
 
     # -- the I/O loop -------------------------------------------------------
     def _note(self, event: str) -> None:
@@ -495,19 +544,65 @@ class DigitizerSimulator:
                 return
 
 
+_SCENE_ARG = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or a name) is only reachable from this machine."""
+    if host in ("localhost", "localhost.localdomain"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+
+
+def new_token() -> str:
+    """A per-run lab-control token: the ``TOKEN_ENV`` variable if a parent set one, else a random one."""
+    given = os.environ.get(TOKEN_ENV, "")
+    if re.fullmatch(r"[A-Za-z0-9_-]{16,128}", given):
+        return given
+    return secrets.token_urlsafe(24)
+
+
 class LabControlServer:
     """The simulator-only lab-control channel: line commands on 127.0.0.1:PORT.
 
     Not part of the device protocol; a real digitizer has no such port.
+    Every connection must first send ``token TOKEN``; HTTP requests, lines
+    over :data:`MAX_LINE` bytes, more than :data:`MAX_CLIENTS` clients and idle
+    connections are refused or closed.
+
+    Parameters
+    ----------
+    simulator : DigitizerSimulator
+    host, port : where to listen; a non-loopback ``host`` is refused unless
+        ``allow_remote`` (the CLI then warns loudly: anyone who can reach the
+        port and learns the token can drive the lab).
+    token : str, optional
+        The per-run token (default: :func:`new_token`).
     """
 
-    def __init__(self, simulator: DigitizerSimulator, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, simulator: DigitizerSimulator, host: str = "127.0.0.1", port: int = 0,
+                 token: Optional[str] = None, allow_remote: bool = False, max_clients: int = MAX_CLIENTS) -> None:
+        if not is_loopback(host) and not allow_remote:
+            raise ValueError(f"the lab-control port would listen on {host}, reachable from other machines; it "
+                             "drives the virtual lab, so it listens on 127.0.0.1 unless explicitly allowed "
+                             "(--allow-remote-control)")
         self.simulator = simulator
+        self.token = token or new_token()
+        self.max_clients = int(max_clients)
         self._sock = socket.create_server((host, port))
         self._sock.settimeout(0.2)
         self.host, self.port = self._sock.getsockname()[:2]
         self._stop = threading.Event()
         self._threads: list = []
+        self.refused = 0
         self._accept_thread = threading.Thread(target=self._accept, name="lab-control", daemon=True)
         self._accept_thread.start()
 
@@ -523,31 +618,71 @@ class LabControlServer:
                 continue
             except OSError:
                 return
+            self._threads = [t for t in self._threads if t.is_alive()]
+            if len(self._threads) >= self.max_clients:
+                self.refused += 1
+                _send_and_close(conn, f"error too many lab-control connections (at most {self.max_clients})",
+                                drain=False)
+                continue
             t = threading.Thread(target=self._serve, args=(conn,), name="lab-control-client", daemon=True)
             self._threads.append(t)
             t.start()
 
+    def _lines(self, conn: socket.socket, idle: dict):
+        """Complete lines from ``conn``; ends when it closes, idles ``idle["s"]`` or sends too long a line."""
+        buf = bytearray()
+        scanned = 0
+        last = time.monotonic()
+        while not self._stop.is_set():
+            nl = buf.find(b"\n", scanned)
+            if nl >= 0:
+                line = bytes(buf[:nl])
+                del buf[:nl + 1]
+                scanned = 0
+                yield line
+                last = time.monotonic()
+                continue
+            scanned = len(buf)
+            if len(buf) > MAX_LINE:
+                _send_and_close(conn, f"error line longer than {MAX_LINE} bytes")
+                return
+            try:
+                data = conn.recv(4096)
+            except socket.timeout:
+                if time.monotonic() - last > idle["s"]:
+                    _send_and_close(conn, f"error nothing received for {idle['s']:g} s")
+                    return
+                continue
+            except OSError:
+                return
+            if not data:
+                return
+            buf += data
+
     def _serve(self, conn: socket.socket) -> None:
         conn.settimeout(0.2)
-        buf = b""
+        authed = False
+        idle = {"s": AUTH_S}  # the token must come at once; then a client may idle longer
         with conn:
-            while not self._stop.is_set():
-                try:
-                    data = conn.recv(4096)
-                except socket.timeout:
-                    continue
-                except OSError:
+            for line in self._lines(conn, idle):
+                if _HTTP.match(line):
+                    _send_and_close(conn, "error this is the virtual lab's line-based control channel, not an "
+                                    "HTTP service")
                     return
-                if not data:
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    reply = self.simulator.control(line.decode("utf-8", "replace"))
-                    try:
-                        conn.sendall(reply.encode("utf-8") + b"\n")
-                    except OSError:
+                text = line.decode("utf-8", "replace").strip()
+                if not authed:
+                    word, _, given = text.partition(" ")
+                    if word != "token" or not hmac.compare_digest(given.strip().encode(), self.token.encode()):
+                        _send_and_close(conn, "error authentication failed: a connection starts with 'token TOKEN', "
+                                        "the token digitizer-sim printed at start")
                         return
+                    authed = True
+                    idle["s"] = IDLE_S
+                    if not _send(conn, "ok authenticated"):
+                        return
+                    continue
+                if not _send(conn, self.simulator.control(text)):
+                    return
 
     def close(self) -> None:
         self._stop.set()
@@ -557,15 +692,53 @@ class LabControlServer:
             t.join(2.0)
 
 
-def lab_control(address: str, command: str, timeout_s: float = 630.0) -> str:
-    """Send one command to a simulator's lab-control channel (``host:port``); return the reply."""
+def _send(conn: socket.socket, line: str) -> bool:
+    try:
+        conn.sendall(line.encode("utf-8") + b"\n")
+        return True
+    except OSError:
+        return False
+
+
+def _send_and_close(conn: socket.socket, line: str, drain: bool = True) -> None:
+    """Send a last reply line and close; with ``drain``, read and drop what the client is still
+    sending for a moment (bounded), so the close is not a reset that loses the reply."""
+    _send(conn, line)
+    try:
+        conn.shutdown(socket.SHUT_WR)
+        if drain:
+            conn.settimeout(0.1)
+            until, left = time.monotonic() + 0.5, 1 << 20
+            while left > 0 and time.monotonic() < until:
+                data = conn.recv(65536)
+                if not data:
+                    break
+                left -= len(data)
+    except OSError:
+        pass
+    try:
+        conn.close()
+    except OSError:
+        pass
+
+
+def lab_control(address: str, command: str, timeout_s: float = 630.0, token: Optional[str] = None) -> str:
+    """Send one command to a simulator's lab-control channel (``host:port``); return the reply.
+
+    ``token`` is the simulator's per-run token (default: the ``REFLECTLAB_LAB_TOKEN``
+    environment variable).
+    """
+    token = token if token is not None else os.environ.get(TOKEN_ENV, "")
     host, _, port = address.rpartition(":")
     with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout_s) as s:
-        s.sendall(command.strip().encode("utf-8") + b"\n")
+        s.sendall(f"token {token}\n".encode("utf-8") + command.strip().encode("utf-8") + b"\n")
         buf = b""
-        while not buf.endswith(b"\n"):
+        while buf.count(b"\n") < 2:
             chunk = s.recv(4096)
             if not chunk:
                 break
             buf += chunk
-    return buf.decode("utf-8").strip()
+    lines = buf.decode("utf-8", "replace").splitlines()
+    if lines and lines[0].startswith("ok authenticated"):
+        lines = lines[1:]
+    return (lines[0] if lines else "error the lab-control channel closed the connection").strip()
