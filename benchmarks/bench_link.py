@@ -5,6 +5,7 @@ and the driver against it (same process, separate threads)::
 
     python benchmarks/bench_link.py                 # the acceptance figures (~10 min)
     python benchmarks/bench_link.py --quick         # small scans, 3 faulty runs (~1 min)
+    python benchmarks/bench_link.py --compressed    # only 4., the compressed transfer (~4 min)
 
 Figures printed:
 
@@ -15,7 +16,12 @@ Figures printed:
    (both directions): each bit-identical?, time / clean time;
 3. unplugged at 50 %: time until the driver reports "disconnected", and the
    chunks fetched after reconnecting against the chunks that were missing;
-   the same for a device that goes silent (no port error) at 50 %.
+   the same for a device that goes silent (no port error) at 50 %;
+4. the compressed transfer (transfer encoding 1): 640x480 virtual-lab scans
+   (cylinders, white plate, paper pair) against their raw line time
+   (payload bytes / (baud / 10)), goal <= 1/2.5; random points and colours
+   compressed against a raw transfer of the same scan in the same run (goal:
+   no slower); decoding speed on one core against the line rate (goal >= 10x).
 
 The scans are random (worst case for COBS: few zero bytes) with 20 % NaN
 points; the link does not care what the bytes mean.
@@ -50,7 +56,7 @@ def digest(scan: Scan) -> tuple:
     return (hashlib.sha256(scan.points_mm.tobytes()).hexdigest(), hashlib.sha256(scan.image.tobytes()).hexdigest())
 
 
-def transfer(scan: Scan, baud: int, fault=None, chunk=None, on_progress=None, link=None):
+def transfer(scan: Scan, baud: int, fault=None, chunk=None, on_progress=None, link=None, compress=True):
     """One scan + fetch over a fresh pty; returns (scan, stats, driver events, simulator)."""
     events = []
     sim = DigitizerSimulator(PtyTransport(link=link), VirtualLab(lambda n: scan, scene="bench"), baud=baud,
@@ -58,7 +64,7 @@ def transfer(scan: Scan, baud: int, fault=None, chunk=None, on_progress=None, li
     sim.start()
     try:
         dz = DigitizerDriver(link or sim.address, baudrate=baud, chunk=chunk, reconnect_timeout_s=10,
-                             listener=lambda s, d: events.append((time.monotonic(), s)))
+                             listener=lambda s, d: events.append((time.monotonic(), s)), compress=compress)
         dz.connect()
         dz.start_scan()
         dz.wait_for_scan()
@@ -83,12 +89,17 @@ def main(argv=None) -> int:
                     help="scan size of the faulty runs (320x240, 1.15 MB)")
     ap.add_argument("--faulty-runs", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="small scans and 3 faulty runs")
+    ap.add_argument("--compressed", action="store_true", help="only section 4, the compressed transfer")
+    ap.add_argument("--scans", nargs="*", metavar="SCAN_DIR",
+                    help="section 4 on these scan folders instead of rendering the three scenes at 640x480")
     args = ap.parse_args(argv)
     if args.quick:
         args.full, args.faulty_scan, args.faulty_runs = (160, 120), (160, 120), 3
     baud = args.baud
     line = baud / 10.0
     print(f"digitizer link benchmark: pty, {baud} baud (line rate {line:.0f} B/s)")
+    if args.compressed:
+        return compressed_section(baud, args.scans, (320, 240) if args.quick else (640, 480))
 
     # 1. full scan, clean
     scan = make_scan(*args.full)
@@ -96,7 +107,8 @@ def main(argv=None) -> int:
     got, stats, _, _ = transfer(scan, baud)
     ok = digest(got) == digest(scan)
     frac = stats.size_bytes / line / stats.elapsed_s
-    print(f"\n1. full scan {args.full[0]}x{args.full[1]}: {stats.size_bytes} payload bytes in {stats.elapsed_s:.2f} s "
+    print(f"\n1. full scan {args.full[0]}x{args.full[1]}: {stats.size_bytes} bytes ({stats.encoding}; payload "
+          f"{stats.payload_bytes}) in {stats.elapsed_s:.2f} s "
           f"= {100 * frac:.1f}% of line rate; bit-identical: {ok}; chunk {stats.chunk_size} B, "
           f"{stats.requests_sent} READs ({time.monotonic() - t0:.1f} s with handshake and scan)")
 
@@ -145,6 +157,54 @@ def main(argv=None) -> int:
         print(f"\n3. {what} at 50%: 'disconnected' after {t_disc - cut['t']:.3f} s; {st.reconnects} reconnect(s); "
               f"chunks before {before}, fetched after reconnect {after}, missing were {total - before} "
               f"(of {total}); duplicates {st.duplicate_chunks}; bit-identical {digest(got) == digest(scan)}")
+    return compressed_section(baud, args.scans, (320, 240) if args.quick else (640, 480))
+
+
+def compressed_section(baud: int, scan_dirs, size) -> int:
+    """Section 4: the compressed transfer against the raw line time and a raw transfer."""
+    from timing import best_of
+
+    from reflectlab.core.digitizer.payload import scan_to_payload
+    from reflectlab.core.digitizer.zstream import decode_stream, encode_stream
+
+    line = baud / 10.0
+    if scan_dirs:
+        from reflectlab.core.scan_io import load_scan
+
+        scans = [(d.rstrip("/").rsplit("/", 1)[-1], load_scan(d)) for d in scan_dirs]
+    else:
+        from reflectlab.core.digitizer.sim import scan_source_for
+
+        render = scan_source_for(*size)
+        from reflectlab.core.resources import scene_path
+
+        scans = []
+        for name in ("calib_cylinders", "plate_3", "paper_pair"):
+            t = time.monotonic()
+            scans.append((name, render(str(scene_path(name)))))
+            print(f"   (rendered {name} {size[0]}x{size[1]} in {time.monotonic() - t:.0f} s)", flush=True)
+    print(f"\n4. compressed transfer at {baud} baud:")
+    goal_ok = True
+    for name, scan in scans:
+        got, st, _, _ = transfer(scan, baud)
+        raw_line_s = st.payload_bytes / line
+        ratio = st.elapsed_s / raw_line_s
+        payload = scan_to_payload(scan)
+        stream = encode_stream(payload)
+        dec_s, _ = best_of(lambda: decode_stream(stream, len(payload)))
+        goal_ok &= ratio <= 1 / 2.5 and digest(got) == digest(scan)
+        print(f"   {name:16s} {scan.shape[1]}x{scan.shape[0]}: {st.payload_bytes} B payload -> {st.size_bytes} B "
+              f"({st.payload_bytes / st.size_bytes:.2f}x, {st.encoding}) in {st.elapsed_s:.2f} s = {ratio:.3f} of "
+              f"the raw line time {raw_line_s:.1f} s (goal <= 0.400); identical {digest(got) == digest(scan)}; "
+              f"decode {dec_s * 1e3:.0f} ms = {len(payload) / dec_s / 1e6:.0f} MB/s = "
+              f"{len(payload) / dec_s / line:.0f}x line rate (goal >= 10)", flush=True)
+    rnd = make_scan(320, 240, seed=9)
+    got_z, st_z, _, _ = transfer(rnd, baud)
+    got_r, st_r, _, _ = transfer(rnd, baud, compress=False)
+    print(f"   random 320x240: compressed {st_z.size_bytes} B ({st_z.encoding}) in {st_z.elapsed_s:.2f} s, raw "
+          f"{st_r.size_bytes} B in {st_r.elapsed_s:.2f} s: ratio {st_z.elapsed_s / st_r.elapsed_s:.3f} "
+          f"(goal <= 1.0); identical {digest(got_z) == digest(rnd) == digest(got_r)}")
+    print(f"   all virtual-lab scans within 1/2.5 of the raw line time and identical: {goal_ok}")
     return 0
 
 

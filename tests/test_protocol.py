@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule
 
+from reflectlab.core.digitizer.messages import (EncodingInfo, EncodingInfoReply, ReadEncoded)
 from reflectlab.core.digitizer.messages import (MESSAGE_CLASSES, Abort, AbortReply, Data, DeviceInfo, DeviceState,
                                                 ErrorReply, GetSettings, Identify, MessageError, Read, ReadDone,
                                                 SetSettings, SetSettingsReply, SettingsReply, StartScan,
@@ -202,6 +203,7 @@ EXAMPLES = [
     StatusReply(DeviceState.ERROR, 0, 10, 0, 0, bytes(32), "scene 'x' could not be scanned: ü"),
     AbortReply(DeviceState.IDLE), Data(4096, b"\x00\x01\x02" * 50), ReadDone(8192),
     ErrorReply(0x07, 6, "range 0+10 is outside"),
+    EncodingInfo(7, 1), EncodingInfoReply(7, 1, 1582081, bytes(range(32))), ReadEncoded(7, 4096, 65536, 2048, 1),
 ]
 
 
@@ -220,7 +222,8 @@ def test_every_message_type_has_an_example():
     (Identify, b"\x01"), (Read, b"\x00" * 13), (StartScan, b"\x00"), (DeviceInfo, b"\x01\x00\x07"),
     (DeviceInfo, b"\x01\x00\x07\x00\x00\x00\x00\x10\x20\x09abc"), (StatusReply, b"\x09" + b"\x00" * 44),
     (SetSettings, b"\x02\x01\x00\x00\x00\x00"), (Data, b"\x00"), (ErrorReply, b"\x04\x04\x00\x05ab"),
-    (AbortReply, b"\x07"),
+    (AbortReply, b"\x07"), (EncodingInfo, b"\x07\x00\x00\x00"), (ReadEncoded, b"\x00" * 14),
+    (EncodingInfoReply, b"\x00" * 40),
 ])
 def test_malformed_payloads_raise_message_error(cls, payload):
     with pytest.raises(MessageError):
@@ -288,3 +291,17 @@ def test_payload_rejects_foreign_and_truncated_bytes():
         payload_to_scan(payload[:-10])
     with pytest.raises(FormatError):
         payload_to_scan(payload[:20])
+
+
+def test_protocol_doc_stream_example_decodes_to_its_raw_bytes():
+    """The worked example of section 5a: its row delta and its stream, byte for byte."""
+    from reflectlab.core.digitizer.zstream import decode_stream, read_table, row_delta
+
+    text = DOC.read_text()
+    block = re.search(r"```\nraw       (.*?)\nrow delta (.*?)\nstream    (.*?)\n```", text, re.S)
+    raw, delta, stream = (bytes.fromhex(re.sub(r"\s+", "", g)) for g in block.groups())
+    assert len(raw) == 48 and np.isnan(np.frombuffer(raw, "<f4")[-3:]).all()
+    assert row_delta(raw, 4, 3, 24) == delta
+    (b,) = read_table(stream, len(raw))
+    assert (b.codec, b.filter, b.elem, b.stride, b.row_bytes, b.enc_offset, b.enc_length) == (1, 1, 4, 3, 24, 44, 49)
+    assert decode_stream(stream, len(raw)) == raw

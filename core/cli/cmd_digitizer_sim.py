@@ -45,6 +45,8 @@ def register(sub) -> None:
     p.add_argument("--scene-dir", metavar="DIR",
                    help="folder of your own scene files the lab-control 'place NAME' may use besides the shipped "
                    "scenes (names only; nothing outside the folder)")
+    p.add_argument("--no-compression", action="store_true",
+                   help="act as a device without the compressed transfer (no capability bit 3)")
     p.add_argument("--scan-seconds", type=float, default=2.5, metavar="S", help="busy time of a fine scan (default 2.5)")
     p.add_argument("--size", metavar="WxH", help="render the lab at this resolution (default: the scenes' own)")
     p.add_argument("--quality", choices=("full", "fast"), default="full",
@@ -91,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     lab = VirtualLab(scene=args.scene, scan_source=scan_source_for(width, height, bounces=1 if fast else None,
                                                                    samples=16 if fast else None),
                      scene_dir=args.scene_dir)
-    sim = DigitizerSimulator(transport, lab, baud=args.baud, fault=fault, fine_scan_s=args.scan_seconds)
+    sim = DigitizerSimulator(transport, lab, baud=args.baud, fault=fault, fine_scan_s=args.scan_seconds,
+                             compression=not args.no_compression)
     try:
         sim.start()
     except OSError as exc:

@@ -35,6 +35,8 @@ def register(sub) -> None:
     p.add_argument("--max-scan-mb", type=float, default=256.0, metavar="MB",
                    help="largest scan the device may announce, MiB (default 256; a device claiming more is refused "
                    "before anything is allocated)")
+    p.add_argument("--no-compression", action="store_true",
+                   help="fetch the raw payload even from a device that serves the compressed stream")
     p.add_argument("-o", "--output", required=True, metavar="SCAN_DIR", help="scan folder to write")
     p.set_defaults(func=run)
 
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         port = find_port(vid, pid, serial_number or None)
     driver = DigitizerDriver(port, baudrate=args.baud, timeout_s=args.timeout, retries=args.retries,
                              reconnect_timeout_s=args.reconnect, scan_timeout_s=args.scan_timeout,
-                             max_scan_bytes=int(args.max_scan_mb * (1 << 20)))
+                             max_scan_bytes=int(args.max_scan_mb * (1 << 20)), compress=not args.no_compression)
     t0 = time.monotonic()
     try:
         info = driver.connect()
@@ -78,7 +80,10 @@ def run(args: argparse.Namespace) -> int:
     line = stats.size_bytes / (args.baud / 10.0) / seconds if seconds > 0 else float("nan")
     print(f"wrote scan {args.output}: {w}x{h} px, {int(scan.valid().sum())} measured points, "
           f"from {info.model} #{info.serial_number} (firmware {info.firmware})")
-    print(f"  transfer: {stats.size_bytes} bytes in {seconds:.2f} s ({100 * line:.1f}% of {args.baud} baud), "
+    how = (f"compressed {stats.payload_bytes / stats.size_bytes:.1f}x from {stats.payload_bytes}"
+           if stats.encoding != "raw" else "raw")
+    print(f"  transfer: {stats.size_bytes} bytes ({how}) in {seconds:.2f} s "
+          f"({100 * line:.1f}% of {args.baud} baud), "
           f"{stats.gaps_detected} gaps re-requested, {stats.timeouts} timeouts, {stats.reconnects} reconnects, "
           f"SHA-256 verified")
     return 0

@@ -38,6 +38,7 @@ Example
 from __future__ import annotations
 
 import enum
+import hashlib
 import time
 from typing import Callable, Dict, List, Mapping, Optional, Union
 
@@ -46,14 +47,16 @@ import serial
 from ..progress import CancelToken, check, report, sub_progress
 from ..scan import Scan
 from .errors import ChecksumError, DeviceError, Disconnected, LinkError, LinkTimeout, NoDeviceError, ProtocolError
-from .messages import (SETTINGS_BY_NAME, Abort, AbortReply, Data, DeviceInfo, DeviceState,
-                       ErrorCode, ErrorReply, GetSettings, Identify, MessageError, Read, ReadDone, SetSettings,
+from .messages import (CAP_ZSTREAM, SETTINGS_BY_NAME, Abort, AbortReply, Data, DeviceInfo, DeviceState,
+                       EncodingInfo, EncodingInfoReply, ErrorCode, ErrorReply, GetSettings, Identify, MessageError,
+                       Read, ReadDone, ReadEncoded, SetSettings,
                        SetSettingsReply, SettingsReply, StartScan, StartScanReply, Status, StatusReply,
                        decode_message, encode_message)
 from ..errors import FormatError
 from .payload import MAGIC, payload_to_scan
 from .protocol import MAX_PAYLOAD, PROTOCOL_VERSION, Frame, FrameDecoder
 from .transfer import DATA_OVERHEAD, INITIAL_CHUNK, BulkReceiver, TransferStats
+from .zstream import ENCODING_ZSTD_ROWS, decode_stream
 
 #: Default largest scan payload accepted (a 14-Mpx scan; 46 min at 921600 baud).
 MAX_SCAN_BYTES = 256 << 20
@@ -127,6 +130,9 @@ class DigitizerDriver:
         line time of the scan's bytes (time spent reconnecting not counted).
     scan_timeout_s : float
         Longest wait for a scan to finish (``wait_for_scan``, ``acquire``).
+    compress : bool
+        Fetch the scan as its compressed stream when the device announces
+        ``CAP_ZSTREAM`` and the stream is smaller (docs/protocol.md, section 5a).
     """
 
     def __init__(self, url: str, *, baudrate: int = 921600, timeout_s: float = 0.5, retries: int = 3,
@@ -135,7 +141,7 @@ class DigitizerDriver:
                  opener: Optional[Callable[[str], object]] = None, max_scan_bytes: int = MAX_SCAN_BYTES,
                  stall_s: Optional[float] = None, rate_window_s: float = 10.0, min_rate_fraction: float = 0.02,
                  max_reconnects: int = 5, deadline_factor: float = 4.0, deadline_margin_s: float = 30.0,
-                 scan_timeout_s: float = 600.0) -> None:
+                 scan_timeout_s: float = 600.0, compress: bool = True) -> None:
         self.url = url
         self.baudrate = int(baudrate)
         self.timeout_s = float(timeout_s)
@@ -154,6 +160,7 @@ class DigitizerDriver:
         self.deadline_factor = float(deadline_factor)
         self.deadline_margin_s = float(deadline_margin_s)
         self.scan_timeout_s = float(scan_timeout_s)
+        self.compress = bool(compress)
         self._announced_scan_s: Optional[float] = None
         self.poll_s = 0.02
         self._opener = opener
@@ -549,15 +556,13 @@ class DigitizerDriver:
                               "start a scan first", int(ErrorCode.NO_SCAN), "NO_SCAN", "no scan in the buffer")
         rx = self.partial
         if rx is None or not rx.matches(st.scan_number, st.scan_size, st.scan_sha256):
-            info = self.device_info
-            rx = BulkReceiver(st.scan_number, st.scan_size, st.scan_sha256, max_chunk=self._chunk_limit(),
-                              max_queue=min(MAX_QUEUE, info.max_queue) if info else 4, chunk=self.chunk,
-                              window_bytes=self.window_bytes)
+            rx = self._new_receiver(st)
             self.partial = rx
         self.last_stats = rx.stats
-        payload = self._run_transfer(rx, progress, cancel)
+        data = self._run_transfer(rx, progress, cancel)
         self.partial = None
         try:
+            payload = self._decoded(rx, data)
             scan = payload_to_scan(payload)
         except FormatError as exc:
             self._set_state(LinkState.ERROR, "invalid scan")
@@ -566,6 +571,35 @@ class DigitizerDriver:
                                 "settings are faulty: rescan, and report it to the device's maker") from None
         self._set_state(LinkState.IDLE, "scan received")
         return scan
+
+    def _new_receiver(self, st: StatusReply) -> BulkReceiver:
+        """The receiver of the scan STATUS describes: its encoded stream if the device serves one
+        that is smaller (and this driver compresses), else the raw payload."""
+        info = self.device_info
+        common = dict(max_chunk=self._chunk_limit(), max_queue=min(MAX_QUEUE, info.max_queue) if info else 4,
+                      chunk=self.chunk, window_bytes=self.window_bytes)
+        if self.compress and info is not None and info.capabilities & CAP_ZSTREAM:
+            try:
+                enc = self._transact(EncodingInfo(st.scan_number, ENCODING_ZSTD_ROWS), EncodingInfoReply)
+            except DeviceError:
+                enc = None  # the device does not serve it after all: the raw payload
+            if (enc is not None and enc.scan_number == st.scan_number and enc.encoding == ENCODING_ZSTD_ROWS
+                    and 0 < enc.encoded_size < st.scan_size):
+                return BulkReceiver(st.scan_number, enc.encoded_size, enc.encoded_sha256, **common,
+                                    encoding=ENCODING_ZSTD_ROWS,
+                                    identity=(st.scan_number, st.scan_size, st.scan_sha256))
+        return BulkReceiver(st.scan_number, st.scan_size, st.scan_sha256, **common)
+
+    def _decoded(self, rx: BulkReceiver, data: bytes) -> bytes:
+        """The raw payload of a verified transfer (FormatError if an encoded stream does not decode
+        to the scan STATUS described)."""
+        if not rx.encoding:
+            return data
+        _, raw_size, raw_sha = rx.identity
+        payload = decode_stream(data, raw_size)
+        if hashlib.sha256(payload).digest() != raw_sha:
+            raise FormatError("the encoded stream decodes to bytes that do not match the scan's SHA-256")
+        return payload
 
     def _run_transfer(self, rx: BulkReceiver, progress, cancel) -> bytes:
         self._set_state(LinkState.TRANSFERRING, f"scan {rx.scan_number}: {rx.size} bytes")
@@ -580,7 +614,9 @@ class DigitizerDriver:
             try:
                 for offset, length, chunk in rx.plan():
                     rid = self._new_id()
-                    self._write(encode_message(Read(rx.scan_number, offset, length, chunk), rid))
+                    read = (ReadEncoded(rx.scan_number, offset, length, chunk, rx.encoding) if rx.encoding
+                            else Read(rx.scan_number, offset, length, chunk))
+                    self._write(encode_message(read, rid))
                     rx.sent(rid, offset, length, chunk)
                 frames = self._read_frames(self.poll_s)
             except Disconnected as exc:

@@ -19,6 +19,8 @@ START_SCAN 0x04     START_SCAN_REPLY 0x84       begin one scan (device busy ~2.5
 STATUS 0x05         STATUS_REPLY 0x85           idle / scanning / ready / error
 ABORT 0x06          ABORT_REPLY 0x86            stop scanning, drop queued reads
 READ 0x07           DATA 0x87 ..., READ_DONE    stream a byte range of the scan
+ENCODING_INFO 0x0A  ENCODING_INFO_REPLY 0x8A    size/SHA-256 of the scan's encoded stream
+READ_ENCODED 0x09   DATA 0x87 ..., READ_DONE    stream a byte range of the encoded stream
 any                 ERROR 0x7F                  code + text instead of a reply
 ==================  ==========================  ==================================
 """
@@ -60,12 +62,14 @@ class ErrorCode(enum.IntEnum):
     QUEUE_FULL = 9
     SCAN_FAILED = 10
     STALE_SCAN = 11
+    UNKNOWN_ENCODING = 12
 
 
 #: Capability bits of IDENTIFY_REPLY.
 CAP_WINDOWED_READ = 1 << 0   # READ streams many DATA frames; several READs may be queued
 CAP_RESUME = 1 << 1          # a finished scan survives a reconnect and is read by offset
 CAP_SHA256 = 1 << 2          # STATUS carries the SHA-256 of the whole scan payload
+CAP_ZSTREAM = 1 << 3         # ENCODING_INFO / READ_ENCODED serve the compressed stream (zstream.py, encoding 1)
 
 
 @dataclass(frozen=True)
@@ -269,6 +273,47 @@ class Read:
         return cls(*_unpack(cls._S, payload, "READ"))
 
 
+@dataclass(frozen=True)
+class EncodingInfo:
+    """ENCODING_INFO: scan_number u32, encoding u8 (1: the zstream of zstream.py)."""
+
+    TYPE: ClassVar[int] = MsgType.ENCODING_INFO
+    scan_number: int
+    encoding: int
+    _S: ClassVar = struct.Struct("<IB")
+
+    def to_payload(self) -> bytes:
+        return self._S.pack(self.scan_number, self.encoding)
+
+    @classmethod
+    def from_payload(cls, payload: bytes) -> "EncodingInfo":
+        return cls(*_unpack(cls._S, payload, "ENCODING_INFO"))
+
+
+@dataclass(frozen=True)
+class ReadEncoded:
+    """READ_ENCODED: scan_number u32, offset u32, length u32, chunk u16, encoding u8.
+
+    As READ, but the range is of the scan's encoded stream (ENCODING_INFO gives
+    its size); answered by DATA frames and READ_DONE exactly like READ.
+    """
+
+    TYPE: ClassVar[int] = MsgType.READ_ENCODED
+    scan_number: int
+    offset: int
+    length: int
+    chunk: int
+    encoding: int
+    _S: ClassVar = struct.Struct("<IIIHB")
+
+    def to_payload(self) -> bytes:
+        return self._S.pack(self.scan_number, self.offset, self.length, self.chunk, self.encoding)
+
+    @classmethod
+    def from_payload(cls, payload: bytes) -> "ReadEncoded":
+        return cls(*_unpack(cls._S, payload, "READ_ENCODED"))
+
+
 # -- replies ------------------------------------------------------------------
 @dataclass(frozen=True)
 class DeviceInfo:
@@ -444,6 +489,25 @@ class ReadDone:
 
 
 @dataclass(frozen=True)
+class EncodingInfoReply:
+    """ENCODING_INFO_REPLY: scan_number u32, encoding u8, encoded_size u32, encoded_sha256 32 bytes."""
+
+    TYPE: ClassVar[int] = MsgType.ENCODING_INFO_REPLY
+    scan_number: int
+    encoding: int
+    encoded_size: int
+    encoded_sha256: bytes
+    _S: ClassVar = struct.Struct("<IBI32s")
+
+    def to_payload(self) -> bytes:
+        return self._S.pack(self.scan_number, self.encoding, self.encoded_size, self.encoded_sha256)
+
+    @classmethod
+    def from_payload(cls, payload: bytes) -> "EncodingInfoReply":
+        return cls(*_unpack(cls._S, payload, "ENCODING_INFO_REPLY"))
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     """ERROR: request_type u8, code u16, text str8."""
 
@@ -473,11 +537,12 @@ class ErrorReply:
 
 
 MESSAGE_CLASSES = {cls.TYPE: cls for cls in (
-    Identify, GetSettings, SetSettings, StartScan, Status, Abort, Read,
+    Identify, GetSettings, SetSettings, StartScan, Status, Abort, Read, EncodingInfo, ReadEncoded,
     DeviceInfo, SettingsReply, SetSettingsReply, StartScanReply, StatusReply, AbortReply, Data, ReadDone,
-    ErrorReply)}
+    EncodingInfoReply, ErrorReply)}
 REQUEST_TYPES = frozenset(int(t) for t in (MsgType.IDENTIFY, MsgType.GET_SETTINGS, MsgType.SET_SETTINGS,
-                                           MsgType.START_SCAN, MsgType.STATUS, MsgType.ABORT, MsgType.READ))
+                                           MsgType.START_SCAN, MsgType.STATUS, MsgType.ABORT, MsgType.READ,
+                                           MsgType.ENCODING_INFO, MsgType.READ_ENCODED))
 
 
 def encode_message(message, request_id: int) -> bytes:

@@ -45,6 +45,8 @@ class MsgType(enum.IntEnum):
     STATUS = 0x05
     ABORT = 0x06
     READ = 0x07
+    READ_ENCODED = 0x09
+    ENCODING_INFO = 0x0A
     IDENTIFY_REPLY = 0x81
     SETTINGS_REPLY = 0x82
     SET_SETTINGS_REPLY = 0x83
@@ -53,6 +55,7 @@ class MsgType(enum.IntEnum):
     ABORT_REPLY = 0x86
     DATA = 0x87
     READ_DONE = 0x88
+    ENCODING_INFO_REPLY = 0x8A
     ERROR = 0x7F
 
 

@@ -116,6 +116,8 @@ class TransferStats:
     chunks_received_per_link: List[int] = field(default_factory=lambda: [0])
     chunk_size: int = 0
     elapsed_s: float = 0.0
+    encoding: str = "raw"          # "raw" payload, or "zstream" (the encoded stream of zstream.py)
+    payload_bytes: int = 0         # bytes of the raw scan payload (size_bytes is what crossed the line)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -145,13 +147,22 @@ class BulkReceiver:
         Most payload bytes requested but not yet received.
     chunks_per_request : int
         Chunks asked for by one READ.
+    encoding : int
+        0: the bytes are the raw payload; else the transfer encoding of the
+        stream (``size``/``sha256`` are then the stream's).
+    identity : (scan_number, size, sha256), optional
+        The scan as STATUS describes it (default: the arguments), for :meth:`matches`.
     """
 
     def __init__(self, scan_number: int, size: int, sha256: bytes, max_chunk: int, max_queue: int,
-                 chunk: Optional[int] = None, window_bytes: int = 65536, chunks_per_request: int = 32) -> None:
+                 chunk: Optional[int] = None, window_bytes: int = 65536, chunks_per_request: int = 32,
+                 encoding: int = 0, identity: Optional[Tuple[int, int, bytes]] = None) -> None:
         self.scan_number = int(scan_number)
         self.size = int(size)
         self.sha256 = bytes(sha256)
+        self.encoding = int(encoding)
+        self.identity = ((int(identity[0]), int(identity[1]), bytes(identity[2])) if identity is not None
+                         else (self.scan_number, self.size, self.sha256))
         self.max_chunk = max(16, int(max_chunk))
         self.max_queue = max(1, int(max_queue))
         self.adaptive = chunk is None
@@ -167,7 +178,9 @@ class BulkReceiver:
         self._queue: Deque[_Request] = deque()
         self._issued: Dict[int, Tuple[int, int, int]] = {}
         self._hold = False  # the device refused a READ: wait for frames before asking again
-        self.stats = TransferStats(size_bytes=self.size, chunk_size=self.chunk)
+        self.stats = TransferStats(size_bytes=self.size, chunk_size=self.chunk,
+                                   encoding="zstream" if self.encoding else "raw",
+                                   payload_bytes=self.identity[1])
         # loss estimate of device->host frames, for the chunk size
         self._ok_frames = 0.0
         self._lost_frames = 0.0
@@ -203,7 +216,7 @@ class BulkReceiver:
 
     def matches(self, scan_number: int, size: int, sha256: bytes) -> bool:
         """Whether the device still holds the scan this receiver is assembling."""
-        return (self.scan_number, self.size, self.sha256) == (int(scan_number), int(size), bytes(sha256))
+        return self.identity == (int(scan_number), int(size), bytes(sha256))
 
     def new_link(self) -> None:
         """Forget requests in flight (after a reconnect); keep what was received."""

@@ -19,10 +19,12 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Deque, List, Optional
 
-from ..messages import (CAP_RESUME, CAP_SHA256, CAP_WINDOWED_READ, SETTINGS, SETTINGS_BY_ID, AbortReply,
-                        Data, DeviceInfo, DeviceState, ErrorCode, ErrorReply, Identify, MessageError, Read,
-                        ReadDone, SetSettings, SetSettingsReply, SettingsReply, StartScanReply, StatusReply,
-                        decode_message, encode_message, _f32)
+from ..messages import (CAP_RESUME, CAP_SHA256, CAP_WINDOWED_READ, CAP_ZSTREAM, SETTINGS, SETTINGS_BY_ID,
+                        AbortReply, Data, DeviceInfo, DeviceState, EncodingInfo, EncodingInfoReply, ErrorCode,
+                        ErrorReply, Identify, MessageError, Read, ReadDone, ReadEncoded, SetSettings,
+                        SetSettingsReply, SettingsReply, StartScanReply, StatusReply, decode_message,
+                        encode_message, _f32)
+from ..zstream import ENCODING_ZSTD_ROWS
 from ..protocol import PROTOCOL_VERSION, Frame, MsgType
 from .lab import Rendered, RenderJob, VirtualLab
 
@@ -35,6 +37,7 @@ class _ReadJob:
     offset: int
     end: int
     chunk: int
+    encoded: bool = False  # from the encoded stream (READ_ENCODED), not the raw payload
 
 
 @dataclass
@@ -60,14 +63,19 @@ class VirtualDigitizer:
         Busy time of one scan in fine / fast mode.
     max_chunk, max_queue : int
         Largest DATA chunk and most READs queued, announced in IDENTIFY.
+    compression : bool
+        Announce ``CAP_ZSTREAM`` and serve the encoded stream (``False``: a
+        device of before the compressed transfer).
     """
 
     def __init__(self, lab: VirtualLab, *, model: str = "ReflectLab VD-910 (virtual)",
                  serial_number: str = "VD910-0001", firmware: str = "sim-1.0", fine_scan_s: float = 2.5,
-                 fast_scan_s: float = 0.5, max_chunk: int = 4096, max_queue: int = 32) -> None:
+                 fast_scan_s: float = 0.5, max_chunk: int = 4096, max_queue: int = 32,
+                 compression: bool = True) -> None:
         self.lab = lab
-        self.info = DeviceInfo(PROTOCOL_VERSION, CAP_WINDOWED_READ | CAP_RESUME | CAP_SHA256, max_chunk, max_queue,
-                               model, serial_number, firmware)
+        caps = CAP_WINDOWED_READ | CAP_RESUME | CAP_SHA256 | (CAP_ZSTREAM if compression else 0)
+        self.info = DeviceInfo(PROTOCOL_VERSION, caps, max_chunk, max_queue, model, serial_number, firmware)
+        self.compression = bool(compression)
         self.fine_scan_s = float(fine_scan_s)
         self.fast_scan_s = float(fast_scan_s)
         self.settings = {s.id: _f32(s.default) for s in SETTINGS}
@@ -119,7 +127,7 @@ class VirtualDigitizer:
         self.step(now)
         self.counters.requests += 1
         key = (frame.type, frame.request_id, frame.payload)
-        if frame.type != MsgType.READ and key == self._last_request:
+        if frame.type not in _STREAMING and key == self._last_request:
             # a retry of the last request (its reply was lost): answer again, do not act twice
             self.counters.duplicates_answered += 1
             return list(self._last_reply)
@@ -134,7 +142,7 @@ class VirtualDigitizer:
         except _Fail as fail:
             self.counters.errors_sent += 1
             replies = [encode_message(ErrorReply(frame.type, int(fail.code), fail.text), frame.request_id)]
-        if frame.type != MsgType.READ:
+        if frame.type not in _STREAMING:
             self._last_request, self._last_reply = key, replies
         return replies
 
@@ -152,7 +160,8 @@ class VirtualDigitizer:
             self.counters.reads_served += 1
             return encode_message(ReadDone(job.end), job.request_id)
         n = min(job.chunk, job.end - job.offset)
-        data = self.buffer.payload[job.offset:job.offset + n]
+        source = self.buffer.encoded if job.encoded else self.buffer.payload
+        data = source[job.offset:job.offset + n]
         if self.corrupt_payload and job.offset == 0:
             data = bytes([data[0] ^ 0xFF]) + data[1:]
         frame = encode_message(Data(job.offset, data), job.request_id)
@@ -220,22 +229,47 @@ class VirtualDigitizer:
             self.state = DeviceState.IDLE
         return [AbortReply(self.state)]
 
-    def _read(self, msg: Read, now: float, rid: int):
+    def _check_scan(self, scan_number: int) -> None:
         if self.state is DeviceState.SCANNING:
             raise _Fail(ErrorCode.BUSY, "scanning; wait for state READY")
         if self.buffer is None:
             raise _Fail(ErrorCode.NO_SCAN, "no scan in the buffer; start a scan first")
-        if msg.scan_number != self.scan_number:
-            raise _Fail(ErrorCode.STALE_SCAN, f"scan {msg.scan_number} is gone; the buffer holds scan "
+        if scan_number != self.scan_number:
+            raise _Fail(ErrorCode.STALE_SCAN, f"scan {scan_number} is gone; the buffer holds scan "
                         f"{self.scan_number}")
-        size = len(self.buffer.payload)
+
+    def _check_encoding(self, encoding: int) -> None:
+        if not self.compression or encoding != ENCODING_ZSTD_ROWS or not self.buffer.encoded:
+            raise _Fail(ErrorCode.UNKNOWN_ENCODING, f"encoding {encoding} is not served by this device"
+                        + (f" (it serves {ENCODING_ZSTD_ROWS})" if self.compression else ""))
+
+    def _encoding_info(self, msg: EncodingInfo, now: float, rid: int):
+        if not self.compression:
+            raise _Fail(ErrorCode.UNKNOWN_COMMAND, f"unknown command 0x{int(MsgType.ENCODING_INFO):02x}")
+        self._check_scan(msg.scan_number)
+        self._check_encoding(msg.encoding)
+        b = self.buffer
+        return [EncodingInfoReply(self.scan_number, msg.encoding, len(b.encoded), b.encoded_sha256)]
+
+    def _read_encoded(self, msg: ReadEncoded, now: float, rid: int):
+        if not self.compression:
+            raise _Fail(ErrorCode.UNKNOWN_COMMAND, f"unknown command 0x{int(MsgType.READ_ENCODED):02x}")
+        self._check_scan(msg.scan_number)
+        self._check_encoding(msg.encoding)
+        return self._queue_read(msg, rid, len(self.buffer.encoded), encoded=True)
+
+    def _read(self, msg: Read, now: float, rid: int):
+        self._check_scan(msg.scan_number)
+        return self._queue_read(msg, rid, len(self.buffer.payload), encoded=False)
+
+    def _queue_read(self, msg, rid: int, size: int, encoded: bool):
         if msg.length == 0 or msg.offset + msg.length > size:
             raise _Fail(ErrorCode.BAD_RANGE, f"range {msg.offset}+{msg.length} is outside the scan's {size} bytes")
         if not 1 <= msg.chunk <= self.info.max_chunk:
             raise _Fail(ErrorCode.BAD_RANGE, f"chunk {msg.chunk} is outside 1..{self.info.max_chunk}")
         if len(self._reads) >= self.info.max_queue:
             raise _Fail(ErrorCode.QUEUE_FULL, f"{self.info.max_queue} reads are already queued")
-        self._reads.append(_ReadJob(rid, msg.offset, msg.offset + msg.length, msg.chunk))
+        self._reads.append(_ReadJob(rid, msg.offset, msg.offset + msg.length, msg.chunk, encoded))
         return []
 
 
@@ -254,4 +288,8 @@ _HANDLERS = {
     MsgType.STATUS: VirtualDigitizer._status,
     MsgType.ABORT: VirtualDigitizer._abort,
     MsgType.READ: VirtualDigitizer._read,
+    MsgType.ENCODING_INFO: VirtualDigitizer._encoding_info,
+    MsgType.READ_ENCODED: VirtualDigitizer._read_encoded,
 }
+#: Requests answered by a stream of frames (never replayed from the last-reply cache).
+_STREAMING = (MsgType.READ, MsgType.READ_ENCODED)

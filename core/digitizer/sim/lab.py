@@ -160,12 +160,23 @@ def _takes_progress(fn) -> bool:
 
 @dataclass
 class Rendered:
-    """A placement's scan as the device will send it."""
+    """A placement's scan as the device will send it: raw payload and encoded stream."""
 
     scene: str
     scan: Scan
     payload: bytes
     sha256: bytes
+    encoded: bytes = b""          # the zstream (transfer encoding 1) of the payload
+    encoded_sha256: bytes = b""
+
+
+def rendered(scene: str, scan: Scan) -> Rendered:
+    """A :class:`Rendered` with the payload and its encoded stream."""
+    from ..zstream import encode_stream, stream_sha256
+
+    payload = scan_to_payload(scan)
+    encoded = encode_stream(payload)
+    return Rendered(scene, scan, payload, payload_sha256(payload), encoded, stream_sha256(encoded))
 
 
 class RenderJob:
@@ -196,8 +207,7 @@ class RenderJob:
                 scan = self._source(self.target, progress=self._progress, cancel=self._cancel)
             else:
                 scan = self._source(self.target)
-            payload = scan_to_payload(scan)
-            self.result = Rendered(self.scene, scan, payload, payload_sha256(payload))
+            self.result = rendered(self.scene, scan)
         except Exception as exc:  # the device reports it as SCAN_FAILED with this text
             self.error = f"scene {self.scene!r} could not be scanned: {exc}"
         finally:
