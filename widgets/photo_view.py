@@ -262,6 +262,10 @@ class PhotoView(SelectionToolMixin, QWidget):
         self._region = None if mask is None else self._checked(mask, "region mask").astype(bool)
         self._update_overlay()
 
+    def region(self) -> Optional[np.ndarray]:
+        """A copy of the (H, W) bool region mask tinted now (None: no region shown)."""
+        return None if self._region is None else self._region.copy()
+
     def set_classes(self, class_map: Optional[np.ndarray]) -> None:
         """Tint the pixels by class code (uint8 (H, W); see overlay_colors.CLASS_COLORS); None hides them."""
         self._classes = None if class_map is None else self._checked(class_map, "class map").astype(np.uint8)

@@ -420,6 +420,10 @@ class SurfaceView(SelectionToolMixin, QWidget):
         self._region = None if mask is None else self._checked(mask, "region mask").astype(bool)
         self._update_colors()
 
+    def region(self) -> Optional[np.ndarray]:
+        """A copy of the (H, W) bool region mask whose vertices are tinted now (None: no region shown)."""
+        return None if self._region is None else self._region.copy()
+
     def set_classes(self, class_map: Optional[np.ndarray]) -> None:
         """Tint the vertices by the class code of their pixel, with a legend (None: no classes)."""
         self._classes = None if class_map is None else self._checked(class_map, "class map").astype(np.uint8)

@@ -216,12 +216,12 @@ def test_whole_lab_session(qtbot, lab_window, tmp_path):
     pts = np.array([w.session.scans[obj].scan.points_mm[int(v), int(u)] for u, v in outline(red, erode_px=3)])
     xy = sv.world_to_widget(pts[np.isfinite(pts).all(axis=1)])
     drag(qtbot, sv.canvas, xy)
-    rm = w.session.regions[region_red].mask
+    rm = w.session.regions[region_red].mask.copy()
     assert rm.sum() > 0.5 * ndimage.binary_erosion(red, iterations=3).sum()
     assert (rm & ~red).sum() < 0.05 * rm.sum()
-    # 3D view and photo view show the same region
-    assert w.photo_view.markers() == [] or True
-    np.testing.assert_array_equal(w.session.regions[region_red].mask, rm)
+    # 3D view and photo view show the same region: the one the 3D lasso made
+    np.testing.assert_array_equal(w.photo_view.region(), rm)
+    np.testing.assert_array_equal(w.surface_view.region(), rm)
 
     # fit both (Fit all), with a responsiveness measurement
     with StallMeter() as meter:
