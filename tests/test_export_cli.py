@@ -1,6 +1,7 @@
 """``reflectlab export``: every format through the CLI, the report, and every error path."""
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import numpy as np
@@ -50,9 +51,15 @@ def test_export_every_format(files, capsys):
     assert "UsdPreviewSurface" in (files / "o.usda").read_text()
     assert _run(files, "--format", "light", "-o", str(files / "l.json"), "--light", str(files / "light.json")) == 0
     assert json.loads((files / "l.json").read_text())["format"] == "reflectlab.light_export"
-    assert _run(files, "--format", "vtk", "-o", str(files / "s.vtp"), "--light", str(files / "light.json")) == 0
-    assert "preview sphere" in capsys.readouterr().out
-    assert (files / "s.vtp").stat().st_size > 1000
+    capsys.readouterr()
+    rc = _run(files, "--format", "vtk", "-o", str(files / "s.vtp"), "--light", str(files / "light.json"))
+    out, err = capsys.readouterr()
+    if importlib.util.find_spec("vtk") and importlib.util.find_spec("pyvista"):
+        assert rc == 0 and "preview sphere" in out
+        assert (files / "s.vtp").stat().st_size > 1000
+    else:  # the gui-free environment of .ci/test-without-gui: a clear message, nothing written
+        assert rc == 2 and "pip install 'reflectlab[gui]'" in err
+        assert not (files / "s.vtp").exists()
 
 
 def test_export_report_without_scan_has_json_and_csv(files):
