@@ -92,6 +92,7 @@ from .light_model import Light
 from .material import Material
 from .progress import check, report, sub_progress
 from .scan import Scan
+from .uncertainty import UncertaintyBudget
 from .separation import (CLASS_NAMES, DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE,
                          PreparedRegion, base_classes, detect_interreflection, prepare_region, wls_rd)
 
@@ -116,6 +117,8 @@ class FitSettings:
     highlight : bool, fit n and Rs from the highlight (default).  False takes the
         region as matte (Rs = 0, n = 1 recorded, n_sigma NaN): every usable pixel
         is diffuse-only whatever its beta, for regions that show no highlight.
+    min_relative_excess : the spatial detection test's model tolerance (0.5 %, see
+        :func:`~reflectlab.core.separation.detect_interreflection`).
     """
 
     beta_threshold_deg: float = 20.0
@@ -128,6 +131,7 @@ class FitSettings:
     min_diffuse: int = 30
     min_highlight: int = 10
     highlight: bool = True
+    min_relative_excess: float = 0.005
 
     def to_dict(self) -> dict:
         d = {"beta_threshold_deg": float(self.beta_threshold_deg), "estimator": self.estimator,
@@ -136,6 +140,8 @@ class FitSettings:
              "min_cos_alpha": float(self.min_cos_alpha), "min_cos_view": float(self.min_cos_view)}
         if not self.highlight:
             d["highlight"] = False       # only recorded when off: documents of highlight fits are unchanged
+        if self.min_relative_excess != 0.005:
+            d["min_relative_excess"] = float(self.min_relative_excess)
         return d
 
 
@@ -164,7 +170,9 @@ class ReflectanceFit:
     Attributes
     ----------
     Rd, Rs : (3,) ; n : float
-    Rd_sigma, Rs_sigma : (3,) ; n_sigma : float  (1-sigma, statistical)
+    Rd_sigma, Rs_sigma : (3,) ; n_sigma : float  (1-sigma: the statistical term; once
+        :func:`fit_reflectance` has measured the budget, the combined 1-sigma)
+    budget : UncertaintyBudget or None, per source (``docs/uncertainty.md``)
     counts : dict
     residuals : dict
     settings : FitSettings
@@ -189,8 +197,31 @@ class ReflectanceFit:
     r_range_mm: np.ndarray = None
     scan_id: str = ""
     light_position_mm: np.ndarray = None
+    budget: Optional[UncertaintyBudget] = field(default=None, repr=False)
+
+    def apply_budget(self, budget: UncertaintyBudget) -> None:
+        """Attach ``budget``: its corrections are added to the values (``budget.corrections``, e.g. the
+        normals' errors-in-variables bias) and the sigmas become its combined 1-sigma (where it
+        determines them)."""
+        self.budget = budget
+        for name, attr in (("Rd", "Rd"), ("Rs", "Rs"), ("n", "n")):
+            for amount in budget.corrections.get(name, {}).values():
+                val = np.asarray(getattr(self, attr), float) + amount
+                setattr(self, attr, float(val) if name == "n" else val)
+        for name, attr in (("Rd", "Rd_sigma"), ("Rs", "Rs_sigma"), ("n", "n_sigma")):
+            if name in budget:
+                comb = budget.combined(name)
+                old = np.asarray(getattr(self, attr), float)
+                new = np.where(np.isfinite(comb), comb, old)
+                setattr(self, attr, float(new) if np.ndim(old) == 0 else new)
 
     def to_dict(self) -> dict:
+        doc = self._to_dict()
+        if self.budget is not None:
+            doc["uncertainty_budget"] = self.budget.to_dict(values={"Rd": self.Rd, "Rs": self.Rs, "n": self.n})
+        return doc
+
+    def _to_dict(self) -> dict:
         return {
             "Rd": np.asarray(self.Rd).tolist(), "Rs": np.asarray(self.Rs).tolist(), "n": float(self.n),
             "uncertainty": {"Rd": np.asarray(self.Rd_sigma).tolist(), "Rs": np.asarray(self.Rs_sigma).tolist(),
@@ -258,12 +289,14 @@ def _profiles(logn: np.ndarray, cl: np.ndarray, A: np.ndarray, B: np.ndarray, c0
     return sse, num / den
 
 
-def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
+def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray, noise_sigma=None):
     """Least-squares Rs (per channel) and n of I_s = L Rs cos^n beta.
 
     Residuals in intensity units (constant sensor noise), i.e. ``(s - Rs f) L``
     with ``f = cos^n beta``; given n the fit is linear in Rs, so the residual is
     profiled over log n (grid, then bounded refinement).
+    ``noise_sigma`` (3,), intensity units: the residual variance is never taken
+    below its mean square (the covariance scaled by max(1, reduced chi-square)).
     Returns (n, Rs, n_sigma, Rs_sigma, rms per channel of s).
     """
     cb = np.clip(cos_beta, 1e-12, 1.0)
@@ -291,6 +324,8 @@ def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
         JtJ[ch, 3] = JtJ[3, ch] = rs[ch] * (B[:, ch] * f * g_n).sum()
         JtJ[3, 3] += rs[ch] ** 2 * (B[:, ch] * g_n * g_n).sum()
     s2 = sse / max(3 * m - 4, 1)
+    if noise_sigma is not None:
+        s2 = max(s2, float(np.mean(np.asarray(noise_sigma, float) ** 2)))
     try:
         sig = np.sqrt(np.maximum(np.diag(np.linalg.inv(JtJ)) * s2, 0.0))
     except np.linalg.LinAlgError:
@@ -434,7 +469,8 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
         flagged = np.zeros(prep.size, dtype=bool)
         dark = np.zeros(prep.size, dtype=bool)
         det = detect_interreflection(pd, cand, st.tolerance_sigma,
-                                     st.scales_px if st.interreflection_detection else (), cancel=cancel)
+                                     st.scales_px if st.interreflection_detection else (),
+                                     min_relative_excess=st.min_relative_excess, cancel=cancel)
         dark[np.nonzero(cand)[0][det.dark]] = True
         sigma = det.sigma
         if st.interreflection_detection:
@@ -459,8 +495,10 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
             rd = wls_rd(I, L, ca)
             a = L * ca[:, None]
             e = I - rd * a
-            rd_sigma = np.sqrt((e * e).sum(axis=0) / max(I.shape[0] - 1, 1)
-                               / np.maximum((a * a).sum(axis=0), 1e-300))
+            # residual variance never below the sensor noise the detection measured (chi-square >= 1)
+            var = np.maximum((e * e).sum(axis=0) / max(I.shape[0] - 1, 1),
+                             np.where(np.isfinite(det.sigma), det.sigma, 0.0) ** 2)
+            rd_sigma = np.sqrt(var / np.maximum((a * a).sum(axis=0), 1e-300))
         if not np.all(np.isfinite(sigma)):
             sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
         if not st.highlight:
@@ -510,7 +548,7 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
             break
         # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
         # highlight pixels; alternate until the tail, the flags and n settle.
-        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh)
+        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh, noise_sigma=sigma)
         tail = np.where(cand0[:, None], prep.L * rs * (np.clip(prep.cos_beta, 0, 1) ** n)[:, None], 0.0)
         diffuse = prep.L[cand0] * rd * prep.cos_alpha[cand0][:, None]
         if not lobe_tail.any() and np.all(tail[cand0] <= 1e-3 * np.maximum(diffuse, 1e-300)):
@@ -565,7 +603,8 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
 
 
 def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Optional[FitSettings] = None,
-                    progress=None, cancel=None, prepared: Optional[PreparedRegion] = None) -> ReflectanceFit:
+                    progress=None, cancel=None, prepared: Optional[PreparedRegion] = None,
+                    budget: bool = True) -> ReflectanceFit:
     """Fit Rd, Rs, n of a region of uniform reflectance (METHOD §5).
 
     Parameters
@@ -577,6 +616,11 @@ def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Opti
     prepared : PreparedRegion, optional
         A :func:`prepare_region` result for this scan, region and light, to skip
         the geometry (a GUI refitting with another threshold).
+    budget : bool
+        Measure the uncertainty budget (:mod:`reflectlab.core.fit_budget`: the normals'
+        bootstrap, the light position and attenuation propagated, the detection
+        tolerance; about 20 refits of the prepared region) and make the sigmas its
+        combined 1-sigma.  False leaves the statistical term only.
 
     Raises
     ------
@@ -587,9 +631,15 @@ def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Opti
     if prepared is None:
         prepared = prepare_region(scan, region, light.position_mm, att, progress=sub_progress(progress, 0.0, 0.8),
                                   cancel=cancel)
-    report(progress, 0.85, "fitting")
-    fit = fit_prepared(prepared, settings, cancel=cancel)
+    report(progress, 0.82 if budget else 0.85, "fitting")
+    st = settings or FitSettings()
+    fit = fit_prepared(prepared, st, cancel=cancel)
     fit.light_position_mm = np.asarray(light.position_mm, dtype=float)
+    if budget:
+        from .fit_budget import reflectance_budget
+
+        fit.apply_budget(reflectance_budget(fit, scan, region, prepared, light, st, fit_prepared,
+                                            progress=sub_progress(progress, 0.84, 1.0), cancel=cancel))
     report(progress, 1.0, "fitted")
     return fit
 

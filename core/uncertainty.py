@@ -27,6 +27,8 @@ API (for code that adds sources, e.g. the compensated fit)::
     b2 = UncertaintyBudget.from_dict(doc)    # round trip; None/absent -> empty budget
     b.lines(values)              # text rows for a terminal (per source and combined)
 
+    b.add_correction("n", "normals_bias", 1.1)  # a bias already removed from the value (recorded)
+
 Adding the same (parameter, source) twice replaces it.  Sigmas are scalars or
 arrays (RGB); NaN means "not determined" and makes the combined value NaN.
 
@@ -41,7 +43,8 @@ JSON (the optional ``"uncertainty_budget"`` key of ``material.json`` and
                            "normals": {...}, ...},
                "combined": [..3..],
                "combination": "root-sum-square",      # or the method given to set_combined
-               "interval_k2": [[lo, hi], ...]}}}      # only when the value was given
+               "interval_k2": [[lo, hi], ...]}},      # only when the value was given
+     "corrections": {"n": {"normals_bias": 1.1}}}   # optional: added to the values already
 """
 from __future__ import annotations
 
@@ -119,6 +122,8 @@ class UncertaintyBudget:
     def __init__(self, coverage_factor: float = COVERAGE_FACTOR) -> None:
         self.coverage_factor = float(coverage_factor)
         self.parameters: Dict[str, ParameterBudget] = {}
+        #: corrections already applied to the values: parameter -> {name: amount added}
+        self.corrections: Dict[str, Dict[str, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ building
     def add(self, parameter: str, source: str, sigma, kind: str = "A", method: str = "",
@@ -130,6 +135,10 @@ class UncertaintyBudget:
         if unit is not None:
             pb.unit = unit
         pb.sources[source] = Source(_as_array(sigma), kind, method)
+
+    def add_correction(self, parameter: str, name: str, amount) -> None:
+        """Record a correction (``amount`` added to the estimate) whose own uncertainty is a source."""
+        self.corrections.setdefault(parameter, {})[name] = np.asarray(amount, dtype=np.float64)
 
     def set_combined(self, parameter: str, sigma, method: str) -> None:
         """Give a propagated combined 1-sigma (for sources that correlate), with how it was combined."""
@@ -187,7 +196,10 @@ class UncertaintyBudget:
                 lo, hi = self.interval(name, values[name])
                 d["interval_k2"] = (np.stack([lo, hi], -1).tolist() if np.ndim(lo) else [float(lo), float(hi)])
             params[name] = d
-        return {"coverage_factor": self.coverage_factor, "parameters": params}
+        doc = {"coverage_factor": self.coverage_factor, "parameters": params}
+        if self.corrections:
+            doc["corrections"] = {p: {k: _jsonable(v) for k, v in c.items()} for p, c in self.corrections.items()}
+        return doc
 
     @classmethod
     def from_dict(cls, doc: Optional[Mapping]) -> "UncertaintyBudget":
@@ -202,6 +214,9 @@ class UncertaintyBudget:
             if pd.get("combination", "root-sum-square") != "root-sum-square" and "combined" in pd:
                 b.set_combined(name, _from_json(pd["combined"]), pd["combination"])
             b.parameters.setdefault(name, ParameterBudget(pd.get("unit", "1")))
+        for name, cd in (doc.get("corrections") or {}).items():
+            for k, v in cd.items():
+                b.corrections.setdefault(name, {})[k] = _from_json(v)
         return b
 
     # ------------------------------------------------------------------ text
