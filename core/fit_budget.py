@@ -170,6 +170,10 @@ def _background_lobe_change(prep: PreparedRegion, fit) -> Optional[np.ndarray]:
     return np.concatenate([np.zeros(3), rs_bg - np.asarray(fit.Rs, float), [n_bg - float(fit.n)]])
 
 
+def _attenuation(coef: np.ndarray) -> Attenuation:
+    return Attenuation(coef[:, 0], coef[:, 1], coef[:, 2])
+
+
 def frozen_region(prep: PreparedRegion, fit) -> PreparedRegion:
     """``prep`` with the fit's interreflection-flagged and below-curve pixels made unreliable.
 
@@ -290,20 +294,30 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
                             "is removed from the estimate (errors-in-variables bias)")
 
     # -- light position: sigma points of P's covariance
+    att_doc = (light.document or {}).get("attenuation") or {}
     cov_p = light.position_covariance_mm2
     if cov_p is not None and np.all(np.isfinite(cov_p)):
+        jac = att_doc.get("light_position_jacobian")
+        jac = np.asarray(jac, float) if jac is not None else None
+        if jac is not None and jac.shape != (3, 3, 3):
+            jac = None
+        coef = np.stack([att.kq, att.kl, att.kc], 1)
         steps = []
         for d in _sigma_points(cov_p):
             check(cancel)
-            steps.append(_refit(with_geometry(frozen, pts, prep.normals, light.position_mm + d, att, eye),
+            # L(r) moves with P when the calibration recorded how (the plates were measured from P)
+            a2 = att if jac is None else _attenuation(coef + jac @ d)
+            steps.append(_refit(with_geometry(frozen, pts, prep.normals, light.position_mm + d, a2, eye),
                                 fixed, fit_fn))
         terms["light_position"] = (_propagated(base_frozen, steps), "A",
                                    "P moved by sqrt(lambda) along each principal axis of its covariance, angles "
-                                   "and L(r) recomputed, region refitted with the fit's classes")
+                                   "and L(r) recomputed (the attenuation moved with P when the calibration recorded "
+                                   "d(kq, kl, kc)/dP), region refitted with the fit's classes")
     report(progress, 0.75, "uncertainty: attenuation")
 
     # -- attenuation: sigma points of each channel's (kq, kl, kc) covariance
-    att_cov = ((light.document or {}).get("attenuation") or {}).get("covariance")
+    # the statistical part only: P's part is propagated with P above (when it was recorded apart)
+    att_cov = att_doc.get("covariance_statistical", att_doc.get("covariance"))
     if att_cov is not None:
         C = np.asarray(att_cov, float)
         if C.shape == (3, 3, 3) and np.all(np.isfinite(C)):

@@ -40,7 +40,10 @@ of r counts about equally, i.e. the fit is balanced over the distances covered.
 sigma_I is estimated from the per-pixel residuals (1.4826 MAD) after a first
 fit; pixels beyond 5 sigma_I in any channel (dust, shadows of the stand) are
 dropped and the fit repeated.  The covariance is the weighted least-squares
-covariance scaled by the reduced chi-square.
+covariance scaled by max(1, reduced chi-square) (never below what the weights,
+floor included, state).  The light position's covariance is propagated by
+:func:`reflectlab.core.light_budget.attenuation_budget` (``reflectlab light-color``
+adds it to the file).
 
 Refusals
 --------
@@ -334,7 +337,10 @@ def _bin_fit(r, ca, intensity, sigma_i, bin_width_mm, floor, r_ref):
         resid = (y - q) * sw
         dof = max(nb - 3, 1)
         chi2 = float(resid @ resid) / dof
-        covk = np.linalg.pinv(N) * chi2
+        # Scaled by the reduced chi-square only when it exceeds 1: a chi-square below 1 says the bins
+        # scatter less than the weights assumed (the floor is a floor, not a measured scatter), and
+        # scaling by it would cancel the 0.2 % floor the weights carry.
+        covk = np.linalg.pinv(N) * max(chi2, 1.0)
         scale = np.array([1.0 / r_ref ** 2, 1.0 / r_ref, 1.0])
         coef[k] = sol * scale
         cov[k] = covk * np.outer(scale, scale)

@@ -66,6 +66,7 @@ from .grid_mesh import normals_from_grid
 from .highlight_streak import (HighlightStreak, StreakEndpoints, cylinder_pixels, detect_streak,
                                endpoints_from_pixels)
 from .light_model import Light
+from .light_budget import position_budget
 from .progress import check, report, sub_progress
 
 MIN_PLANE_ANGLE_DEG = 3.0
@@ -476,7 +477,12 @@ def light_position_paper(observations: Sequence[CylinderObservation], eye_mm, *,
         0, 0, P.copy(),
         f"Monte Carlo ({mc_samples} samples) over the endpoints' angular uncertainty and the cylinder fits' "
         "covariances, plus b b^T for the construction bias b (paper_construction_bias_mm)", reports, eye,
-        extra={"paper_construction_bias_mm": bias.tolist(),
+        extra={"uncertainty_budget": position_budget(
+                   cov, {"monte_carlo": (np.cov(mc.T), f"Monte Carlo ({mc_samples} samples) over the endpoints' "
+                                                       "angles and the cylinder fits' covariances"),
+                         "construction_bias": (np.outer(bias, bias), "the construction's own error under eq. "
+                                                                     "(1), b b^T (type B)")}).to_dict(values={"P": P}),
+               "paper_construction_bias_mm": bias.tolist(),
                "paper_monte_carlo_uncertainty_mm": np.sqrt(np.maximum(np.diag(np.cov(mc.T)), 0)).tolist()})
 
 
@@ -534,7 +540,10 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
     except np.linalg.LinAlgError:
         raise GeometryError("the streaks do not determine the light position (singular system): "
                             "turn one cylinder so that the axes are not parallel")
-    cov = JTJ_inv * chi2
+    # max(1, chi2): a chi-square below 1 (streak centres scattering less than their standard
+    # errors say) must not shrink the covariance below what the errors state
+    cov = JTJ_inv * max(chi2, 1.0)
+    cov_streak = cov.copy()
     report(progress, 0.7, "propagating the cylinder fits' uncertainty")
     # Cylinder fits: dP = -(J^T J)^-1 J^T (dr/dc) dc for each cylinder's 5 parameters.
     counts = [st.sample_count for st in streaks]
@@ -571,7 +580,12 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
         "Gauss-Newton covariance of the streak fit scaled by the reduced chi-square, plus the cylinder fits' "
         "covariances propagated linearly", reports, eye,
         extra={"streak_jacobian_condition_number": float(sv[0] / sv[-1]) if sv[-1] > 0 else None,
-               "paper_position_uncertainty_mm": paper.uncertainty_mm.tolist()})
+               "paper_position_uncertainty_mm": paper.uncertainty_mm.tolist(),
+               "uncertainty_budget": position_budget(
+                   cov, {"streak_fit": (cov_streak, "Gauss-Newton covariance of the streak fit, scaled by "
+                                                    "max(1, reduced chi-square)"),
+                         "cylinder_fits": (cov - cov_streak, "the cylinder fits' covariances propagated "
+                                                             "linearly")}).to_dict(values={"P": P})})
 
 
 def observe_cylinders(scan, masks: Sequence[np.ndarray], endpoints_px: Optional[Sequence] = None, *,

@@ -95,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"n = {fit.n:.1f}{n_unc}   (estimator {args.estimator}, beta_t {args.beta_threshold:g} deg, "
           f"interreflection detection {'off' if args.no_interreflection_detection else 'on'})")
     print(f"cosine-fit RMS {', '.join(f'{100 * x:.2f}%' for x in fit.residuals['cosine_fit_rms_relative'])} of Rd")
+    if fit.budget is not None:
+        print(budget_text(fit))
     share = fit.residuals.get("lobe_share_at_beta_t")
     if share is not None and np.all(np.isfinite(share)) and np.max(share) > 0.05:
         # The paper's separation assumes no highlight beyond beta_t; the default
@@ -103,6 +105,24 @@ def run(args: argparse.Namespace) -> int:
               f"{args.beta_threshold:g} deg (a broad lobe, n = {fit.n:.0f}); consider a larger --beta-threshold")
     print(f"wrote {args.output} and {class_map_path(args.output).name}")
     return 0
+
+
+def budget_text(fit) -> str:
+    """The fit's uncertainty budget for the terminal: per source, combined, k=2 interval, dominant source."""
+    b = fit.budget
+    names = ("Rd", "Rs", "n") if getattr(fit.settings, "highlight", True) else ("Rd",)
+    out = ["uncertainty budget (1 sigma per source; combined; k=2 interval):"]
+    out += ["  " + line for line in b.lines({"Rd": fit.Rd, "Rs": fit.Rs, "n": fit.n}, parameters=names)]
+    for name, corr in b.corrections.items():
+        for what, amount in corr.items():
+            out.append(f"  correction applied to {name} ({what.replace('_', ' ')}): "
+                       + ", ".join(f"{x:+.3g}" for x in np.atleast_1d(amount)))
+    if "n" in b and "n" in names:
+        top = b.dominant("n")
+        if top == "interreflection":
+            out.append("note: n and Rs are limited by interreflection in the highlight (light from neighbouring "
+                       "surfaces); --compensate removes it")
+    return "\n".join(out)
 
 
 def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -> int:

@@ -8,7 +8,9 @@ import numpy as np
 from ..errors import FormatError
 from ..imageio import read_mask
 from ..light_color import fit_attenuation
+from ..light_budget import attenuation_budget
 from ..light_model import load_light
+from ..uncertainty import budget_from_document
 from ..scan_io import load_scan
 from .terminal import TerminalProgress
 
@@ -46,9 +48,23 @@ def run(args: argparse.Namespace) -> int:
     with TerminalProgress("light-color") as bar:
         fit = fit_attenuation(scans, light.position_mm, regions, beta_t_deg=args.beta_threshold, progress=bar)
     light.attenuation = fit.attenuation
-    light.document["attenuation"] = fit.to_dict()
+    att_doc = fit.to_dict()
+    budget, total_cov, jac = attenuation_budget(fit, scans, light.position_mm, light.position_covariance_mm2,
+                                                regions, beta_t_deg=args.beta_threshold)
+    att_doc["covariance_statistical"] = att_doc["covariance"]
+    att_doc["covariance"] = total_cov.tolist()
+    unc_total = np.sqrt(np.maximum(np.diagonal(total_cov, axis1=1, axis2=2), 0.0))
+    att_doc["uncertainty"] = {k: unc_total[:, j].tolist() for j, k in enumerate(("kq", "kl", "kc"))}
+    if jac is not None:
+        att_doc["light_position_jacobian"] = jac.tolist()
+    att_doc["L_relative_uncertainty_max"] = budget.combined("L_relative").tolist()
+    light.document["attenuation"] = att_doc
+    whole = budget_from_document(light.document)       # keeps the light position's part
+    whole.merge(budget)
+    light.document["uncertainty_budget"] = whole.to_dict(
+        values={"P": light.position_mm, "kq": fit.attenuation.kq, "kl": fit.attenuation.kl, "kc": fit.attenuation.kc})
     light.save(args.output)
-    unc = fit.uncertainty
+    unc = unc_total
     print(f"attenuation from {len(scans)} plate scans, {fit.used} pixels, r = {fit.range_mm[0]:.0f}-"
           f"{fit.range_mm[1]:.0f} mm, {fit.bins} bins of {fit.bin_width_mm:g} mm")
     print(f"{'':4} {'kq (1/mm^2)':>22} {'kl (1/mm)':>22} {'kc':>20} {'resid %':>8} {'sigma_L %':>9}")
@@ -61,5 +77,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  scan {i + 1}: {c['used']} used of {c['region']} (highlight {c['highlight']}, saturated "
               f"{c['saturated']}, grazing {c['grazing']}, off plane {c['off_plane']}, outliers {c['outlier']}), "
               f"r = {c['r_range_mm'][0]:.0f}-{c['r_range_mm'][1]:.0f} mm")
+    print("uncertainty budget (1 sigma per source; combined; k=2 interval):")
+    for line in budget.lines({"kq": fit.attenuation.kq, "kl": fit.attenuation.kl, "kc": fit.attenuation.kc},
+                             parameters=("L_relative", "kq", "kl", "kc")):
+        print("  " + line)
     print(f"wrote {args.output}")
     return 0

@@ -10,6 +10,7 @@ from ..errors import FormatError
 from ..imageio import read_mask
 from ..light_position import estimate_light_position
 from ..scan_io import load_scan
+from ..uncertainty import UncertaintyBudget
 from .terminal import TerminalProgress
 
 _NUMBERS = re.compile(r"^[\s0-9eE+\-.,]*$")
@@ -77,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
     endpoints = [ep for _, ep in specs]
     with TerminalProgress("light position") as bar:
         res = estimate_light_position(scan, masks, endpoints, method=args.method, progress=bar)
-    res.save(args.output)
+    light = res.to_light()
+    budget = UncertaintyBudget.from_dict(res.extra.get("uncertainty_budget"))
+    light.document["uncertainty_budget"] = budget.to_dict(values={"P": res.position_mm})
+    light.save(args.output)
     P, sig = res.position_mm, res.uncertainty_mm
     print(f"light position ({res.method}): P = [{P[0]:.2f}, {P[1]:.2f}, {P[2]:.2f}] mm "
           f"+- [{sig[0]:.2f}, {sig[1]:.2f}, {sig[2]:.2f}] mm (1 sigma)")
@@ -90,6 +94,9 @@ def run(args: argparse.Namespace) -> int:
               f"{d['point_count']} points; endpoints ({d['endpoints_source']}) "
               f"({e[0, 0]:.1f}, {e[0, 1]:.1f}) - ({e[1, 0]:.1f}, {e[1, 1]:.1f}); streak samples "
               f"{d['streak_sample_count']} ({d['saturated_sample_count']} saturated)")
+    print("  uncertainty budget (1 sigma per source; combined; k=2 interval):")
+    for line in budget.lines({"P": P}):
+        print("    " + line)
     note = weak_direction_note(res.covariance_mm2, res.position_mm, scan.viewpoint_mm)
     if note:
         print(note)
