@@ -100,7 +100,52 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
         det = "on" if s.interreflection_detection else "off"
     return (f"<b>{name}</b> — estimator {s.estimator}, β<sub>t</sub> = {s.beta_threshold_deg:g}°, detection "
             f"{det}{'' if s.highlight else ', matte'}"
-            f"<table>{table}</table>{counts}{extra}{comp}{warn}")
+            f"<table>{table}</table>{budget_html(fit)}{counts}{extra}{comp}{warn}")
+
+
+#: Column heads of the budget table (relative for Rd and Rs: the largest channel).
+BUDGET_TITLE = "uncertainty budget (1σ per source)"
+
+
+def budget_html(fit: ReflectanceFit) -> str:
+    """The fit's uncertainty budget as a compact table: a row per source (Rd and Rs as % of the value,
+    largest channel; n absolute), the combined 1σ and the k = 2 interval ('' without a budget)."""
+    b = getattr(fit, "budget", None)
+    if b is None or "Rd" not in b:
+        return ""
+    names = [p for p in ("Rd", "Rs", "n") if p in b]
+    values = {"Rd": np.asarray(fit.Rd, float), "Rs": np.asarray(fit.Rs, float), "n": float(fit.n)}
+
+    def cell(p, sigma):
+        sig = np.atleast_1d(np.asarray(sigma, float))
+        if not np.isfinite(sig).any():
+            return "—"
+        if p == "n":
+            return f"{float(sig[0]):.2g}"
+        rel = sig / np.maximum(np.abs(np.atleast_1d(values[p])), 1e-300)
+        return f"{100 * float(np.nanmax(rel)):.2g}%"
+
+    sources = []
+    for p in names:
+        for src in b.sources(p):
+            if src not in sources:
+                sources.append(src)
+    head = "<tr><td></td>" + "".join(f"<td><i>{p}</i></td>" for p in names) + "</tr>"
+    rows = ""
+    for src in sources:
+        kinds = {b.sources(p)[src].kind for p in names if src in b.sources(p)}
+        rows += (f"<tr><td>{src.replace('_', ' ')} ({'/'.join(sorted(kinds))})</td>"
+                 + "".join(f"<td>{cell(p, b.sources(p)[src].sigma) if src in b.sources(p) else ''}</td>"
+                           for p in names) + "</tr>")
+    rows += ("<tr><td><b>combined 1σ</b></td>" + "".join(f"<td><b>{cell(p, b.combined(p))}</b></td>" for p in names)
+             + "</tr>")
+    lo, hi = b.interval("n", values["n"]) if "n" in names else (None, None)
+    k2 = f"<br>k = 2: n in [{float(lo):.1f}, {float(hi):.1f}]" if lo is not None and np.isfinite(lo) else ""
+    note = ""
+    if "n" in names and b.dominant("n") == "interreflection":
+        note = ("<br><span style='color:#b06000'>n and Rs are limited by interreflection in the highlight: "
+                "turn on compensation</span>")
+    return f"<br><b>{BUDGET_TITLE}</b><table>{head}{rows}</table>{k2}{note}"
 
 
 def _pct(v) -> str:

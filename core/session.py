@@ -76,6 +76,7 @@ from .jsonio import atomic_write_bytes, atomic_write_json, read_document, requir
 from .light_model import Light, load_light
 from .material import load_material
 from .reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
+from .uncertainty import budget_from_document
 from .scan import Scan
 from .scan_io import load_npy, load_scan, npy_bytes, replace_folder, save_scan
 
@@ -584,7 +585,8 @@ def settings_from_dict(d: dict) -> FitSettings:
         scales_px=tuple(int(x) for x in d.get("scales_px", base.scales_px)),
         min_cos_alpha=float(d.get("min_cos_alpha", base.min_cos_alpha)),
         min_cos_view=float(d.get("min_cos_view", base.min_cos_view)),
-        highlight=bool(d.get("highlight", base.highlight)))
+        highlight=bool(d.get("highlight", base.highlight)),
+        min_relative_excess=float(d.get("min_relative_excess", base.min_relative_excess)))
 
 
 def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings) -> ReflectanceFit:
@@ -599,12 +601,15 @@ def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings) -> Ref
         class_map = z["class_map"]
     rr = doc.get("r_range_mm")
     lp = doc.get("light_position_mm")
-    return ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
-                          np.asarray(unc.get("Rd", [np.nan] * 3), float), np.asarray(unc.get("Rs", [np.nan] * 3), float),
-                          float(unc.get("n", np.nan) if unc.get("n") is not None else np.nan),
-                          dict(doc.get("counts", {})), dict(doc.get("residuals", {})), settings, class_map, pixels,
-                          np.asarray(rr, float) if rr is not None else None, str(doc.get("scan_id", "")),
-                          np.asarray(lp, float) if lp is not None else None)
+    fit = ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
+                         np.asarray(unc.get("Rd", [np.nan] * 3), float), np.asarray(unc.get("Rs", [np.nan] * 3), float),
+                         float(unc.get("n", np.nan) if unc.get("n") is not None else np.nan),
+                         dict(doc.get("counts", {})), dict(doc.get("residuals", {})), settings, class_map, pixels,
+                         np.asarray(rr, float) if rr is not None else None, str(doc.get("scan_id", "")),
+                         np.asarray(lp, float) if lp is not None else None)
+    budget = budget_from_document(doc)          # fits saved before budgets existed have none
+    fit.budget = budget if budget.parameters else None
+    return fit
 
 
 def _npz_bytes(arrays: dict) -> bytes:

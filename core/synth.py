@@ -89,6 +89,42 @@ class SynthResult:
     view: ViewRender
 
 
+def digitize(view: ViewRender, dg, seed: int):
+    """What the digitizer reports of a rendered view: noisy points and the sensor's codes.
+
+    Steps 3-4 of the module docstring (range noise along the rays; exposure, sensor
+    noise, clipping, encoding, quantisation), deterministic for ``seed``.  Separate from
+    the render so that a study of noise (``benchmarks/bench_coverage.py``) re-digitizes
+    one render with many seeds.
+
+    Returns
+    -------
+    points_mm : (H, W, 3) float32, NaN where nothing is hit.
+    codes : (H, W, 3) unsigned integer codes.
+    """
+    h, w = dg.height_px, dg.width_px
+    rng = np.random.default_rng([seed, 0x5EED])
+    # Range noise along the ray through the pixel.
+    eye = dg.viewpoint_mm
+    exact = view.points_mm
+    offset = exact - eye
+    dist = np.linalg.norm(offset, axis=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ray = offset / dist[..., None]
+    noisy = dist + dg.range_noise_mm * rng.standard_normal((h, w))
+    points = np.where(view.hit[..., None], eye + noisy[..., None] * ray, np.nan).astype(np.float32)
+
+    # The sensor: exposure, noise, clipping at saturation, encoding and quantisation.
+    x = view.total * dg.exposure
+    sigma = np.sqrt(dg.read_sigma ** 2 + dg.shot_factor * np.maximum(x, 0.0))
+    x = x + sigma * rng.standard_normal(x.shape)
+    saturation_linear = float(decode_intensity(np.array(dg.saturation_level), dg.max_code, dg.encoding))
+    x = np.clip(x, 0.0, saturation_linear)
+    codes = encode_intensity(x, dg.max_code, dg.encoding)
+    codes = np.minimum(codes, dg.saturation_level).astype(codes.dtype)
+    return points, codes
+
+
 def synthesize(scene: Scene, *, bounces: Optional[int] = None, samples: Optional[int] = None,
                seed: Optional[int] = None, progress: Optional[ProgressFn] = None,
                cancel: Optional[CancelToken] = None) -> SynthResult:
@@ -116,32 +152,14 @@ def synthesize(scene: Scene, *, bounces: Optional[int] = None, samples: Optional
     labels = np.zeros((h, w), dtype=np.int64)
     labels[view.hit] = owner[view.face[view.hit]] + 1
 
-    rng = np.random.default_rng([seed, 0x5EED])
-    # Range noise along the ray through the pixel.
-    eye = dg.viewpoint_mm
-    exact = view.points_mm
-    offset = exact - eye
-    dist = np.linalg.norm(offset, axis=2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ray = offset / dist[..., None]
-    noisy = dist + dg.range_noise_mm * rng.standard_normal((h, w))
-    points = np.where(view.hit[..., None], eye + noisy[..., None] * ray, np.nan).astype(np.float32)
-
-    # The sensor: exposure, noise, clipping at saturation, encoding and quantisation.
-    x = view.total * dg.exposure
-    sigma = np.sqrt(dg.read_sigma ** 2 + dg.shot_factor * np.maximum(x, 0.0))
-    x = x + sigma * rng.standard_normal(x.shape)
-    saturation_linear = float(decode_intensity(np.array(dg.saturation_level), dg.max_code, dg.encoding))
-    x = np.clip(x, 0.0, saturation_linear)
-    codes = encode_intensity(x, dg.max_code, dg.encoding)
-    codes = np.minimum(codes, dg.saturation_level).astype(codes.dtype)
+    points, codes = digitize(view, dg, seed)
     report(progress, 0.99, "sensor")
 
     meta = ScanMeta(device=dg.device_model, serial_number=dg.serial_number, encoding=dg.encoding,
                     saturation_level=dg.saturation_level, exposure=dg.exposure,
                     extra={"virtual_lab": {"scene": str(scene.path), "bounces": bounces, "samples": samples,
                                            "seed": seed, "truth": "truth.json", "labels": "labels.png"}})
-    scan = Scan(points_mm=points, image=codes, viewpoint_mm=eye.copy(), meta=meta)
+    scan = Scan(points_mm=points, image=codes, viewpoint_mm=dg.viewpoint_mm.copy(), meta=meta)
 
     objects = []
     for i, obj in enumerate(scene.objects):

@@ -1,0 +1,83 @@
+"""Benchmark: coverage of the uncertainty budget over seeds of sensor and range noise (issue 12).
+
+For every parameter (light position P per axis, L(r) per channel at the target's
+distance, Rd and Rs per channel, n) and every seed, the whole detection-only
+method runs (light position from three cylinders, L(r) from five white plates,
+the reflectance fit with its budget) and z = (estimate - truth) / combined 1-sigma
+is recorded.  Printed per parameter: the cases, the coverage at 2 sigma (target:
+>= 90 %), median |z| (about 0.67 for an honest normal sigma), the median 1-sigma
+(P in mm, the others relative to the truth) and the largest |z|; then the same
+coverage with the fit's statistical term alone (about what was stated before the
+budget: the issue measured 0 % for n).
+
+Labs: ``analytic`` (tests/analytic_lab.py, independent of the core's renderer,
+direct light only) and ``virtual`` (the shipped scenes of core/synth.py, rendered
+once with their interreflection, digitized with each seed; targets paper_pair's
+two cylinders and paper_pair_alone's white one).
+
+Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]``
+(analytic: about 10 s a seed; virtual: renders 8 scenes once, then about 40 s a seed).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from coverage_lab import VirtualLab, analytic_trial, summary  # noqa: E402
+
+
+def print_summary(title: str, trials, seconds: float) -> None:
+    print(f"\n{title}: {len(trials)} seeds, {seconds:.0f} s")
+    print(f"  {'parameter':<10} {'cases':>5} {'cover 2s':>9} {'med |z|':>8} {'max |z|':>8} {'median sigma':>14}")
+    for p, s in summary(trials).items():
+        unit = " mm" if p == "P" else " (rel.)"
+        print(f"  {p:<10} {s['cases']:>5} {100 * s['coverage_2sigma']:>8.0f}% {s['median_abs_z']:>8.2f} "
+              f"{s['max_abs_z']:>8.2f} {s['median_sigma']:>11.3g}{unit}")
+    st = summary(trials, statistical_only=True)
+    if st:
+        print("  statistical term alone (no budget, no correction):")
+        for p, s in st.items():
+            print(f"  {p:<10} {s['cases']:>5} {100 * s['coverage_2sigma']:>8.0f}% {s['median_abs_z']:>8.2f} "
+                  f"{s['max_abs_z']:>8.2f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--lab", choices=("analytic", "virtual", "both"), default="both")
+    ap.add_argument("--width", type=int, default=None, help="virtual lab: digitizer width (default the scenes')")
+    args = ap.parse_args(argv)
+    if args.lab in ("analytic", "both"):
+        t0 = time.perf_counter()
+        trials = []
+        for s in range(args.seeds):
+            trials.append(analytic_trial(s))
+            print(f"  analytic seed {s}: n z {trials[-1].z['n'][0]:+.2f}", flush=True)
+        print_summary("analytic lab (tests/analytic_lab.py)", trials, time.perf_counter() - t0)
+    if args.lab in ("virtual", "both"):
+        t0 = time.perf_counter()
+        ov = None
+        if args.width:
+            ov = {"digitizer": {"width_px": args.width, "height_px": args.width * 3 // 4}}
+        targets = ("paper_pair", "paper_pair_alone")
+        lab = VirtualLab(targets, overrides=ov)
+        print(f"  rendered {', '.join(lab.renders)} in {time.perf_counter() - t0:.0f} s", flush=True)
+        t1 = time.perf_counter()
+        trials = {t: [] for t in targets}
+        for s in range(args.seeds):
+            cal = lab.calibrate(100 + s)
+            for t in targets:
+                trials[t].append(lab.trial(100 + s, t, cal))
+            print(f"  seed {s}: n z " + "; ".join(f"{t} {', '.join(f'{z:+.2f}' for z in trials[t][-1].z['n'])}"
+                                                 for t in targets), flush=True)
+        for t in targets:
+            print_summary(f"virtual lab ({t}, detection only)", trials[t], time.perf_counter() - t1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

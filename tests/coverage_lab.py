@@ -1,0 +1,229 @@
+"""Coverage trials: does the 2-sigma interval of every estimate hold the truth?
+
+One *trial* runs the whole detection-only method on scans with one seed of sensor
+and range noise -- light position from three cylinders, L(r) from white plates,
+Rd, Rs, n of a target -- and returns, per parameter, the standardised errors
+z = (estimate - truth) / (combined 1-sigma) and the 1-sigma values.  Two labs:
+
+* :func:`analytic_trial`: the independent generator ``tests/analytic_lab.py``
+  (closed-form scans, direct light only);
+* :func:`virtual_trial`: the virtual lab's shipped scenes (``core/synth.py``,
+  interreflection included), rendered once and digitized with each seed.
+
+Used by ``benchmarks/bench_coverage.py`` (20+ seeds, full size) and
+``tests/test_coverage.py`` (a few seeds, small scans).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage
+
+from analytic_lab import Cyl, Lab, Plane, render
+
+from reflectlab.core.light_budget import L_relative_sigma, attenuation_budget
+from reflectlab.core.light_color import fit_attenuation
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.light_position import estimate_light_position
+from reflectlab.core.reflectance import fit_reflectance
+
+PARAMETERS = ("P", "L", "Rd", "Rs", "n")
+
+
+@dataclass
+class Trial:
+    """z and sigma per parameter (lists of cases: 3 axes of P, 3 channels of L, Rd, Rs; 1 for n)."""
+
+    z: dict = field(default_factory=lambda: {p: [] for p in PARAMETERS})
+    sigma: dict = field(default_factory=lambda: {p: [] for p in PARAMETERS})   # P in mm, others relative
+    #: z with the fit's statistical term alone and without the budget's corrections (about the
+    #: sigmas the fit stated before the budget existed), for Rd, Rs, n
+    z_stat: dict = field(default_factory=lambda: {p: [] for p in ("Rd", "Rs", "n")})
+
+
+def calibrated_light(cyl_scan, cyl_masks, plate_scans, names=None):
+    """Light position and attenuation with their budgets, as ``reflectlab light-position`` /
+    ``light-color`` write them (the attenuation document with covariances and the P Jacobian)."""
+    res = estimate_light_position(cyl_scan, cyl_masks, method="streak", names=names)
+    fit = fit_attenuation(plate_scans, res.position_mm)
+    _, total, jac = attenuation_budget(fit, plate_scans, res.position_mm, res.covariance_mm2)
+    doc = fit.to_dict()
+    doc["covariance_statistical"] = doc["covariance"]
+    doc["covariance"] = total.tolist()
+    if jac is not None:
+        doc["light_position_jacobian"] = jac.tolist()
+    light = Light(res.position_mm, res.covariance_mm2, fit.attenuation, {"attenuation": doc})
+    return light, total
+
+
+def add_light(trial: Trial, light: Light, total_cov, P_true, att_true: Attenuation, r_mm: float) -> None:
+    """z of P (per axis) and of L at the target's distance ``r_mm`` (per channel)."""
+    sig_p = np.sqrt(np.diag(light.position_covariance_mm2))
+    trial.z["P"] += list((light.position_mm - P_true) / sig_p)
+    trial.sigma["P"] += list(sig_p)
+    L_fit = light.attenuation.L(r_mm)
+    rel = L_relative_sigma(light.attenuation, total_cov, [r_mm])[0]
+    trial.z["L"] += list((L_fit / att_true.L(r_mm) - 1) / rel)
+    trial.sigma["L"] += list(rel)
+
+
+def add_fit(trial: Trial, fit, Rd, Rs, n) -> None:
+    """z of Rd, Rs (per channel) and n; sigmas relative to the truth."""
+    Rd, Rs = np.asarray(Rd, float), np.asarray(Rs, float)
+    trial.z["Rd"] += list((fit.Rd - Rd) / fit.Rd_sigma)
+    trial.sigma["Rd"] += list(fit.Rd_sigma / Rd)
+    trial.z["Rs"] += list((fit.Rs - Rs) / fit.Rs_sigma)
+    trial.sigma["Rs"] += list(fit.Rs_sigma / Rs)
+    trial.z["n"].append((fit.n - n) / fit.n_sigma)
+    trial.sigma["n"].append(fit.n_sigma / n)
+    b = fit.budget
+    if b is not None:
+        for name, truth in (("Rd", Rd), ("Rs", Rs), ("n", n)):
+            value = np.asarray(getattr(fit, name), float) - sum(b.corrections.get(name, {}).values(), 0.0)
+            stat = b.sources(name)["statistical"].sigma
+            trial.z_stat[name] += list(np.atleast_1d((value - truth) / stat))
+
+
+def summary(trials, statistical_only: bool = False) -> dict:
+    """Per parameter: cases, coverage at 2 sigma, median |z|, median sigma (``statistical_only``:
+    coverage and |z| with the fit's statistical term alone, for Rd, Rs, n)."""
+    out = {}
+    for p in (("Rd", "Rs", "n") if statistical_only else PARAMETERS):
+        zs = [t.z_stat[p] if statistical_only else t.z[p] for t in trials]
+        z = np.concatenate([np.asarray(x, float) for x in zs]) if trials else np.zeros(0)
+        s = np.concatenate([np.asarray(t.sigma[p], float) for t in trials]) if trials else np.zeros(0)
+        if z.size == 0:
+            continue
+        out[p] = {"cases": int(z.size), "coverage_2sigma": float(np.mean(np.abs(z) <= 2.0)),
+                  "median_abs_z": float(np.median(np.abs(z))), "median_sigma": float(np.median(s)),
+                  "max_abs_z": float(np.max(np.abs(z)))}
+    return out
+
+
+# ----------------------------------------------------------------------------- analytic lab
+P_ANALYTIC = (-131.8, -41.4, -112.8)
+EYE = np.array([0.0, 0.0, 20.0])
+TARGET = dict(Rd=(0.81, 0.84, 0.88), Rs=(0.084, 0.192, 0.112), n=103.0)
+
+
+def _unit(v):
+    v = np.asarray(v, float)
+    return tuple(v / np.linalg.norm(v))
+
+
+def analytic_cylinders(seed, size=(320, 240)):
+    axes = [(0, 1, 0), (0.501255, 0.852133, 0.150376), (-0.501255, 0.852133, -0.150376)]
+    bases = [(-100, -50, -600), (-45.06, -42.61, -647.52), (100.06, -42.61, -562.48)]
+    cyls = [Cyl(b, _unit(a), 15.0, 100.0, (0.35, 0.35, 0.38), (0.8, 0.8, 0.8), 120) for b, a in zip(bases, axes)]
+    lab = Lab(objects=cyls, width=size[0], height=size[1], range_noise_mm=0.05, intensity_noise=0.003,
+              exposure=3.0, light=P_ANALYTIC, seed=seed)
+    scan, labels, _, _ = render(lab)
+    return scan, [ndimage.binary_erosion(labels == i + 1) for i in range(3)]
+
+
+def analytic_plates(seed, size=(160, 120), distances=(250, 400, 550, 700, 900)):
+    P = np.asarray(P_ANALYTIC)
+    truth = Lab()
+    scans = []
+    for i, d in enumerate(distances):
+        ctr = np.array([-40.0, 0.0, P[2] - 0.95 * d])
+        nrm = EYE - ctr
+        nrm = nrm / np.linalg.norm(nrm) + np.array([0.7, 0.0, 0.0])
+        nrm /= np.linalg.norm(nrm)
+        lab = Lab(width=size[0], height=size[1], fov_y_deg=30, look_at=tuple(ctr),
+                  objects=[Plane(tuple(ctr), tuple(nrm), 100.0, Rd=(1, 1, 1), Rs=(0.05,) * 3, n=30)],
+                  exposure=0.7 / float(truth.L(d).max()), range_noise_mm=0.1, intensity_noise=0.003,
+                  seed=1000 * seed + i)
+        scans.append(render(lab)[0])
+    return scans
+
+
+def analytic_target(seed, size=(240, 180)):
+    lab = Lab(width=size[0], height=size[1], fov_y_deg=20.0,
+              objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, **TARGET)],
+              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=seed)
+    scan, labels, _, _ = render(lab)
+    return scan, labels == 1
+
+
+def analytic_trial(seed: int, cyl_size=(320, 240), plate_size=(160, 120), target_size=(240, 180)) -> Trial:
+    """One trial on the independent generator (module docstring)."""
+    t = Trial()
+    cyl_scan, masks = analytic_cylinders(seed, cyl_size)
+    light, total = calibrated_light(cyl_scan, masks, analytic_plates(seed, plate_size))
+    scan, region = analytic_target(seed, target_size)
+    fit = fit_reflectance(scan, region, light)
+    truth = Lab()
+    r_mid = float(np.median(np.linalg.norm(scan.points_mm[region] - np.asarray(P_ANALYTIC), axis=1)))
+    add_light(t, light, total, np.asarray(P_ANALYTIC), Attenuation(truth.kq, truth.kl, truth.kc), r_mid)
+    add_fit(t, fit, **TARGET)
+    return t
+
+
+# ----------------------------------------------------------------------------- virtual lab
+class VirtualLab:
+    """The shipped scenes rendered once (``overrides`` e.g. a smaller digitizer), digitized per seed."""
+
+    CALIB = "calib_cylinders"
+    PLATES = ("plate_1", "plate_2", "plate_3", "plate_4", "plate_5")
+
+    def __init__(self, targets=("paper_pair",), overrides=None, bounces=None):
+        from reflectlab.core.resources import scene_path
+        from reflectlab.core.scene import load_scene
+        from reflectlab.core.synth import synthesize
+
+        self.renders = {}
+        for name in (self.CALIB, *self.PLATES, *targets):
+            scene = load_scene(scene_path(name), overrides)
+            res = synthesize(scene, bounces=bounces)
+            self.renders[name] = (scene, res)
+        self.targets = targets
+
+    def scan(self, name, seed):
+        from reflectlab.core.synth import digitize
+
+        scene, res = self.renders[name]
+        pts, codes = digitize(res.view, scene.digitizer, seed)
+        return replace(res.scan, points_mm=pts, image=codes)
+
+    def masks(self, name, erode_px):
+        scene, res = self.renders[name]
+        out = {}
+        for i, obj_name in enumerate(res.object_names):
+            m = res.labels == i + 1
+            out[obj_name] = ndimage.binary_erosion(m, iterations=erode_px) if erode_px else m
+        return out
+
+    def truth(self, name):
+        return self.renders[name][1].truth
+
+    def calibrate(self, seed: int):
+        """(light, total attenuation covariance) from the calibration scenes digitized with ``seed``."""
+        cm = self.masks(self.CALIB, 1)
+        names = list(cm)
+        return calibrated_light(self.scan(self.CALIB, seed), [cm[n] for n in names],
+                                [self.scan(p, seed) for p in self.PLATES], names=names)
+
+    def trial(self, seed: int, target: str, calibration=None,
+              objects=("white_cylinder", "red_cylinder")) -> Trial:
+        """One trial on ``target`` (P and L at its first object's distance, then each object's fit)."""
+        t = Trial()
+        light, total = calibration if calibration is not None else self.calibrate(seed)
+        lt = self.truth(self.CALIB)["light"]
+        att_true = Attenuation(*(lt["attenuation"][k] for k in ("kq", "kl", "kc")))
+        scan = self.scan(target, seed)
+        masks = self.masks(target, 3)
+        first = True
+        for obj in self.truth(target)["objects"]:
+            if obj["name"] not in objects or obj["name"] not in masks:
+                continue
+            region = masks[obj["name"]]
+            if first:
+                r_mid = float(np.median(np.linalg.norm(scan.points_mm[region] - light.position_mm, axis=1)))
+                add_light(t, light, total, np.asarray(lt["position_mm"], float), att_true, r_mid)
+                first = False
+            fit = fit_reflectance(scan, region, light)
+            m = obj["material"]
+            add_fit(t, fit, m["Rd"], m["Rs"], m["n"])
+        return t
