@@ -76,6 +76,20 @@ def _refit(prep: PreparedRegion, settings, fit_fn) -> Optional[np.ndarray]:
         return None
 
 
+def _warm(fit_fn, fit):
+    """``fit_fn`` starting its lobe-tail rounds from ``fit``'s lobe (when it takes ``lobe_start``)."""
+    if not getattr(fit.settings, "highlight", True):
+        return fit_fn
+    start = (np.asarray(fit.Rs, float), float(fit.n))
+
+    def refit(prep, settings):
+        try:
+            return fit_fn(prep, settings, lobe_start=start)
+        except TypeError:
+            return fit_fn(prep, settings)
+    return refit
+
+
 def region_range_noise_mm(scan, region: np.ndarray) -> float:
     """The range noise (1 sigma, mm) measured on the region's rows (second differences, MAD)."""
     valid = scan.valid()
@@ -255,6 +269,7 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     """
     base = _params(fit)
     highlight = getattr(settings, "highlight", True)
+    fit_fn = _warm(fit_fn, fit)
     b = UncertaintyBudget()
     stat = np.concatenate([fit.Rd_sigma, fit.Rs_sigma, [fit.n_sigma]])
     terms = {"statistical": (stat, "A", "fit covariance (WLS for Rd, Gauss-Newton for Rs, n), residual variance "

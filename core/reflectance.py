@@ -414,8 +414,13 @@ def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: in
 
 
 # --------------------------------------------------------------------------- the fit
-def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None) -> ReflectanceFit:
+def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None,
+                 lobe_start: Optional[tuple] = None) -> ReflectanceFit:
     """Classify, detect interreflection and fit Rd, n, Rs on a prepared region.
+
+    ``lobe_start`` (Rs, n), optional: the lobe whose tail the default estimator subtracts
+    in its first round (a refit of a slightly changed region, e.g. the uncertainty
+    budget's, converges in two rounds instead of up to six).
 
     Raises
     ------
@@ -456,6 +461,9 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     diff0 = diff_all.copy()
     cls0 = cls.copy()
     lobe_tail = np.zeros((prep.size, 3))
+    if lobe_start is not None and st.estimator == "default" and st.highlight:
+        rs0, n0 = np.asarray(lobe_start[0], float), float(lobe_start[1])
+        lobe_tail = np.where(cand0[:, None], prep.L * rs0 * (np.clip(prep.cos_beta, 0, 1) ** n0)[:, None], 0.0)
     rounds = 6 if st.estimator == "default" else 1
     prev = None
     for rnd in range(rounds):

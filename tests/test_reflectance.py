@@ -191,8 +191,12 @@ def test_refit_on_a_prepared_region_matches(clean):
     scan, region, light = clean
     prep = prepare_region(scan, region, light.position_mm, light.attenuation)
     a = fit_prepared(prep, FitSettings(beta_threshold_deg=15))
-    b = fit_reflectance(scan, region, light, FitSettings(beta_threshold_deg=15))
+    b = fit_reflectance(scan, region, light, FitSettings(beta_threshold_deg=15), budget=False)
     assert np.allclose(a.Rd, b.Rd) and a.n == pytest.approx(b.n) and a.counts == b.counts
+    # with the budget, the values differ from the plain fit by exactly the corrections it records
+    c = fit_reflectance(scan, region, light, FitSettings(beta_threshold_deg=15), prepared=prep)
+    assert c.n == pytest.approx(a.n + float(c.budget.corrections["n"]["normals_bias"]))
+    np.testing.assert_allclose(c.Rd, a.Rd + c.budget.corrections["Rd"]["normals_bias"])
     assert a.counts["highlight"] < fit_prepared(prep).counts["highlight"]
 
 

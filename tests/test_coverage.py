@@ -1,0 +1,86 @@
+"""Coverage of the uncertainty budget at a small scale (issue 12; the full study is
+benchmarks/bench_coverage.py, 20 seeds at full size).
+
+Each test runs a few fixed seeds of sensor and range noise and counts how often the
+2-sigma interval holds the truth.  Thresholds are set from the binomial law so that
+an honest budget (coverage about 95 %) passes with a wide margin and a budget that
+misses its sources fails: with 8 cases, at most 2 misses (an honest 95 % budget has
+more than 2 misses with probability 0.6 %; the issue's n, 0 % covered, misses all 8).
+The seeds are fixed, so a result is deterministic.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analytic_lab import Cyl, Lab, render
+from coverage_lab import Trial, add_fit, add_light, analytic_cylinders, analytic_plates, calibrated_light, summary
+
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.reflectance import fit_reflectance
+
+TRUE = dict(Rd=(0.6, 0.5, 0.42), Rs=(0.15, 0.2, 0.12), n=70.0)
+
+
+def drawn_light(lab: Lab, rng) -> Light:
+    """The light as a calibration would state it: P and (kq, kl, kc) drawn from their stated covariances."""
+    cov_p = np.diag([0.06, 0.16, 0.22]) ** 2
+    P = np.asarray(lab.light) + rng.multivariate_normal(np.zeros(3), cov_p)
+    coef = np.stack([lab.kq, lab.kl, lab.kc], 1)
+    # a relative L error of about 0.05 %: kc +- 0.05 %, kl and kq a few tenths of a percent
+    sd = np.abs(coef) * np.array([3e-3, 1e-3, 5e-4])
+    cov_a = np.array([np.diag(s ** 2) for s in sd])
+    coef = coef + rng.standard_normal(coef.shape) * sd
+    return Light(P, cov_p, Attenuation(coef[:, 0], coef[:, 1], coef[:, 2]), {"attenuation": {"covariance": cov_a.tolist()}})
+
+
+@pytest.fixture(scope="module")
+def fit_trials():
+    trials = []
+    for seed in range(8):
+        lab = Lab(width=160, height=120, fov_y_deg=20.0, objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, **TRUE)],
+                  exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=seed)
+        scan, labels, _, _ = render(lab)
+        t = Trial()
+        add_fit(t, fit_reflectance(scan, labels == 1, drawn_light(lab, np.random.default_rng(50 + seed))), **TRUE)
+        trials.append(t)
+    return trials
+
+
+@pytest.mark.parametrize("parameter", ["Rd", "Rs", "n"])
+def test_fit_intervals_hold_the_truth(fit_trials, parameter):
+    s = summary(fit_trials)[parameter]
+    misses = round((1 - s["coverage_2sigma"]) * s["cases"])
+    assert misses <= max(2, s["cases"] // 8), s
+    assert s["median_abs_z"] < 1.3, s            # not merely wide: about 0.67 for an honest sigma
+    useful = {"Rd": 0.003, "Rs": 0.03, "n": 0.03}[parameter]
+    assert s["median_sigma"] < useful, s        # and still useful
+
+
+def test_statistical_term_alone_does_not_cover_n(fit_trials):
+    # the failure the issue measured: the fit's own covariance treats the normals as exact
+    s = summary(fit_trials, statistical_only=True)["n"]
+    assert s["coverage_2sigma"] < 0.75, s
+
+
+@pytest.fixture(scope="module")
+def light_trials():
+    trials = []
+    for seed in range(3):
+        cyl_scan, masks = analytic_cylinders(seed)
+        light, total = calibrated_light(cyl_scan, masks, analytic_plates(seed, size=(120, 90)))
+        t = Trial()
+        truth = Lab()
+        add_light(t, light, total, np.asarray(truth.light), Attenuation(truth.kq, truth.kl, truth.kc), 560.0)
+        trials.append(t)
+    return trials
+
+
+@pytest.mark.parametrize("parameter", ["P", "L"])
+def test_light_intervals_hold_the_truth(light_trials, parameter):
+    s = summary(light_trials)[parameter]          # 9 cases: 3 axes / channels x 3 seeds
+    misses = round((1 - s["coverage_2sigma"]) * s["cases"])
+    assert misses <= 2, s
+    assert s["median_abs_z"] < 1.3, s
+    if parameter == "P":
+        assert s["median_sigma"] < 0.5, s        # mm
