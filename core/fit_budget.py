@@ -12,26 +12,34 @@ Each source is measured on the data, not assumed (``docs/uncertainty.md``):
     fit's covariance, which treats them as exact, misses their error.  A
     parametric bootstrap: the region's points are re-noised along their rays at
     the scan's measured range noise (:func:`~reflectlab.core.cylinder_segmentation.range_noise_mm`),
-    the normals and angles recomputed and the region refitted, ``B`` times;
-    the term is the replicates' standard deviation.  (Adding noise of the same
-    size to already noisy points leaves the estimator's sensitivity to it
-    unchanged to first order, so the spread is the one of the original fit.)
+    the normals recomputed (:func:`normal_replicates`) and the region refitted
+    with the fit's classes (:func:`frozen_region`), ``B`` times; the term is the
+    replicates' standard deviation.  (Adding noise of the same size to already
+    noisy points leaves the estimator's sensitivity to it unchanged to first
+    order, so the spread is the one of the original fit.)  The replicates'
+    mean shift from the fit is the errors-in-variables bias (noise in beta widens
+    the apparent lobe: n low); it is removed from the values
+    (``budget.corrections``) and its own noise added to the term.
 ``light_position`` (type A, propagated)
-    Sigma points of the light position's covariance: P moved by +-sqrt(lambda_i)
-    along each principal axis, the angles and L(r) recomputed with the same
-    normals, the region refitted; the term is the root-sum-square of the half
-    differences.  The attenuation is held fixed (it was calibrated with the
-    unperturbed P; recalibrating with the moved P would partly compensate, so
-    this is the conservative side).
+    P moved by sqrt(lambda_i) along each principal axis of its covariance (and
+    the attenuation with it by d(kq, kl, kc)/dP when ``light-color`` recorded
+    it), the angles and L(r) recomputed with the same normals, the region
+    refitted; the term is the root-sum-square of the changes (first order).
 ``attenuation`` (type A, propagated)
     The same with the attenuation coefficients moved along the principal axes
-    of each channel's (kq, kl, kc) covariance (all channels at once, each along
-    its own axis i).
+    of each channel's statistical (kq, kl, kc) covariance (all channels at once,
+    each along its own axis i).
 ``detection`` (type B)
-    Contamination below the detection's tolerance stays in the fit.  The term is
-    the change of the result when the detection is made stricter (tolerance
+    The change of the result when the detection is made stricter (tolerance
     ``k - 0.5`` sigma and half the minimum relative excess), taken as the
     half-width of a rectangular distribution (divided by sqrt(3)).
+``interreflection`` (type B; only where the detection flags more than
+    ``EVIDENCE_FRACTION`` of the diffuse-only pixels)
+    Rd: contamination below the detection's tolerance stays in the kept pixels
+    (rectangular, min_relative_excess x Rd / sqrt(3)).  Rs, n: the neighbours'
+    light falls on the highlight too; the change when the lobe is fitted with a
+    background linear across the highlight (:func:`lobe_with_background`), as
+    the half-width of a rectangular distribution.
 
 The combined 1-sigma is the root-sum-square of the terms (the sources are
 independent: sensor noise, range noise, the light calibration, the detection).

@@ -63,7 +63,8 @@ Counts (``ReflectanceFit.counts``; every region pixel is in exactly one of
 
     {"format": "reflectlab.material", "version": 1, "name": "...",
      "Rd": [r, g, b], "Rs": [r, g, b], "n": 103.0,
-     "uncertainty": {"Rd": [...], "Rs": [...], "n": s},      # 1 sigma
+     "uncertainty": {"Rd": [...], "Rs": [...], "n": s},      # 1 sigma (combined)
+     "uncertainty_budget": {...},   # per source, k=2 interval, corrections (docs/uncertainty.md)
      "counts": {...as above...},
      "residuals": {"cosine_fit_rms": [...],        # RMS of I/L - Rd cos a, kept diffuse
                    "cosine_fit_rms_relative": [...],  # the same / Rd
