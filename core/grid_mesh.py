@@ -160,9 +160,18 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     GridNormals
     """
     eye = np.asarray(viewpoint_mm, dtype=np.float64)
-    p = np.where(valid[..., None], points_mm.astype(np.float64), 0.0)
-    h, w = valid.shape
+    valid = np.asarray(valid, dtype=bool)
     pitch = angular_pitch(points_mm, eye, valid)
+    H, W = valid.shape
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    if rows.size == 0:
+        return GridNormals(np.full((H, W, 3), np.nan), np.full((H, W), np.nan), np.zeros((H, W), dtype=np.int64),
+                           np.zeros((H, W), dtype=bool))
+    # Only the box of the measured pixels: outside it every window is empty (same figures, less work).
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    valid = valid[box]
+    p = np.where(valid[..., None], np.asarray(points_mm)[box].astype(np.float64), 0.0)
+    h, w = valid.shape
     rng = np.linalg.norm(p - eye, axis=2)
     n = np.zeros((h, w))
     s1 = np.zeros((h, w, 3))
@@ -182,7 +191,9 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
             du_ = np.where(use[..., None], d, 0.0)
             n += use
             s1 += du_
-            s2 += du_[..., :, None] * du_[..., None, :]
+            # The upper triangle of the outer product (the matrix is symmetric).
+            for a, b in _UPPER:
+                s2[..., a, b] += du_[..., a] * du_[..., b]
             if du < 0:
                 side[..., 0] += use
             if du > 0:
@@ -191,6 +202,9 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
                 side[..., 2] += use
             if dv > 0:
                 side[..., 3] += use
+    for a, b in _UPPER:
+        if a != b:
+            s2[..., b, a] = s2[..., a, b]
     normals = np.full((h, w, 3), np.nan)
     rms = np.full((h, w), np.nan)
     ok = valid & (n >= 3)
@@ -210,7 +224,17 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     deg = np.zeros((h, w), dtype=bool)
     deg[ok] = evals[:, 1] <= 1e-12
     reliable &= ~deg
-    return GridNormals(normals, rms, n.astype(np.int64), reliable)
+
+    def whole(a, fill):
+        out = np.full((H, W) + a.shape[2:], fill, dtype=a.dtype)
+        out[box] = a
+        return out
+
+    return GridNormals(whole(normals, np.nan), whole(rms, np.nan), whole(n.astype(np.int64), 0),
+                       whole(reliable, False))
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
 def face_ring_normals(mesh: GridMesh, viewpoint_mm) -> np.ndarray:

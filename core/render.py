@@ -814,6 +814,7 @@ _NORMAL_COS_MIN = 0.9
 _PLANE_RATIO_MAX = 0.25
 _REFINE_FRACTION = 0.01
 _REFINE_NOISE = 3.0
+_NEAR_RATIO = 0.3
 
 
 @dataclass
@@ -830,6 +831,8 @@ class ProgressiveFrame:
     receivers : int, pixels at which the interreflection is gathered.
     step : int, the receiver spacing in pixels.
     final : bool, the last frame of the schedule.
+    glossy_pixels : int, glossy pixels whose specular part is gathered per pixel (the others
+        take the receivers' estimate, below 0.5 % of the pixel).
     """
 
     total: np.ndarray
@@ -842,6 +845,7 @@ class ProgressiveFrame:
     receivers: int
     step: int
     final: bool = False
+    glossy_pixels: int = 0
 
     def __iter__(self):
         return iter((self.total, self.direct, self.indirect, self.samples))
@@ -865,13 +869,16 @@ def _corner_candidates(vv: np.ndarray, uu: np.ndarray, step: int, active: np.nda
         wts[:, 0] = 1.0
         return cpix, wts
     v0, u0 = (vv // step) * step, (uu // step) * step
-    fy, fx = (vv - v0) / step, (uu - u0) / step
+    # The last cell of a row or column may be cut by the image's border: its far corners
+    # are then the last row / column, so that no pixel extrapolates from one side.
+    v1, u1 = np.minimum(v0 + step, height - 1), np.minimum(u0 + step, width - 1)
+    fy = np.where(v1 > v0, (vv - v0) / np.maximum(v1 - v0, 1), 0.0)
+    fx = np.where(u1 > u0, (uu - u0) / np.maximum(u1 - u0, 1), 0.0)
     p, n = points[pix], normals[pix]
     for c, (dv, du) in enumerate(((0, 0), (0, step), (step, 0), (step, step))):
-        cv, cu = v0 + dv, u0 + du
-        inside = (cv < height) & (cu < width)
-        cp = np.minimum(cv, height - 1) * width + np.minimum(cu, width - 1)
-        ok = inside & active[cp]
+        cv, cu = (v1 if dv else v0), (u1 if du else u0)
+        cp = cv * width + cu
+        ok = active[cp].copy()
         pc, nc = points[cp], normals[cp]
         with np.errstate(invalid="ignore"):
             off = p - pc
@@ -959,13 +966,13 @@ class _UnitGather:
                pass_index: int):
         """Per order, the mean over ``samples`` cosine-weighted directions.
 
-        Returns (means (M, bounces, 3), moments (M, 2): the mean and the mean
+        Returns (means (M, bounces, 3), moments (M, 3): the mean and the mean
         square over the samples of the first order's channel-mean, for noise
-        estimates).
+        estimates, and the mean inverse hit distance, 1/mm).
         """
         m_all = len(points)
         out = np.zeros((m_all, self.bounces, 3))
-        moments = np.zeros((m_all, 2))
+        moments = np.zeros((m_all, 3))
         S = int(samples)
         i = np.arange(S)
         base1 = ((i + 0.5) / S).astype(np.float32)
@@ -1013,6 +1020,10 @@ class _UnitGather:
             ys = val.mean(axis=1, dtype=np.float64) if val.shape[0] else np.zeros(0)
             moments[a:b, 0] = np.bincount(rid, weights=ys, minlength=m) / S
             moments[a:b, 1] = np.bincount(rid, weights=ys * ys, minlength=m) / S
+            # The mean inverse distance of the hits (misses: 0), for the receiver's harmonic
+            # mean distance to what it sees (how fast its G can change along the surface).
+            inv = 1.0 / np.maximum(tf[sel].astype(np.float64), 1e-6)
+            moments[a:b, 2] = np.bincount(rid, weights=inv, minlength=m) / S
             if self.bounces > 1:
                 self._continue(rng, sel, f, u[sel], v[sel], d[sel], xs, a, m, S, out)
 
@@ -1054,8 +1065,35 @@ class _UnitGather:
             d, x, thr = wi[live][ok][keep], hits.points[ok][keep], thr[live][ok][keep]
 
 
+@dataclass
+class SurfaceGrid:
+    """Surface points given per pixel (a scan's own surface) for :func:`render_progressive_points`.
+
+    Attributes
+    ----------
+    points_mm : (H, W, 3) the points on the scene's mesh (NaN where there is none).
+    normals : (H, W, 3) unit shading normals towards the eye (NaN where there is none).
+    material_index : (H, W) int, index into the scene's materials (-1: renders black).
+    eye_mm : (3,) the viewpoint.
+    """
+
+    points_mm: np.ndarray
+    normals: np.ndarray
+    material_index: np.ndarray
+    eye_mm: np.ndarray
+
+
+# Glossy receivers: the specular part of a pixel's indirect light is estimated from the
+# coarse receivers (their own lobe, Rs = 1) and gathered per pixel only where it matters:
+# where the estimate exceeds _GLOSSY_SHARE of the pixel's value, or where the corners of its
+# cell disagree by more than _GLOSSY_SPREAD of it.  Elsewhere the interpolated estimate stands
+# (an error of a fraction of a share below 0.5 %).
+_GLOSSY_SHARE = 0.01
+_GLOSSY_SPREAD = 0.005
+
+
 class _FastView:
-    """State of a coarse-receiver view render (camera hits, exact direct light, receivers).
+    """State of a coarse-receiver view render (surface pixels, exact direct light, receivers).
 
     Every pixel interpolates the unit gather G of the corners of its cell at
     its level (``step`` at first).  After every pass a pixel whose corners
@@ -1063,10 +1101,18 @@ class _FastView:
     ``_REFINE_NOISE`` times their noise, so that noise alone does not refine --
     moves to the next finer level (half the spacing, down to 1 = its own
     receiver), and the new receivers gather as many samples as the others.
+
+    A pixel that lost corners of its cell (they lie on another surface, e.g.
+    across the gap where two objects meet) would extrapolate G from the
+    corners on its own side only, which agree with each other, so the
+    disagreement test never fires there although G changes fastest next to
+    the other surface.  Such pixels move one level finer per pass
+    (``refine="step"``) or all the way (``refine="full"``), down to their own
+    receiver at level 1.
     """
 
-    def __init__(self, scene: RenderScene, camera: PinholeCamera, bounces: int, step: int, seed: int,
-                 threads: Optional[int], cancel, adaptive: bool = True):
+    def __init__(self, scene: RenderScene, camera: Optional[PinholeCamera], bounces: int, step: int, seed: int,
+                 threads: Optional[int], cancel, adaptive: bool = True, surface: Optional[SurfaceGrid] = None):
         self.t0 = time.perf_counter()
         self.scene, self.camera = scene, camera
         self.bounces, self.step, self.seed, self.cancel = int(bounces), int(step), int(seed), cancel
@@ -1078,7 +1124,12 @@ class _FastView:
         self.threads = threads if threads is not None else min(2, os.cpu_count() or 1)
         caster = scene.caster
         self.rays_before = caster.rays_cast
-        h, w = camera.height_px, camera.width_px
+        if surface is None:
+            h, w = camera.height_px, camera.width_px
+            self.eye = camera.eye_mm
+        else:
+            h, w = np.asarray(surface.material_index).shape
+            self.eye = np.asarray(surface.eye_mm, dtype=np.float64).reshape(3)
         self.h, self.w = h, w
         # The light's exitance table (vertex shadow rays) depends on the scene only: build it
         # in a worker thread while the camera rays and the direct light run here.
@@ -1088,7 +1139,11 @@ class _FastView:
             table_job = pool.submit(scene.face_exitance_table, cancel, 1)
             pool.shutdown(wait=False)
         try:
-            self._camera_and_direct(scene, camera, caster, cancel)
+            if surface is None:
+                self._camera_hits(scene, camera, caster, cancel)
+            else:
+                self._given_surface(scene, surface)
+            self._direct(scene, caster, cancel)
         finally:
             if table_job is not None:
                 table_job.result()
@@ -1096,7 +1151,8 @@ class _FastView:
             return
         self._receivers()
 
-    def _camera_and_direct(self, scene, camera, caster, cancel) -> None:
+    # -- surface pixels and their direct light ----------------------------------------
+    def _camera_hits(self, scene, camera, caster, cancel) -> None:
         h, w = self.h, self.w
         check(cancel)
         # Camera rays only inside the image box of the projected mesh (misses elsewhere).
@@ -1112,45 +1168,66 @@ class _FastView:
         for name in ("hit", "t", "face", "u", "v", "points"):
             getattr(hits, name)[cast] = getattr(part, name)
         self.hits = hits
-        sel = np.flatnonzero(hits.hit)
-        normals = np.full((h * w, 3), np.nan)
-        mi = np.full(h * w, -1, dtype=np.int64)
-        rd0, rs0, n0 = np.zeros((h * w, 3)), np.zeros((h * w, 3)), np.zeros(h * w)
-        direct = np.zeros((h * w, 3))
+        self.points = hits.points
+        self.sel = np.flatnonzero(hits.hit)
+        self.normals = np.full((h * w, 3), np.nan)
+        self.mi = np.full(h * w, -1, dtype=np.int64)
+        sel = self.sel
 
         def shade(a: int, b: int) -> None:
-            # Shading normals, materials and the exact direct light (eq. (1) + a shadow ray)
-            # of the hit pixels sel[a:b]; chunks run in parallel (numpy and Embree release the GIL).
+            # Shading normals (facing the camera) and materials of the hit pixels sel[a:b].
             px = sel[a:b]
             n = scene.shading_normals(hits.face[px], hits.u[px], hits.v[px])
             n[np.einsum("ij,ij->i", n, dirs[px]) > 0] *= -1
-            normals[px] = n
-            m = scene.face_material[hits.face[px]]
-            mi[px] = m
-            rd, rs, ne = scene.material_rows(m)
-            rd0[px], rs0[px], n0[px] = rd, rs, ne
-            ok = m >= 0
-            if not ok.any():
+            self.normals[px] = n
+            self.mi[px] = scene.face_material[hits.face[px]]
+
+        caster.map_chunks(shade, sel.size, self.threads, cancel, None, "surface", chunk=16384)
+
+    def _given_surface(self, scene, surface: SurfaceGrid) -> None:
+        h, w = self.h, self.w
+        pts = np.asarray(surface.points_mm, dtype=np.float64).reshape(h * w, 3)
+        nrm = np.asarray(surface.normals, dtype=np.float64).reshape(h * w, 3)
+        mi = np.asarray(surface.material_index, dtype=np.int64).reshape(h * w).copy()
+        if mi.size and (mi.max() >= len(scene.materials) or mi.min() < -1):
+            raise GeometryError("a pixel refers to a material that the render scene does not have")
+        ok = np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1) & (np.linalg.norm(
+            np.nan_to_num(nrm), axis=1) > 0.5)
+        self.hits = None
+        self.points = np.where(ok[:, None], pts, np.nan)
+        self.normals = np.where(ok[:, None], unit(np.nan_to_num(nrm)), np.nan)
+        mi[~ok] = -1
+        self.mi = mi
+        self.sel = np.flatnonzero(ok)
+
+    def _direct(self, scene, caster, cancel) -> None:
+        sel, normals, points, mi = self.sel, self.normals, self.points, self.mi
+        n_px = self.h * self.w
+        rd0, rs0, n0 = scene.material_rows(mi)
+        direct = np.zeros((n_px, 3))
+
+        def shade(a: int, b: int) -> None:
+            # The exact direct light (eq. (1) + a shadow ray) of sel[a:b]; chunks run in
+            # parallel (numpy and Embree release the GIL).
+            px = sel[a:b]
+            px = px[mi[px] >= 0]
+            if px.size == 0:
                 return
-            lp = px[ok]
-            d = _eq1(hits.points[lp], n[ok], scene.light_pos, camera.eye_mm, rd[ok], rs[ok], ne[ok],
+            d = _eq1(points[px], normals[px], scene.light_pos, self.eye, rd0[px], rs0[px], n0[px],
                      scene.attenuation)
             lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
-            blocked = caster.occluded(hits.points[lp[lit]], scene.light_pos, n[ok][lit])
+            blocked = caster.occluded(points[px[lit]], scene.light_pos, normals[px[lit]])
             d[np.flatnonzero(lit)[blocked]] = 0.0
-            direct[lp] = d
+            direct[px] = d
 
         caster.map_chunks(shade, sel.size, self.threads, cancel, None, "direct light", chunk=16384)
-        self.normals = normals
         self.rd0, self.rs0, self.n0 = rd0, rs0, n0
         self.direct = direct
         self.samples_done = 0
-        self.glossy_samples_done = 0
         self.calls = 0
-        self.sel, self.mi = sel, mi
 
     def _receivers(self) -> None:
-        scene, h, w = self.scene, self.h, self.w
+        h, w = self.h, self.w
         sel, mi, rd0, rs0 = self.sel, self.mi, self.rd0, self.rs0
         # Receivers may sit on any surface pixel with a material (G does not depend on Rd);
         # the diffuse pixels interpolate them.
@@ -1160,13 +1237,26 @@ class _FastView:
         self.recv_id = np.full(h * w, -1, dtype=np.int64)
         self.recv_pix = np.zeros(0, dtype=np.int64)
         self.G = np.zeros((0, self.bounces, 3))
-        self.mom = np.zeros((0, 2))
+        self.mom = np.zeros((0, 3))
+        self.pass_noise = np.zeros(0)
+        # The specular estimate of every receiver (its own lobe, Rs = 1), per order.
+        self.S = np.zeros((0, self.bounces, 3))
+        self.S_samples = np.zeros(0, dtype=np.int64)
         self.corners = np.zeros((self.pix.size, 4), dtype=np.int64)
         self.weights = np.zeros((self.pix.size, 4))
         self.level = np.full(self.pix.size, self.step, dtype=np.int64)
+        self.lost = np.zeros(self.pix.size, dtype=bool)
+        self.slot = np.full(h * w, -1, dtype=np.int64)
+        self.slot[self.pix] = np.arange(self.pix.size)
         self.glossy_pix = sel[(rs0[sel] > 0).any(axis=1) & (mi[sel] >= 0)]
-        self.glossy = np.zeros((self.bounces, len(self.glossy_pix), 3))
-        self.gatherer = _UnitGather(scene, self.bounces, self.threads, self.cancel)
+        # Per-pixel specular gathers (only where the estimate says they matter).
+        self.own = np.zeros(self.glossy_pix.size, dtype=bool)
+        self.own_spec = np.zeros((self.bounces, self.glossy_pix.size, 3))
+        self.own_samples = np.zeros(self.glossy_pix.size, dtype=np.int64)
+        self.spec_est = np.zeros((self.bounces, self.glossy_pix.size, 3))
+        self.glossy_rays = 0
+        self.gatherer = _UnitGather(scene=self.scene, bounces=self.bounces, threads=self.threads,
+                                    cancel=self.cancel)
         self._assign(np.arange(self.pix.size), self.step)
 
     # -- receivers -------------------------------------------------------------
@@ -1178,13 +1268,15 @@ class _FastView:
         self.recv_id[new_pix] = base + np.arange(new_pix.size)
         self.recv_pix = np.concatenate([self.recv_pix, new_pix])
         g = np.zeros((new_pix.size, self.bounces, 3))
-        mom = np.zeros((new_pix.size, 2))
+        mom = np.zeros((new_pix.size, 3))
         if self.samples_done:
             self.calls += 1
-            g, mom = self.gatherer.gather(self.hits.points[new_pix], self.normals[new_pix], self.samples_done,
+            g, mom = self.gatherer.gather(self.points[new_pix], self.normals[new_pix], self.samples_done,
                                           self.seed, 1_000_000 + self.calls)
         self.G = np.concatenate([self.G, g])
         self.mom = np.concatenate([self.mom, mom])
+        self.S = np.concatenate([self.S, np.zeros((new_pix.size, self.bounces, 3))])
+        self.S_samples = np.concatenate([self.S_samples, np.zeros(new_pix.size, dtype=np.int64)])
 
     def _assign(self, sub: np.ndarray, step: int) -> None:
         """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells."""
@@ -1196,11 +1288,12 @@ class _FastView:
 
         def part(a: int, b: int) -> None:
             cpix[a:b], wts[a:b] = _corner_candidates(pix[a:b] // self.w, pix[a:b] % self.w, step, self.active,
-                                                     self.hits.points, self.normals, self.w,
+                                                     self.points, self.normals, self.w,
                                                      self.scene.caster.epsilon_mm)
 
         self.scene.caster.map_chunks(part, pix.size, self.threads, self.cancel, None, "receivers", chunk=32768)
-        lone = wts.sum(axis=1) <= 1e-9
+        total = wts.sum(axis=1)
+        lone = total <= 1e-9
         if lone.any():   # pixels no corner can stand for gather themselves
             cpix[lone] = pix[lone, None]
             wts[lone] = [1.0, 0.0, 0.0, 0.0]
@@ -1210,8 +1303,48 @@ class _FastView:
         self.corners[sub] = np.where(used, self.recv_id[cpix], 0)
         self.weights[sub] = wts / wts.sum(axis=1, keepdims=True)
         self.level[sub] = np.where(lone, 1, step)
+        # Bilinear weights sum to 1 over a full cell: less means corners on another surface.
+        self.lost[sub] = ~lone & (total < 1.0 - 1e-6) & (step > 1)
 
-    def _refine(self) -> None:
+    def _refine(self, mode: str) -> None:
+        """Move pixels to finer levels: lost corners (``mode``: one level or all), corners that disagree."""
+        if mode == "none":
+            return
+        edge = np.flatnonzero(self.level > 1)
+        edge = edge[self.lost[edge] | self._near_other_surfaces(edge)]
+        while edge.size:
+            levels = self.level[edge]
+            for lv in np.unique(levels):
+                self._assign(edge[levels == lv], max(1, int(lv) // 2))
+            if mode != "full":
+                break
+            edge = edge[self.level[edge] > 1]
+            edge = edge[self.lost[edge] | self._near_other_surfaces(edge)]
+        if self.adaptive:
+            self._refine_disagreeing()
+
+    def _near_other_surfaces(self, sub: np.ndarray) -> np.ndarray:
+        """(len(sub),) bool: pixels farther from a corner than _NEAR_RATIO x its harmonic mean distance.
+
+        G changes along a surface on the scale of the distance to what the
+        receiver sees (Ward's irradiance-cache criterion): next to another
+        surface (a crevice, the gap where two objects meet) it varies within a
+        cell even where the corners agree.
+        """
+        if sub.size == 0:
+            return np.zeros(0, dtype=bool)
+        c, wt = self.corners[sub], self.weights[sub]
+        used = wt > 0
+        px = self.pix[sub]
+        reach = np.zeros(sub.size)
+        inv_r = np.zeros(sub.size)
+        for k in range(4):
+            d = np.linalg.norm(self.points[self.recv_pix[c[:, k]]] - self.points[px], axis=1)
+            reach = np.maximum(reach, np.where(used[:, k], d, 0.0))
+            inv_r = np.maximum(inv_r, np.where(used[:, k], self.mom[c[:, k], 2], 0.0))
+        return reach * inv_r > _NEAR_RATIO
+
+    def _refine_disagreeing(self) -> None:
         """Move the pixels whose corners disagree beyond their noise to finer levels."""
         # Within a pass the receivers' values do not change, so after the first round only
         # the pixels just moved to a finer level need a new look.
@@ -1223,6 +1356,9 @@ class _FastView:
             y = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)                   # (R,)
             n = max(self.samples_done, 1)
             sd = np.sqrt(np.maximum(self.mom[:, 1] - self.mom[:, 0] ** 2, 0.0) / n)
+            known = self.pass_noise.size
+            if known:   # receivers gathered in two passes or more: their measured error
+                sd[:known] = np.minimum(sd[:known], self.pass_noise)
             c, wt = self.corners[coarse], self.weights[coarse]
             used = wt > 0
             yc = y[c]
@@ -1246,33 +1382,114 @@ class _FastView:
                 self._assign(sub[levels == lv], max(1, int(lv) // 2))
             candidates = sub
 
-    def add_pass(self, samples: int, pass_index: int) -> None:
-        """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine."""
+    # -- the specular part of glossy receivers --------------------------------------
+    def _specular_gather(self, idx: np.ndarray, rs: np.ndarray, samples: int, seed: int):
+        """Per order (bounces, len(idx), 3): the specular indirect light of pixels ``idx`` with ``rs``.
+
+        Lobe sampling (the receiver's Rd set to zero, q = 0.9), path tracing for the further orders.
+        """
+        if idx.size == 0:
+            return np.zeros((self.bounces, 0, 3))
+        rays_before = self.scene.caster.rays_cast
+        ctx = _GatherContext(self.scene, self.points, self.normals, np.broadcast_to(self.eye, self.normals.shape),
+                             np.zeros_like(self.rd0), rs, self.n0, self.bounces, samples, seed,
+                             self.gatherer.vis, None, self.cancel)
+        per_chunk = max(1, CHUNK_RAYS // samples)
+        chunks = [idx[s:s + per_chunk] for s in range(0, len(idx), per_chunk)]
+        parts = [None] * len(chunks)
+
+        def run(a: int, b: int) -> None:
+            for ci in range(a, b):
+                parts[ci] = ctx.physical_chunk(ci, chunks[ci])
+
+        self.scene.caster.map_chunks(run, len(chunks), self.threads, self.cancel, None, "glossy", chunk=1)
+        self.glossy_rays += self.scene.caster.rays_cast - rays_before
+        return np.stack([np.concatenate([p[b] for p in parts]) for b in range(self.bounces)])
+
+    def _glossy_pass(self, samples: int, pass_index: int) -> None:
+        """Estimate the specular part at the receivers, then gather it per pixel where it matters."""
+        if self.glossy_pix.size == 0:
+            return
+        ones = np.ones_like(self.rs0)
+        # 1. The receivers' own estimate with Rs = 1 (a quarter of the diffuse samples: lobe
+        #    sampling needs far fewer), topped up to the same count for new receivers.
+        gloss_recv = (self.rs0[self.recv_pix] > 0).any(axis=1)
+        rsamp = max(4, samples // 4)
+        todo = np.flatnonzero(gloss_recv)
+        if todo.size:
+            new = self._specular_gather(self.recv_pix[todo], ones, rsamp, self.seed * 7919 + 31 * pass_index + 1)
+            cnt = self.S_samples[todo]
+            tot = cnt + rsamp
+            self.S[todo] = (self.S[todo] * cnt[:, None, None] + np.moveaxis(new, 0, 1) * rsamp) / tot[:, None, None]
+            self.S_samples[todo] = tot
+        # 2. Per glossy pixel: the interpolated estimate, and whether it may stand.
+        gp = self.glossy_pix
+        slot = self.slot[gp]
+        interp = slot >= 0
+        est = np.zeros((self.bounces, gp.size, 3))
+        need = ~interp
+        if interp.any():
+            s = slot[interp]
+            c, wt = self.corners[s], self.weights[s]
+            used = wt > 0
+            rcorner = self.recv_pix[c]
+            rs_p = self.rs0[gp[interp]]
+            same_lobe = np.all(~used | (self.n0[rcorner] == self.n0[gp[interp]][:, None]), axis=1) \
+                & np.all(~used | (self.S_samples[c] > 0), axis=1) & (self.level[s] > 1)
+            for b in range(self.bounces):
+                est[b, interp] = rs_p * np.einsum("pc,pck->pk", wt, self.S[:, b, :][c])
+            ys = self.S.sum(axis=1) @ np.full(3, 1.0 / 3.0)
+            yc = ys[c]
+            hi = np.where(used, yc, -np.inf).max(axis=1)
+            lo = np.where(used, yc, np.inf).min(axis=1)
+            rsm = rs_p.mean(axis=1)
+            px = gp[interp]
+            value = self.direct[px].mean(axis=1) + self.rd0[px].mean(axis=1) * np.einsum(
+                "ij,ij->i", wt, (self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0))[c])
+            share = est[:, interp].sum(axis=0).mean(axis=1)
+            matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
+            need[interp] = ~same_lobe | matters
+        self.spec_est = est
+        self.own |= need
+        # 3. Per-pixel gathers where they matter.
+        idx = np.flatnonzero(self.own)
+        if idx.size:
+            gs = max(2, samples // 16)
+            new = self._specular_gather(gp[idx], self.rs0, gs, self.seed * 7919 + 31 * pass_index + 2)
+            cnt = self.own_samples[idx]
+            tot = cnt + gs
+            self.own_spec[:, idx] = (self.own_spec[:, idx] * cnt[None, :, None] + new * gs) / tot[None, :, None]
+            self.own_samples[idx] = tot
+
+    def add_pass(self, samples: int, pass_index: int, refine: str = "full") -> None:
+        """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine.
+
+        ``refine``: ``"full"`` refines every pixel as far as it needs, ``"step"`` moves the
+        pixels with lost corners one level per pass, ``"none"`` keeps the receivers (a quick
+        first frame).
+        """
         if self.bounces == 0:
             return
-        pts = self.hits.points[self.recv_pix]
+        pts = self.points[self.recv_pix]
         nrm = self.normals[self.recv_pix]
         g, mom = self.gatherer.gather(pts, nrm, samples, self.seed, pass_index)
         tot = self.samples_done + samples
+        if self.samples_done:
+            # The lattice's error is far below the i.i.d. estimate from the sample variance;
+            # two independently rotated estimates measure it: the merged mean's error is
+            # about |new - old| x (their weights).
+            y_old = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)
+            y_new = g.sum(axis=1) @ np.full(3, 1.0 / 3.0)
+            self.pass_noise = np.abs(y_new - y_old) * np.sqrt(self.samples_done * samples) / tot
         self.G = (self.G * self.samples_done + g * samples) / tot
         self.mom = (self.mom * self.samples_done + mom * samples) / tot
         self.samples_done = tot
-        if self.adaptive:
-            self._refine()
-        if self.glossy_pix.size:
-            gs = max(1, samples // (self.step * self.step))
-            idx = self.glossy_pix
-            # The specular part alone: the receiver's Rd set to zero (lobe sampling, q = 0.9).
-            ctx = _GatherContext(self.scene, self.hits.points, self.normals, np.broadcast_to(
-                self.camera.eye_mm, self.normals.shape), np.zeros_like(self.rd0), self.rs0, self.n0,
-                self.bounces, gs, self.seed * 7919 + pass_index, self.gatherer.vis, None, self.cancel)
-            per_chunk = max(1, CHUNK_RAYS // gs)
-            parts = [ctx.physical_chunk(ci, idx[s:s + per_chunk]) for ci, s in
-                     enumerate(range(0, len(idx), per_chunk))]
-            new = np.stack([np.concatenate([p[b] for p in parts]) for b in range(self.bounces)])
-            tg = self.glossy_samples_done + gs
-            self.glossy = (self.glossy * self.glossy_samples_done + new * gs) / tg
-            self.glossy_samples_done = tg
+        self._refine(refine)
+        self._glossy_pass(samples, pass_index)
+
+    def specular_terms(self) -> np.ndarray:
+        """(bounces, glossy pixels, 3): per-pixel gathers where made, the receivers' estimate elsewhere."""
+        return np.where(self.own[None, :, None], self.own_spec, self.spec_est)
 
     def images(self):
         """(total, direct, indirect, bounce_images) as (H, W, 3) arrays."""
@@ -1282,8 +1499,8 @@ class _FastView:
             for b in range(self.bounces):
                 interp = np.einsum("pc,pck->pk", self.weights, self.G[:, b, :][self.corners])
                 terms[b, self.pix] = self.rd0[self.pix] * interp
-            if self.glossy_pix.size:
-                terms[:, self.glossy_pix] += self.glossy
+        if self.bounces and self.glossy_pix.size:
+            terms[:, self.glossy_pix] += self.specular_terms()
         indirect = terms.sum(axis=0) if self.bounces else np.zeros((h * w, 3))
         shape = (h, w, 3)
         return ((self.direct + indirect).reshape(shape), self.direct.reshape(shape), indirect.reshape(shape),
@@ -1293,7 +1510,38 @@ class _FastView:
         total, direct, indirect, bimg = self.images()
         return ProgressiveFrame(total, direct, indirect, self.samples_done, bimg,
                                 time.perf_counter() - self.t0, self.scene.caster.rays_cast - self.rays_before,
-                                len(self.recv_pix) if self.bounces else 0, self.step, final)
+                                len(self.recv_pix) if self.bounces else 0, self.step, final,
+                                int(self.own.sum()) if self.bounces else 0)
+
+
+def _progressive(view: _FastView, samples: int, max_samples: int,
+                 progress: Optional[ProgressFn]) -> Iterator[ProgressiveFrame]:
+    """The frames of a progressive render of ``view`` (see :func:`render_progressive`)."""
+    if view.bounces == 0:
+        report(progress, 1.0, "rendered")
+        yield view.frame(True)
+        return
+    k = 0
+    add = samples
+    while True:
+        final = view.samples_done + add >= max_samples
+        # The first frame keeps the coarse receivers (quick); the following frames refine
+        # the pixels with lost corners one level each, the last one all the way.
+        view.add_pass(add, k, "full" if final else ("none" if k == 0 else "step"))
+        done = view.samples_done
+        report(progress, min(1.0, done / max_samples), f"interreflection {done} samples")
+        yield view.frame(final)
+        if final:
+            return
+        add = min(done, max_samples - done)
+        k += 1
+
+
+def _check_schedule(samples: int, max_samples: int):
+    samples = int(samples)
+    if samples < 1:
+        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+    return samples, max(int(max_samples), samples)
 
 
 def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,
@@ -1305,13 +1553,15 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     The direct light is exact (eq. (1) with a shadow ray per pixel) in every
     frame.  The interreflection is gathered at every ``step``-th pixel (plus
     the pixels no such receiver can stand for) and interpolated with
-    geometry-aware weights (see the comments above :class:`ProgressiveFrame`),
-    refined towards single pixels where the corners of a cell disagree beyond
-    their noise; the first frame uses ``samples`` directions per receiver,
-    every further frame doubles the total (fresh lattice rotations merged with
-    the previous ones), so each frame has about half the noise variance of the
-    one before.  On the paper's pair at 640x480 (2 cores) the default first
-    frame takes ~0.4-0.5 s at ~0.45 % RMS error (benchmarks/bench_mitsuba.py).
+    geometry-aware weights (see the comments above :class:`ProgressiveFrame`);
+    the first frame uses ``samples`` directions per receiver and keeps the
+    coarse receivers, every further frame doubles the total (fresh lattice
+    rotations merged with the previous ones), so each frame has about half the
+    noise variance of the one before, and refines: pixels whose corners
+    disagree beyond their noise, and pixels next to another surface (lost
+    corners: one level per frame, all the way in the last frame).  The
+    specular part of glossy pixels is estimated at the receivers and gathered
+    per pixel where it exceeds 0.5 % of the pixel (or its corners disagree).
 
     Parameters
     ----------
@@ -1328,24 +1578,22 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     ------
     ProgressiveFrame, unpackable as ``total, direct, indirect, samples_so_far``.
     """
-    samples = int(samples)
-    if samples < 1:
-        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
-    max_samples = max(int(max_samples), samples)
+    samples, max_samples = _check_schedule(samples, max_samples)
     view = _FastView(scene, camera, bounces, step, seed, threads, cancel)
-    if view.bounces == 0:
-        report(progress, 1.0, "rendered")
-        yield view.frame(True)
-        return
-    k = 0
-    add = samples
-    while True:
-        view.add_pass(add, k)
-        done = view.samples_done
-        final = done >= max_samples
-        report(progress, min(1.0, done / max_samples), f"interreflection {done} samples")
-        yield view.frame(final)
-        if final:
-            return
-        add = min(done, max_samples - done)
-        k += 1
+    yield from _progressive(view, samples, max_samples, progress)
+
+
+def render_progressive_points(scene: RenderScene, surface: SurfaceGrid, *, bounces: int = 1, samples: int = 64,
+                              max_samples: int = 1024, step: int = 8, seed: int = 0,
+                              threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
+                              cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+    """:func:`render_progressive` of surface points given per pixel (a scan's own surface).
+
+    The pixels of ``surface`` take the place of a camera's first hits: their
+    points, normals and materials are given (a pixel without a point, a normal
+    or a material renders black and is no receiver).  Everything else is as
+    :func:`render_progressive`.
+    """
+    samples, max_samples = _check_schedule(samples, max_samples)
+    view = _FastView(scene, None, bounces, step, seed, threads, cancel, surface=surface)
+    yield from _progressive(view, samples, max_samples, progress)
