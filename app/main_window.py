@@ -1113,11 +1113,13 @@ class MainWindow(QMainWindow):
         pairs = [(r.mask.copy(), r.fit.material(r.name)) for r in fitted]
         bounces = int(self.settings.get("preview/bounces"))
         samples = int(self.settings.get("preview/samples"))
+        max_samples = int(self.settings.get("preview/max_samples"))
         self.central_tabs.setCurrentIndex(1)
         self.preview_view.set_photo(display_rgb(scan.image))
 
         def work(ctx):
-            return render_preview(scan, pairs, light, bounces=bounces, samples=samples, ctx=ctx)
+            return render_preview(scan, pairs, light, bounces=bounces, samples=samples, max_samples=max_samples,
+                                  ctx=ctx)
 
         union = np.zeros(scan.shape, bool)
         for mask, _ in pairs:
@@ -1125,9 +1127,11 @@ class MainWindow(QMainWindow):
         self.preview_view.set_mask(union)
 
         def partial(item):
-            rgb, rendered, fraction = item
+            # a progressive frame: the whole image, refined frame by frame, with its figures
+            rgb, rendered, fraction, metrics = item
             if name == self.current_scan:
-                self.preview_view.set_render(rgb, rendered, fraction)
+                self.preview_view.set_render(rgb, None, fraction)
+                self.preview_view.set_metrics(metrics)
 
         def done(prev):
             prev.scan_name = name

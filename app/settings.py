@@ -6,7 +6,7 @@ Keys (all optional; missing keys read as their default)::
     device/port        last port or URL;  device/baud
     fit/beta_t_deg, fit/estimator, fit/detection
     view/brush_radius_px
-    preview/bounces, preview/samples
+    preview/bounces, preview/samples (first frame), preview/max_samples (last frame)
     autosave/interval_s   (0 = off)
     window/geometry, window/state
 """
@@ -25,8 +25,9 @@ DEFAULTS = {
     "fit/estimator": "default",
     "fit/detection": True,
     "view/brush_radius_px": 6,
-    "preview/bounces": 1,
-    "preview/samples": 16,
+    "preview/bounces": 3,
+    "preview/samples": 64,
+    "preview/max_samples": 1024,
     "autosave/interval_s": 60,
     "calibration/path": "",
     "calibration/lamp": "",

@@ -217,9 +217,9 @@ def display_rgb(image):
     return (image.astype(np.float64) / 257.0 + 0.5).clip(0, 255).astype(np.uint8)
 
 
-def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: int = 16, passes: int = 4,
-                   ctx: Optional[TaskContext] = None):
-    """Render ``scan``'s surface with the fitted materials, progressively.
+def render_preview(scan, region_materials, light, *, bounces: int = 3, samples: int = 64,
+                   max_samples: int = 1024, ctx: Optional[TaskContext] = None):
+    """Render ``scan``'s surface with the fitted materials, progressively (core.preview.preview_frames).
 
     Parameters
     ----------
@@ -227,73 +227,28 @@ def render_preview(scan, region_materials, light, *, bounces: int = 1, samples: 
     region_materials : list of (mask (H, W) bool, Material); a pixel takes the first region holding it,
         pixels in no region render black (no material: they emit nothing and still block light).
     light : Light with attenuation.
-    passes : 1 or 4; with 4, every second pixel in u and v is rendered first (a coarse
-        image is published after each pass through ``ctx.publish``).
+    bounces, samples, max_samples : orders of interreflection; gather directions per receiver in the
+        first frame and in the last (each frame doubles them).
+
+    Every frame but the last is published through ``ctx.publish`` as
+    ``(rgb uint8, rendered (H, W) bool, fraction of the schedule, metrics dict)``.
 
     Returns
     -------
     reflectlab.core.session.Preview
     """
-    import numpy as np
-
-    from ..core.errors import FitError
-    from ..core.imageio import encode_intensity
-    from ..core.progress import check, sub_progress
-    from ..core.render import render_points, scan_render_scene
+    from ..core.preview import preview_frames
     from ..core.session import Preview
 
-    att = light.require_attenuation()
-    if not region_materials:
-        raise FitError("nothing to render: fit at least one region of this scan first")
-    progress = ctx.progress if ctx else None
-    cancel = ctx.cancel if ctx else None
-    valid = scan.valid()
-    eye = scan.viewpoint_mm
-    h, w = scan.shape
-    index = np.full((h, w), -1, np.int64)
-    materials = []
-    covered = np.zeros((h, w), bool)
-    for i, (mask, material) in enumerate(region_materials):
-        m = np.asarray(mask, bool) & ~covered
-        index[m] = i
-        covered |= m
-        materials.append(material)
-    setup = scan_render_scene(scan, index, materials, light.position_mm, att)
-    check(cancel)
-    mesh, vn, vmat, scene = setup.mesh, setup.vertex_normals, setup.vertex_material, setup.scene
-    pv = mesh.pixel_of_vertex
-    total = np.zeros((h, w, 3))
-    done = np.zeros((h, w), bool)
-    groups = [(0, 0), (1, 1), (0, 1), (1, 0)] if passes == 4 else [None]
-    max_code = scan.max_code
-    for k, g in enumerate(groups):
-        check(cancel)
-        sel = np.ones(len(pv), bool) if g is None else ((pv[:, 0] % 2 == g[0]) & (pv[:, 1] % 2 == g[1]))
-        idx = np.flatnonzero(sel)
-        part = sub_progress(progress, k / len(groups), (k + 1) / len(groups))
-        res = render_points(scene, mesh.vertices_mm[idx], vn[idx], vmat[idx], eye, bounces=bounces,
-                            samples=samples, seed=k, progress=part, cancel=cancel)
-        total[pv[idx, 0], pv[idx, 1]] = res.total
-        done[pv[idx, 0], pv[idx, 1]] = True
-        if ctx is not None and k + 1 < len(groups):
-            # until every pixel is rendered, the missing ones show their coarse-grid neighbour
-            fill = total[(np.arange(h) // 2) * 2][:, (np.arange(w) // 2) * 2]
-            shown = np.where(done[..., None], total, fill)
-            rgb = display_rgb(encode_intensity(shown * scan.meta.exposure, max_code, scan.meta.encoding))
-            ctx.publish((rgb, done.copy(), (k + 1) / len(groups)))
-    codes = encode_intensity(total * scan.meta.exposure, max_code, scan.meta.encoding)
-    rgb = display_rgb(codes)
-    photo_lin = scan.intensity()
-    use = covered & valid
-    diff = (photo_lin - total)[use]
-    dcodes = (scan.image.astype(np.float64) - codes.astype(np.float64))[use]
-    metrics = {"pixels": int(use.sum()),
-               "rmse_linear": float(np.sqrt(np.mean(diff ** 2))) if diff.size else float("nan"),
-               "max_linear": float(np.max(np.abs(diff))) if diff.size else float("nan"),
-               "rmse_codes": float(np.sqrt(np.mean(dcodes ** 2))) if dcodes.size else float("nan"),
-               "max_codes": float(np.max(np.abs(dcodes))) if dcodes.size else float("nan"),
-               "bounces": int(bounces), "samples": int(samples)}
-    return Preview(scan.meta.scan_id, total.astype(np.float32), rgb, metrics)
+    last = None
+    for frame in preview_frames(scan, list(region_materials), light, bounces=bounces, samples=samples,
+                                max_samples=max_samples, progress=ctx.progress if ctx else None,
+                                cancel=ctx.cancel if ctx else None):
+        last = frame
+        if ctx is not None and not frame.final:
+            fraction = frame.metrics["samples"] / max(int(max_samples), 1)
+            ctx.publish((display_rgb(frame.codes), frame.rendered, fraction, dict(frame.metrics)))
+    return Preview(scan.meta.scan_id, last.total, display_rgb(last.codes), dict(last.metrics))
 
 
 def compensate_regions(scan, masks, light, settings, names, compensation, *, ctx: Optional[TaskContext] = None):

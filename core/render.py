@@ -1238,7 +1238,6 @@ class _FastView:
         self.recv_pix = np.zeros(0, dtype=np.int64)
         self.G = np.zeros((0, self.bounces, 3))
         self.mom = np.zeros((0, 3))
-        self.pass_noise = np.zeros(0)
         # The specular estimate of every receiver (its own lobe, Rs = 1), per order.
         self.S = np.zeros((0, self.bounces, 3))
         self.S_samples = np.zeros(0, dtype=np.int64)
@@ -1356,9 +1355,6 @@ class _FastView:
             y = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)                   # (R,)
             n = max(self.samples_done, 1)
             sd = np.sqrt(np.maximum(self.mom[:, 1] - self.mom[:, 0] ** 2, 0.0) / n)
-            known = self.pass_noise.size
-            if known:   # receivers gathered in two passes or more: their measured error
-                sd[:known] = np.minimum(sd[:known], self.pass_noise)
             c, wt = self.corners[coarse], self.weights[coarse]
             used = wt > 0
             yc = y[c]
@@ -1474,13 +1470,6 @@ class _FastView:
         nrm = self.normals[self.recv_pix]
         g, mom = self.gatherer.gather(pts, nrm, samples, self.seed, pass_index)
         tot = self.samples_done + samples
-        if self.samples_done:
-            # The lattice's error is far below the i.i.d. estimate from the sample variance;
-            # two independently rotated estimates measure it: the merged mean's error is
-            # about |new - old| x (their weights).
-            y_old = self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0)
-            y_new = g.sum(axis=1) @ np.full(3, 1.0 / 3.0)
-            self.pass_noise = np.abs(y_new - y_old) * np.sqrt(self.samples_done * samples) / tot
         self.G = (self.G * self.samples_done + g * samples) / tot
         self.mom = (self.mom * self.samples_done + mom * samples) / tot
         self.samples_done = tot

@@ -6,7 +6,8 @@ from reflectlab.core.errors import Cancelled, ReflectLabError
 from reflectlab.core.light_model import Attenuation
 from reflectlab.core.material import Material
 from reflectlab.core.progress import CancelToken
-from reflectlab.core.render import PinholeCamera, RenderScene, render_progressive, render_view
+from reflectlab.core.render import (PinholeCamera, RenderScene, SurfaceGrid, render_progressive,
+                                    render_progressive_points, render_view)
 from reflectlab.core.scene import rotation_from_normal, tessellate_box
 from test_render import ATT, disc_mesh, sphere_scene
 
@@ -85,3 +86,90 @@ def test_fast_path_is_deterministic_across_threads_and_checks_settings():
     with pytest.raises(ReflectLabError, match="receiver step"):
         render_view(scene, cam, receiver_step=0)
     assert rotation_from_normal([0, 0, 1]).shape == (3, 3)
+
+
+# -- next to other surfaces (issue 15 item 2) ------------------------------------------
+def crevice_scene():
+    """A white floor and a red wall leaning over it (60 deg crevice), both glossy."""
+    fv, ff, fn = tessellate_box([0, 0, -5], [200, 200, 10], np.eye(3), cell_mm=4)
+    ang = np.radians(120)
+    rot = np.array([[1, 0, 0], [0, np.cos(ang), -np.sin(ang)], [0, np.sin(ang), np.cos(ang)]])
+    wv, wf, wn = tessellate_box([0, 0, 0], [200, 120, 6], rot, cell_mm=4)
+    wv = wv + np.array([0, 60 * np.cos(ang), 60 * np.sin(ang)]) + rot @ np.array([0, 0, 3.0])
+    white = Material([0.9, 0.9, 0.9], [0.1] * 3, 60)
+    red = Material([0.9, 0.4, 0.3], [0.05] * 3, 30)
+    return RenderScene(np.vstack([fv, wv]), np.vstack([ff, wf + len(fv)]), np.vstack([fn, wn]),
+                       np.concatenate([np.zeros(len(ff), int), np.ones(len(wf), int)]), [white, red],
+                       [30, -150, 150], ATT)
+
+
+CREVICE_CAM = PinholeCamera([0, -160, 120], [0, 20, 10], [0, 0, 1], 48, 36, 50)
+
+
+def worst_block(image, ref, hit, size=5):
+    """Largest |mean(image - ref)| / mean(ref) over the size x size blocks of hit pixels (channel mean)."""
+    from scipy import ndimage
+
+    k = np.ones((size, size))
+    d = np.where(hit, (image - ref).mean(axis=2), 0.0)
+    t = np.where(hit, ref.mean(axis=2), 0.0)
+    full = ndimage.convolve(hit.astype(float), k, mode="constant") > size * size - 0.5
+    num, den = ndimage.convolve(d, k, mode="constant"), ndimage.convolve(t, k, mode="constant")
+    return float(np.where(full, np.abs(num) / np.maximum(den, 1e-12), 0.0).max())
+
+
+def test_crevice_last_frame_agrees_with_the_per_pixel_render_in_every_block(monkeypatch):
+    import reflectlab.core.render as render
+
+    scene = crevice_scene()
+    ref = render_view(scene, CREVICE_CAM, bounces=2, samples=512, seed=3)
+    assert ref.indirect.sum() > 0.2 * ref.total.sum()     # a real crevice: a quarter is interreflection
+    frames = list(render_progressive(scene, CREVICE_CAM, bounces=2, samples=32, max_samples=512, step=8, seed=4))
+    last = frames[-1]
+    np.testing.assert_allclose(last.direct, ref.direct, rtol=1e-12, atol=1e-15)
+    # The issue's goal: no 5x5 block off by more than 1.5 % of its total (two 512-sample per-pixel
+    # renders differ by up to 0.7 % here).
+    assert worst_block(last.total, ref.total, ref.hit) < 0.015
+    assert 0 < last.glossy_pixels < ref.hit.sum()
+    # Without the refinement next to the other surface (lost corners, Ward's distance) the
+    # strips along the contact stay biased: this test would fail.
+    monkeypatch.setattr(render, "_NEAR_RATIO", 1e9)
+    assign = render._FastView._assign
+
+    def keep_lost_corners(self, sub, step):
+        assign(self, sub, step)
+        self.lost[sub] = False
+
+    monkeypatch.setattr(render._FastView, "_assign", keep_lost_corners)
+    old = list(render_progressive(scene, CREVICE_CAM, bounces=2, samples=32, max_samples=512, step=8, seed=4))[-1]
+    assert worst_block(old.total, ref.total, ref.hit) > 0.05
+
+
+def test_given_surface_points_render_as_the_camera_hits():
+    scene = crevice_scene()
+    cam = PinholeCamera([0, -160, 120], [0, 20, 10], [0, 0, 1], 40, 30, 50)
+    view = render_view(scene, cam, bounces=0)
+    mat = np.where(view.hit, scene.face_material[np.maximum(view.face, 0)], -1)
+    surface = SurfaceGrid(view.points_mm, view.normals, mat, cam.eye_mm)
+    a = list(render_progressive(scene, cam, bounces=1, samples=16, max_samples=32, step=4, seed=1))
+    b = list(render_progressive_points(scene, surface, bounces=1, samples=16, max_samples=32, step=4, seed=1))
+    assert len(a) == len(b) == 2
+    np.testing.assert_allclose(b[-1].direct, view.direct, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(b[-1].total, a[-1].total, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ReflectLabError, match="material that the render scene does not have"):
+        next(render_progressive_points(scene, SurfaceGrid(view.points_mm, view.normals, mat + 5, cam.eye_mm)))
+
+
+def test_glossy_gather_per_pixel_only_where_the_specular_share_matters():
+    cam = PinholeCamera([0, -150, 250], [0, 40, 0], [0, 1, 0], 48, 36, 40)
+    counts = []
+    for rs in (0.3, 0.05):
+        scene = wall_scene(Material([0.5] * 3, [rs] * 3, 20))
+        ref = render_view(scene, cam, samples=512, seed=1)
+        last = list(render_progressive(scene, cam, samples=32, max_samples=256, step=4, seed=2))[-1]
+        floor = (ref.face >= 0) & (scene.face_material[np.maximum(ref.face, 0)] == 0)
+        assert worst_block(last.total, ref.total, ref.hit) < 0.015
+        counts.append((last.glossy_pixels, int(floor.sum())))
+    (strong, n), (weak, _) = counts
+    # Every floor pixel is glossy; the weaker the lobe, the fewer gather it per pixel.
+    assert 0 < weak < strong < n and weak < 0.4 * n

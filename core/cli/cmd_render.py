@@ -12,6 +12,7 @@ from ..imageio import encode_intensity, read_mask, write_png
 from ..jsonio import atomic_write_bytes
 from ..light_model import load_light
 from ..material import load_material
+from ..preview import PREVIEW_MAX_SAMPLES, PREVIEW_SAMPLES, material_index, preview_frames, preview_metrics
 from ..render import render_points, scan_render_scene
 from ..scan_io import load_scan, npy_bytes
 from .terminal import TerminalProgress
@@ -30,13 +31,18 @@ def register(sub) -> None:
     p.add_argument("--material", action="append", required=True, metavar="MATERIAL.json[:MASK.png]",
                    help="a material file, optionally with the mask of the pixels it covers (repeatable)")
     p.add_argument("--light", required=True, metavar="LIGHT.json", help="light file with position and attenuation")
-    p.add_argument("--bounces", type=int, default=1, help="orders of interreflection (default 1)")
-    p.add_argument("--samples", type=int, default=32, help="Monte Carlo samples per pixel (default 32)")
+    p.add_argument("--bounces", type=int, help="orders of interreflection (default 1; 3 with --preview)")
+    p.add_argument("--samples", type=int, help="Monte Carlo samples per pixel (default 32; see --preview)")
     p.add_argument("--mode", choices=("physical", "paper"), default="physical",
                    help="physical reading of METHOD section 6 (default) or the paper's eq. (7)")
     p.add_argument("--k", type=float, help="eq. (7)'s coefficient k, 1/mm^2 (only with --mode paper; "
                    "without it the geometric factor cos/(pi d^2) is used)")
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--preview", action="store_true",
+                   help="render as the workstation's preview does: the fast progressive renderer (interreflection "
+                   "on coarse receivers, refined frame by frame), printing the photo-vs-render figures of every "
+                   f"frame; --samples is then the last frame's directions per receiver (default {PREVIEW_MAX_SAMPLES}, "
+                   f"the first frame has {PREVIEW_SAMPLES}) and --bounces defaults to 3")
     p.add_argument("-o", "--output", required=True, metavar="RENDER.png",
                    help="rendered image, encoded like the scan (encoding, exposure, bit depth)")
     p.add_argument("--linear-out", metavar="RENDER.npy",
@@ -52,39 +58,49 @@ def _split_spec(spec: str):
     return Path(spec[:cut + 5]), Path(spec[cut + 6:])
 
 
-def pixel_materials(specs, shape):
-    """Materials and the (H, W) index map they cover, from ``--material`` specs."""
-    materials = []
-    index = np.full(shape, -1, dtype=np.int64)
-    owner = {}
+def material_regions(specs, shape):
+    """(mask or None, Material) pairs from ``--material`` specs (masks checked against the scan)."""
+    regions = []
+    owner = []
     unmasked = None
+    taken = np.zeros(shape, dtype=bool)
     for spec in specs:
         mat_path, mask_path = _split_spec(spec)
         material = load_material(mat_path)
         if not material.name:
             material.name = mat_path.stem
-        i = len(materials)
-        materials.append(material)
         if mask_path is None:
             if unmasked is not None:
                 raise FormatError(f"materials {unmasked} and {mat_path} both have no mask; only one material "
                                   "may cover the remaining pixels: give the others a mask (MATERIAL.json:MASK.png)")
-            unmasked = (i, mat_path)
+            unmasked = mat_path
+            regions.append((None, material))
             continue
         mask = read_mask(mask_path, shape, "material mask")
-        clash = mask & (index >= 0)
+        clash = mask & taken
         if clash.any():
-            other = owner[int(index[clash][0])]
+            other = next(p for p, m in owner if (m & clash).any())
             raise FormatError(f"the masks of {other} and {mask_path} overlap in {int(clash.sum())} pixels; "
                               "a pixel can have only one material")
-        index[mask] = i
-        owner[i] = mask_path
-    if unmasked is not None:
-        index[index < 0] = unmasked[0]
+        taken |= mask
+        owner.append((mask_path, mask))
+        regions.append((mask, material))
+    return regions
+
+
+def pixel_materials(specs, shape):
+    """Materials and the (H, W) index map they cover, from ``--material`` specs (core.preview's rule)."""
+    index, materials = material_index(material_regions(specs, shape), shape)
     return materials, index
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.bounces is None:
+        args.bounces = 3 if args.preview else 1
+    if args.samples is None:
+        args.samples = PREVIEW_MAX_SAMPLES if args.preview else 32
+    if args.preview and args.mode != "physical":
+        raise FormatError("--preview renders the physical reading: leave out --mode paper (and --k)")
     if args.bounces < 0:
         raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
     if args.samples < 1:
@@ -99,6 +115,8 @@ def run(args: argparse.Namespace) -> int:
     scan = load_scan(args.scan)
     light = load_light(args.light)
     attenuation = light.require_attenuation(args.light)
+    if args.preview:
+        return _run_preview(args, scan, light)
     materials, index = pixel_materials(args.material, scan.shape)
 
     t0 = time.perf_counter()
@@ -136,4 +154,32 @@ def run(args: argparse.Namespace) -> int:
     black = int(scan.valid().sum() - rendered.sum())
     if black:
         print(f"  {black} measured pixels have no material (or no normal) and render black")
+    compared = np.zeros((h, w), dtype=bool)
+    compared[pv[rendered, 0], pv[rendered, 1]] = True
+    print("  " + _figures(preview_metrics(scan, total, codes, compared)))
+    return 0
+
+
+def _figures(m: dict) -> str:
+    return (f"photo vs render over {m['pixels']} pixels: RMSE {m['rmse_linear']:.4g} linear ({m['rmse_codes']:.2f} "
+            f"codes), max {m['max_linear']:.4g} linear ({m['max_codes']:.0f} codes)")
+
+
+def _run_preview(args: argparse.Namespace, scan, light) -> int:
+    """``--preview``: core.preview.preview_frames, the workstation's procedure, frame by frame."""
+    regions = material_regions(args.material, scan.shape)
+    samples = min(PREVIEW_SAMPLES, int(args.samples))
+    last = None
+    for frame in preview_frames(scan, regions, light, bounces=args.bounces, samples=samples,
+                                max_samples=args.samples, seed=args.seed):
+        m = frame.metrics
+        print(f"frame {m['samples']} samples/receiver, {m['receivers']} receivers, {m['seconds']:.2f} s: "
+              + _figures(m), flush=True)
+        last = frame
+    write_png(args.output, last.codes)
+    if args.linear_out:
+        atomic_write_bytes(args.linear_out, npy_bytes(last.total.astype(np.float32)))
+    h, w = scan.shape
+    print(f"rendered {args.output}: {w}x{h} px, {int(last.rendered.sum())} pixels shaded, preview renderer, "
+          f"{args.bounces} bounce(s), {last.metrics['samples']} samples per receiver")
     return 0
