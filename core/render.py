@@ -88,6 +88,7 @@ from .material import Material
 from .phong import unit
 from .progress import CancelToken, ProgressFn, check, report, sub_progress
 from .raycast import CHUNK_RAYS, Hits, RayCaster
+from .surface_models import shade_models
 
 MODES = ("physical", "paper")
 SECONDARY_SHADOWS = ("vertex", "exact")
@@ -111,6 +112,8 @@ class RenderScene:
     light_pos : (3,) the point light P, mm.
     attenuation : :class:`~reflectlab.core.light_model.Attenuation`
     epsilon_mm : float, optional, self-hit offset of the ray caster.
+    surface_models : optional, one :class:`~reflectlab.core.surface_models.SurfaceModel` per
+        material (the virtual lab's Oren-Nayar / GGX options); None = eq. (1) for all.
     """
 
     vertices_mm: np.ndarray
@@ -121,6 +124,7 @@ class RenderScene:
     light_pos: np.ndarray
     attenuation: Attenuation
     epsilon_mm: Optional[float] = None
+    surface_models: Optional[Sequence] = None
     _caster: Optional[RayCaster] = field(default=None, init=False, repr=False)
     _vertex_vis: Optional[np.ndarray] = field(default=None, init=False, repr=False)
     _face_table: Optional[np.ndarray] = field(default=None, init=False, repr=False)
@@ -152,6 +156,13 @@ class RenderScene:
         self._rd = np.vstack([np.array([m.Rd for m in self.materials]).reshape(nm, 3), np.zeros((1, 3))])
         self._rs = np.vstack([np.array([m.Rs for m in self.materials]).reshape(nm, 3), np.zeros((1, 3))])
         self._n = np.append(np.array([m.n for m in self.materials], dtype=np.float64), 0.0)
+        self._models = None
+        if self.surface_models is not None:
+            if len(self.surface_models) != nm:
+                raise GeometryError("the render scene needs one surface model per material")
+            if not all(m.is_eq1 for m in self.surface_models):
+                rows = [(math.radians(m.oren_nayar_sigma_deg), m.ggx_alpha, m.ggx_f0) for m in self.surface_models]
+                self._models = np.array(rows + [(0.0, 0.0, 0.04)], dtype=np.float64)
 
     @property
     def caster(self) -> RayCaster:
@@ -165,6 +176,14 @@ class RenderScene:
         mi = np.asarray(material_index, dtype=np.int64)
         row = np.where(mi < 0, len(self.materials), mi)
         return self._rd[row], self._rs[row], self._n[row]
+
+    def model_rows(self, material_index: np.ndarray):
+        """(sigma_rad, ggx_alpha, ggx_f0) arrays for material indices, or None when all are eq. (1)."""
+        if self._models is None:
+            return None
+        mi = np.asarray(material_index, dtype=np.int64)
+        rows = self._models[np.where(mi < 0, len(self.materials), mi)]
+        return rows[:, 0], rows[:, 1], rows[:, 2]
 
     def shading_normals(self, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Interpolated unit vertex normals at barycentric (u, v) of faces."""
@@ -339,12 +358,20 @@ def _lobe(cos_beta: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.clip(cos_beta, 0.0, 1.0) ** n
 
 
-def _eq1(points, normals, light, eyes, rd, rs, n, attenuation: Attenuation) -> np.ndarray:
-    """Eq. (1) with per-point materials, (N, 3); zero where cos(alpha) <= 0."""
+def _eq1(points, normals, light, eyes, rd, rs, n, attenuation: Attenuation, models=None) -> np.ndarray:
+    """Eq. (1) with per-point materials, (N, 3); zero where cos(alpha) <= 0.
+
+    ``models``: per-point (sigma_rad, ggx_alpha, ggx_f0) of :meth:`RenderScene.model_rows`, or
+    None for eq. (1) itself (see :mod:`reflectlab.core.surface_models`).
+    """
     to_light = light - points
     r = np.linalg.norm(to_light, axis=1)
     l = to_light / r[:, None]
     v = unit(eyes - points)
+    if models is not None:
+        f = shade_models(normals, l, v, rd, rs, n, *models)
+        f[np.einsum("ij,ij->i", normals, l) <= 0] = 0.0
+        return attenuation.L(r) * f
     h = unit(l + v)
     ca = np.einsum("ij,ij->i", normals, l)
     cb = np.einsum("ij,ij->i", normals, h)
@@ -491,7 +518,8 @@ def render_points(scene: RenderScene, points_mm: np.ndarray, normals: np.ndarray
     direct = np.zeros((npts, 3))
     if active.any():
         ia = np.flatnonzero(active)
-        d = _eq1(pts[ia], nrm[ia], light, eye[ia], rd0[ia], rs0[ia], n0[ia], scene.attenuation)
+        d = _eq1(pts[ia], nrm[ia], light, eye[ia], rd0[ia], rs0[ia], n0[ia], scene.attenuation,
+                 scene.model_rows(mi[ia]))
         lit = d.any(axis=1)
         blocked = caster.occluded(pts[ia[lit]], light, nrm[ia[lit]], cancel=cancel)
         d[np.flatnonzero(lit)[blocked]] = 0.0
@@ -599,7 +627,8 @@ class _GatherContext:
             n = sc.shading_normals(f, u, v)
             rd, rs, ne = sc.material_rows(sc.face_material[f])
             light_vis = self._light_visibility(f, u, v, x, n)
-            idir = _eq1(x, n, sc.light_pos, prev[sel], rd, rs, ne, sc.attenuation) * light_vis[:, None]
+            idir = _eq1(x, n, sc.light_pos, prev[sel], rd, rs, ne, sc.attenuation,
+                        sc.model_rows(sc.face_material[f])) * light_vis[:, None]
             out[b] = _sum_by(recv[sel], throughput[sel] * idir, M) / S
             if b + 1 == self.bounces:
                 break
@@ -651,7 +680,8 @@ class _GatherContext:
         if sel.size:
             rd, rs, ne = sc.material_rows(sc.face_material[f[sel]])
             light_vis = self._light_visibility(f[sel], u[sel], v[sel], x[sel], n[sel])
-            idir = _eq1(x[sel], n[sel], sc.light_pos, p0[sel], rd, rs, ne, sc.attenuation) * light_vis[:, None]
+            idir = _eq1(x[sel], n[sel], sc.light_pos, p0[sel], rd, rs, ne, sc.attenuation,
+                        sc.model_rows(sc.face_material[f[sel]])) * light_vis[:, None]
             ri = recv[sel]
             wo = unit(self.eye[idx][ri] - p0[sel])
             cb0 = np.einsum("ij,ij->i", n0[sel], unit(w[sel] + wo))
@@ -832,7 +862,7 @@ class ProgressiveFrame:
     step : int, the receiver spacing in pixels.
     final : bool, the last frame of the schedule.
     glossy_pixels : int, glossy pixels whose specular part is gathered per pixel (the others
-        take the receivers' estimate, below 0.5 % of the pixel).
+        take the receivers' estimate, below 1 % of the pixel).
     """
 
     total: np.ndarray
@@ -958,7 +988,8 @@ class _UnitGather:
                 _, rs, ne = sc.material_rows(sc.face_material[fg])
                 fv = self.vis[sc.faces[fg]]
                 lv = (1.0 - ug - vg) * fv[:, 0] + ug * fv[:, 1] + vg * fv[:, 2]
-                lobe = _eq1(x[g], n, sc.light_pos, prev[g], np.zeros_like(rs), rs, ne, sc.attenuation)
+                lobe = _eq1(x[g], n, sc.light_pos, prev[g], np.zeros_like(rs), rs, ne, sc.attenuation,
+                            sc.model_rows(sc.face_material[fg]))
                 val[g] += (lobe * lv[:, None]).astype(np.float32)
         return val
 
@@ -1087,7 +1118,7 @@ class SurfaceGrid:
 # coarse receivers (their own lobe, Rs = 1) and gathered per pixel only where it matters:
 # where the estimate exceeds _GLOSSY_SHARE of the pixel's value, or where the corners of its
 # cell disagree by more than _GLOSSY_SPREAD of it.  Elsewhere the interpolated estimate stands
-# (an error of a fraction of a share below 0.5 %).
+# (an error of a fraction of a share below 1 %).
 _GLOSSY_SHARE = 0.01
 _GLOSSY_SPREAD = 0.005
 
@@ -1214,7 +1245,7 @@ class _FastView:
             if px.size == 0:
                 return
             d = _eq1(points[px], normals[px], scene.light_pos, self.eye, rd0[px], rs0[px], n0[px],
-                     scene.attenuation)
+                     scene.attenuation, scene.model_rows(mi[px]))
             lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
             blocked = caster.occluded(points[px[lit]], scene.light_pos, normals[px[lit]])
             d[np.flatnonzero(lit)[blocked]] = 0.0
@@ -1402,8 +1433,12 @@ class _FastView:
         self.glossy_rays += self.scene.caster.rays_cast - rays_before
         return np.stack([np.concatenate([p[b] for p in parts]) for b in range(self.bounces)])
 
-    def _glossy_pass(self, samples: int, pass_index: int) -> None:
-        """Estimate the specular part at the receivers, then gather it per pixel where it matters."""
+    def _glossy_pass(self, samples: int, pass_index: int, own: bool = True) -> None:
+        """Estimate the specular part at the receivers, then gather it per pixel where it matters.
+
+        ``own=False`` (a quick first frame) stops after the estimate: the pixels that need their
+        own gather get it from the next pass on.
+        """
         if self.glossy_pix.size == 0:
             return
         ones = np.ones_like(self.rs0)
@@ -1446,6 +1481,8 @@ class _FastView:
             matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
             need[interp] = ~same_lobe | matters
         self.spec_est = est
+        if not own:
+            return
         self.own |= need
         # 3. Per-pixel gathers where they matter.
         idx = np.flatnonzero(self.own)
@@ -1461,8 +1498,8 @@ class _FastView:
         """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine.
 
         ``refine``: ``"full"`` refines every pixel as far as it needs, ``"step"`` moves the
-        pixels with lost corners one level per pass, ``"none"`` keeps the receivers (a quick
-        first frame).
+        pixels with lost corners one level per pass, ``"none"`` keeps the receivers and the
+        glossy pixels take the receivers' specular estimate (a quick first frame).
         """
         if self.bounces == 0:
             return
@@ -1474,7 +1511,7 @@ class _FastView:
         self.mom = (self.mom * self.samples_done + mom * samples) / tot
         self.samples_done = tot
         self._refine(refine)
-        self._glossy_pass(samples, pass_index)
+        self._glossy_pass(samples, pass_index, own=refine != "none")
 
     def specular_terms(self) -> np.ndarray:
         """(bounces, glossy pixels, 3): per-pixel gathers where made, the receivers' estimate elsewhere."""
@@ -1550,7 +1587,8 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     disagree beyond their noise, and pixels next to another surface (lost
     corners: one level per frame, all the way in the last frame).  The
     specular part of glossy pixels is estimated at the receivers and gathered
-    per pixel where it exceeds 0.5 % of the pixel (or its corners disagree).
+    per pixel where it exceeds 1 % of the pixel (or its corners disagree), from the
+    second frame on.
 
     Parameters
     ----------

@@ -29,7 +29,10 @@ Schema (format ``"reflectlab.scene"``, version 1)::
       "light": {"position_mm": [...], "kq": [r,g,b], "kl": [r,g,b], "kc": [r,g,b]},   # all required
       "render": {"bounces": 3, "samples": 64},      # optional (these defaults)
       "objects": [                                  # required (may be empty in a base file)
-        {"type": "cylinder", "name": "c1", "material": {"Rd": [...], "Rs": [...], "n": 100},
+        {"type": "cylinder", "name": "c1", "material": {"Rd": [...], "Rs": [...], "n": 100,
+             # optional, default eq. (1) (core/surface_models.py): a rough diffuse term and a GGX lobe
+             "diffuse": {"model": "oren-nayar", "sigma_deg": 20},
+             "specular": {"model": "ggx", "alpha": 0.2, "f0": 0.04}},
          "base_center_mm": [...], "axis": [...], "radius_mm": 20, "height_mm": 120,
          "caps": true, "segments": 720, "cell_mm": 4},
         {"type": "plate" | "box", "name": ..., "material": ..., "center_mm": [...],
@@ -68,6 +71,7 @@ from .jsonio import read_document
 from .light_model import Attenuation, Light
 from .material import Material, material_from_dict
 from .render import PinholeCamera, RenderScene
+from .surface_models import SurfaceModel, surface_model_from_dict
 
 SCENE_FORMAT = "reflectlab.scene"
 SCENE_VERSION = 1
@@ -137,6 +141,7 @@ class SceneObject:
     faces: np.ndarray
     normals: np.ndarray
     params: dict = field(default_factory=dict)
+    surface_model: SurfaceModel = field(default_factory=SurfaceModel)
 
 
 @dataclass
@@ -185,8 +190,10 @@ class Scene:
     def render_scene(self, epsilon_mm: Optional[float] = None):
         """The :class:`RenderScene` of the whole scene and the object index of each face."""
         v, f, n, owner = self.mesh()
+        models = [o.surface_model for o in self.objects]
         rs = RenderScene(v, f, n, owner, [o.material for o in self.objects], self.light.position_mm,
-                         self.light.attenuation, epsilon_mm)
+                         self.light.attenuation, epsilon_mm,
+                         None if all(m.is_eq1 for m in models) else models)
         return rs, owner
 
 
@@ -408,6 +415,7 @@ def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
         raise FormatError(f"{file}: {fo.where}.material must be an object with Rd, Rs and n")
     material = material_from_dict(mat_raw, f"{file}: {fo.where}.material")
     material.name = name
+    model = surface_model_from_dict(mat_raw, f"{file}: {fo.where}.material")
     if kind == "cylinder":
         v, f, n = tessellate_cylinder(
             fo.vector("base_center_mm"), fo.vector("axis", nonzero=True),
@@ -438,7 +446,7 @@ def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
         mesh_path = (file.parent / rel)
         transform = fo.matrix("transform", (4, 4), default=np.eye(4).tolist())
         v, f, n = load_mesh_file(mesh_path, transform, f"{file}: {fo.where}.path")
-    return SceneObject(name, kind, material, v, f, n, dict(raw))
+    return SceneObject(name, kind, material, v, f, n, dict(raw), model)
 
 
 # -- tessellation ----------------------------------------------------------------
