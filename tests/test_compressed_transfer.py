@@ -149,3 +149,17 @@ def test_a_stream_that_does_not_decode_is_refused_with_the_block_named():
         with DigitizerDriver(pty.path, timeout_s=0.3) as dz:
             with pytest.raises(ProtocolError, match="block 0 of the encoded scan stream.*CRC"):
                 dz.fetch_scan()
+
+
+@pytest.mark.parametrize("flag, words", [([], "compressed"), (["--no-compression"], "(raw)")])
+def test_reflectlab_scan_says_how_the_scan_travelled(flag, words, tmp_path, capsys):
+    from reflectlab.core.cli import main
+    from reflectlab.core.scan_io import load_scan
+
+    scan = smooth_scan(48, 64)
+    with DigitizerSimulator(PtyTransport(), VirtualLab(lambda n: scan, scene="s"), baud=2_000_000,
+                            fine_scan_s=0.0) as sim:
+        assert main(["scan", "--port", sim.address, "--baud", "2000000", *flag, "-o", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert words in out and "SHA-256 verified" in out
+    assert sha(load_scan(tmp_path / "s")) == sha(scan)
