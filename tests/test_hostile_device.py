@@ -226,6 +226,54 @@ class Identity(ScriptedDevice):
         super().__init__(payload, max_chunk=max_chunk, max_queue=max_queue)
 
 
+class StreamDevice(ScriptedDevice):
+    """Announces the compressed stream (CAP_ZSTREAM) and serves ``stream`` as it, SHA-256 and all."""
+
+    def __init__(self, payload, stream, encoded_size=None):
+        super().__init__(payload)
+        self.stream = stream
+        self.encoded_size = len(stream) if encoded_size is None else encoded_size
+
+    def identify_reply(self, rid):
+        from reflectlab.core.digitizer.messages import CAP_RESUME, CAP_SHA256, CAP_WINDOWED_READ, CAP_ZSTREAM
+
+        caps = CAP_WINDOWED_READ | CAP_RESUME | CAP_SHA256 | CAP_ZSTREAM
+        return encode_message(DeviceInfo(1, caps, self.max_chunk, self.max_queue, "z", "S", "t"), rid)
+
+    def on_frame(self, frame):
+        import hashlib
+
+        from reflectlab.core.digitizer.messages import EncodingInfo, EncodingInfoReply, ReadEncoded
+
+        if frame.type == EncodingInfo.TYPE:
+            return encode_message(EncodingInfoReply(self.scan_number, 1, self.encoded_size,
+                                                    hashlib.sha256(self.stream).digest()), frame.request_id)
+        if frame.type == ReadEncoded.TYPE:
+            read = decode_message(frame)
+            saved, self.payload = self.payload, self.stream
+            try:
+                return self.serve_read(frame.request_id, read)
+            finally:
+                self.payload = saved
+        return super().on_frame(frame)
+
+
+def _bomb_stream(payload: bytes) -> bytes:
+    """A valid-looking one-block stream whose zstd frame expands to 64 MiB (no declared size)."""
+    import zlib
+
+    import zstandard
+
+    from reflectlab.core.digitizer.zstream import _ENTRY, _HEAD, ENTRY_SIZE
+    from reflectlab.core.digitizer.zstream import MAGIC as ZMAGIC
+
+    co = zstandard.ZstdCompressor(write_content_size=False).compressobj()
+    zeros = bytes(1 << 20)
+    frame = b"".join(co.compress(zeros) for _ in range(64)) + co.flush()
+    entry = _ENTRY.pack(1, 0, 1, 1, 0, 0, len(payload), 16 + ENTRY_SIZE, len(frame), zlib.crc32(payload))
+    return _HEAD.pack(ZMAGIC, len(payload), 1) + entry + frame
+
+
 def _meta(key, value):
     def mutate(doc):
         doc["meta"][key] = value
@@ -242,6 +290,7 @@ def _infinite_height(doc):
 
 
 PAYLOAD = scan_to_payload(small_scan())
+BOMB = _bomb_stream(PAYLOAD)
 
 #: name -> (the case, what must happen: "error" with words the message must hold, or "scan")
 CASES = {
@@ -267,6 +316,10 @@ CASES = {
                              ("ProtocolError", "header")),
     "infinite_height": (lambda: fetch_with(ScriptedDevice(crafted_payload(_infinite_height))),
                         ("ProtocolError", "height")),
+    "zstream_bomb_block": (lambda: fetch_with(StreamDevice(PAYLOAD, BOMB)),
+                           ("ProtocolError", "declares")),
+    # an encoded stream "larger" than the scan (4 GB) is not fetched: the raw payload is
+    "zstream_size_4GB": (lambda: fetch_with(StreamDevice(PAYLOAD, b"x" * 100, encoded_size=0xFFFFFFFF)), "scan"),
     "identify_max_chunk_0": (lambda: fetch_with(Identity(PAYLOAD, 0, 8)), ("ProtocolError", "max_chunk")),
     "identify_max_chunk_65535": (lambda: fetch_with(Identity(PAYLOAD, 65535, 255)), "scan"),
 }
