@@ -63,7 +63,8 @@ Counts (``ReflectanceFit.counts``; every region pixel is in exactly one of
 
     {"format": "reflectlab.material", "version": 1, "name": "...",
      "Rd": [r, g, b], "Rs": [r, g, b], "n": 103.0,
-     "uncertainty": {"Rd": [...], "Rs": [...], "n": s},      # 1 sigma
+     "uncertainty": {"Rd": [...], "Rs": [...], "n": s},      # 1 sigma (combined)
+     "uncertainty_budget": {...},   # per source, k=2 interval, corrections (docs/uncertainty.md)
      "counts": {...as above...},
      "residuals": {"cosine_fit_rms": [...],        # RMS of I/L - Rd cos a, kept diffuse
                    "cosine_fit_rms_relative": [...],  # the same / Rd
@@ -93,6 +94,7 @@ from .material import Material
 from .plausibility import plausibility
 from .progress import check, report, sub_progress
 from .scan import Scan
+from .uncertainty import UncertaintyBudget
 from .separation import (CLASS_NAMES, DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE,
                          PreparedRegion, base_classes, detect_interreflection, prepare_region, wls_rd)
 
@@ -117,6 +119,8 @@ class FitSettings:
     highlight : bool, fit n and Rs from the highlight (default).  False takes the
         region as matte (Rs = 0, n = 1 recorded, n_sigma NaN): every usable pixel
         is diffuse-only whatever its beta, for regions that show no highlight.
+    min_relative_excess : the spatial detection test's model tolerance (0.5 %, see
+        :func:`~reflectlab.core.separation.detect_interreflection`).
     """
 
     beta_threshold_deg: float = 20.0
@@ -129,6 +133,7 @@ class FitSettings:
     min_diffuse: int = 30
     min_highlight: int = 10
     highlight: bool = True
+    min_relative_excess: float = 0.005
 
     def to_dict(self) -> dict:
         d = {"beta_threshold_deg": float(self.beta_threshold_deg), "estimator": self.estimator,
@@ -137,6 +142,8 @@ class FitSettings:
              "min_cos_alpha": float(self.min_cos_alpha), "min_cos_view": float(self.min_cos_view)}
         if not self.highlight:
             d["highlight"] = False       # only recorded when off: documents of highlight fits are unchanged
+        if self.min_relative_excess != 0.005:
+            d["min_relative_excess"] = float(self.min_relative_excess)
         return d
 
 
@@ -165,7 +172,9 @@ class ReflectanceFit:
     Attributes
     ----------
     Rd, Rs : (3,) ; n : float
-    Rd_sigma, Rs_sigma : (3,) ; n_sigma : float  (1-sigma, statistical)
+    Rd_sigma, Rs_sigma : (3,) ; n_sigma : float  (1-sigma: the statistical term; once
+        :func:`fit_reflectance` has measured the budget, the combined 1-sigma)
+    budget : UncertaintyBudget or None, per source (``docs/uncertainty.md``)
     counts : dict
     residuals : dict
     settings : FitSettings
@@ -191,6 +200,7 @@ class ReflectanceFit:
     scan_id: str = ""
     light_position_mm: np.ndarray = None
     undetermined: Optional[dict] = None
+    budget: Optional[UncertaintyBudget] = field(default=None, repr=False)
 
     @property
     def lobe_determined(self) -> bool:
@@ -205,8 +215,26 @@ class ReflectanceFit:
         used = (np.asarray(p.cls) == DIFFUSE) | (np.asarray(p.cls) == HIGHLIGHT)
         return np.degrees(np.arccos(np.clip(np.asarray(p.cos_alpha, float)[used], -1.0, 1.0)))
 
+    def apply_budget(self, budget: UncertaintyBudget) -> None:
+        """Attach ``budget``: its corrections are added to the values (``budget.corrections``, e.g. the
+        normals' errors-in-variables bias) and the sigmas become its combined 1-sigma (where it
+        determines them)."""
+        self.budget = budget
+        for name, attr in (("Rd", "Rd"), ("Rs", "Rs"), ("n", "n")):
+            for amount in budget.corrections.get(name, {}).values():
+                val = np.asarray(getattr(self, attr), float) + amount
+                setattr(self, attr, float(val) if name == "n" else val)
+        for name, attr in (("Rd", "Rd_sigma"), ("Rs", "Rs_sigma"), ("n", "n_sigma")):
+            if name in budget:
+                comb = budget.combined(name)
+                old = np.asarray(getattr(self, attr), float)
+                new = np.where(np.isfinite(comb), comb, old)
+                setattr(self, attr, float(new) if np.ndim(old) == 0 else new)
+
     def to_dict(self) -> dict:
         d = self._to_dict()
+        if self.budget is not None:
+            d["uncertainty_budget"] = self.budget.to_dict(values={"Rd": self.Rd, "Rs": self.Rs, "n": self.n})
         d["plausibility"] = plausibility(self.Rd, self.Rs, self.n, self.lit_incidence_deg(),
                                          determined=self.undetermined is None and self.settings.highlight)
         if self.undetermined is not None:
@@ -424,12 +452,14 @@ def _profiles(logn: np.ndarray, cl: np.ndarray, A: np.ndarray, B: np.ndarray, c0
     return sse, num / den
 
 
-def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
+def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray, noise_sigma=None):
     """Least-squares Rs (per channel) and n of I_s = L Rs cos^n beta.
 
     Residuals in intensity units (constant sensor noise), i.e. ``(s - Rs f) L``
     with ``f = cos^n beta``; given n the fit is linear in Rs, so the residual is
     profiled over log n (grid, then bounded refinement).
+    ``noise_sigma`` (3,), intensity units: the residual variance is never taken
+    below its mean square (the covariance scaled by max(1, reduced chi-square)).
     Returns (n, Rs, n_sigma, Rs_sigma, rms per channel of s).
     """
     cb = np.clip(cos_beta, 1e-12, 1.0)
@@ -457,6 +487,8 @@ def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
         JtJ[ch, 3] = JtJ[3, ch] = rs[ch] * (B[:, ch] * f * g_n).sum()
         JtJ[3, 3] += rs[ch] ** 2 * (B[:, ch] * g_n * g_n).sum()
     s2 = sse / max(3 * m - 4, 1)
+    if noise_sigma is not None:
+        s2 = max(s2, float(np.mean(np.asarray(noise_sigma, float) ** 2)))
     try:
         sig = np.sqrt(np.maximum(np.diag(np.linalg.inv(JtJ)) * s2, 0.0))
     except np.linalg.LinAlgError:
@@ -553,7 +585,8 @@ def _check_lobe(n: float, n_sigma: float, rs, rs_sigma, used: int, saturated: in
 
 
 # --------------------------------------------------------------------------- the fit
-def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None) -> ReflectanceFit:
+def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, cancel=None,
+                 lobe_start: Optional[tuple] = None) -> ReflectanceFit:
     """Classify, detect interreflection and fit Rd, n, Rs on a prepared region.
 
     A region whose highlight does not determine the lobe (none in view, too
@@ -563,6 +596,10 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     rendered) with NaN uncertainties, and ``ReflectanceFit.undetermined`` holds
     the reason (``"undetermined"`` in the material document).
 
+    ``lobe_start`` (Rs, n), optional: the lobe whose tail the default estimator subtracts
+    in its first round (a refit of a slightly changed region, e.g. the uncertainty
+    budget's, converges in two rounds instead of up to six).
+
     Raises
     ------
     FitError
@@ -570,7 +607,7 @@ def fit_prepared(prep: PreparedRegion, settings: Optional[FitSettings] = None, c
     """
     st = settings or FitSettings()
     try:
-        return _fit_prepared(prep, st, cancel)
+        return _fit_prepared(prep, st, cancel, lobe_start=lobe_start)
     except LobeUndetermined as exc:
         if not st.highlight:
             raise
@@ -600,6 +637,7 @@ def _note_lobe_tail(prep: PreparedRegion, fit: ReflectanceFit) -> None:
     fit.undetermined["lobe_tail"] = lobe.to_dict()
     if lobe.detected:
         share = float(np.median(lobe.share))
+        fit.undetermined["lobe_tail_Rd_sigma"] = (share * np.asarray(fit.Rd, float)).tolist()
         fit.Rd_sigma = np.hypot(np.asarray(fit.Rd_sigma, float), share * np.asarray(fit.Rd, float))
         fit.undetermined["reason"] += (
             f"; the diffuse-only pixels show a lobe's tail (up to {100 * lobe.peak_share:.1f} % of the signal, "
@@ -607,7 +645,8 @@ def _note_lobe_tail(prep: PreparedRegion, fit: ReflectanceFit) -> None:
             "uncertainty now includes")
 
 
-def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool = True) -> ReflectanceFit:
+def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool = True,
+                  lobe_start: Optional[tuple] = None) -> ReflectanceFit:
     """:func:`fit_prepared`; ``lobe`` False: Rd only, highlight pixels kept out (the lobe undetermined)."""
     if st.estimator not in ESTIMATORS:
         raise FitError(f"unknown estimator {st.estimator!r}: choose one of {', '.join(ESTIMATORS)}")
@@ -643,6 +682,9 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
     cls0 = cls.copy()
     lobe_tail = np.zeros((prep.size, 3))
     paper_info = None
+    if lobe_start is not None and st.estimator == "default" and st.highlight and lobe:
+        rs0, n0 = np.asarray(lobe_start[0], float), float(lobe_start[1])
+        lobe_tail = np.where(cand0[:, None], prep.L * rs0 * (np.clip(prep.cos_beta, 0, 1) ** n0)[:, None], 0.0)
     rounds = 6 if st.estimator == "default" and lobe else 1
     prev = None
     for rnd in range(rounds):
@@ -656,7 +698,8 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
         flagged = np.zeros(prep.size, dtype=bool)
         dark = np.zeros(prep.size, dtype=bool)
         det = detect_interreflection(pd, cand, st.tolerance_sigma,
-                                     st.scales_px if st.interreflection_detection else (), cancel=cancel)
+                                     st.scales_px if st.interreflection_detection else (),
+                                     min_relative_excess=st.min_relative_excess, cancel=cancel)
         dark[np.nonzero(cand)[0][det.dark]] = True
         sigma = det.sigma
         if st.interreflection_detection:
@@ -681,8 +724,10 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
             rd = wls_rd(I, L, ca)
             a = L * ca[:, None]
             e = I - rd * a
-            rd_sigma = np.sqrt((e * e).sum(axis=0) / max(I.shape[0] - 1, 1)
-                               / np.maximum((a * a).sum(axis=0), 1e-300))
+            # residual variance never below the sensor noise the detection measured (chi-square >= 1)
+            var = np.maximum((e * e).sum(axis=0) / max(I.shape[0] - 1, 1),
+                             np.where(np.isfinite(det.sigma), det.sigma, 0.0) ** 2)
+            rd_sigma = np.sqrt(var / np.maximum((a * a).sum(axis=0), 1e-300))
         if not np.all(np.isfinite(sigma)):
             sigma = np.sqrt(np.mean(((I - rd * L * ca[:, None]) ** 2), axis=0))
         if not st.highlight or not lobe:
@@ -750,7 +795,7 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
             break
         # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
         # highlight pixels; alternate until the tail, the flags and n settle.
-        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh)
+        n, rs, n_sigma, rs_sigma, hl_rms = joint_highlight(s, Lh, cbh, noise_sigma=sigma)
         tail = np.where(cand0[:, None], prep.L * rs * (np.clip(prep.cos_beta, 0, 1) ** n)[:, None], 0.0)
         diffuse = prep.L[cand0] * rd * prep.cos_alpha[cand0][:, None]
         if not lobe_tail.any() and np.all(tail[cand0] <= 1e-3 * np.maximum(diffuse, 1e-300)):
@@ -807,7 +852,8 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
 
 
 def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Optional[FitSettings] = None,
-                    progress=None, cancel=None, prepared: Optional[PreparedRegion] = None) -> ReflectanceFit:
+                    progress=None, cancel=None, prepared: Optional[PreparedRegion] = None,
+                    budget: bool = True) -> ReflectanceFit:
     """Fit Rd, Rs, n of a region of uniform reflectance (METHOD §5).
 
     Parameters
@@ -819,6 +865,11 @@ def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Opti
     prepared : PreparedRegion, optional
         A :func:`prepare_region` result for this scan, region and light, to skip
         the geometry (a GUI refitting with another threshold).
+    budget : bool
+        Measure the uncertainty budget (:mod:`reflectlab.core.fit_budget`: the normals'
+        bootstrap, the light position and attenuation propagated, the detection
+        tolerance; about 20 refits of the prepared region) and make the sigmas its
+        combined 1-sigma.  False leaves the statistical term only.
 
     Raises
     ------
@@ -829,9 +880,30 @@ def fit_reflectance(scan: Scan, region: np.ndarray, light: Light, settings: Opti
     if prepared is None:
         prepared = prepare_region(scan, region, light.position_mm, att, progress=sub_progress(progress, 0.0, 0.8),
                                   cancel=cancel)
-    report(progress, 0.85, "fitting")
-    fit = fit_prepared(prepared, settings, cancel=cancel)
+    report(progress, 0.82 if budget else 0.85, "fitting")
+    st = settings or FitSettings()
+    fit = fit_prepared(prepared, st, cancel=cancel)
     fit.light_position_mm = np.asarray(light.position_mm, dtype=float)
+    if budget:
+        from .fit_budget import reflectance_budget
+
+        tail = (fit.undetermined or {}).get("lobe_tail_Rd_sigma")
+        if tail is not None:
+            # the budget's statistical term is the fit's own; the tail enters as its own (type B) source
+            fit.Rd_sigma = np.sqrt(np.maximum(np.asarray(fit.Rd_sigma, float) ** 2 - np.asarray(tail) ** 2, 0.0))
+        bud = reflectance_budget(fit, scan, region, prepared, light, st, fit_prepared,
+                                 progress=sub_progress(progress, 0.84, 1.0), cancel=cancel)
+        if fit.undetermined is not None:
+            # Rs and n were not measured: no budget for them; the lobe tail's type-B term stays in Rd's
+            for name in ("Rs", "n"):
+                bud.parameters.pop(name, None)
+                bud.corrections.pop(name, None)
+            if tail is not None and "Rd" in bud:
+                bud.add("Rd", "lobe tail (lobe undetermined)", np.asarray(tail, float), "B",
+                        "median share of a lobe's tail found on the diffuse-only pixels, times Rd")
+        fit.apply_budget(bud)
+        if fit.undetermined is not None:
+            fit.Rs_sigma, fit.n_sigma = np.full(3, np.nan), float("nan")
     report(progress, 1.0, "fitted")
     return fit
 

@@ -10,6 +10,7 @@ from ..errors import FormatError
 from ..imageio import read_mask
 from ..light_position import estimate_light_position
 from ..scan_io import load_scan
+from ..uncertainty import UncertaintyBudget
 from .terminal import TerminalProgress
 
 _NUMBERS = re.compile(r"^[\s0-9eE+\-.,]*$")
@@ -78,7 +79,10 @@ def run(args: argparse.Namespace) -> int:
     endpoints = [ep for _, ep in specs]
     with TerminalProgress("light position") as bar:
         res = estimate_light_position(scan, masks, endpoints, method=args.method, progress=bar)
-    res.save(args.output)
+    light = res.to_light()
+    budget = UncertaintyBudget.from_dict(res.extra.get("uncertainty_budget"))
+    light.document["uncertainty_budget"] = budget.to_dict(values={"P": res.position_mm})
+    light.save(args.output)
     P, sig = res.position_mm, res.uncertainty_mm
     print(f"light position ({res.method}): P = [{P[0]:.2f}, {P[1]:.2f}, {P[2]:.2f}] mm "
           f"+- [{sig[0]:.2f}, {sig[1]:.2f}, {sig[2]:.2f}] mm (1 sigma)")
@@ -96,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  decided: the three-plane construction and the streak angles alone do not locate the light "
               f"({res.extra['model_reason']}); P comes from the full streak model (angles, intensities and widths "
               f"of the streaks; fitted lobes: {lobes}; L(r) ~ r^-{res.extra['model_L_exponent']:.2f})")
+    print("  uncertainty budget (1 sigma per source; combined; k=2 interval):")
+    for line in budget.lines({"P": P}):
+        print("    " + line)
     note = weak_direction_note(res.covariance_mm2, res.position_mm, scan.viewpoint_mm)
     if note:
         print(note)
