@@ -105,7 +105,24 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
         det = "on" if s.interreflection_detection else "off"
     return (f"<b>{name}</b> — estimator {s.estimator}, β<sub>t</sub> = {s.beta_threshold_deg:g}°, detection "
             f"{det}{'' if s.highlight else ', matte'}"
-            f"<table>{table}</table>{budget_html(fit)}{counts}{extra}{comp}{warn}")
+            f"<table>{table}</table>{budget_html(fit)}{counts}{extra}{plausibility_html(fit)}{comp}{warn}")
+
+
+def plausibility_html(fit: ReflectanceFit) -> str:
+    """The plate reference of Rd and Rs, the energy check's warnings and the paper's unstable n, as HTML."""
+    from ..core.plausibility import REFERENCE_NOTE, plausibility
+
+    pl = plausibility(fit.Rd, fit.Rs, fit.n, fit.lit_incidence_deg(),
+                      determined=getattr(fit, "undetermined", None) is None and fit.settings.highlight)
+    out = f"<br><i>{html.escape(REFERENCE_NOTE)}</i>"
+    warnings = list(pl["warnings"])
+    pb = fit.residuals.get("paper_bins") if isinstance(fit.residuals.get("paper_bins"), dict) else None
+    if pb and pb.get("n_unstable"):
+        warnings.append("the paper's n is unstable (two halves of the highlight give n = "
+                        + ", ".join(f"{x:.0f}" for x in pb.get("n_split_half", [])) + ")")
+    for w in warnings:
+        out += f"<br><span style='color:#b06000'>warning: {html.escape(w)}</span>"
+    return out
 
 
 #: Column heads of the budget table (relative for Rd and Rs: the largest channel).

@@ -211,3 +211,4 @@ def test_gui_fit_panel_text_says_rs_n_undetermined_and_why():
     assert not fit.lobe_determined
     html = fit_summary_html("cylinder", fit)
     assert "undetermined: the region shows no highlight" in html and "Rd" in html
+    assert "relative to the white plate" in html and "warning:" not in html
