@@ -50,8 +50,8 @@ def test_n_and_rs_of_the_default_estimator(demo):
     assert abs(fit.n / t["n"] - 1) < 0.10
     assert np.all(np.abs(fit.Rs / np.asarray(t["Rs"]) - 1) < 0.05)
     # the paper's eqs. (4)-(6), applied to beta-binned means, read n within 10 % and Rs within 20 % (issue 12;
-    # measured by `reflectlab demo`: n 103.8, Rs [0.085, 0.194, 0.113]); without detection the interreflection leaves the subtracted
-    # diffuse part too uncertain, and Rs, n are reported undetermined instead of a number
+    # measured by `reflectlab demo`: n 103.8, Rs [0.085, 0.194, 0.113]); without detection the interreflection
+    # leaves the subtracted diffuse part too uncertain, and Rs, n are reported undetermined instead of a number
     paper = demo.fits["paper, detection"]
     assert abs(paper.n / t["n"] - 1) < 0.10 and not paper.residuals["paper_bins"]["n_unstable"]
     assert np.all(np.abs(paper.Rs / np.asarray(t["Rs"]) - 1) < 0.20)
