@@ -17,6 +17,8 @@ shows the per-pixel estimate in the photo and 3D views.
 """
 from __future__ import annotations
 
+import html
+
 from typing import Optional
 
 import numpy as np
@@ -25,7 +27,7 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFileDialog
                                QHBoxLayout, QLabel, QPushButton, QSpinBox, QTabWidget, QTextBrowser, QVBoxLayout,
                                QWidget)
 
-from ..core.compensation import LIMITS, CompensationSettings
+from ..core.compensation import LIMITS, CompensationSettings, status_text
 from ..core.errors import ReflectLabError
 from ..core.light_model import Attenuation
 from ..core.material import Material, load_material
@@ -54,9 +56,15 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
     c = fit.counts
     if compensation is not None:
         ini = compensation.get("initial") or {}
-        rows = [("Rd", f"{_vec(ini.get('Rd', [np.nan] * 3))} → {_vec(fit.Rd)}", _vec(fit.Rd_sigma, 4)),
-                ("Rs", f"{_vec(ini.get('Rs', [np.nan] * 3))} → {_vec(fit.Rs)}", _vec(fit.Rs_sigma, 4)),
-                ("n", f"{float(ini.get('n', np.nan)):.1f} → {fit.n:.1f}", f"{fit.n_sigma:.1f}")]
+        # the compensated fit's combined 1-sigma (statistical, render noise, surroundings model) when known
+        unc = compensation.get("uncertainty") or {}
+        s_rd = unc.get("Rd", fit.Rd_sigma)
+        s_rs = unc.get("Rs", fit.Rs_sigma)
+        s_n = unc.get("n", fit.n_sigma)
+        rows = [("Rd", f"{_vec(ini.get('Rd', [np.nan] * 3))} → {_vec(fit.Rd)}", _vec(s_rd, 4)),
+                ("Rs", f"{_vec(ini.get('Rs', [np.nan] * 3))} → {_vec(fit.Rs)}", _vec(s_rs, 4)),
+                ("n", f"{float(ini.get('n', np.nan)):.1f} → {fit.n:.1f}",
+                 f"{float(s_n if s_n is not None else np.nan):.1f}")]
         head = "<tr><td></td><td><i>detection only → compensated</i></td><td></td></tr>"
     else:
         rows = [("Rd", _vec(fit.Rd), _vec(fit.Rd_sigma, 4)), ("Rs", _vec(fit.Rs), _vec(fit.Rs_sigma, 4)),
@@ -81,11 +89,16 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
         changes = loop.get("change_per_iteration") or []
         mr = compensation.get("mean_relative")
         rem = compensation.get("remaining_excess_relative")
-        comp = (f"<br><b>compensated</b>: {loop.get('bounces')} bounces, {loop.get('iterations')} iterations, "
-                f"{'converged' if loop.get('converged') else '<span style=color:#c03030>not converged</span>'}"
-                f"{' (2-cycle)' if loop.get('cycle') else ''}; last change "
-                f"{changes[-1] if changes else float('nan'):.2g} (tolerance {loop.get('tolerance', float('nan')):g}); "
+        status = loop.get("status") or status_text(loop)
+        if not loop.get("converged"):
+            status = f"<span style=color:#c03030>{status}</span>"
+        flags = compensation.get("flags") or []
+        budget = compensation.get("uncertainty_budget") or {}
+        srcs = ", ".join(sorted({k for p in (budget.get("parameters") or {}).values() for k in (p.get("sources") or {})}))
+        comp = (f"<br><b>compensated</b>: {loop.get('bounces')} bounces; {status}; "
                 f"surroundings {sur.get('source', '?')} ({sur.get('pixels', 0)} px)"
+                + (f"<br>± is the combined 1σ of: {srcs}" if srcs else "")
+                + "".join(f"<br><span style='color:#c03030'>⚠ {html.escape(fl)}</span>" for fl in flags)
                 + (f"; {loop.get('seconds', 0):.1f} s" if loop.get("seconds") is not None else "")
                 + (f"<br>modelled interreflection / observed: {_pct(mr)}; remaining excess: {_pct(rem)}"
                    if mr is not None else "")

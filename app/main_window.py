@@ -1038,11 +1038,12 @@ class MainWindow(QMainWindow):
                 if not np.array_equal(self.session.regions[ids[i]].mask, masks[i]):
                     self.session.regions[ids[i]].fit_stale = True
             ch = ", ".join(f"{c:.2g}" for c in res.changes)
-            self.log(f"compensation of {scan_name}: {res.iterations} iterations, "
-                     f"{'converged' if res.converged else 'NOT converged (iteration limit)'}"
-                     f"{' (2-cycle of the fit choices)' if res.cycle else ''}; change per iteration {ch} "
-                     f"(tolerance {cs.tolerance:g}); surroundings {res.surroundings.get('source')}; "
-                     f"{res.seconds:.1f} s", level="info" if res.converged else "warn")
+            self.log(f"compensation of {scan_name}: {res.status()}; change per iteration {ch}; "
+                     f"surroundings {res.surroundings.get('source')}; {res.seconds:.1f} s",
+                     level="info" if res.converged else "warn")
+            for r in res.regions:
+                for flag in r.flags:
+                    self.log(f"  warning: {flag}", level="warn")
             for r in res.regions:
                 self.log(f"  {r.name}: Rd detection only [{', '.join(f'{x:.3f}' for x in r.initial.Rd)}] → "
                          f"compensated [{', '.join(f'{x:.3f}' for x in r.fit.Rd)}]; modelled interreflection "

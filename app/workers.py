@@ -327,7 +327,11 @@ def compensation_record(scan_name: str, region_ids, result):
                                          "counts": dict(f.counts),
                                          "detection": bool(f.settings.interreflection_detection)},
                              "mean_relative": np.asarray(r.mean_relative).tolist(),
-                             "remaining_excess_relative": np.asarray(r.remaining_excess_relative).tolist()}
+                             "remaining_excess_relative": np.asarray(r.remaining_excess_relative).tolist(),
+                             "flags": list(r.flags),
+                             "uncertainty": {k: np.asarray(r.sigma(k)).tolist() for k in ("Rd", "Rs", "n")},
+                             "uncertainty_budget": (r.budget.to_dict({"Rd": r.fit.Rd, "Rs": r.fit.Rs, "n": r.fit.n})
+                                                    if r.budget is not None else None)}
     summary = to_jsonable({"region_ids": [int(i) for i in region_ids], "compensation": doc["compensation"],
                            "surroundings": doc["surroundings"], "regions": regions})
     imap = None if result.interreflection_map is None else np.asarray(result.interreflection_map, np.float32)

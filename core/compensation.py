@@ -123,11 +123,14 @@ from .jsonio import atomic_write_bytes, atomic_write_json, read_document
 from .light_model import Light
 from .material import Material, material_from_dict
 from .progress import check, report, sub_progress
-from .reflectance import FitSettings, ReflectanceFit, fit_prepared
-from .render import render_points, render_scene_from_grid
+from .interreflection_paths import trace_paths
+from .reflectance import FitSettings, ReflectanceFit, fit_prepared, joint_highlight
+from .render import render_scene_from_grid
 from .scan import Scan
 from .scan_io import npy_bytes
-from .separation import DIFFUSE, INTERREFLECTION, UNUSABLE, PreparedRegion, prepare_region, region_normals, shadowed_pixels
+from .separation import (DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE, PreparedRegion, prepare_region,
+                         region_normals, shadowed_pixels, wls_rd)
+from .uncertainty import UncertaintyBudget
 
 PathLike = Union[str, os.PathLike]
 MATERIALS_FORMAT = "reflectlab.materials"
@@ -135,9 +138,34 @@ MATERIALS_VERSION = 1
 SURROUNDINGS = ("fitted", "none")
 #: Smallest sigma (px) of the Gaussian that carries the receivers' interreflection to the pixels.
 SMOOTH_MIN_PX = 1.0
-#: A parameter has also converged when it moves by less than this fraction of its 1-sigma uncertainty
-#: (the fits' discrete choices -- the n search, the below-curve pixels -- leave a wobble of that order).
-SIGMA_FRACTION = 0.25
+#: A parameter has also converged when it moves by less than this fraction of its 1-sigma uncertainty:
+#: a change far below what the measurement can resolve (the default of ``sigma_fraction``).
+SIGMA_FRACTION = 0.1
+#: The surroundings' Rd counts as settled when it moves by less than sigma_fraction x this (albedo units):
+#: it enters the regions only through the light it reflects, a few percent of theirs.
+SURROUNDINGS_RD_SCALE = 0.01
+#: Ways of rendering the interreflection each iteration (CompensationSettings.trace).
+TRACES = ("once", "every_iteration")
+#: A compensated fit whose cosine-fit (or highlight-fit) RMS exceeds the detection-only fit's by this
+#: factor is flagged: with the interreflection modelled right, what is left is the noise, no more.
+RESIDUAL_RISE = 1.1
+#: A compensated parameter that moves the wrong way by more than this many combined sigmas is flagged.
+WRONG_WAY_SIGMA = 2.0
+#: Least spread (standard deviation) of cos(alpha) over a region for its cosine curve's intercept to be told
+#: from its slope (the unmodelled-light term of the budget).
+INTERCEPT_MIN_SPREAD = 0.1
+#: The iteration after which the budget's render-noise and surroundings terms are evaluated (and join the
+#: sigma that convergence is judged by).
+BUDGET_AT = 2
+#: Iterations in which the pixels flagged before compensation are tested for coming back (then held).
+RETURN_SETTLE = 2
+#: Window radius (px) and least relative deviation of the return test (as the detection's spatial test).
+RETURN_WINDOW_PX = 8
+RETURN_MIN_RELATIVE = 0.005
+#: The return test needs this share of the region's diffuse pixels left unflagged by the detection.
+RETURN_MIN_CLEAN = 0.3
+#: ... and those pixels' modelled interreflection below this share of their signal (in every channel).
+RETURN_MAX_CLEAN_SHARE = 0.03
 LIMITS = ("light from surfaces the digitizer did not see (backs of objects, outside the field of view, hidden "
           "parts of crevices) is not in the model; surrounding surfaces are modelled as matte")
 
@@ -167,12 +195,32 @@ class CompensationSettings:
         model over-corrects (on the concave corner, flagging after compensation left
         Rd 4 % low).  Raise it when surfaces the digitizer did not see light the regions.
     seed : int, the Monte Carlo seed (the same every iteration).
+    sigma_fraction : float, a parameter has converged when its change is at most
+        ``max(tolerance * |value|, sigma_fraction * its 1-sigma)``.
+    trace : "once" (default) traces the interreflection paths once, on a scene whose
+        geometry (mesh, BVH, light visibility) is built once, and re-weights them for
+        each iteration's materials (:mod:`reflectlab.core.interreflection_paths`);
+        "every_iteration" rebuilds the scene and traces again every iteration (the
+        behaviour before, kept as the benchmark's baseline).
+    render_noise_groups : int, interleaved sample groups whose spread gives the render-noise
+        term of the uncertainty budget (1: no render-noise term).
+    refine_factor : int, where the interreflection changes between neighbouring receivers by more than
+        ``refine_relative`` of the observed intensity (towards a contact), receivers are added at
+        ``receiver step / refine_factor`` (1: no refinement, the behaviour before).
+    refine_relative : float
+    explained_return : bool, a pixel flagged as interreflection before compensation is used again
+        only where the model explains its excess: where the compensated residual of its
+        neighbourhood stays within ``tolerance_sigma`` of the spread of the pixels that were
+        never flagged (either sign, so that over- and under-correction are treated alike).
+        False lets every flagged pixel back (the behaviour before): pixels the model cannot
+        explain -- a crevice's hidden surfaces, a crease whose normals the grid mixes -- then
+        pull the fit (on the paper's pair the cosine-fit RMS rose 2.4-fold).
     """
 
     bounces: int = 3
     samples: int = 128
     receiver_step_px: Optional[int] = None
-    receivers_per_region: int = 4000
+    receivers_per_region: int = 1200
     tolerance: float = 1e-4
     max_iterations: int = 10
     surroundings: Union[str, Material] = "fitted"
@@ -181,6 +229,12 @@ class CompensationSettings:
     rim_px: int = 4
     detection_iterations: int = 0
     seed: int = 0
+    sigma_fraction: float = SIGMA_FRACTION
+    trace: str = "once"
+    render_noise_groups: int = 4
+    explained_return: bool = True
+    refine_factor: int = 2
+    refine_relative: float = 0.005
 
     def source(self) -> str:
         return "stated" if isinstance(self.surroundings, Material) else str(self.surroundings)
@@ -214,9 +268,35 @@ class RegionResult:
     remaining_excess_relative: Optional[np.ndarray]
     prepared: PreparedRegion = field(repr=False)
     region_mask: Optional[str] = None
+    budget: Optional[UncertaintyBudget] = field(default=None, repr=False)
+    budget_details: dict = field(default_factory=dict, repr=False)
+    flags: List[str] = field(default_factory=list)
+    residual_check: dict = field(default_factory=dict, repr=False)
 
     def material(self) -> Material:
-        return self.fit.material(self.name)
+        mat = self.fit.material(self.name)
+        if self.budget is not None:
+            # the material's "uncertainty" is the combined 1-sigma of its budget (statistical, render
+            # noise, surroundings model), as everywhere budgets exist
+            doc = mat.document
+            doc["uncertainty"] = {k: _jsonable_sigma(self.budget.combined(k)) for k in ("Rd", "Rs", "n")
+                                  if k in self.budget}
+            doc["uncertainty_budget"] = self.budget.to_dict(
+                values={"Rd": self.fit.Rd, "Rs": self.fit.Rs, "n": self.fit.n})
+        return mat
+
+    def sigma(self, parameter: str) -> np.ndarray:
+        """Combined 1-sigma of ``parameter`` (the fit's statistical one without a budget)."""
+        if self.budget is not None and parameter in self.budget:
+            return np.asarray(self.budget.combined(parameter), float)
+        return np.asarray(getattr(self.fit, f"{parameter}_sigma"), float)
+
+
+def _jsonable_sigma(a):
+    a = np.asarray(a, float)
+    if a.ndim == 0:
+        return float(a) if np.isfinite(a) else None
+    return [float(x) if np.isfinite(x) else None for x in a]
 
 
 @dataclass
@@ -229,9 +309,12 @@ class CompensationResult:
     compensated : bool
     settings : CompensationSettings or None
     iterations : int, compensated refits done.
-    converged : bool, every parameter settled (relative ``tolerance``, or a quarter of its
-        1-sigma), or the loop settled into a 2-cycle of the fit's discrete choices (``cycle``).
-    cycle : bool
+    converged : bool, the tolerance was met: the last iteration changed every parameter by at
+        most ``max(tolerance * |value|, sigma_fraction * 1-sigma)``.  Nothing else counts as converged.
+    cycle : bool, stopped because the parameters alternate between two states (not converged).
+    stop_reason : "converged", "2-cycle" or "iteration limit".
+    sigma_changes : list of float, the largest parameter change of each iteration in units of its 1-sigma.
+    traces : int, how often the interreflection paths were traced (1 with ``trace="once"``).
     changes : list of float, the largest relative parameter change of each iteration.
     history : list of dict, per iteration (0 = before compensation): each
         region's Rd, Rs, n, flagged pixels, whether detection ran; the
@@ -271,7 +354,9 @@ class CompensationResult:
             doc["region_mask"] = r.region_mask
             doc["interreflection"] = None if not self.compensated else {
                 "mean_relative": np.asarray(r.mean_relative).tolist(),
-                "remaining_excess_relative": np.asarray(r.remaining_excess_relative).tolist()}
+                "remaining_excess_relative": np.asarray(r.remaining_excess_relative).tolist(),
+                "flags": list(r.flags), "budget_details": r.budget_details,
+                "residual_check": r.residual_check}
             mats.append(doc)
         comp = None
         if self.compensated:
@@ -280,16 +365,52 @@ class CompensationResult:
                     "tolerance": st.tolerance, "max_iterations": st.max_iterations,
                     "epsilon_mm": float(self.epsilon_mm), "iterations": self.iterations,
                     "converged": bool(self.converged), "cycle": bool(self.cycle),
+                    "stop_reason": self.stop_reason, "sigma_fraction": float(st.sigma_fraction),
                     "change_per_iteration": [float(c) for c in self.changes],
+                    "change_per_iteration_sigma": [float(c) for c in self.sigma_changes],
                     "history": self.history, "seconds": float(self.seconds),
                     "render_seconds": float(self.render_seconds), "rays_cast": int(self.rays_cast),
-                    "limits": LIMITS}
+                    "trace": st.trace, "traces": int(self.traces), "samples_used": int(self.samples_used),
+                    "render_noise_groups": int(st.render_noise_groups), "limits": LIMITS}
+            comp["status"] = status_text(comp)
+            comp["flags"] = {r.name: list(r.flags) for r in self.regions if r.flags}
         return {"format": MATERIALS_FORMAT, "version": MATERIALS_VERSION, "scan_id": self.scan_id,
                 "light_position_mm": np.asarray(self.light_position_mm).tolist(), "materials": mats,
                 "surroundings": self.surroundings, "compensation": comp}
 
     _steps: list = field(default_factory=list, repr=False)
     cycle: bool = False
+    stop_reason: str = "converged"
+    sigma_changes: list = field(default_factory=list)
+    traces: int = 0
+    samples_used: int = 0
+
+    def status(self) -> str:
+        """The loop's state in words (see :func:`status_text`)."""
+        return status_text(self.to_dict()["compensation"]) if self.compensated else "not compensated"
+
+
+def status_text(comp: Optional[dict]) -> str:
+    """The compensation loop's state in words, from a ``materials.json`` "compensation" block.
+
+    "converged after K iterations ..." only when the tolerance was met; otherwise
+    "stopped after K iterations, last change X ..." with the reason.  Used by the CLI,
+    written to the JSON ("status") and shown by the workstation.
+    """
+    if not comp:
+        return "not compensated"
+    k = int(comp.get("iterations", 0))
+    ch = comp.get("change_per_iteration") or [float("nan")]
+    chs = comp.get("change_per_iteration_sigma") or []
+    last = f"last change {ch[-1]:.2g}" + (f" ({chs[-1]:.2g} sigma)" if chs else "")
+    tol = (f"tolerance {float(comp.get('tolerance', float('nan'))):g} relative or "
+           f"{float(comp.get('sigma_fraction', SIGMA_FRACTION)):g} sigma")
+    if comp.get("converged") and comp.get("stop_reason", "converged") == "converged":
+        return f"converged after {k} iteration{'s' if k != 1 else ''}: {last}, within the {tol}"
+    why = ("the parameters alternate between two states (a 2-cycle of the fit's discrete choices)"
+           if comp.get("stop_reason") == "2-cycle" or comp.get("cycle") else
+           f"iteration limit {comp.get('max_iterations')} reached")
+    return f"stopped after {k} iteration{'s' if k != 1 else ''}, {last} ({tol}): not converged, {why}"
 
 
 # --------------------------------------------------------------------------- helpers
@@ -345,12 +466,21 @@ def _sigmas(fit: ReflectanceFit, st: FitSettings) -> np.ndarray:
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def _step_score(new: np.ndarray, old: np.ndarray, sigma: np.ndarray, tol: float) -> float:
-    """Largest change in units of what counts as converged: tol relative, or SIGMA_FRACTION of the 1-sigma."""
+def _step_score(new: np.ndarray, old: np.ndarray, sigma: np.ndarray, tol: float,
+                sigma_fraction: float = SIGMA_FRACTION) -> float:
+    """Largest change in units of what counts as converged: tol relative, or sigma_fraction of the 1-sigma."""
     if new.size == 0:
         return 0.0
-    allowed = np.maximum(tol * np.abs(old), SIGMA_FRACTION * sigma)
+    allowed = np.maximum(tol * np.abs(old), sigma_fraction * sigma)
     return float(np.max(np.abs(new - old) / np.maximum(allowed, 1e-300)))
+
+
+def _sigma_change(new: np.ndarray, old: np.ndarray, sigma: np.ndarray) -> float:
+    """Largest change in units of the parameter's 1-sigma (parameters without a sigma left out)."""
+    ok = sigma > 0
+    if not ok.any():
+        return 0.0
+    return float(np.max(np.abs(new - old)[ok] / sigma[ok]))
 
 
 def _relative_change(new: np.ndarray, old: np.ndarray) -> float:
@@ -443,6 +573,10 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             raise FitError("samples and max_iterations must be at least 1 and the tolerance positive")
         if not isinstance(cs.surroundings, Material) and cs.surroundings not in SURROUNDINGS:
             raise FitError(f"surroundings must be 'fitted', 'none' or a material, got {cs.surroundings!r}")
+        if cs.trace not in TRACES:
+            raise FitError(f"trace must be one of {', '.join(TRACES)}, got {cs.trace!r}")
+        if int(cs.render_noise_groups) < 1 or not cs.sigma_fraction >= 0:
+            raise FitError("render_noise_groups must be at least 1 and sigma_fraction not negative")
     h, w = scan.shape
     label = np.full((h, w), -1, dtype=np.int64)
     for i, m in enumerate(regions):
@@ -526,8 +660,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     mesh = replace(mesh, faces=faces)
     face_mat = fl[~bridge, 0]
 
-    # -- receivers: a lattice over each region's usable pixels, plus samples of the surroundings
-    steps, rec_idx = [], []
+    # -- receivers: a coarse lattice over each region's usable pixels (refined below where the
+    # interreflection is steep), plus samples of the surroundings
+    steps, fine_steps, rec_c, rec_f, zones = [], [], [], [], []
     for i, prep in enumerate(preps):
         ok = prep.measured & prep.reliable & np.isfinite(prep.normals).all(axis=1)
         n_ok = int(ok.sum())
@@ -536,65 +671,197 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if on.sum() < 20:
             on = ok
         steps.append(int(step))
-        rec_idx.append(np.flatnonzero(on))
-    pts_r = [scan.points_mm[p.v[j], p.u[j]].astype(np.float64) for p, j in zip(preps, rec_idx)]
-    nrm_r = [p.normals[j] for p, j in zip(preps, rec_idx)]
+        fine_steps.append(max(1, int(round(step / max(cs.refine_factor, 1)))))
+        rec_c.append(np.flatnonzero(on))
+        rec_f.append(np.zeros(0, dtype=np.int64))
+        zones.append(np.zeros(prep.size, dtype=bool))
     # The receivers' own BRDF enters the interreflected light linearly,
     #     I_ind = Rd (.) G_d + Rs (.) G_s(n),
-    # so each region's receivers are rendered once with a unit diffuse material (G_d) and,
-    # for a region with a highlight, once with a unit lobe of its current n (G_s).  Rendered
-    # with the region's own material instead, the sampler's choice between the cosine and the
-    # lobe (by Rs / (Rd + Rs)) would flip some samples whenever Rs changed, and the loop would
+    # so each region's receivers are unit diffuse ones (G_d) and, for a region with a highlight,
+    # also unit lobe ones of its current n (G_s); the surroundings' samples are unit diffuse too
+    # (their Rd is compensated from G_d).  Rendered with the region's own material instead, the
+    # sampler's choice between the cosine and the lobe would change with Rs, and the loop would
     # wander at the level of the lobe's Monte Carlo noise instead of converging.
-    n_sur = len(sur.materials())
-    unit_d = n_reg + n_sur
     hl_regions = [i for i in range(n_reg) if sts[i].highlight]
-    s_pts, s_nrm, s_mi = sur.receivers()
-    blocks = [(pts_r[i], nrm_r[i], np.full(rec_idx[i].size, unit_d)) for i in range(n_reg)]
-    blocks += [(pts_r[i], nrm_r[i], np.full(rec_idx[i].size, unit_d + 1 + k)) for k, i in enumerate(hl_regions)]
-    blocks.append((s_pts, s_nrm, s_mi))
-    all_pts = np.vstack([b[0] for b in blocks])
-    all_nrm = np.vstack([b[1] for b in blocks])
-    all_mi = np.concatenate([b[2] for b in blocks])
-    bounds = np.cumsum([0] + [len(b[0]) for b in blocks])
+    s_pts, s_nrm, _ = sur.receivers()
+    layout: dict = {}           # (kind, level, region) -> (lo, hi) in the receivers' order
+    parts: list = []            # (points, normals, lobe region or None)
+
+    def add_level(level: str, idx_lists, with_surroundings: bool) -> None:
+        for kind in ("d", "s"):
+            for i in (range(n_reg) if kind == "d" else hl_regions):
+                j = idx_lists[i]
+                lo = sum(len(p[0]) for p in parts)
+                parts.append((scan.points_mm[preps[i].v[j], preps[i].u[j]].astype(np.float64),
+                              preps[i].normals[j], i if kind == "s" else None))
+                layout[(kind, level, i)] = (lo, lo + len(j))
+        if with_surroundings:
+            lo = sum(len(p[0]) for p in parts)
+            parts.append((s_pts, s_nrm, None))
+            layout[("sur", level, -1)] = (lo, lo + len(s_pts))
+    add_level("coarse", rec_c, True)
+
+    def lobe_exponents(fits_now, lo: int, hi: int) -> np.ndarray:
+        out = np.full(hi - lo, np.nan)
+        for (kind, _lvl, i), (a, b) in layout.items():
+            if kind == "s" and a >= lo and b <= hi:
+                out[a - lo:b - lo] = fits_now[i].n
+        return out
+
+    def materials_of(fits_now) -> List[Material]:
+        return [f.material(names[i]) for i, f in enumerate(fits_now)] + sur.materials()
+
+    groups = max(1, int(cs.render_noise_groups))
+    samples = int(cs.samples)
+    if samples % groups:
+        samples += groups - samples % groups          # every group gets the same number of directions
+    trace_state = {"records": [], "scene": None, "render_s": 0.0, "rays": 0, "traces": 0}
+
+    def trace_new(fits_now, lo: int, hi: int):
+        """Trace the receivers [lo, hi) of ``parts`` on the scene with the current materials."""
+        mats = materials_of(fits_now)
+        if trace_state["scene"] is None or cs.trace == "every_iteration":
+            # "every_iteration" rebuilds the scene, its BVH and light visibility (the behaviour before
+            # the geometry/material split, kept as the benchmark's baseline)
+            trace_state["scene"] = render_scene_from_grid(mesh, vnormals, face_mat, mats, light.position_mm,
+                                                          att, epsilon)
+        else:
+            trace_state["scene"] = trace_state["scene"].with_materials(mats)
+        pts = np.vstack([p[0] for p in parts])[lo:hi]
+        nrm = np.vstack([p[1] for p in parts])[lo:hi]
+        rec = trace_paths(trace_state["scene"], pts, nrm, eye, lobe_n=lobe_exponents(fits_now, lo, hi),
+                          bounces=cs.bounces, samples=samples, groups=groups, seed=cs.seed + len(
+                              trace_state["records"]), cancel=cancel)
+        trace_state.update(render_s=trace_state["render_s"] + rec.seconds,
+                           rays=trace_state["rays"] + rec.rays_cast, traces=trace_state["traces"] + 1)
+        return rec
+
+    def gather(fits_now, per_group: bool = False):
+        """Unit gathers G at every receiver for the current materials (see CompensationSettings.trace)."""
+        if cs.trace == "every_iteration" or not trace_state["records"]:
+            spans = [(lo, hi) for _rec, lo, hi in trace_state["records"]] or [(0, sum(len(p[0]) for p in parts))]
+            trace_state["records"] = [(trace_new(fits_now, lo, hi), lo, hi) for lo, hi in spans]
+        mats = materials_of(fits_now)
+        rd = np.array([m.Rd for m in mats]).reshape(-1, 3)
+        rs = np.array([m.Rs for m in mats]).reshape(-1, 3)
+        ne = np.array([m.n for m in mats], dtype=np.float64)
+        out = [rec.evaluate(rd, rs, ne, receiver_n=lobe_exponents(fits_now, lo, hi), per_group=per_group)
+               for rec, lo, hi in trace_state["records"]]
+        if per_group:
+            return np.vstack([o[0] for o in out]), np.vstack([o[1] for o in out])
+        return np.vstack(out)
+
+    def receiver_values(i: int, G: np.ndarray, fit: ReflectanceFit, level: str) -> np.ndarray:
+        a, b = layout[("d", level, i)]
+        g = fit.Rd * G[a:b]
+        if sts[i].highlight:
+            a, b = layout[("s", level, i)]
+            g = g + fit.Rs * G[a:b]
+        return g
+
+    def region_field(i: int, G: np.ndarray, fit: ReflectanceFit) -> np.ndarray:
+        coarse = _region_field(preps[i], rec_c[i], receiver_values(i, G, fit, "coarse"), steps[i])
+        if rec_f[i].size == 0:
+            return coarse
+        fine = _region_field(preps[i], np.concatenate([rec_c[i], rec_f[i]]),
+                             np.vstack([receiver_values(i, G, fit, "coarse"), receiver_values(i, G, fit, "fine")]),
+                             fine_steps[i])
+        return np.where(zones[i][:, None], fine, coarse)
+
+    def sur_gather(G: np.ndarray) -> np.ndarray:
+        a, b = layout[("sur", "coarse", -1)]
+        return G[a:b]
+
+    # -- refinement: where the interreflection changes steeply between coarse receivers (towards a
+    # contact) the Gaussian carry would blur it; there a finer lattice is traced too
+    if cs.refine_factor > 1 and cs.trace == "once":
+        G0, G0_groups = gather(fits, per_group=True)
+        for i, prep in enumerate(preps):
+            vals = receiver_values(i, G0, fits[i], "coarse")
+            if groups > 1:
+                per = np.stack([receiver_values(i, G0_groups[:, k], fits[i], "coarse") for k in range(groups)])
+                noise = per.std(axis=0, ddof=1) / np.sqrt(groups)
+            else:
+                noise = np.zeros_like(vals)
+            rec_f[i], zones[i] = _refined_receivers(prep, rec_c[i], vals, noise, steps[i], fine_steps[i],
+                                                    cs.refine_relative)
+        lo = sum(len(p[0]) for p in parts)
+        add_level("fine", rec_f, False)
+        hi = sum(len(p[0]) for p in parts)
+        if hi > lo:
+            trace_state["records"].append((trace_new(fits, lo, hi), lo, hi))
+
+    def compute_budgets(fits_now):
+        """Each region's budget at the current materials (render noise, surroundings, statistical)."""
+        G_full, G_groups = gather(fits_now, per_group=True)
+        G_bare = None
+        if len(sur.materials()) and not sur.source.startswith("none"):
+            saved = sur.rd.copy(), sur.stated
+            sur.rd = np.zeros_like(sur.rd)
+            if sur.stated is not None:
+                sur.stated = Material(np.zeros(3), np.zeros(3), 1.0, sur.stated.name)
+            G_bare = gather(fits_now)
+            sur.rd, sur.stated = saved
+        out = []
+        for i, prep in enumerate(preps):
+            out.append(_compensated_budget(
+                prep, sts[i], fits_now[i], ind_pix[i],
+                [region_field(i, G_groups[:, k], fits_now[i]) for k in range(groups)] if groups > 1 else [],
+                region_field(i, G_full, fits_now[i]),
+                None if G_bare is None else region_field(i, G_bare, fits_now[i])))
+        return out
+
+    budget_state: dict = {"terms": None}
+
+    def loop_sigmas(i: int, f: ReflectanceFit) -> np.ndarray:
+        """The parameters' 1-sigma the loop's convergence is judged by: statistical and, once known, the
+        budget's other terms (render noise, surroundings)."""
+        sg = _sigmas(f, sts[i])
+        terms = budget_state["terms"]
+        if terms is None:
+            return sg
+        b = terms[i][0]
+        keys = ["Rd", "Rs", "n"] if sts[i].highlight else ["Rd"]
+        extra = []
+        for k in keys:
+            srcs = [np.asarray(src.sigma, float) for name, src in b.sources(k).items() if name != "statistical"] \
+                if k in b else []
+            tot = np.sqrt(np.sum([np.nan_to_num(x) ** 2 for x in srcs], axis=0)) if srcs else np.zeros(3 if k != "n" else 1)
+            extra.append(np.atleast_1d(tot))
+        return np.sqrt(sg ** 2 + np.concatenate(extra) ** 2)
 
     changes: list = []
     scores: list = []
+    sig_scores: list = []
     cycle = False
     states: list = []
 
     def cycle_score(k: int) -> float:
         now, before = states[k], states[k - 2]
-        return max(_step_score(a, b, sg, cs.tolerance) for a, b, sg in zip(now[0], before[0], now[1]))
+        return max(_step_score(a, b, sg, cs.tolerance, cs.sigma_fraction) for a, b, sg in zip(now[0], before[0], now[1]))
     # no detection on compensated data by default: every pixel flagged before comes back
     frozen = [np.zeros(p.size, dtype=bool) for p in preps] if cs.detection_iterations <= 0 else [None] * n_reg
     ind_pix = [np.zeros((p.size, 3)) for p in preps]
-    render_s, rays = 0.0, 0
     converged = False
+    stop_reason = "iteration limit"
     it = 0
     for it in range(1, int(cs.max_iterations) + 1):
         check(cancel)
-        frac0 = 0.2 + 0.75 * (it - 1) / cs.max_iterations
-        report(progress, frac0, f"compensation iteration {it}: rendering interreflection")
-        materials = [f.material(names[i]) for i, f in enumerate(fits)] + sur.materials()
-        materials += [Material(np.ones(3), np.zeros(3), 1.0, "unit diffuse receiver")]
-        materials += [Material(np.zeros(3), np.ones(3), fits[i].n, "unit lobe receiver") for i in hl_regions]
-        scene = render_scene_from_grid(mesh, vnormals, face_mat, materials, light.position_mm, att, epsilon)
-        res = render_points(scene, all_pts, all_nrm, all_mi, eye, bounces=cs.bounces, samples=cs.samples,
-                            seed=cs.seed, cancel=cancel)
-        render_s += res.seconds
-        rays += res.rays_cast
-        ind = res.indirect
+        frac0 = 0.2 + 0.7 * (it - 1) / cs.max_iterations
+        report(progress, frac0, f"compensation iteration {it}: "
+               + ("tracing the interreflection paths" if not trace_state["records"] or cs.trace != "once"
+                  else "re-weighting the traced paths"))
+        G = gather(fits)
         old = [_params(f, st) for f, st in zip(fits, sts)]
-        old_sig = [_sigmas(f, st) for f, st in zip(fits, sts)]
+        old_sig = [loop_sigmas(i, f) for i, f in enumerate(fits)]
         old_s = sur.params()
         new_fits, new_dets = [], []
         for i, prep in enumerate(preps):
-            g = fits[i].Rd * ind[bounds[i]:bounds[i + 1]]
-            if sts[i].highlight:
-                k = n_reg + hl_regions.index(i)
-                g = g + fits[i].Rs * ind[bounds[k]:bounds[k + 1]]
-            ind_pix[i] = _region_field(prep, rec_idx[i], g, steps[i])
+            ind_pix[i] = region_field(i, G, fits[i])
+            if cs.detection_iterations <= 0 and cs.explained_return and it <= RETURN_SETTLE:
+                # a pixel the detection flagged comes back only once the model explains its excess;
+                # decided on the first iterations, then held (the loop is then a smooth map)
+                frozen[i] = _unexplained(prep, fits[i], prep.intensity - ind_pix[i], initial[i], sts[i])
             freeze = frozen[i] if it > cs.detection_iterations else None
             try:
                 fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, freeze)
@@ -603,12 +870,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             fit.light_position_mm = np.asarray(light.position_mm, float)
             new_fits.append(fit)
             new_dets.append(det)
-        sur.update(ind[bounds[-2]:])
+        sur.update(sur_gather(G))
         change = max([_relative_change(_params(f, st), o) for f, st, o in zip(new_fits, sts, old)]
                      + [_relative_change(sur.params(), old_s)])
-        score = max([_step_score(_params(f, st), o, sg, cs.tolerance)
+        score = max([_step_score(_params(f, st), o, sg, cs.tolerance, cs.sigma_fraction)
                      for f, st, o, sg in zip(new_fits, sts, old, old_sig)]
-                    + [_step_score(sur.params(), old_s, np.zeros_like(old_s), cs.tolerance)])
+                    + [_step_score(sur.params(), old_s, np.full_like(old_s, SURROUNDINGS_RD_SCALE), cs.tolerance,
+                                   cs.sigma_fraction)])
+        sig_scores.append(max(_sigma_change(_params(f, st), o, sg) for f, st, o, sg in zip(new_fits, sts, old, old_sig)))
         if it == cs.detection_iterations and it > 0:
             # from here on the flags stay: the loop is then a smooth map of the parameters
             frozen = [f.pixels.cls == INTERREFLECTION for f in new_fits]
@@ -618,19 +887,25 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if not states:
             states.append(None)                      # index = iteration
         states.append(([_params(f, st) for f, st in zip(fits, sts)] + [sur.params()],
-                       [_sigmas(f, st) for f, st in zip(fits, sts)] + [np.zeros_like(sur.params())]))
+                       [loop_sigmas(i, f) for i, f in enumerate(fits)]
+                       + [np.full_like(sur.params(), SURROUNDINGS_RD_SCALE)]))
         history.append(_history_entry(it, change, fits, dets, sur.params_list()))
         if not np.isfinite(change) or not all(np.all(np.isfinite(_params(f, st))) for f, st in zip(fits, sts)):
             raise FitError(f"interreflection compensation, iteration {it}: the parameters are no longer finite; "
                            "check the light file (position, attenuation) and the region masks")
         if score <= 1.0 and it > cs.detection_iterations:
-            converged = True
+            converged, stop_reason = True, "converged"
             break
+        if it == BUDGET_AT:
+            # the budget's render-noise and surroundings terms, at materials already close to the final
+            # ones: from here on a change is judged against the whole sigma, not the statistical part only
+            budget_state["terms"] = compute_budgets(fits)
         if it > cs.detection_iterations + 2 and cycle_score(it) <= 1.0:
-            # The parameters alternate between two states (the fit's discrete choices -- the n
-            # search, the lobe-tail rounds, the below-curve pixels -- switch with the input): the
-            # loop has settled as far as the fit can resolve; the change above is that cycle's size.
-            converged, cycle = True, True
+            # The parameters alternate between two states (the fit's discrete choices -- the n search,
+            # the lobe-tail rounds, the below-curve pixels -- switch with the input): the loop has settled
+            # as far as the fit can resolve, but the last change is that cycle's size, not below the
+            # tolerance: reported as stopped, not as converged.
+            cycle, stop_reason = True, "2-cycle"
             break
         growing = len(scores) >= 4 and scores[-1] > scores[-2] > scores[-3] > scores[-4]
         # Each iteration of a contraction shrinks the change; once the detection's flags are fixed, a
@@ -648,23 +923,46 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                 "regions cannot see; state a material or use 'none')"
                 + (f". Reflectances above 1 ({'; '.join(high)}) mean L(r) is too small: recalibrate the light colour "
                    "(reflectlab light-color)" if high else ""))
-        report(progress, frac0 + 0.7 / cs.max_iterations, f"iteration {it}: change {change:.2g}")
+        report(progress, frac0 + 0.6 / cs.max_iterations, f"iteration {it}: change {change:.2g}")
+
+    # -- the compensated fit's own uncertainty: render noise and the surroundings model
+    report(progress, 0.92, "uncertainty of the compensated fit")
+    if budget_state["terms"] is None:
+        budget_state["terms"] = compute_budgets(fits)
+    budgets, budget_info = [], []
+    for i, (b, info) in enumerate(budget_state["terms"]):
+        # the statistical term of the final fit (the others were evaluated at iteration BUDGET_AT or now)
+        b.add("Rd", "statistical", fits[i].Rd_sigma, "A", "least squares of the compensated cosine curve")
+        if sts[i].highlight:
+            b.add("Rs", "statistical", fits[i].Rs_sigma, "A", "joint highlight fit of the compensated highlight")
+            b.add("n", "statistical", fits[i].n_sigma, "A", "joint highlight fit of the compensated highlight")
+        budgets.append(b)
+        budget_info.append(info)
 
     imap = np.full((h, w, 3), np.nan, dtype=np.float32)
     regs = []
     for i, prep in enumerate(preps):
         imap[prep.v, prep.u] = ind_pix[i]
-        regs.append(RegionResult(names[i], fits[i], initial[i], ind_pix[i], *_residuals(prep, fits[i], ind_pix[i]),
-                                 prep, masks_files[i]))
+        rr = RegionResult(names[i], fits[i], initial[i], ind_pix[i], *_residuals(prep, fits[i], ind_pix[i]),
+                          prep, masks_files[i])
+        rr.budget = budgets[i]
+        rr.budget_details = budget_info[i]
+        rr.flags = _region_flags(rr)
+        regs.append(rr)
     surroundings = sur.to_dict()
     surroundings["rim_px"] = int(cs.rim_px)
     surroundings["rim_pixels"] = rim_pixels
-    report(progress, 1.0, "compensated" if converged else "stopped at the iteration limit")
+    report(progress, 1.0, "compensated" if converged else f"stopped after {it} iterations: {stop_reason}")
     out = CompensationResult(regs, True, cs, it, converged, changes, history, surroundings, imap, epsilon,
-                             time.perf_counter() - t_start, render_s, rays, scan.meta.scan_id,
-                             np.asarray(light.position_mm, float))
+                             time.perf_counter() - t_start, trace_state["render_s"], trace_state["rays"],
+                             scan.meta.scan_id, np.asarray(light.position_mm, float))
     out._steps = steps
+    out.fine_receivers = [int(r.size) for r in rec_f]
     out.cycle = cycle
+    out.stop_reason = stop_reason
+    out.sigma_changes = sig_scores
+    out.traces = trace_state["traces"]
+    out.samples_used = samples
     return out
 
 
@@ -686,22 +984,36 @@ def _checked_vertex_normals(mesh, vn: np.ndarray, eye, max_angle_deg: float = 20
 
 
 def _grow_rim(label: np.ndarray, valid: np.ndarray, normals: np.ndarray, points: np.ndarray, eye, pitch: float,
-              steps: int, max_angle_deg: float = 60.0, jump_ratio: float = 10.0) -> np.ndarray:
+              steps: int, max_angle_deg: float = 60.0, jump_ratio: float = 10.0,
+              max_concave_deg: float = 15.0, inner_px: int = 3) -> np.ndarray:
     """Extend each region's label over the unmarked rim of the same surface, one pixel per step.
 
-    A pixel joins a neighbour's region only across a mesh edge (no depth jump) and where
-    its normal is within ``max_angle_deg`` of the normal of the region pixel the growth
-    started from (carried along, so that a chain of small turns cannot creep round a
-    corner): the rim of a cylinder seen at grazing view joins the cylinder (its normals
-    turn by up to about 50 degrees over a few pixels there), the table it stands on
-    (90 degrees) does not.
+    A pixel joins a neighbour's region only across a mesh edge (no depth jump), where its
+    normal is within ``max_angle_deg`` of the normal of the region pixel the growth started
+    from (carried along, so that a chain of small turns cannot creep round a corner), and
+    where the surface does not turn concavely: the step from the neighbour to the pixel may
+    rise above the neighbour's tangent plane by at most ``max_concave_deg``.  The rim of a
+    cylinder seen at grazing view joins the cylinder (it turns away from the viewer, convexly,
+    its normals by up to about 50 degrees over a few pixels); the table it stands on does not,
+    neither where the normals turn by 90 degrees nor at the crease itself, whose normals the
+    grid's smoothing windows mix to tens of degrees (joined, a strip of table lit as if it were
+    the cylinder shone into the cylinder's foot and highlight: n of the paper's pair rose by 4 %).
+    The normal a region pixel passes on is therefore that of the nearest region pixel at least
+    ``inner_px`` inside the region: the region's own edge may lie on such a crease.
     """
     lab = label.copy()
     nrm = np.nan_to_num(normals)
     seed = nrm.copy()
+    for i in np.unique(lab[lab >= 0]):
+        mine = lab == i
+        inner = ndimage.binary_erosion(mine, iterations=int(inner_px))
+        if inner.any():
+            _, (iv, iu) = ndimage.distance_transform_edt(~inner, return_indices=True)
+            seed[mine] = nrm[iv[mine], iu[mine]]
     pts = np.nan_to_num(points.astype(np.float64))
     rng = np.linalg.norm(pts - eye, axis=2)
     cos_max = np.cos(np.radians(max_angle_deg))
+    sin_concave = np.sin(np.radians(max_concave_deg))
     h, w = lab.shape
     for _ in range(steps):
         grown, grown_seed = lab.copy(), seed.copy()
@@ -712,10 +1024,15 @@ def _grow_rim(label: np.ndarray, valid: np.ndarray, normals: np.ndarray, points:
             src[sv] = lab[ds]                       # label of the neighbour at (v - dv, u - du)
             ns = np.zeros_like(nrm)
             ns[sv] = seed[ds]
+            nq = np.zeros_like(nrm)
+            nq[sv] = nrm[ds]                        # the neighbour's own normal
             ps = np.zeros_like(pts)
             ps[sv] = pts[ds]
+            step = pts - ps
+            dist = np.linalg.norm(step, axis=2)
+            rise = np.einsum("ijk,ijk->ij", nq, step) / np.maximum(dist, 1e-12)
             ok = ((grown < 0) & valid & (src >= 0) & (np.einsum("ijk,ijk->ij", nrm, ns) >= cos_max)
-                  & (np.linalg.norm(pts - ps, axis=2) <= jump_ratio * pitch * rng))
+                  & (dist <= jump_ratio * pitch * rng) & (rise <= sin_concave))
             grown[ok] = src[ok]
             grown_seed[ok] = ns[ok]
         lab, seed = grown, grown_seed
@@ -743,6 +1060,270 @@ def _region_field(prep: PreparedRegion, idx: np.ndarray, values: np.ndarray, ste
     target[prep.v - v0, prep.u - u0] = True
     field_img = _spread(img, has, target, float(max(step, SMOOTH_MIN_PX)))
     return field_img[prep.v - v0, prep.u - u0]
+
+
+def _refined_receivers(prep: PreparedRegion, coarse: np.ndarray, values: np.ndarray, noise: np.ndarray, step: int,
+                       fine_step: int, relative: float):
+    """Fine receivers where the coarse lattice's interreflection is steep, and the pixels they serve.
+
+    A coarse cell (the ``step`` x ``step`` pixels around a coarse receiver) is refined when its
+    receiver's value differs from a lattice neighbour's by more than ``relative`` of the observed
+    intensity there and by more than 3 times the difference's Monte Carlo noise (``noise``: each
+    receiver's 1-sigma, in any channel); the refined cells are widened by one cell.  Returns the fine
+    receivers (region pixel indices, not coarse ones) and the (N,) bool zone of refined pixels.
+    """
+    zone = np.zeros(prep.size, dtype=bool)
+    if fine_step >= step or coarse.size == 0:
+        return np.zeros(0, dtype=np.int64), zone
+    cv, cu = prep.v[coarse] // step, prep.u[coarse] // step
+    c0v, c0u = int(cv.min()), int(cu.min())
+    gh, gw = int(cv.max()) - c0v + 1, int(cu.max()) - c0u + 1
+    grid = np.full((gh, gw, 3), np.nan)
+    grid[cv - c0v, cu - c0u] = values
+    sig = np.full((gh, gw, 3), np.nan)
+    sig[cv - c0v, cu - c0u] = noise
+    obs = np.full((gh, gw), np.nan)
+    obs[cv - c0v, cu - c0u] = np.max(np.maximum(prep.intensity[coarse], 1e-6), axis=1)
+    steep = np.zeros((gh, gw), dtype=bool)
+    for dv, du in ((0, 1), (1, 0)):
+        a = grid[:gh - dv, :gw - du]
+        b = grid[dv:, du:]
+        s2 = np.sqrt(sig[:gh - dv, :gw - du] ** 2 + sig[dv:, du:] ** 2)
+        diff = np.nan_to_num(np.abs(a - b) - 3.0 * s2, nan=0.0).max(axis=2)     # beyond the noise
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = diff / np.fmin(obs[:gh - dv, :gw - du], obs[dv:, du:])
+        hit = np.nan_to_num(d) > relative
+        steep[:gh - dv, :gw - du] |= hit
+        steep[dv:, du:] |= hit
+    steep = ndimage.binary_dilation(steep, iterations=1)
+    pv, pu = prep.v // step - c0v, prep.u // step - c0u
+    inside = (pv >= 0) & (pv < gh) & (pu >= 0) & (pu < gw)
+    zone[inside] = steep[pv[inside], pu[inside]]
+    ok = prep.measured & prep.reliable & np.isfinite(prep.normals).all(axis=1)
+    fine = zone & ok & (prep.v % fine_step == fine_step // 2) & (prep.u % fine_step == fine_step // 2)
+    fine[coarse] = False
+    return np.flatnonzero(fine), zone
+
+
+def _unexplained(prep: PreparedRegion, fit: ReflectanceFit, intensity: np.ndarray, initial: ReflectanceFit,
+                 st: FitSettings) -> np.ndarray:
+    """(N,) bool: pixels flagged before compensation whose compensated excess the model does not explain.
+
+    The relative residual ``(I - I_ind - L (Rd cos(alpha) + Rs cos(beta)^n)) / (L Rd cos(alpha))`` is
+    averaged over a window (``RETURN_WINDOW_PX``) of diffuse-only pixels; its centre and spread come from
+    the windows of the pixels the detection left alone (median, 1.4826 MAD; all of them where the detection
+    flagged nearly everything, as on a concave corner).  A flagged pixel whose window lies more than
+    ``max(tolerance_sigma x spread, RETURN_MIN_RELATIVE)`` from the centre, on either side, stays out.
+    """
+    flagged0 = initial.pixels.cls == INTERREFLECTION
+    out = np.zeros(prep.size, dtype=bool)
+    if not flagged0.any():
+        return out
+    cand = (initial.pixels.cls == DIFFUSE) | flagged0
+    rd = np.asarray(fit.Rd, float)
+    diffuse = prep.L * rd * prep.cos_alpha[:, None]
+    lobe = prep.L * np.asarray(fit.Rs, float) * (np.clip(prep.cos_beta, 0, 1) ** fit.n)[:, None] \
+        if st.highlight else 0.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = (intensity - diffuse - lobe) / np.maximum(diffuse, 1e-300)
+    v0, u0 = int(prep.v.min()), int(prep.u.min())
+    hh, ww = int(prep.v.max()) - v0 + 1, int(prep.u.max()) - u0 + 1
+    img = np.zeros((hh, ww, 3))
+    cnt = np.zeros((hh, ww))
+    lv, lu = prep.v[cand] - v0, prep.u[cand] - u0
+    img[lv, lu] = np.nan_to_num(rel[cand])
+    cnt[lv, lu] = 1.0
+    size = (2 * RETURN_WINDOW_PX + 1, 2 * RETURN_WINDOW_PX + 1)
+    sr = cv2.boxFilter(img, cv2.CV_64F, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    sc = cv2.boxFilter(cnt, cv2.CV_64F, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    mean = sr[prep.v - v0, prep.u - u0] / np.maximum(sc[prep.v - v0, prep.u - u0], 1.0)[:, None]
+    clean = cand & ~flagged0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = float(np.max((prep.intensity[clean] - intensity[clean]).sum(axis=0)
+                             / np.maximum(prep.intensity[clean].sum(axis=0), 1e-300))) if clean.any() else 1.0
+    if clean.sum() < max(50, RETURN_MIN_CLEAN * cand.sum()) or share > RETURN_MAX_CLEAN_SHARE:
+        # No clean part to judge the model by: the detection flagged nearly everything, or what it left
+        # carries interreflection too (all over the region, as on a concave corner, where the detection
+        # fails), so the model's errors there are as large as anywhere; a cut by their spread would keep
+        # the over-corrections of a strongly coupled loop (Rd 4 % low there).  All come back.
+        return out
+    ref = clean
+    centre = np.median(mean[ref], axis=0)
+    spread = 1.4826 * np.median(np.abs(mean[ref] - centre), axis=0)
+    limit = np.maximum(float(st.tolerance_sigma) * spread, RETURN_MIN_RELATIVE)
+    out = flagged0 & np.any(np.abs(mean - centre) > limit, axis=1)
+    return out
+
+
+def _lobe_of(prep: PreparedRegion, hl: np.ndarray, intensity: np.ndarray, rd: np.ndarray):
+    """(n, Rs) of the joint highlight fit on ``intensity`` with the diffuse part ``rd`` removed."""
+    s = (intensity[hl] - prep.L[hl] * rd * prep.cos_alpha[hl][:, None]) / prep.L[hl]
+    n, rs, *_ = joint_highlight(s, prep.L[hl], prep.cos_beta[hl])
+    return float(n), np.asarray(rs, float)
+
+
+def _compensated_budget(prep: PreparedRegion, st: FitSettings, fit: ReflectanceFit, ind: np.ndarray,
+                        group_fields: list, full_field: np.ndarray, no_surroundings_field: Optional[np.ndarray]):
+    """The compensated fit's uncertainty budget and the figures behind it.
+
+    Sources (besides the fit's own statistical one):
+
+    * ``render_noise`` (type A): the fit repeated with the interreflection of each sample
+      group (independent subsets of the render's directions, as re-rendering with other
+      seeds); the spread of the results over the square root of their number.
+    * ``surroundings_model`` (type B): the light the modelled surroundings reflect onto the
+      region, taken as uncertain by its whole size (uniform, +-100 %): the change of each
+      parameter when it is left out, / sqrt(3).
+    * ``unmodelled_light`` (type B): light the model does not contain -- surfaces the
+      digitizer did not see, surroundings taken as matte -- adds to every pixel of a
+      region roughly in proportion to L(r), not to cos(alpha), and so shows as an
+      intercept of the compensated cosine curve ``I / L = Rd cos(alpha) + c``.  The term
+      is the change of each parameter when that light (c L) is removed; only where the
+      region's cos(alpha) spans enough (a spread of at least ``INTERCEPT_MIN_SPREAD``) to
+      tell an intercept from a slope -- on a flat plate it cannot, and the term is left out
+      (recorded as such).
+
+    Both are propagated with the fit's pixel classes held fixed: Rd by its least squares
+    (linear in the intensities), Rs and n by the joint highlight fit on the changed
+    highlight pixels.
+    """
+    b = UncertaintyBudget()
+    own = getattr(fit, "budget", None)
+    if isinstance(own, UncertaintyBudget):
+        b.merge(own)
+    else:
+        b.add("Rd", "statistical", fit.Rd_sigma, "A", "least squares of the compensated cosine curve")
+        if st.highlight:
+            b.add("Rs", "statistical", fit.Rs_sigma, "A", "joint highlight fit of the compensated highlight")
+            b.add("n", "statistical", fit.n_sigma, "A", "joint highlight fit of the compensated highlight")
+    cls = fit.pixels.cls
+    kept = cls == DIFFUSE
+    hl = (cls == HIGHLIGHT) if st.highlight else np.zeros(prep.size, dtype=bool)
+    info: dict = {}
+    if kept.sum() < 3:
+        return b, info
+    base = prep.intensity - full_field
+    L, ca = prep.L[kept], prep.cos_alpha[kept]
+    rd0 = wls_rd(base[kept], L, ca)
+    lobe = hl.sum() >= max(st.min_highlight, 3)
+    n0, rs0 = _lobe_of(prep, hl, base, rd0) if lobe else (float("nan"), np.full(3, np.nan))
+
+    def shifted(intensity, rd=None):
+        rd = wls_rd(intensity[kept], L, ca) if rd is None else rd
+        if not lobe:
+            return rd - rd0, np.zeros(3), 0.0
+        n, rs = _lobe_of(prep, hl, intensity, rd)
+        return rd - rd0, rs - rs0, n - n0
+
+    if len(group_fields) > 1:
+        d = [shifted(prep.intensity - g) for g in group_fields]
+        k = len(d)
+        sig = [np.std(np.array([x[j] for x in d]), axis=0, ddof=1) / np.sqrt(k) for j in range(3)]
+        method = (f"the fit repeated with each of {k} independent sample groups of the interreflection render "
+                  f"(as re-rendering with other seeds): their spread / sqrt({k})")
+        b.add("Rd", "render_noise", sig[0], "A", method)
+        if st.highlight:
+            b.add("Rs", "render_noise", sig[1], "A", method)
+            b.add("n", "render_noise", sig[2], "A", method)
+        info["render_noise"] = {"groups": k, "Rd": sig[0].tolist(), "Rs": sig[1].tolist(), "n": float(sig[2])}
+    if no_surroundings_field is not None:
+        drd, drs, dn = shifted(prep.intensity - no_surroundings_field)
+        method = ("the light the modelled surroundings reflect onto the region, uncertain by its whole size "
+                  "(uniform +-100 %): each parameter's change when it is left out, / sqrt(3)")
+        k3 = 1.0 / np.sqrt(3.0)
+        b.add("Rd", "surroundings_model", k3 * np.abs(drd), "B", method)
+        if st.highlight:
+            b.add("Rs", "surroundings_model", k3 * np.abs(drs), "B", method)
+            b.add("n", "surroundings_model", k3 * abs(dn), "B", method)
+        info["surroundings_model"] = {"Rd_shift": drd.tolist(), "Rs_shift": np.asarray(drs).tolist(),
+                                      "n_shift": float(dn)}
+    # the compensated cosine curve's intercept: I = a L cos(alpha) + c L, per channel
+    spread = float(np.std(ca))
+    if spread < INTERCEPT_MIN_SPREAD:
+        info["unmodelled_light"] = {"identifiable": False, "cos_alpha_spread": spread}
+        return b, info
+    y = base[kept]
+    A = np.stack([L * ca[:, None], L], axis=-1)                         # (K, 3, 2)
+    ata = np.einsum("kci,kcj->cij", A, A)
+    aty = np.einsum("kci,kc->ci", A, y)
+    try:
+        coef = np.linalg.solve(ata, aty[..., None])[..., 0]             # (3, 2): a, c per channel
+    except np.linalg.LinAlgError:
+        return b, info
+    a, c = coef[:, 0], coef[:, 1]
+    drd, drs, dn = shifted(base - c * prep.L, rd=a)
+    method = ("light the model does not contain (surfaces the digitizer did not see, surroundings taken as "
+              "matte): the intercept c of the compensated cosine curve I/L = Rd cos(alpha) + c, each parameter's "
+              "change when c L is removed")
+    b.add("Rd", "unmodelled_light", np.abs(drd), "B", method)
+    if st.highlight:
+        b.add("Rs", "unmodelled_light", np.abs(drs), "B", method)
+        b.add("n", "unmodelled_light", abs(dn), "B", method)
+    info["unmodelled_light"] = {"identifiable": True, "cos_alpha_spread": spread, "intercept_per_L": c.tolist(),
+                                "Rd_shift": drd.tolist(), "Rs_shift": np.asarray(drs).tolist(), "n_shift": float(dn)}
+    return b, info
+
+
+def _region_flags(r: "RegionResult") -> List[str]:
+    """Warnings, in words, for a compensated region that got worse or moved the wrong way."""
+    out = []
+    ini, fit = r.initial, r.fit
+    # The residuals compared on the pixels both fits used: the compensated fit also takes back the
+    # pixels the detection flagged, whose own scatter is no measure of whether the model made the
+    # clean ones worse.
+    a, b = _same_pixel_rms(ini, fit), _same_pixel_rms(fit, ini)
+    r.residual_check = {"cosine_fit_rms_relative_same_pixels": [a.tolist(), b.tolist()],
+                        "pixels": int(((ini.pixels.cls == DIFFUSE) & (fit.pixels.cls == DIFFUSE)).sum())}
+    if np.any(b > RESIDUAL_RISE * a):
+        out.append(f"{r.name}: the cosine-fit RMS / Rd rose on compensation from {_fmt3(a)} (detection only) to "
+                   f"{_fmt3(b)} on the pixels both fits used: the modelled interreflection makes the fit worse "
+                   "there (a rim, crease or crevice the scan's mesh gets wrong, surroundings of the wrong "
+                   "material, or light from surfaces the digitizer did not see); the interreflection overlay "
+                   "shows where, and the detection-only fit may be the better one")
+    if fit.settings.highlight:
+        a, b = (np.asarray(x.residuals.get("highlight_fit_rms", np.nan), float) for x in (ini, fit))
+        if np.any(b > RESIDUAL_RISE * a):
+            out.append(f"{r.name}: the highlight-fit RMS rose on compensation from {_fmt3(a)} (detection only) to "
+                       f"{_fmt3(b)}: the modelled interreflection does not match the highlight (check the "
+                       "surroundings' material and the region's rim)")
+    # The detection's own one-sided cut leaves the detection-only Rd up to its least flagged excess
+    # (RETURN_MIN_RELATIVE of Rd) low, which the compensated fit may take back: no wrong way.
+    s_rd = np.sqrt(r.sigma("Rd") ** 2 + np.asarray(ini.Rd_sigma, float) ** 2)
+    allowed = np.maximum(WRONG_WAY_SIGMA * s_rd, RETURN_MIN_RELATIVE * np.abs(np.asarray(ini.Rd, float)))
+    up = np.asarray(fit.Rd, float) - np.asarray(ini.Rd, float) > allowed
+    if up.any():
+        ch = ", ".join(c for c, u in zip("RGB", up) if u)
+        out.append(f"{r.name}: Rd rose on compensation from {_fmt3(ini.Rd)} to {_fmt3(fit.Rd)} (by more than "
+                   f"{WRONG_WAY_SIGMA:g} sigma and {100 * RETURN_MIN_RELATIVE:g} % in {ch}), although removing interreflection can only lower it: the model "
+                   "adds light the scan does not show; check the surroundings' material, the region's rim and the "
+                   "light file")
+    if fit.settings.highlight and np.isfinite(fit.n) and np.isfinite(ini.n):
+        s_n = float(np.sqrt(np.nan_to_num(r.sigma("n")) ** 2 + np.nan_to_num(ini.n_sigma) ** 2))
+        if fit.n < ini.n - WRONG_WAY_SIGMA * s_n:
+            out.append(f"{r.name}: n fell on compensation from {ini.n:.1f} to {fit.n:.1f} (by more than "
+                       f"{WRONG_WAY_SIGMA:g} sigma), although interreflection only broadens a highlight: the model "
+                       "puts light into the highlight that the scan does not show")
+    return out
+
+
+def _same_pixel_rms(fit: ReflectanceFit, ref: Optional[ReflectanceFit] = None) -> np.ndarray:
+    """(3,) RMS of the cosine-curve residual / Rd over the diffuse pixels ``fit`` used (and ``ref`` too)."""
+    px = fit.pixels
+    use = px.cls == DIFFUSE
+    if ref is not None:
+        use &= ref.pixels.cls == DIFFUSE
+    if not use.any():
+        return np.full(3, np.nan)
+    cb = np.cos(np.radians(px.beta_deg[use]))
+    model = np.asarray(fit.Rd) * px.cos_alpha[use][:, None]
+    if fit.settings.highlight:
+        model = model + np.asarray(fit.Rs) * (np.clip(cb, 0, 1) ** fit.n)[:, None]
+    e = px.I_over_L[use] - model
+    return np.sqrt(np.mean(e * e, axis=0)) / np.maximum(np.abs(np.asarray(fit.Rd, float)), 1e-300)
+
+
+def _fmt3(v) -> str:
+    return "[" + ", ".join(f"{x:.4f}" for x in np.asarray(v, float)) + "]"
 
 
 def _residuals(prep: PreparedRegion, fit: ReflectanceFit, ind: np.ndarray):
@@ -802,16 +1383,17 @@ class _Surroundings:
         # Light and view both well off grazing: there a normal error of a few degrees (the grid's
         # normals at grazing view) or the surface's own interreflection (grazing light) would
         # dominate the albedo.
-        ok = (ca >= 0.3) & (cv >= 0.3) & (cb < np.cos(np.radians(beta_t))) & ~scan.saturated()[vv, uu]
-        if ok.any():
-            shadow = shadowed_pixels(scan, pts[ok], nrm[ok], P, pitch, cancel=cancel)
-            ok[np.flatnonzero(ok)[shadow]] = False
+        off_highlight = (cb < np.cos(np.radians(beta_t))) & ~scan.saturated()[vv, uu]
         I = scan.intensity()[vv, uu]
         E = att.L(r) * np.maximum(ca, 0.0)[:, None]            # direct irradiance term L cos(alpha)
-        # An albedo above 1 reflects more than the surface receives: a normal the grid got wrong
-        # (silhouettes, grazing view) or a highlight; such pixels say nothing about the colour.
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ok &= np.all(I <= 1.0 * E, axis=1) & np.all(E > 0, axis=1)
+        ok = self._usable(scan, pts, nrm, P, pitch, I, E, (ca >= 0.3) & (cv >= 0.3) & off_highlight, cancel)
+        if ok.sum() < 10:
+            # Surroundings seen and lit only at grazing angles (a table the lamp skims): their albedo is
+            # less certain, but leaving them black drops their light altogether (on the paper's pair the
+            # table's light is 0.25 % of the cylinders' signal, Rd came out that much high).
+            ok = self._usable(scan, pts, nrm, P, pitch, I, E, (ca >= 0.05) & (cv >= 0.05) & off_highlight, cancel)
+            if ok.sum() >= 10:
+                self.source = "fitted (lit or seen at grazing angles only)"
         if ok.sum() < 10:
             # nothing usable to fit: the surroundings reflect nothing (recorded as such)
             self.source = "none (no usable pixel to fit)"
@@ -851,6 +1433,19 @@ class _Surroundings:
         self._pts, self._nrm, self._I, self._E = pts[okf], nrm[okf], I[okf], E[okf]
         self._mi = lab_ok[s]
 
+    @staticmethod
+    def _usable(scan, pts, nrm, P, pitch, I, E, ok, cancel) -> np.ndarray:
+        """Pixels of ``ok`` that see the light and whose albedo is at most 1."""
+        ok = ok.copy()
+        if ok.any():
+            shadow = shadowed_pixels(scan, pts[ok], nrm[ok], P, pitch, cancel=cancel)
+            ok[np.flatnonzero(ok)[shadow]] = False
+        # An albedo above 1 reflects more than the surface receives: a normal the grid got wrong
+        # (silhouettes, grazing view) or a highlight; such pixels say nothing about the colour.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok &= np.all(I <= 1.0 * E, axis=1) & np.all(E > 0, axis=1)
+        return ok
+
     def receivers(self):
         return self._pts, self._nrm, self.first + self._mi
 
@@ -865,9 +1460,9 @@ class _Surroundings:
     def params_list(self) -> list:
         return self.rd.tolist()
 
-    def update(self, ind: np.ndarray) -> None:
-        """Rd of each cluster = median of I / (L cos alpha + G), G = gathered irradiance term."""
-        if self.stated is not None or len(self.rd) == 0 or len(ind) == 0:
+    def update(self, gather: np.ndarray) -> None:
+        """Rd of each cluster = median of I / (L cos alpha + G), G the unit diffuse gather at its samples."""
+        if self.stated is not None or len(self.rd) == 0 or len(gather) == 0:
             return
         new = self.rd.copy()
         for j in range(len(self.rd)):
@@ -875,10 +1470,8 @@ class _Surroundings:
             if not m.any():
                 continue
             for c in range(3):
-                if self.rd[j, c] <= 0:
-                    continue
-                g = ind[m, c] / self.rd[j, c]
-                new[j, c] = min(float(np.median(self._I[m, c] / np.maximum(self._E[m, c] + g, 1e-300))), 1.0)
+                new[j, c] = min(float(np.median(self._I[m, c] / np.maximum(self._E[m, c] + gather[m, c], 1e-300))),
+                                1.0)
         self.rd = new
 
     def to_dict(self) -> dict:

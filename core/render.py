@@ -153,6 +153,41 @@ class RenderScene:
         self._rs = np.vstack([np.array([m.Rs for m in self.materials]).reshape(nm, 3), np.zeros((1, 3))])
         self._n = np.append(np.array([m.n for m in self.materials], dtype=np.float64), 0.0)
 
+    def with_materials(self, materials: Sequence[Material],
+                       face_material: Optional[np.ndarray] = None) -> "RenderScene":
+        """The same geometry with other materials, without rebuilding what depends on geometry only.
+
+        The BVH (:attr:`caster`), the vertex light visibility and the face
+        geometry are shared with this scene (built once per scan); only the
+        material rows, and the face exitance table that depends on Rd, are new.
+        Compensation iterations and previews swap materials this way.
+
+        Parameters
+        ----------
+        materials : the new material list.
+        face_material : (F,) new material index per face (default: this scene's).
+        """
+        new = object.__new__(RenderScene)
+        new.__dict__.update(self.__dict__)
+        new.materials = list(materials)
+        if face_material is not None:
+            fm = np.asarray(face_material, dtype=np.int64).reshape(-1)
+            if fm.shape != self.face_material.shape:
+                raise GeometryError("the render scene needs one material index per face")
+            new.face_material = fm
+        if new.face_material.size and (new.face_material.max() >= len(new.materials)
+                                       or new.face_material.min() < -1):
+            raise GeometryError("a face refers to a material that the render scene does not have")
+        nm = len(new.materials)
+        new._rd = np.vstack([np.array([m.Rd for m in new.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        new._rs = np.vstack([np.array([m.Rs for m in new.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        new._n = np.append(np.array([m.n for m in new.materials], dtype=np.float64), 0.0)
+        new._face_table = None
+        if self._caster is None:
+            # build the BVH once here, so that this scene and every later swap share it
+            self._caster = new._caster = self.caster
+        return new
+
     @property
     def caster(self) -> RayCaster:
         """The :class:`RayCaster` of the mesh (built on first use)."""
@@ -251,6 +286,27 @@ class ScanRenderScene:
     vertex_normals: np.ndarray
     vertex_material: np.ndarray
 
+    def with_materials(self, materials: Sequence[Material],
+                       material_index: Optional[np.ndarray] = None) -> "ScanRenderScene":
+        """The same scan surface with other materials (and optionally another (H, W) material index).
+
+        The geometry -- grid mesh, normals, BVH and light visibility -- is kept
+        (:meth:`RenderScene.with_materials`); only the materials are swapped.
+        """
+        if material_index is None:
+            return ScanRenderScene(self.scene.with_materials(materials), self.mesh, self.vertex_normals,
+                                   self.vertex_material)
+        pv = self.mesh.pixel_of_vertex
+        vmat = np.asarray(material_index)[pv[:, 0], pv[:, 1]].astype(np.int64)
+        vmat[self.vertex_material_blocked] = -1
+        return ScanRenderScene(self.scene.with_materials(materials, vmat[self.mesh.faces[:, 0]]), self.mesh,
+                               self.vertex_normals, vmat)
+
+    @property
+    def vertex_material_blocked(self) -> np.ndarray:
+        """(V,) bool: vertices without a reliable normal, which never take a material."""
+        return np.linalg.norm(np.nan_to_num(self.vertex_normals), axis=1) <= 0.5
+
 
 def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Material], light_pos,
                       attenuation: Attenuation) -> ScanRenderScene:
@@ -271,6 +327,9 @@ def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Mate
     ------
     GeometryError
         The scan has no surface (no neighbouring measured pixels).
+
+    Swap materials later with :meth:`ScanRenderScene.with_materials` (geometry,
+    BVH and light visibility are built once per scan).
     """
     from .grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
 

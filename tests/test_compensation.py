@@ -69,10 +69,7 @@ def pair_result(pair):
     table = Material(pair.truth["table"]["Rd"], pair.truth["table"]["Rs"], pair.truth["table"]["n"], "black table")
     return fit_regions(pair.scan, [pair.mask("white_cylinder"), pair.mask("red_cylinder")], pair.light,
                        FitSettings(), names=["white_cylinder", "red_cylinder"],
-                       # the crevice between the touching cylinders hides surfaces that light both regions
-                       # (not in the model): the detection keeps running on the compensated scan to drop
-                       # what that missing light leaves (without it Rd is 0.5 % high)
-                       compensation=CompensationSettings(bounces=3, surroundings=table, detection_iterations=2))
+                       compensation=CompensationSettings(bounces=3, surroundings=table))
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +80,20 @@ def corner_result(corner):
 
 def test_paper_pair_at_3_bounces(pair, pair_result):
     res = pair_result
-    assert res.converged and res.iterations <= 10
+    assert res.converged and res.stop_reason == "converged" and res.iterations <= 10
+    assert res.traces <= 2           # traced once (coarse receivers, then their refinement), re-weighted after
     white, red = res.regions
     assert np.all(np.abs(pair.rel(white.fit.Rd, "white_cylinder", "Rd")) < 0.005), white.fit.Rd
     assert np.all(np.abs(pair.rel(white.fit.Rs, "white_cylinder", "Rs")) < 0.03), white.fit.Rs
     assert np.all(np.abs(pair.rel(red.fit.Rd, "red_cylinder", "Rd")) < 0.01), red.fit.Rd
+    # issue 12: every compensated parameter within its 2-sigma of the truth, red n within 5 % of 60
+    for r in (white, red):
+        for k in ("Rd", "Rs", "n"):
+            z = (np.asarray(getattr(r.fit, k), float) - np.asarray(pair.truth[r.name][k], float)) / r.sigma(k)
+            assert np.all(np.abs(z) <= 2), (r.name, k, getattr(r.fit, k), r.sigma(k))
+        assert not r.flags, r.flags
+        assert set(r.budget.sources("Rd")) >= {"statistical", "render_noise", "surroundings_model"}
+    assert abs(red.fit.n / 60 - 1) < 0.05, red.fit.n
     # the loop contracts: every change after the first two is smaller than the first
     assert all(c < res.changes[0] for c in res.changes[2:])
     # pixels flagged before compensation come back once their excess is explained
@@ -97,6 +103,28 @@ def test_paper_pair_at_3_bounces(pair, pair_result):
     assert white.mean_relative[0] > white.mean_relative[1] > 0
     assert res.surroundings["source"] == "stated"
     assert np.all(np.abs(white.remaining_excess_relative) < 0.01)
+
+
+def test_table_strip_does_not_join_the_cylinder_foot(pair):
+    """The rim grows over the silhouette's unmarked pixels, not over the table at the cylinders' feet
+    (a crease whose normals the grid mixes; joined, the lit table strip shone into the highlight)."""
+    from reflectlab.core.compensation import _grow_rim
+    from reflectlab.core.grid_mesh import angular_pitch
+
+    scan = pair.scan
+    eye = np.asarray(scan.viewpoint_mm, float)
+    valid = scan.valid()
+    table = pair.labels == pair.result.object_names.index("table") + 1
+    label = np.where(pair.mask("white_cylinder"), 0, -1)
+    from reflectlab.core.separation import region_normals
+    vv, uu = np.nonzero(valid)
+    nrm, _ = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=angular_pitch(scan.points_mm, eye, valid))
+    normals = np.zeros(scan.points_mm.shape)
+    normals[vv, uu] = nrm
+    grown = _grow_rim(label, valid, normals, scan.points_mm, eye, angular_pitch(scan.points_mm, eye, valid), 4)
+    added = (grown == 0) & (label < 0)
+    assert added.sum() > 0                                  # the eroded silhouette comes back
+    assert (added & table).sum() <= 0.02 * added.sum(), (added & table).sum()
 
 
 def test_corner_compensation_where_detection_fails(corner, corner_result):
@@ -144,10 +172,13 @@ def test_a_plate_alone_models_no_interreflection():
     # nothing to reflect onto a flat plate: noise bumps of the scan must not reflect its own light
     assert np.all(r.mean_relative < 1e-3), r.mean_relative
     assert res.converged and res.iterations <= 2
-    # the compensated fit is the plain fit of all pixels (the detection runs before compensation only)
+    # nothing is modelled, so the pixels the detection flagged (noise, the plate's edge) come back only where
+    # their excess is explained: the compensated fit lies between the detection-only and the plain fit
     plain = fit_reflectance(lab.scan, lab.mask(name), lab.light, FitSettings(highlight=False,
                                                                             interreflection_detection=False))
-    assert np.all(np.abs(r.fit.Rd / plain.Rd - 1) < 1e-3)
+    assert np.all(np.abs(r.fit.Rd / plain.Rd - 1) < 2e-3)
+    assert r.fit.counts["interreflection"] <= r.initial.counts["interreflection"]
+    assert not r.flags, r.flags
 
 
 def test_divergence_stops_with_a_clear_message(corner):
@@ -237,3 +268,68 @@ def test_cli_compensate_errors(cli_dir, capsys, extra, message):
     assert err.startswith("reflectlab: error: ")
     assert re.search(message, err), err
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- honest state and flags (issue 12)
+@pytest.fixture(scope="module")
+def pair_cli_dir(tmp_path_factory, pair):
+    from reflectlab.core.synth import save_synth
+
+    root = tmp_path_factory.mktemp("comp_pair_cli")
+    save_synth(pair.result, root / "scan")
+    write_mask(root / "white.png", pair.mask("white_cylinder"))
+    write_mask(root / "red.png", pair.mask("red_cylinder"))
+    pair.light.save(root / "light.json")
+    Material([0.9, 0.9, 0.9], [0, 0, 0], 1.0, "white table").save(root / "white_table.json")
+    return root
+
+
+def _pair_argv(r, out, *extra):
+    return ["fit", str(r / "scan"), "--region", str(r / "white.png"), "--region", str(r / "red.png"),
+            "--light", str(r / "light.json"), "--compensate", "--bounces", "2", "--samples", "32", *extra,
+            "-o", str(out)]
+
+
+def test_cli_reports_stopped_not_converged(pair_cli_dir, capsys):
+    """One iteration cannot meet the tolerance: the CLI and the JSON say "stopped after 1 iteration"."""
+    out = pair_cli_dir / "stopped" / "materials.json"
+    assert main(_pair_argv(pair_cli_dir, out, "--max-iterations", "1")) == 0
+    text = capsys.readouterr().out
+    assert "compensation: stopped after 1 iteration, last change" in text
+    assert "not converged" in text and "converged after" not in text
+    comp = json.loads(out.read_text())["compensation"]
+    assert comp["converged"] is False and comp["stop_reason"] == "iteration limit"
+    assert comp["status"].startswith("stopped after 1 iteration, last change")
+    assert comp["change_per_iteration_sigma"] and comp["sigma_fraction"] > 0
+
+
+def test_cli_converged_only_within_tolerance(pair_cli_dir, capsys):
+    out = pair_cli_dir / "conv" / "materials.json"
+    assert main(_pair_argv(pair_cli_dir, out)) == 0
+    text = capsys.readouterr().out
+    comp = json.loads(out.read_text())["compensation"]
+    assert comp["converged"] is True and comp["stop_reason"] == "converged"
+    assert "compensation: converged after" in text
+    # converged means the last change met the tolerance: relative, or a fraction of each parameter's sigma
+    last = comp["change_per_iteration"][-1]
+    assert last <= comp["tolerance"] or comp["change_per_iteration_sigma"][-1] <= comp["sigma_fraction"]
+    # the budget of the compensated materials is written, per source, with the combined sigma
+    mat = json.loads(out.read_text())["materials"][0]
+    srcs = mat["uncertainty_budget"]["parameters"]["Rd"]["sources"]
+    assert {"statistical", "render_noise", "surroundings_model"} <= set(srcs)
+    assert mat["uncertainty"]["Rd"] == mat["uncertainty_budget"]["parameters"]["Rd"]["combined"]
+    assert "uncertainty budget" in text and "render_noise" in text
+    assert "warning:" not in text and not comp.get("flags")
+
+
+def test_cli_flags_a_compensation_that_makes_the_fit_worse(pair_cli_dir, capsys):
+    """A wrong surroundings material (the black table stated white) makes the model add light the scan
+    does not show: the residual rises over the detection-only fit, and CLI and JSON say so in words."""
+    out = pair_cli_dir / "flagged" / "materials.json"
+    assert main(_pair_argv(pair_cli_dir, out, "--surroundings", str(pair_cli_dir / "white_table.json"))) == 0
+    text = capsys.readouterr().out
+    assert "warning: white:" in text and "rose on compensation" in text
+    doc = json.loads(out.read_text())
+    flags = doc["materials"][0]["interreflection"]["flags"]
+    assert flags and any("cosine-fit RMS / Rd rose on compensation" in f for f in flags)
+    assert doc["compensation"]["flags"]["white"] == flags

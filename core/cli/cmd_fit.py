@@ -140,15 +140,23 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
             print(f"  before compensation Rd [{', '.join(f'{x:.4f}' for x in r.initial.Rd)}]; modelled "
                   f"interreflection {', '.join(f'{100 * x:.2f}%' for x in r.mean_relative)} of the signal, remaining "
                   f"excess {', '.join(f'{100 * x:+.2f}%' for x in r.remaining_excess_relative)}")
+            if r.budget is not None:
+                params = ["Rd", "Rs", "n"] if r.fit.settings.highlight else ["Rd"]
+                print("  uncertainty budget (1 sigma per source; combined; k=2 interval):")
+                for line in r.budget.lines({"Rd": f.Rd, "Rs": f.Rs, "n": f.n}, parameters=params):
+                    print("    " + line)
     if res.compensated:
         sur = res.surroundings
         mats = "; ".join(f"{m['name']} Rd [{', '.join(f'{x:.3f}' for x in m['Rd'])}] ({m['pixels']} px)"
                          for m in sur["materials"])
         print(f"surroundings ({sur['pixels']} px): {sur['source']}{': ' + mats if mats else ''}")
-        print(f"compensation: {res.iterations} iterations, change per iteration "
+        print(f"compensation: {res.status()}; change per iteration "
               f"{', '.join(f'{c:.2g}' for c in res.changes)}, {res.seconds:.1f} s")
         if not res.converged:
-            print(f"note: not converged within {args.max_iterations} iterations (tolerance {args.tolerance:g}); the "
-                  "last materials are written. Raise --max-iterations or --samples")
+            print(f"note: the compensation did not converge ({res.stop_reason}); the last materials are written. "
+                  "Raise --max-iterations or --samples")
+        for r in res.regions:
+            for flag in r.flags:
+                print(f"warning: {flag}")
     print(f"wrote {args.output}")
     return 0
