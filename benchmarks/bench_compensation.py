@@ -46,7 +46,7 @@ from reflectlab.core.synth import load_labels, load_truth, save_synth, synthesiz
 TARGET_S = 6.0
 #: The loop before the geometry/material split (issue 15 item 3): settings, not a copy of the code.
 BASELINE = dict(trace="every_iteration", refine_factor=1, receivers_per_region=4000, sigma_fraction=0.25,
-                explained_return=False, render_noise_groups=1)
+                explained_return=False, render_noise_groups=1, surroundings_samples=300)
 SCENES = {"paper_pair": (("white_cylinder", "red_cylinder"), True),
           "corner": (("left_plate", "right_plate"), False)}
 

@@ -10,24 +10,55 @@ beside a bright neighbour).  The paper's remedy, built here, is a loop:
    estimator is explicit, and so is the interreflection detection: it runs on
    the uncompensated scan, to start the loop from materials that
    interreflection has not biased, and by default not after: the pixels it
-   flagged come back once their excess is modelled (``detection_iterations``);
+   flagged come back once the model explains their excess (``explained_return``,
+   ``detection_iterations``);
 2. render the interreflected part of every observed region pixel from the
-   current materials (:func:`~reflectlab.core.render.render_points`, 1-3
-   bounces, physical mode) on the scan's own mesh
-   (:func:`~reflectlab.core.grid_mesh.mesh_from_grid` of the whole scan, so
-   visibility between all surfaces the digitizer saw is traced);
+   current materials (1-3 bounces, the renderer's physical estimator) on the
+   scan's own mesh (:func:`~reflectlab.core.grid_mesh.mesh_from_grid` of the
+   whole scan, so visibility between all surfaces the digitizer saw is traced).
+   The geometry -- mesh, BVH, light visibility -- is built once, and the light
+   paths are traced once and re-weighted for each iteration's materials
+   (:mod:`reflectlab.core.interreflection_paths`): no ray is cast after the
+   first trace;
 3. subtract it from the observed intensity and refit;
-4. repeat until no parameter changes by more than ``tolerance`` (relative,
-   default 1e-4) from one iteration to the next.
+4. repeat until no parameter changes by more than its tolerance,
+   ``max(tolerance x |value|, sigma_fraction x its 1-sigma)`` (relative 1e-4,
+   or a tenth of a sigma: a change far below what the measurement resolves).
+
+Only that is "converged".  A loop that reaches ``max_iterations`` or settles
+into a 2-cycle of the fit's discrete choices is reported as *stopped after K
+iterations, last change X*, not converged (:func:`status_text`, the same words
+in the CLI, the JSON and the workstation).
 
 The fixed point is the material whose direct light plus modelled
 interreflection reproduces the scan.  With reflectances below 1 the map is a
 contraction (each iteration shrinks the error by about the interreflected
-fraction, 5-20 %), so 3-6 iterations reach 1e-4.  A change that grows three
+fraction, 5-20 %), so 3-6 iterations converge.  A change that grows three
 iterations running is divergence: :class:`~reflectlab.core.errors.FitError`
-says so, with what to check.  Every iteration uses the same Monte Carlo
-samples (same seed), so the loop converges on one deterministic estimate and
-the change per iteration measures the loop, not render noise.
+says so, with what to check.  Every iteration re-weights the same Monte Carlo
+paths, so the loop converges on one deterministic estimate and the change per
+iteration measures the loop, not render noise.
+
+Flags
+-----
+A compensated region that got worse is flagged in words (``RegionResult.flags``,
+``materials[].interreflection.flags``, CLI ``warning:``, the workstation): the
+cosine-fit RMS / Rd rising by more than 10 % over the detection-only fit on the
+pixels both used, the highlight-fit RMS rising likewise, Rd rising or n falling
+by more than 2 combined sigma (removing interreflection lowers Rd and narrows
+a highlight, never the reverse).
+
+Uncertainty
+-----------
+Each compensated material has an :class:`~reflectlab.core.uncertainty.UncertaintyBudget`
+(``RegionResult.budget``; ``uncertainty_budget`` in its document, whose
+``uncertainty`` is the combined 1-sigma): ``statistical`` (the fit's own),
+``render_noise`` (the fit repeated with each of ``render_noise_groups``
+independent sample groups of the render, as re-rendering with other seeds),
+``surroundings_model`` (the light of the modelled surroundings taken as
+uncertain by its whole size) and ``unmodelled_light`` (the intercept of the
+compensated cosine curve: light from surfaces the model does not contain; only
+where cos(alpha) spans enough to tell it from Rd).  See :func:`_compensated_budget`.
 
 Which surfaces carry which material
 -----------------------------------
@@ -48,21 +79,23 @@ Which surfaces carry which material
   A :class:`~reflectlab.core.material.Material` (``"stated"``): the user's
   material for all of it.  ``"none"``: it blocks light but reflects none.
 
-Render noise
-------------
+Receivers and render noise
+--------------------------
 The interreflected term is smooth over a uniform region, so it is gathered on
-a lattice of receivers (every ``receiver_step_px``-th pixel, chosen to give
-about 4000 receivers per region) with ``samples`` stratified directions each
-(a rank-1 lattice per receiver), and carried to every pixel of the region by
-a Gaussian-weighted mean of the receivers of that region (sigma = the step; a
-wider one blurs the steep rise of the interreflection towards a contact and
-biased Rd by 0.8 % on the paper's pair at 200x150).  The highlight's tails, from
-which n and Rs come, are sensitive to the noise left in what is subtracted:
-128 samples (the default) kept Rs within 2.2 % where 64 left 3 %.
-The fit averages it over thousands of pixels, so the Monte Carlo noise left
-in Rd is far below 0.1 %.  The rays start ``epsilon_mm`` off the surface,
-chosen from the scan's range noise (5 sigma) and pitch, so that noise bumps
-of a surface do not reflect its own light back as false interreflection.
+a coarse lattice of receivers (every ``receiver_step_px``-th pixel, chosen to
+give about ``receivers_per_region``) with ``samples`` stratified directions
+each, and carried to every pixel of the region by a Gaussian-weighted mean of
+the receivers of that region (sigma = the step).  Where it changes between
+neighbouring receivers by more than ``refine_relative`` of the observed
+intensity, beyond their Monte Carlo noise (towards a contact), a lattice
+``refine_factor`` times finer is traced as well and carried with its own
+step: a coarse carry there blurs the steep rise and biased Rd and n (on the
+paper's pair at 640x480, 1000 coarse receivers alone left white n at 105.5).
+The highlight's tails, from which n and Rs come, are sensitive to the noise left
+in what is subtracted; the render-noise term of the budget measures it.  The
+rays start ``epsilon_mm`` off the surface, chosen from the scan's range noise
+(5 sigma) and pitch, so that noise bumps of a surface do not reflect its own
+light back as false interreflection.
 
 Limits (what the model does not contain)
 ----------------------------------------
@@ -70,7 +103,9 @@ Light from surfaces the digitizer did not see is not in the model: the backs
 of objects, anything outside the field of view, and the parts of a crevice
 hidden from the viewpoint neither reflect light onto the regions nor block it.
 A surrounding surface is matte in the model (its highlight is not reflected),
-and its Rd comes from its own pixels; the scan mesh is single-sided and
+and its Rd comes from its own pixels (with relaxed angle limits, recorded as
+"fitted (lit or seen at grazing angles only)", where it is seen or lit only at
+grazing angles, like a table the lamp skims); the scan mesh is single-sided and
 as accurate as the scan (range noise, normals at grazing view).  Whatever is
 left shows as the remaining residual (``remaining_excess_relative``).
 
@@ -83,16 +118,29 @@ left shows as the remaining residual (``remaining_excess_relative``).
              counts, residuals, settings; see reflectance.py) ...,
          "region_mask": "A.png",            # as given, or null
          "class_map": "materials.A.classes.png",
+         "uncertainty": {"Rd": [...], "Rs": [...], "n": s},     # the budget's combined 1-sigma
+         "uncertainty_budget": {...},       # per source (see core/uncertainty.py)
          "interreflection": {"mean_relative": [r, g, b],        # modelled / observed, mean
-                             "remaining_excess_relative": [r, g, b]}}   # null without compensation
+                             "remaining_excess_relative": [r, g, b],
+                             "flags": ["...in words..."],       # empty: nothing got worse
+                             "budget_details": {"render_noise": {...}, "surroundings_model": {...},
+                                                "unmodelled_light": {...}},
+                             "residual_check": {"cosine_fit_rms_relative_same_pixels": [[before], [after]],
+                                                "pixels": K}}}   # null without compensation
      ],
      "surroundings": {"source": "fitted" | "stated" | "none", "pixels": N, "rim_pixels": M,
                       "materials": [{"name": "surroundings_1", "Rd": [...], "Rs": [...], "n": 1.0,
                                      "pixels": k, "sampled_pixels": s}]},   # null without compensation
-     "compensation": {"bounces": 3, "samples": 64, "receiver_step_px": 2, "tolerance": 1e-4,
-                      "max_iterations": 10, "epsilon_mm": 0.9, "iterations": 4, "converged": true,
-                      "cycle": false,     # true: settled into a 2-cycle of the fit's discrete choices
+     "compensation": {"bounces": 3, "samples": 128, "receiver_step_px": [6, 6], "tolerance": 1e-4,
+                      "sigma_fraction": 0.1, "max_iterations": 10, "epsilon_mm": 0.9, "iterations": 4,
+                      "converged": true,  # only when the tolerance was met
+                      "stop_reason": "converged",       # or "iteration limit", "2-cycle"
+                      "status": "converged after 4 iterations: last change 5e-05 (0.02 sigma), within ...",
+                      "cycle": false,     # true: stopped in a 2-cycle of the fit's discrete choices
                       "change_per_iteration": [0.08, 0.007, 0.0006, 5e-05],
+                      "change_per_iteration_sigma": [40.1, 3.2, 0.3, 0.02],   # largest change / its 1-sigma
+                      "trace": "once", "traces": 2, "samples_used": 128, "render_noise_groups": 4,
+                      "flags": {"region name": ["..."]},      # regions with flags only
                       "history": [{"iteration": 0, "change": null,
                                    "regions": [{"Rd": [...], "Rs": [...], "n": 103.0,
                                                 "interreflection_flagged": 1422, "detection": true}],
@@ -225,7 +273,7 @@ class CompensationSettings:
     max_iterations: int = 10
     surroundings: Union[str, Material] = "fitted"
     surroundings_clusters: int = 6
-    surroundings_samples: int = 300
+    surroundings_samples: int = 100
     rim_px: int = 4
     detection_iterations: int = 0
     seed: int = 0
@@ -642,7 +690,13 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         # every vertex has a normal (face normals where the grid's fit has none, e.g. at silhouettes)
         full_normals = np.zeros((h, w, 3))
         full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
-        mat_label = _grow_rim(mat_label, valid, full_normals, scan.points_mm, eye, pitch, int(cs.rim_px))
+        # grown within the regions' bounding box widened by the rim (a pixel per step): the same result
+        vr, ur = np.nonzero(region_any)
+        m = int(cs.rim_px) + 1
+        box = (slice(max(int(vr.min()) - m, 0), int(vr.max()) + m + 1),
+               slice(max(int(ur.min()) - m, 0), int(ur.max()) + m + 1))
+        mat_label[box] = _grow_rim(mat_label[box], valid[box], full_normals[box], scan.points_mm[box], eye, pitch,
+                                   int(cs.rim_px))
         rim_pixels = int(((mat_label >= 0) & ~region_any).sum())
     rest = valid & (mat_label < 0)
     sur = _Surroundings(scan, cs, rest, normals, reliable, light, att, sts[0].beta_threshold_deg, pitch, n_reg,

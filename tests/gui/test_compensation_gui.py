@@ -159,6 +159,9 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
     ini, fin = plain[ids[0]].Rd, comp[ids[0]].Rd
     assert (f"[{', '.join(f'{x:.3f}' for x in ini)}] → [{', '.join(f'{x:.3f}' for x in fin)}]") in text
     assert f"{loop['iterations']} iterations" in text and "converged" in text
+    # the honest state, word for word as the CLI and the JSON have it (issue 12)
+    assert loop["status"].startswith("converged after") and loop["status"] in text
+    assert "± is the combined 1σ of:" in text and "render_noise" in text
     assert "light from surfaces the digitizer did not see" in text
     assert "limits" in w.log_view.toPlainText()
     # the convergence plot holds every iteration's change and the tolerance line
@@ -326,3 +329,26 @@ def test_session_format_keeps_compensation_and_reads_older_sessions(tmp_path, co
     (folder / "session.json").write_text(json.dumps(doc))
     with pytest.raises(Exception, match="bad.npy has shape"):
         Session.load(folder)
+
+
+def test_results_text_says_stopped_and_shows_the_flags(corner):
+    """A loop that stopped without meeting the tolerance and a flagged region read as such in the panel."""
+    from reflectlab.app.fit_panel import fit_summary_html
+    from reflectlab.core.compensation import CompensationSettings, fit_regions, status_text
+    from reflectlab.app.workers import compensation_record
+    from reflectlab.core.reflectance import FitSettings
+
+    res, light, truth = corner
+    masks = [ndimage.binary_erosion(res.labels == i + 1, iterations=2) for i in range(len(res.object_names))]
+    out = fit_regions(res.scan, masks, light, FitSettings(highlight=False), names=list(res.object_names),
+                      compensation=CompensationSettings(bounces=1, samples=16, max_iterations=1))
+    assert not out.converged and out.stop_reason == "iteration limit"
+    rec = compensation_record("corner", [1, 2], out)
+    loop = rec.summary["compensation"]
+    assert loop["status"] == status_text(loop) and loop["status"].startswith("stopped after 1 iteration")
+    entry = dict(rec.summary["regions"]["1"])
+    entry["flags"] = ["left_plate: the cosine-fit RMS / Rd rose on compensation from [0.0100] to [0.0300]"]
+    text = fit_summary_html("left_plate", out.regions[0].fit, compensation=entry, summary=rec.summary)
+    assert "stopped after 1 iteration, last change" in text and "not converged" in text
+    assert "converged after" not in text
+    assert "rose on compensation" in text
