@@ -483,8 +483,13 @@ def _fit(prep: PreparedRegion, st: FitSettings, intensity: Optional[np.ndarray],
     """
     p = prep if intensity is None else replace(prep, intensity=intensity)
     if frozen is not None:
-        fit = fit_prepared(replace(p, reliable=p.reliable & ~frozen), replace(st, interreflection_detection=False),
+        # Without detection no pixel is flagged: an infinite k keeps the detection's k-sigma test from
+        # iterating over flags nobody uses (it still drops the pixels far below the curve); the fit
+        # records the settings as given (detection off).
+        off = replace(st, interreflection_detection=False)
+        fit = fit_prepared(replace(p, reliable=p.reliable & ~frozen), replace(off, tolerance_sigma=float("inf")),
                            cancel=cancel)
+        fit.settings = off
         back = frozen & (fit.pixels.cls == UNUSABLE) & p.reliable
         fit.pixels.cls[back] = INTERREFLECTION
         fit.class_map[p.v[back], p.u[back]] = INTERREFLECTION
