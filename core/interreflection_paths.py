@@ -123,10 +123,15 @@ class PathRecord:
         acc = np.zeros((M * G, 3))
         T_prev = None
         prev = None
+        n_mat = len(rd)
         for b, lev in enumerate(self.levels):
             if lev.recv.size == 0:
                 break
             if b == 0:
+                # the diffuse emission seen by unit diffuse receivers (weight 1) is linear in Rd of the
+                # emitter: pre-summed per material once, then only scaled (most of the work of a call)
+                A = self._diffuse_first_bounce(lev, n_mat)
+                acc += np.einsum("mc,mkc->kc", rd, A)
                 T = np.ones(lev.recv.size)
                 lobe = self.lobe_receiver[lev.recv]
                 if lobe.any():
@@ -142,22 +147,53 @@ class PathRecord:
             else:
                 T = T_prev[lev.parent] * _vertex_weight(prev, lev.parent, rd, rs, n, glossy)
             m = lev.mat
-            e = rd[m] * lev.ca[:, None]
-            gl = np.flatnonzero(glossy[m])            # only glossy emitters have a lobe to evaluate
-            if gl.size:
-                mg = m[gl]
-                e[gl] += rs[mg] * (np.clip(lev.cbe[gl], 0, 1) ** n[mg])[:, None]
-            e *= lev.lv
             idx = lev.recv.astype(np.int64) * G + lev.group
-            c = T * e
+            if b == 0:
+                # the rest of the first bounce: lobe receivers' diffuse emission, every glossy emission
+                lobe_rcv = self.lobe_receiver[lev.recv]
+                sel = np.flatnonzero(lobe_rcv | glossy[m])
+                e = np.where(lobe_rcv[sel, None], rd[m[sel]] * lev.ca[sel, None], 0.0)
+                gl = glossy[m[sel]]
+                if gl.any():
+                    mg = m[sel][gl]
+                    e[gl] += rs[mg] * (np.clip(lev.cbe[sel][gl], 0, 1) ** n[mg])[:, None]
+                c = T[sel] * e * lev.lv[sel]
+                isel = idx[sel]
+            else:
+                e = rd[m] * lev.ca[:, None]
+                gl = np.flatnonzero(glossy[m])            # only glossy emitters have a lobe to evaluate
+                if gl.size:
+                    mg = m[gl]
+                    e[gl] += rs[mg] * (np.clip(lev.cbe[gl], 0, 1) ** n[mg])[:, None]
+                c = T * e * lev.lv
+                isel = idx
             for ch in range(3):
-                acc[:, ch] += np.bincount(idx, weights=c[:, ch], minlength=M * G)
+                acc[:, ch] += np.bincount(isel, weights=c[:, ch], minlength=M * G)
             T_prev, prev = T, lev
         per = acc.reshape(M, G, 3) * (G / self.samples)
         full = per.mean(axis=1)
         return (full, per) if per_group else full
 
     _trace_n: np.ndarray = field(default=None, repr=False)
+    _first_diffuse: Optional[np.ndarray] = field(default=None, repr=False)
+
+    def _diffuse_first_bounce(self, lev: _Bounce, n_mat: int) -> np.ndarray:
+        """(n_materials, M x groups, 3): per emitter material, the summed L cos(alpha) x visibility that unit
+        diffuse receivers see at the first bounce (cached: it depends on the geometry only)."""
+        if self._first_diffuse is None or self._first_diffuse.shape[0] < n_mat:
+            M, G = self.receivers, self.groups
+            d = np.flatnonzero(~self.lobe_receiver[lev.recv])
+            idx = lev.recv[d].astype(np.int64) * G + lev.group[d]
+            lvca = lev.lv[d].astype(np.float64) * lev.ca[d, None]
+            out = np.zeros((n_mat, M * G, 3))
+            m = lev.mat[d]
+            for k in range(n_mat):
+                sel = m == k
+                if sel.any():
+                    for ch in range(3):
+                        out[k, :, ch] = np.bincount(idx[sel], weights=lvca[sel, ch], minlength=M * G)
+            self._first_diffuse = out
+        return self._first_diffuse[:n_mat]
 
 
 def _vertex_weight(lev: _Bounce, at: np.ndarray, rd, rs, n, glossy) -> np.ndarray:
