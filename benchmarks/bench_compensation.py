@@ -20,7 +20,8 @@ the figures measure the compensation, not the light calibration):
 
 Printed per scene: both wall times and their ratio, and per parameter the truth,
 both estimates, the new combined 1-sigma, |new - baseline| / sigma and
-(new - truth) / sigma.  Regions are the objects' masks (``--erode`` pixels, default
+(new - truth) / sigma; "the same accuracy" is checked as |new - truth| <= |baseline -
+truth| + 2 sigma for every parameter (the new loop may be closer to the truth).  Regions are the objects' masks (``--erode`` pixels, default
 0, as ``reflectlab synth --object-masks`` writes them).  Scans are synthesised once
 and cached (``--cache``, default a folder beside this file that git ignores).
 
@@ -84,6 +85,8 @@ def run(name: str, size, cache: Path, erode: int) -> bool:
           f"render {rb.render_seconds:.1f} s), new {tn:.1f} s ({rn.iterations} iterations, {rn.traces} traces, "
           f"render {rn.render_seconds:.1f} s); ratio {tb / tn:.1f}x; target <= {TARGET_S:g} s")
     print(f"  new: {rn.status()}")
+    for label, r in (("baseline", rb), ("new", rn)):
+        print(f"  {label} phases: " + ", ".join(f"{k} {v:.1f} s" for k, v in r.phase_seconds.items()))
     same, within = True, True
     print(f"  {'parameter':22s} {'truth':>9s} {'baseline':>9s} {'new':>9s} {'sigma':>8s} {'|new-base|/s':>12s} "
           f"{'(new-truth)/s':>13s}")
@@ -97,7 +100,8 @@ def run(name: str, size, cache: Path, erode: int) -> bool:
             for c in range(len(nv)):
                 d_base = abs(nv[c] - bv[c]) / sg[c]
                 z = (nv[c] - tv[c]) / sg[c]
-                same &= d_base <= 2
+                # the same accuracy: no farther from the truth than the baseline, give or take 2 sigma
+                same &= abs(nv[c] - tv[c]) <= abs(bv[c] - tv[c]) + 2 * sg[c]
                 within &= abs(z) <= 2
                 ch = f"[{'RGB'[c]}]" if len(nv) > 1 else ""
                 print(f"  {rn_r.name + ' ' + k + ch:22s} {tv[c]:9.4f} {bv[c]:9.4f} {nv[c]:9.4f} {sg[c]:8.4f} "
@@ -107,7 +111,8 @@ def run(name: str, size, cache: Path, erode: int) -> bool:
     if name == "paper_pair":
         red = next(r for r in rn.regions if r.name == "red_cylinder")
         print(f"  red n {red.fit.n:.1f}: {100 * (red.fit.n / 60 - 1):+.1f} % of the truth 60 (goal within 5 %)")
-    print(f"  same accuracy as the baseline (each parameter within 2 sigma): {'yes' if same else 'NO'}; "
+    print(f"  accuracy at least the baseline's (|new - truth| <= |baseline - truth| + 2 sigma, each parameter): "
+          f"{'yes' if same else 'NO'}; "
           f"every parameter within 2 sigma of the truth: {'yes' if within else 'NO'}")
     return same
 

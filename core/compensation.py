@@ -202,6 +202,8 @@ WRONG_WAY_SIGMA = 2.0
 #: Least spread (standard deviation) of cos(alpha) over a region for its cosine curve's intercept to be told
 #: from its slope (the unmodelled-light term of the budget).
 INTERCEPT_MIN_SPREAD = 0.1
+#: Most steps (px) the region's label grows from its usable pixels over the rest of its mask.
+SURFACE_GROWTH_PX = 24
 #: The iteration after which the budget's render-noise and surroundings terms are evaluated (and join the
 #: sigma that convergence is judged by).
 BUDGET_AT = 2
@@ -256,6 +258,9 @@ class CompensationSettings:
         ``refine_relative`` of the observed intensity (towards a contact), receivers are added at
         ``receiver step / refine_factor`` (1: no refinement, the behaviour before).
     refine_relative : float
+    surface_check : bool, a region's material is given, for the light it reflects, only to the pixels
+        of its mask on the surface its usable pixels lie on (grown from them across the same surface,
+        as the rim); mask pixels on another surface (a table the brush touched) are surroundings.
     explained_return : bool, a pixel flagged as interreflection before compensation is used again
         only where the model explains its excess: where the compensated residual of its
         neighbourhood stays within ``tolerance_sigma`` of the spread of the pixels that were
@@ -282,6 +287,7 @@ class CompensationSettings:
     render_noise_groups: int = 4
     explained_return: bool = True
     refine_factor: int = 2
+    surface_check: bool = True
     refine_relative: float = 0.005
 
     def source(self) -> str:
@@ -418,6 +424,7 @@ class CompensationResult:
                     "change_per_iteration_sigma": [float(c) for c in self.sigma_changes],
                     "history": self.history, "seconds": float(self.seconds),
                     "render_seconds": float(self.render_seconds), "rays_cast": int(self.rays_cast),
+                    "phase_seconds": {k: float(v) for k, v in self.phase_seconds.items()},
                     "trace": st.trace, "traces": int(self.traces), "samples_used": int(self.samples_used),
                     "render_noise_groups": int(st.render_noise_groups), "limits": LIMITS}
             comp["status"] = status_text(comp)
@@ -432,6 +439,7 @@ class CompensationResult:
     sigma_changes: list = field(default_factory=list)
     traces: int = 0
     samples_used: int = 0
+    phase_seconds: dict = field(default_factory=dict)
 
     def status(self) -> str:
         """The loop's state in words (see :func:`status_text`)."""
@@ -536,10 +544,10 @@ def _sigma_change(new: np.ndarray, old: np.ndarray, sigma: np.ndarray) -> float:
     return float(np.max(np.abs(new - old)[ok] / sigma[ok]))
 
 
-def _relative_change(new: np.ndarray, old: np.ndarray) -> float:
+def _relative_change(new: np.ndarray, old: np.ndarray, floor: float = 1e-6) -> float:
     if new.size == 0:
         return 0.0
-    return float(np.max(np.abs(new - old) / np.maximum(np.abs(old), 1e-6)))
+    return float(np.max(np.abs(new - old) / np.maximum(np.abs(old), floor)))
 
 
 def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 20) -> np.ndarray:
@@ -659,6 +667,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         fits.append(fit)
         dets.append(det)
     initial = list(fits)
+    phases = {"initial fits": time.perf_counter() - t_start}
     history = [_history_entry(0, None, fits, dets, [])]
     if not compensate:
         regs = [RegionResult(names[i], fits[i], fits[i], np.zeros((preps[i].size, 3)), None, None, preps[i],
@@ -691,15 +700,33 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     region_any = label >= 0
     mat_label = label.copy()
     rim_pixels = 0
+    foreign_pixels = 0
+    # every vertex has a normal (face normals where the grid's fit has none, e.g. at silhouettes)
+    full_normals = np.zeros((h, w, 3))
+    full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
+    vr, ur = np.nonzero(region_any)
+    m = int(cs.rim_px) + 1
+    box = (slice(max(int(vr.min()) - m, 0), int(vr.max()) + m + 1),
+           slice(max(int(ur.min()) - m, 0), int(ur.max()) + m + 1))
+    if cs.surface_check:
+        # A region's material is the material of the surface its usable pixels lie on: a mask drawn
+        # loosely over a neighbouring surface (the table at a cylinder's foot) must not light that
+        # surface as if it were the region -- lit like the cylinder, a strip of table shone into the
+        # cylinder's foot and highlight (n of the paper's pair 114 for 103).  From the pixels the
+        # detection-only fit could use, the label grows over the rest of the mask across the same
+        # surface only (the rim's rules below); what it does not reach is surroundings.
+        core_label = np.full((h, w), -1, dtype=np.int64)
+        for i, (prep, f) in enumerate(zip(preps, initial)):
+            use = f.pixels.cls != UNUSABLE
+            core_label[prep.v[use], prep.u[use]] = i
+        grown = core_label.copy()
+        grown[box] = _grow_rim(core_label[box], (valid & region_any)[box], full_normals[box], scan.points_mm[box],
+                               eye, pitch, SURFACE_GROWTH_PX)
+        foreign = region_any & (grown < 0)
+        foreign_pixels = int(foreign.sum())
+        mat_label[foreign] = -1
     if cs.rim_px > 0:
-        # every vertex has a normal (face normals where the grid's fit has none, e.g. at silhouettes)
-        full_normals = np.zeros((h, w, 3))
-        full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
         # grown within the regions' bounding box widened by the rim (a pixel per step): the same result
-        vr, ur = np.nonzero(region_any)
-        m = int(cs.rim_px) + 1
-        box = (slice(max(int(vr.min()) - m, 0), int(vr.max()) + m + 1),
-               slice(max(int(ur.min()) - m, 0), int(ur.max()) + m + 1))
         mat_label[box] = _grow_rim(mat_label[box], valid[box], full_normals[box], scan.points_mm[box], eye, pitch,
                                    int(cs.rim_px))
         rim_pixels = int(((mat_label >= 0) & ~region_any).sum())
@@ -719,6 +746,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     mesh = replace(mesh, faces=faces)
     face_mat = fl[~bridge, 0]
 
+    phases["geometry and surroundings"] = time.perf_counter() - t_start - sum(phases.values())
     # -- receivers: a coarse lattice over each region's usable pixels (refined below where the
     # interreflection is steep), plus samples of the surroundings
     steps, fine_steps, rec_c, rec_f, zones = [], [], [], [], []
@@ -889,6 +917,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             extra.append(np.atleast_1d(tot))
         return np.sqrt(sg ** 2 + np.concatenate(extra) ** 2)
 
+    phases["trace and refinement"] = time.perf_counter() - t_start - sum(phases.values())
     changes: list = []
     scores: list = []
     sig_scores: list = []
@@ -931,7 +960,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             new_dets.append(det)
         sur.update(sur_gather(G))
         change = max([_relative_change(_params(f, st), o) for f, st, o in zip(new_fits, sts, old)]
-                     + [_relative_change(sur.params(), old_s)])
+                     + [_relative_change(sur.params(), old_s, SURROUNDINGS_RD_SCALE)])
         score = max([_step_score(_params(f, st), o, sg, cs.tolerance, cs.sigma_fraction)
                      for f, st, o, sg in zip(new_fits, sts, old, old_sig)]
                     + [_step_score(sur.params(), old_s, np.full_like(old_s, SURROUNDINGS_RD_SCALE), cs.tolerance,
@@ -985,6 +1014,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         report(progress, frac0 + 0.6 / cs.max_iterations, f"iteration {it}: change {change:.2g}")
 
     # -- the compensated fit's own uncertainty: render noise and the surroundings model
+    phases["iterations"] = time.perf_counter() - t_start - sum(phases.values())
     report(progress, 0.92, "uncertainty of the compensated fit")
     if budget_state["terms"] is None:
         budget_state["terms"] = compute_budgets(fits)
@@ -998,6 +1028,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         budgets.append(b)
         budget_info.append(info)
 
+    phases["budget"] = time.perf_counter() - t_start - sum(phases.values())
     imap = np.full((h, w, 3), np.nan, dtype=np.float32)
     regs = []
     for i, prep in enumerate(preps):
@@ -1011,12 +1042,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     surroundings = sur.to_dict()
     surroundings["rim_px"] = int(cs.rim_px)
     surroundings["rim_pixels"] = rim_pixels
+    surroundings["foreign_region_pixels"] = foreign_pixels
     report(progress, 1.0, "compensated" if converged else f"stopped after {it} iterations: {stop_reason}")
     out = CompensationResult(regs, True, cs, it, converged, changes, history, surroundings, imap, epsilon,
                              time.perf_counter() - t_start, trace_state["render_s"], trace_state["rays"],
                              scan.meta.scan_id, np.asarray(light.position_mm, float))
     out._steps = steps
     out.fine_receivers = [int(r.size) for r in rec_f]
+    out.phase_seconds = phases
     out.cycle = cycle
     out.stop_reason = stop_reason
     out.sigma_changes = sig_scores
