@@ -333,3 +333,23 @@ def test_cli_flags_a_compensation_that_makes_the_fit_worse(pair_cli_dir, capsys)
     flags = doc["materials"][0]["interreflection"]["flags"]
     assert flags and any("cosine-fit RMS / Rd rose on compensation" in f for f in flags)
     assert doc["compensation"]["flags"]["white"] == flags
+
+
+def test_masks_over_the_table_do_not_light_the_table_as_the_regions(pair):
+    """Both regions brushed a few pixels into the table at the cylinders' feet: the table pixels of the
+    masks do not take the cylinders' materials in the interreflection model (they are surroundings), and
+    n stays where the eroded masks put it (at 640x480 a 3-pixel overshoot gave white n 114, red n 65)."""
+    names = pair.result.object_names
+    table = pair.labels == names.index("table") + 1
+    # the brushed masks (eroded off the silhouettes) run 3 px down into the table at the feet
+    white, red = pair.mask("white_cylinder"), pair.mask("red_cylinder")
+    white = white | (ndimage.binary_dilation(white, iterations=5) & table)
+    red = (red | (ndimage.binary_dilation(red, iterations=5) & table)) & ~white
+    assert ((white | red) & table).sum() > 100
+    res = fit_regions(pair.scan, [white, red], pair.light, FitSettings(), names=["white_cylinder", "red_cylinder"],
+                      compensation=CompensationSettings(bounces=2, samples=32))
+    assert res.surroundings["foreign_region_pixels"] >= 0.8 * ((white | red) & table).sum()
+    w, r = res.regions
+    assert abs(w.fit.n / 103 - 1) < 0.07 and abs(r.fit.n / 60 - 1) < 0.05, (w.fit.n, r.fit.n)
+    for x in (w, r):
+        assert np.all(np.abs(pair.rel(x.fit.Rd, x.name, "Rd")) < 0.01), (x.name, x.fit.Rd)
