@@ -1127,6 +1127,8 @@ def _grow_rim(label: np.ndarray, valid: np.ndarray, normals: np.ndarray, points:
                   & (dist <= jump_ratio * pitch * rng) & (rise <= sin_concave))
             grown[ok] = src[ok]
             grown_seed[ok] = ns[ok]
+        if np.array_equal(grown, lab):
+            break                                   # nothing more to reach
         lab, seed = grown, grown_seed
     return lab
 
