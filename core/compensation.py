@@ -483,11 +483,13 @@ def _range_noise_mm(points: np.ndarray, valid: np.ndarray) -> float:
 
 
 def _fit(prep: PreparedRegion, st: FitSettings, intensity: Optional[np.ndarray], cancel,
-         frozen: Optional[np.ndarray] = None):
+         frozen: Optional[np.ndarray] = None, lobe_start: Optional[tuple] = None):
     """fit_prepared on (compensated) intensities; falls back to no detection if it flags everything.
 
     ``frozen`` (N,) bool: the detection does not run; these pixels stay excluded as
-    interreflection (class 3, counted as such), all others are used.
+    interreflection (class 3, counted as such), all others are used.  ``lobe_start`` (Rs, n):
+    the previous iteration's lobe, whose tail the fit's first round subtracts (a compensated
+    refit changes little, so it settles in two rounds instead of up to six).
     """
     p = prep if intensity is None else replace(prep, intensity=intensity)
     if frozen is not None:
@@ -496,7 +498,7 @@ def _fit(prep: PreparedRegion, st: FitSettings, intensity: Optional[np.ndarray],
         # records the settings as given (detection off).
         off = replace(st, interreflection_detection=False)
         fit = fit_prepared(replace(p, reliable=p.reliable & ~frozen), replace(off, tolerance_sigma=float("inf")),
-                           cancel=cancel)
+                           cancel=cancel, lobe_start=lobe_start if st.highlight else None)
         fit.settings = off
         back = frozen & (fit.pixels.cls == UNUSABLE) & p.reliable
         fit.pixels.cls[back] = INTERREFLECTION
@@ -952,7 +954,8 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                 frozen[i] = _unexplained(prep, fits[i], prep.intensity - ind_pix[i], initial[i], sts[i])
             freeze = frozen[i] if it > cs.detection_iterations else None
             try:
-                fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, freeze)
+                fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, freeze,
+                                lobe_start=(fits[i].Rs, fits[i].n))
             except FitError as exc:
                 raise FitError(f"region {names[i]!r}, compensation iteration {it}: {exc}") from None
             fit.light_position_mm = np.asarray(light.position_mm, float)
