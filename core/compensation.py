@@ -258,6 +258,10 @@ class CompensationSettings:
         ``refine_relative`` of the observed intensity (towards a contact), receivers are added at
         ``receiver step / refine_factor`` (1: no refinement, the behaviour before).
     refine_relative : float
+    full_budget : bool, also measure the sources a plain fit's budget has (core/fit_budget.py: the
+        normals' bootstrap, the light position and L(r) propagated) on the compensated fit, about 20
+        refits per region (``reflectlab fit --compensate --full-budget``); off, the budget holds the
+        statistical, render-noise, surroundings and unmodelled-light terms, and says so.
     surface_check : bool, a region's material is given, for the light it reflects, only to the pixels
         of its mask on the surface its usable pixels lie on (grown from them across the same surface,
         as the rim); mask pixels on another surface (a table the brush touched) are surroundings.
@@ -288,6 +292,7 @@ class CompensationSettings:
     explained_return: bool = True
     refine_factor: int = 2
     surface_check: bool = True
+    full_budget: bool = False
     refine_relative: float = 0.005
 
     def source(self) -> str:
@@ -1028,6 +1033,23 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if sts[i].highlight:
             b.add("Rs", "statistical", fits[i].Rs_sigma, "A", "joint highlight fit of the compensated highlight")
             b.add("n", "statistical", fits[i].n_sigma, "A", "joint highlight fit of the compensated highlight")
+        if cs.full_budget:
+            # the sources a plain fit measures (core/fit_budget.py) on the compensated intensities: the
+            # normals' bootstrap, the light position and L(r) propagated (about 20 refits per region);
+            # the detection's terms do not apply (the compensated fit does not detect)
+            from .fit_budget import reflectance_budget
+
+            check(cancel)
+            comp_prep = replace(preps[i], intensity=preps[i].intensity - ind_pix[i])
+            fb = reflectance_budget(fits[i], scan, label == i, comp_prep, light, sts[i], fit_prepared, cancel=cancel)
+            for k in ("Rd", "Rs", "n"):
+                if k not in fb:
+                    continue
+                for name, src in fb.sources(k).items():
+                    if name in ("normals", "light_position", "attenuation"):
+                        b.add(k, name, src.sigma, src.kind, src.method)
+            info["full_budget_corrections"] = {k: {n: np.asarray(v).tolist() for n, v in c.items()}
+                                               for k, c in getattr(fb, "corrections", {}).items()}
         budgets.append(b)
         budget_info.append(info)
 

@@ -353,3 +353,15 @@ def test_masks_over_the_table_do_not_light_the_table_as_the_regions(pair):
     assert abs(w.fit.n / 103 - 1) < 0.07 and abs(r.fit.n / 60 - 1) < 0.05, (w.fit.n, r.fit.n)
     for x in (w, r):
         assert np.all(np.abs(pair.rel(x.fit.Rd, x.name, "Rd")) < 0.01), (x.name, x.fit.Rd)
+
+
+def test_cli_full_budget_adds_the_plain_fits_sources(cli_dir, capsys):
+    r = cli_dir
+    out = r / "full" / "materials.json"
+    argv = ["fit", str(r / "scan"), "--region", str(r / "left.png"), "--region", str(r / "right.png"),
+            "--matte", str(r / "left.png"), "--matte", str(r / "right.png"), "--light", str(r / "light.json"),
+            "--compensate", "--bounces", "1", "--samples", "16", "--full-budget", "-o", str(out)]
+    assert main(argv) == 0
+    srcs = json.loads(out.read_text())["materials"][0]["uncertainty_budget"]["parameters"]["Rd"]["sources"]
+    assert {"statistical", "render_noise", "normals"} <= set(srcs), set(srcs)      # the corner has no surroundings
+    assert "normals" in capsys.readouterr().out

@@ -65,6 +65,10 @@ def register(sub) -> None:
                    help="with --compensate, also run the interreflection detection on the compensated scan in the "
                    "first K iterations (default 0: before compensation only); for regions lit by surfaces the "
                    "digitizer did not see, e.g. in the crevice between touching objects")
+    p.add_argument("--full-budget", action="store_true",
+                   help="with --compensate, also measure the normals' bootstrap and the light position and L(r) "
+                   "propagation on the compensated fits (about 20 refits per region; by default their budget holds "
+                   "the statistical, render-noise, surroundings and unmodelled-light terms)")
     p.add_argument("--surroundings", default="fitted", metavar="fitted|none|MATERIAL.json",
                    help="material of the surfaces outside the regions that light them: fitted from their pixels "
                    "(default), none (they reflect nothing), or a material file stating it")
@@ -145,7 +149,8 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
     sts = [replace(settings, highlight=r not in args.matte) for r in args.region]
     cs = CompensationSettings(bounces=args.bounces, samples=args.samples, tolerance=args.tolerance,
                               max_iterations=args.max_iterations, surroundings=surroundings,
-                              detection_iterations=max(args.detection_iterations, 0))
+                              detection_iterations=max(args.detection_iterations, 0),
+                              full_budget=bool(getattr(args, "full_budget", False)))
     with TerminalProgress("fit") as bar:
         res = fit_regions(scan, masks, light, sts, compensate=args.compensate, compensation=cs, names=names,
                           region_masks=[Path(r).name for r in args.region], progress=bar)
