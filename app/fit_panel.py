@@ -97,9 +97,9 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
         srcs = ", ".join(sorted({k for p in (budget.get("parameters") or {}).values() for k in (p.get("sources") or {})}))
         comp = (f"<br><b>compensated</b>: {loop.get('bounces')} bounces; {status}; "
                 f"surroundings {sur.get('source', '?')} ({sur.get('pixels', 0)} px)"
+                + (f"; {loop.get('seconds', 0):.1f} s" if loop.get("seconds") is not None else "")
                 + (f"<br>± is the combined 1σ of: {srcs}" if srcs else "")
                 + "".join(f"<br><span style='color:#c03030'>⚠ {html.escape(fl)}</span>" for fl in flags)
-                + (f"; {loop.get('seconds', 0):.1f} s" if loop.get("seconds") is not None else "")
                 + (f"<br>modelled interreflection / observed: {_pct(mr)}; remaining excess: {_pct(rem)}"
                    if mr is not None else "")
                 + f"<br><i>limits: {loop.get('limits') or LIMITS}</i>")

@@ -1058,6 +1058,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     regs = []
     for i, prep in enumerate(preps):
         imap[prep.v, prep.u] = ind_pix[i]
+        if hasattr(fits[i], "apply_budget"):
+            # the fit carries its budget as every fit does: its sigmas become the combined 1-sigma
+            fits[i].apply_budget(budgets[i])
         rr = RegionResult(names[i], fits[i], initial[i], ind_pix[i], *_residuals(prep, fits[i], ind_pix[i]),
                           prep, masks_files[i])
         rr.budget = budgets[i]

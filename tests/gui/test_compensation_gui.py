@@ -149,7 +149,9 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
         print(f"{obj}: Rd error detection only {100 * e_plain.max():.2f}% -> compensated {100 * e_comp.max():.2f}%")
         assert np.all(e_comp < 0.01) and np.all(e_comp < e_plain), (obj, comp[rid].Rd)
         entry = w.session.compensation_of(rid)
-        np.testing.assert_allclose(entry["initial"]["Rd"], plain[rid].Rd, rtol=1e-9)
+        # the loop's iteration 0 is the detection-only fit; the panel's plain fit also carries its budget's
+        # corrections (the normals' errors-in-variables bias, core/fit_budget.py), a few 1e-5 here
+        np.testing.assert_allclose(entry["initial"]["Rd"], plain[rid].Rd, rtol=1e-3)
     assert rec.summary["surroundings"]["source"].startswith("none")      # nothing else in the room
     # the results text: detection only -> compensated, the loop's figures and the limits
     w._select_region(ids[0])
