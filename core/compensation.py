@@ -212,7 +212,8 @@ RETURN_SETTLE = 2
 #: Window radius (px) and least relative deviation of the return test (as the detection's spatial test).
 RETURN_WINDOW_PX = 8
 RETURN_MIN_RELATIVE = 0.005
-#: The return test needs this share of the region's diffuse pixels left unflagged by the detection.
+#: The return test needs 30 % of the region's diffuse pixels left unflagged by the detection (with fewer, Rd
+#: from what is left is too uncertain to judge the rest by: at 200x150 the white cylinder's n broke).
 RETURN_MIN_CLEAN = 0.3
 #: ... and those pixels' modelled interreflection below this share of their signal (in every channel).
 RETURN_MAX_CLEAN_SHARE = 0.03
@@ -937,6 +938,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     # no detection on compensated data by default: every pixel flagged before comes back
     frozen = [np.zeros(p.size, dtype=bool) for p in preps] if cs.detection_iterations <= 0 else [None] * n_reg
     ind_pix = [np.zeros((p.size, 3)) for p in preps]
+    returned_all: set = set()
     converged = False
     stop_reason = "iteration limit"
     it = 0
@@ -953,14 +955,25 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         new_fits, new_dets = [], []
         for i, prep in enumerate(preps):
             ind_pix[i] = region_field(i, G, fits[i])
-            if cs.detection_iterations <= 0 and cs.explained_return and it <= RETURN_SETTLE:
+            if cs.detection_iterations <= 0 and cs.explained_return and it <= RETURN_SETTLE \
+                    and names[i] not in returned_all:
                 # a pixel the detection flagged comes back only once the model explains its excess;
                 # decided on the first iterations, then held (the loop is then a smooth map)
                 frozen[i] = _unexplained(prep, fits[i], prep.intensity - ind_pix[i], initial[i], sts[i])
             freeze = frozen[i] if it > cs.detection_iterations else None
             try:
-                fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, freeze,
-                                lobe_start=(fits[i].Rs, fits[i].n))
+                try:
+                    fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, freeze,
+                                    lobe_start=(fits[i].Rs, fits[i].n))
+                except FitError:
+                    if freeze is None or not freeze.any():
+                        raise
+                    # what the return test left is too little to fit on (a small region whose detection
+                    # flagged most of it): every flagged pixel comes back instead
+                    frozen[i] = np.zeros(prep.size, dtype=bool)
+                    returned_all.add(names[i])
+                    fit, det = _fit(prep, sts[i], prep.intensity - ind_pix[i], cancel, frozen[i],
+                                    lobe_start=(fits[i].Rs, fits[i].n))
             except FitError as exc:
                 raise FitError(f"region {names[i]!r}, compensation iteration {it}: {exc}") from None
             fit.light_position_mm = np.asarray(light.position_mm, float)
