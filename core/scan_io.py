@@ -29,6 +29,7 @@ from .errors import FormatError
 from .imageio import read_image, read_mask, write_mask, write_png, parse_encoding
 from .jsonio import atomic_write_bytes, atomic_write_json, float_vector, read_document, require
 from .scan import Scan, ScanMeta, validate_scan_arrays
+from . import validate as _v
 
 PathLike = Union[str, os.PathLike]
 
@@ -64,6 +65,119 @@ def load_npy(path: PathLike, what: str) -> np.ndarray:
         raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
 
 
+#: Range of a scan's relative exposure (gain x time); the virtual digitizer's is 1/16 .. 16.
+EXPOSURE_RANGE = (1e-6, 1e6)
+#: Longest device, serial number, scan id or time text accepted.
+MAX_META_TEXT = 256
+
+
+def validate_scan_metadata(fields: Mapping, max_code: int, source: str) -> ScanMeta:
+    """A :class:`ScanMeta` from raw metadata values, each checked; the rules every scan source applies.
+
+    The scan loader, the importers and the digitizer driver (a device's reply)
+    call this, so a scan is refused where it enters rather than saved and then
+    refused by every later command.
+
+    Parameters
+    ----------
+    fields : mapping
+        Keys of :class:`ScanMeta`: ``device``, ``serial_number``, ``acquired_utc``,
+        ``encoding``, ``saturation_level``, ``exposure``, ``scan_id``, ``extra``;
+        a missing key takes the default (saturation level: ``max_code``).
+    max_code : int
+        255 for an 8-bit image, 65535 for 16 bit.
+    source : str
+        What the values came from, for the messages ("scan manifest X/scan.json").
+
+    Raises
+    ------
+    FormatError
+        Naming the source and the field: exposure not a finite number in
+        ``EXPOSURE_RANGE``, saturation level not a whole code in 1..max_code, an
+        unknown encoding, text fields not text (or too long, or not valid
+        Unicode), ``extra`` not a JSON object of bounded depth.
+    """
+    if max_code not in (255, 65535):
+        raise FormatError(f"{source}: the image must be 8 or 16 bit")
+    if not isinstance(fields, Mapping):
+        raise FormatError(f"{source}: the scan metadata must be an object, found {type(fields).__name__}")
+    base = ScanMeta()
+    texts = {}
+    for key in ("device", "serial_number", "acquired_utc", "scan_id"):
+        value = fields.get(key, getattr(base, key) if key != "scan_id" else "")
+        texts[key] = _v.text("" if value is None else value, key, source, max_len=MAX_META_TEXT)
+    encoding = fields.get("encoding", "linear")
+    if not isinstance(encoding, str):
+        raise FormatError(f"{source}: encoding must be text (linear, srgb or gamma:G), found {encoding!r}")
+    try:
+        encoding = parse_encoding(encoding)
+    except FormatError as exc:
+        raise FormatError(f"{source}: {exc}") from None
+    saturation = _v.number(fields.get("saturation_level", max_code), "saturation_level", source,
+                           lo=1, hi=max_code, integer=True)
+    exposure = _v.number(fields.get("exposure", 1.0), "exposure", source,
+                         lo=EXPOSURE_RANGE[0], hi=EXPOSURE_RANGE[1])
+    extra = fields.get("extra")
+    extra = {} if extra is None else extra
+    if not isinstance(extra, dict):
+        raise FormatError(f"{source}: extra must be an object, found {type(extra).__name__}")
+    _v.json_tree(extra, "extra", source)
+    return ScanMeta(device=texts["device"], serial_number=texts["serial_number"],
+                    acquired_utc=texts["acquired_utc"], encoding=encoding, saturation_level=int(saturation),
+                    exposure=float(exposure), scan_id=texts["scan_id"] or base.scan_id, extra=extra)
+
+
+def validate_scan_meta(meta: ScanMeta, max_code: int, source: str) -> ScanMeta:
+    """:func:`validate_scan_metadata` of a :class:`ScanMeta` (e.g. before it is written)."""
+    return validate_scan_metadata({k: getattr(meta, k) for k in ("device", "serial_number", "acquired_utc",
+                                                                  "encoding", "saturation_level", "exposure",
+                                                                  "scan_id", "extra")}, max_code, source)
+
+
+def points_behind_viewpoint(points_mm: np.ndarray, viewpoint_mm: np.ndarray) -> int:
+    """How many measured points lie behind the viewpoint (a sensor at E cannot see them).
+
+    "In front" is the half-space around the mean viewing direction (E to the
+    points); a digitizer's field of view is well under 180 degrees, so every
+    point it measured lies in front.  A viewpoint given in another frame, or
+    a sign flipped, puts many points behind it.
+    """
+    pts = np.asarray(points_mm, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not len(pts):
+        return 0
+    rays = pts - np.asarray(viewpoint_mm, np.float64)
+    norms = np.linalg.norm(rays, axis=1)
+    ok = norms > 0
+    if not ok.any():
+        return int(len(pts))
+    axis = (rays[ok] / norms[ok, None]).mean(axis=0)
+    length = float(np.linalg.norm(axis))
+    if length < 1e-9:
+        return int(len(pts))
+    return int(np.count_nonzero(rays @ (axis / length) <= 0.0))
+
+
+def validate_scan(scan: Scan, source: str) -> Scan:
+    """Check a whole scan (arrays, metadata, viewpoint in front of the points); return it.
+
+    Raises
+    ------
+    FormatError
+        Naming the problem and the source.
+    """
+    validate_scan_arrays(scan.points_mm, scan.image, scan.viewpoint_mm, scan.mask, source=source)
+    if scan.points_mm.dtype != np.float32:
+        raise FormatError(f"{source}: the point grid must be float32 (mm), found {scan.points_mm.dtype}")
+    validate_scan_meta(scan.meta, scan.max_code, source)
+    behind = points_behind_viewpoint(scan.points_mm, scan.viewpoint_mm)
+    if behind:
+        raise FormatError(f"{source}: {behind} measured points lie behind the viewpoint "
+                          f"{np.round(scan.viewpoint_mm, 3).tolist()} mm, which a sensor there cannot see: "
+                          "give the digitizer's position in the points' own frame (mm)")
+    return scan
+
+
 def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, bytes]] = None) -> Path:
     """Write ``scan`` to ``folder`` atomically; return the folder.
 
@@ -77,6 +191,7 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
         the virtual lab's ground truth).
     """
     folder = Path(folder)
+    validate_scan(scan, f"scan to be saved in {folder}")
     if folder.exists() and not folder.is_dir():
         raise FormatError(f"{folder} exists and is not a folder; choose another output path")
     if folder.is_dir() and any(folder.iterdir()) and not (folder / MANIFEST).is_file():
@@ -177,8 +292,11 @@ def load_scan(folder: PathLike) -> Scan:
         raise FormatError(f"colour image of {folder} is grey; a scan needs an RGB image")
     bits = image_spec.get("bits")
     actual_bits = 8 if image.dtype == np.uint8 else 16
-    if bits is not None and bits != actual_bits:
-        raise FormatError(f"{path} says the image is {bits} bit but image.png is {actual_bits} bit")
+    if bits is not None:
+        if isinstance(bits, bool) or not isinstance(bits, int) or bits not in (8, 16):
+            raise FormatError(f"{path}: image.bits must be the number 8 or 16, found {bits!r}")
+        if bits != actual_bits:
+            raise FormatError(f"{path} says the image is {bits} bit but image.png is {actual_bits} bit")
     mask = None
     mask_spec = doc.get("mask")
     if mask_spec:
@@ -186,27 +304,24 @@ def load_scan(folder: PathLike) -> Scan:
             raise FormatError(f"{path}: 'mask' must be null or an object naming its file")
         mask = read_mask(folder / _file_name(mask_spec, "mask", path), points.shape[:2], "scan mask")
     validate_scan_arrays(points, image, viewpoint, mask, source=str(folder))
-    if doc.get("width_px", points.shape[1]) != points.shape[1] or doc.get("height_px", points.shape[0]) != points.shape[0]:
-        raise FormatError(f"{path}: width_px/height_px disagree with the point grid {points.shape[1]}x{points.shape[0]}")
+    for key, n in (("width_px", points.shape[1]), ("height_px", points.shape[0])):
+        if key in doc and (isinstance(doc[key], bool) or doc[key] != n):
+            raise FormatError(f"{path}: width_px/height_px disagree with the point grid "
+                              f"{points.shape[1]}x{points.shape[0]}")
     max_code = 255 if image.dtype == np.uint8 else 65535
-    saturation = image_spec.get("saturation_level", max_code)
-    if not isinstance(saturation, (int, float)) or not (0 < saturation <= max_code):
-        raise FormatError(f"{path}: saturation_level must be a code in 1..{max_code}, found {saturation!r}")
-    exposure = image_spec.get("exposure", 1.0)
-    if not isinstance(exposure, (int, float)) or not (exposure > 0):
-        raise FormatError(f"{path}: exposure must be a positive number, found {exposure!r}")
-    device = doc.get("device") or {}
-    meta = ScanMeta(
-        device=str(device.get("model", "unknown")) if isinstance(device, dict) else "unknown",
-        serial_number=str(device.get("serial_number", "")) if isinstance(device, dict) else "",
-        acquired_utc=str(doc.get("acquired_utc", "")),
-        encoding=parse_encoding(image_spec.get("encoding", "linear")),
-        saturation_level=int(saturation),
-        exposure=float(exposure),
-        scan_id=str(doc.get("scan_id", "")) or folder.name,
-        extra=doc.get("extra") if isinstance(doc.get("extra"), dict) else {},
-    )
-    return Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    device = doc.get("device")
+    if device is not None and not isinstance(device, dict):
+        raise FormatError(f"{path}: 'device' must be an object with model and serial_number")
+    device = device or {}
+    fields = {"device": device.get("model", "unknown"), "serial_number": device.get("serial_number", ""),
+              "acquired_utc": doc.get("acquired_utc", ""), "scan_id": doc.get("scan_id", "") or folder.name,
+              "extra": doc.get("extra")}
+    for key in ("encoding", "saturation_level", "exposure"):
+        if key in image_spec:
+            fields[key] = image_spec[key]
+    meta = validate_scan_metadata(fields, max_code, str(path))
+    scan = Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    return validate_scan(scan, str(folder))
 
 
 def _file_name(spec: dict, what: str, path: Path) -> str:
@@ -239,8 +354,9 @@ def import_scan(xyz_path: PathLike, image_path: PathLike, viewpoint_mm, mask_pat
         Relative exposure of the image.
     """
     points = load_npy(xyz_path, "point grid")
-    if points.dtype.kind != "f":
-        raise FormatError(f"point grid {xyz_path} has dtype {points.dtype}; expected float32 (mm)")
+    if points.dtype not in (np.float32, np.float64):
+        raise FormatError(f"point grid {xyz_path} has dtype {points.dtype}; expected float32 (mm) "
+                          "(float64 is accepted; float16 is too coarse for mm coordinates)")
     if points.ndim != 3 or points.shape[-1] != 3:
         raise FormatError(f"point grid {xyz_path} has shape {points.shape}; expected H x W x 3")
     image = read_image(image_path, "colour image")
@@ -248,14 +364,16 @@ def import_scan(xyz_path: PathLike, image_path: PathLike, viewpoint_mm, mask_pat
         raise FormatError(f"colour image {image_path} is grey; the scan needs an RGB image")
     mask = read_mask(mask_path, points.shape[:2], "mask") if mask_path is not None else None
     max_code = 255 if image.dtype == np.uint8 else 65535
-    if saturation_level is None:
-        saturation_level = max_code
-    if not (0 < saturation_level <= max_code):
-        raise FormatError(f"saturation level {saturation_level} is outside 1..{max_code} for a "
-                          f"{8 if max_code == 255 else 16}-bit image")
-    if not (exposure > 0):
-        raise FormatError(f"exposure must be positive, found {exposure}")
-    meta = ScanMeta(device=device, encoding=parse_encoding(encoding), saturation_level=int(saturation_level),
-                    exposure=float(exposure))
-    return Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=np.asarray(viewpoint_mm, float),
-                meta=meta, mask=mask)
+    fields = {"device": device, "encoding": encoding, "exposure": exposure}
+    if saturation_level is not None:
+        fields["saturation_level"] = saturation_level
+    try:
+        meta = validate_scan_metadata(fields, max_code, "the imported scan")
+    except FormatError as exc:
+        if saturation_level is not None and "saturation_level" in str(exc):
+            raise FormatError(f"saturation level {saturation_level} is outside 1..{max_code} for a "
+                              f"{8 if max_code == 255 else 16}-bit image") from None
+        raise
+    viewpoint = np.asarray(viewpoint_mm, float).reshape(-1)
+    scan = Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    return validate_scan(scan, f"point grid {xyz_path}")

@@ -67,8 +67,12 @@ class PointGrid:
             img = np.full(self.points_mm.shape[:2] + (3,), 128, np.uint8)
             extra["image"] = "none in the file: mid-grey placeholder, the scan serves geometry only"
         img = np.asarray(img)
+        from ..scan_io import validate_scan, validate_scan_metadata
+
         max_code = 255 if img.dtype == np.uint8 else 65535
-        meta = ScanMeta(device=device, encoding=encoding,
-                        saturation_level=max_code if saturation_level is None else int(saturation_level),
-                        exposure=float(exposure), extra=extra)
-        return Scan(self.points_mm, img, np.asarray(eye, dtype=np.float64), meta)
+        fields = {"device": device, "encoding": encoding, "exposure": exposure, "extra": extra}
+        if saturation_level is not None:
+            fields["saturation_level"] = saturation_level
+        meta = validate_scan_metadata(fields, max_code, self.source or "the imported scan")
+        eye = np.asarray(eye, dtype=np.float64).reshape(-1)
+        return validate_scan(Scan(self.points_mm, img, eye, meta), self.source or "the imported scan")
