@@ -113,6 +113,8 @@ from pathlib import Path
 from typing import List, Optional, Sequence, Union
 
 import cv2
+import hashlib
+
 import numpy as np
 from scipy import ndimage
 
@@ -121,6 +123,7 @@ from .grid_mesh import GridNormals, angular_pitch, face_ring_normals, mesh_from_
 from .imageio import write_png
 from .jsonio import atomic_write_bytes, atomic_write_json, read_document
 from .light_model import Light
+from .limits import check_samples
 from .material import Material, material_from_dict
 from .progress import check, report, sub_progress
 from .reflectance import FitSettings, ReflectanceFit, fit_prepared
@@ -439,7 +442,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     if compensate:
         if not (1 <= int(cs.bounces) <= 8):
             raise FitError(f"bounces must be between 1 and 8 for the compensation, got {cs.bounces}")
-        if int(cs.samples) < 1 or int(cs.max_iterations) < 1 or not cs.tolerance > 0:
+        check_samples(cs.samples, "the compensation's samples")
+        check_samples(cs.surroundings_samples, "surroundings_samples")
+        if int(cs.max_iterations) < 1 or not cs.tolerance > 0:
             raise FitError("samples and max_iterations must be at least 1 and the tolerance positive")
         if not isinstance(cs.surroundings, Material) and cs.surroundings not in SURROUNDINGS:
             raise FitError(f"surroundings must be 'fitted', 'none' or a material, got {cs.surroundings!r}")
@@ -906,8 +911,9 @@ def save_materials(result: CompensationResult, path: PathLike) -> dict:
     doc = result.to_dict()
     for r, m in zip(result.regions, doc["materials"]):
         png = side_file(path, f"{r.name}.classes.png")
-        write_png(png, r.fit.class_map)
         m["class_map"] = png.name
+        # materials.json, written last, records each map's hash (see reflectance.save_fit)
+        m["class_map_sha256"] = hashlib.sha256(write_png(png, r.fit.class_map)).hexdigest()
     if result.compensated and result.interreflection_map is not None:
         npy = side_file(path, "interreflection.npy")
         atomic_write_bytes(npy, npy_bytes(result.interreflection_map.astype(np.float32)))

@@ -29,3 +29,7 @@ class FitError(ReflectLabError):
 
 class Cancelled(ReflectLabError):
     """The operation was cancelled through its :class:`CancelToken`."""
+
+
+class LimitError(FormatError):
+    """Input (a file's declared size, a requested count) exceeds a documented limit or the memory available."""

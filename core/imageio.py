@@ -16,6 +16,8 @@ scale, which the white-plate calibration absorbs).
 from __future__ import annotations
 
 import os
+import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Union
 
@@ -23,13 +25,11 @@ import cv2
 import numpy as np
 
 from .errors import FormatError
+from . import limits as _limits
 from .jsonio import atomic_write_bytes
+from .limits import MAX_PIXELS
 
 PathLike = Union[str, os.PathLike]
-
-#: Largest image the readers accept (pixels); a header declaring more is
-#: refused before the pixels are decoded.
-MAX_PIXELS = 64_000_000
 
 
 def parse_encoding(text: str) -> str:
@@ -75,16 +75,238 @@ def encode_intensity(linear: np.ndarray, max_code: int, encoding: str) -> np.nda
     return np.clip(np.rint(x * max_code), 0, max_code).astype(dtype)
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    # Read the IHDR chunk so that a header declaring a huge image is refused
-    # before OpenCV allocates it.
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image file's header declares: kind (png, tiff, jpeg, exr), size, channels, bits per sample."""
+
+    kind: str
+    width: int
+    height: int
+    channels: int
+    bits: int
+
+    @property
+    def decoded_bytes(self) -> int:
+        """Bytes of the decoded pixel array."""
+        return self.width * self.height * self.channels * max(1, self.bits // 8)
+
+
+def _tiff_tags(fh, source: str) -> tuple[dict, int]:
+    # The first directory's scalar tags (first value of each, as stored in the entry).
+    head = fh.read(16)
+    if len(head) < 8 or head[:2] not in (b"II", b"MM"):
+        raise FormatError(f"{source} is not a TIFF file")
+    e = "<" if head[:2] == b"II" else ">"
+    (magic,) = struct.unpack_from(e + "H", head, 2)
+    if magic == 42:
+        (ifd,) = struct.unpack_from(e + "I", head, 4)
+        entry, count_fmt, hdr = 12, "H", "HHI"
+    elif magic == 43 and len(head) >= 16:
+        (ifd,) = struct.unpack_from(e + "Q", head, 8)
+        entry, count_fmt, hdr = 20, "Q", "HHQ"
+    else:
+        raise FormatError(f"{source} is not a TIFF file (magic number {magic})")
+    fh.seek(ifd)
+    size = struct.calcsize(e + count_fmt)
+    raw = fh.read(size)
+    if len(raw) != size:
+        raise FormatError(f"{source}: the TIFF directory offset {ifd} lies past the end of the file")
+    (n,) = struct.unpack(e + count_fmt, raw)
+    if n > 4096:
+        raise FormatError(f"{source}: the TIFF directory claims {n} entries")
+    table = fh.read(n * entry)
+    if len(table) != n * entry:
+        raise FormatError(f"{source}: the TIFF directory is cut off")
+    tags = {}
+    scalar = {1: "B", 3: "H", 4: "I", 16: "Q"}
+    inline = 4 if magic == 42 else 8
+    for k in range(n):
+        tag, typ, count = struct.unpack_from(e + hdr, table, k * entry)
+        voff = k * entry + struct.calcsize(e + hdr)
+        if tag in (256, 257, 258, 277):
+            if typ not in scalar or (typ == 16 and magic != 43):
+                raise FormatError(f"{source}: the TIFF tag {tag} has an unexpected type {typ}")
+            fmt = e + scalar[typ]
+            if count * struct.calcsize(fmt) <= inline:
+                (tags[tag],) = struct.unpack_from(fmt, table, voff)
+            else:
+                # e.g. BitsPerSample of an RGB image: three values stored elsewhere; the first is read
+                (offset,) = struct.unpack_from(e + ("I" if magic == 42 else "Q"), table, voff)
+                here = fh.tell()
+                fh.seek(offset)
+                raw = fh.read(struct.calcsize(fmt))
+                fh.seek(here)
+                if len(raw) != struct.calcsize(fmt):
+                    raise FormatError(f"{source}: the TIFF tag {tag} points past the end of the file")
+                (tags[tag],) = struct.unpack(fmt, raw)
+    return tags, magic
+
+
+def tiff_size(fh, source: str) -> tuple[int, int]:
+    """(width, height) from a TIFF's first directory; :class:`FormatError` if unreadable."""
+    tags, _ = _tiff_tags(fh, source)
+    if 256 not in tags or 257 not in tags:
+        raise FormatError(f"{source}: the TIFF directory has no ImageWidth/ImageLength")
+    return tags[256], tags[257]
+
+
+def exr_size(fh, source: str) -> tuple[int, int]:
+    """(width, height) from an EXR header's dataWindow; :class:`FormatError` if unreadable."""
+    return _exr_header(fh, source)[:2]
+
+
+def _exr_header(fh, source: str) -> tuple[int, int, int]:
+    head = fh.read(8)
+    if len(head) < 8 or head[:4] != b"\x76\x2f\x31\x01":
+        raise FormatError(f"{source} is not an OpenEXR file")
+    window, channels = None, 4
+    for _ in range(1000):
+        name = _cstring(fh, source)
+        if name == b"":
+            break
+        _cstring(fh, source)
+        raw = fh.read(4)
+        if len(raw) != 4:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        (size,) = struct.unpack("<i", raw)
+        if size < 0 or size > 1 << 24:
+            raise FormatError(f"{source}: an EXR header attribute declares {size} bytes")
+        value = fh.read(size)
+        if len(value) != size:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        if name == b"dataWindow":
+            if size != 16:
+                raise FormatError(f"{source}: the EXR dataWindow is not a box2i")
+            x0, y0, x1, y1 = struct.unpack("<iiii", value)
+            window = (x1 - x0 + 1, y1 - y0 + 1)
+        elif name == b"channels":
+            channels = _exr_channel_count(value, source)
+    if window is None:
+        raise FormatError(f"{source}: the EXR header has no dataWindow")
+    return window[0], window[1], channels
+
+
+def _exr_channel_count(chlist: bytes, source: str) -> int:
+    # chlist: per channel a NUL-terminated name and 16 bytes (type, linearity, sampling); a final NUL.
+    pos, count = 0, 0
+    while pos < len(chlist) and chlist[pos] != 0:
+        end = chlist.find(b"\x00", pos)
+        if end < 0 or end + 17 > len(chlist):
+            raise FormatError(f"{source}: the EXR channel list is malformed")
+        pos, count = end + 17, count + 1
+    return max(count, 1)
+
+
+def _cstring(fh, source: str) -> bytes:
+    out = bytearray()
+    while True:
+        ch = fh.read(1)
+        if not ch:
+            raise FormatError(f"{source}: the EXR header is cut off")
+        if ch == b"\x00":
+            return bytes(out)
+        out += ch
+        if len(out) > 255:
+            raise FormatError(f"{source}: an EXR header name is longer than 255 bytes")
+
+
+def _jpeg_header(fh, source: str) -> tuple[int, int, int]:
+    fh.read(2)
+    for _ in range(10000):
+        marker = fh.read(2)
+        if len(marker) < 2 or marker[0] != 0xFF:
+            break
+        kind = marker[1]
+        if kind in (0xD8, 0x01) or 0xD0 <= kind <= 0xD7:
+            continue
+        raw = fh.read(2)
+        if len(raw) < 2:
+            break
+        (length,) = struct.unpack(">H", raw)
+        if 0xC0 <= kind <= 0xCF and kind not in (0xC4, 0xC8, 0xCC):
+            body = fh.read(6)
+            if len(body) < 6:
+                break
+            _, h, w, comps = struct.unpack(">BHHB", body)
+            return w, h, comps
+        fh.seek(length - 2, 1)
+    raise FormatError(f"{source}: the JPEG has no frame header (SOF)")
+
+
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+
+
+def read_image_header(path: PathLike, source: str) -> ImageHeader:
+    """The :class:`ImageHeader` of a PNG, TIFF, JPEG or EXR file, from its first bytes (not its name).
+
+    Raises
+    ------
+    FormatError
+        For any other content (whatever the file is called) or a malformed header.
+    """
     with open(path, "rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    width = int.from_bytes(head[16:20], "big")
-    height = int.from_bytes(head[20:24], "big")
-    return width, height
+        head = fh.read(32)
+        fh.seek(0)
+        if head[:8] == b"\x89PNG\r\n\x1a\n":
+            if len(head) < 26 or head[12:16] != b"IHDR":
+                raise FormatError(f"{source} is not a readable image: the PNG has no IHDR header")
+            w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+            bits, ctype = head[24], head[25]
+            if ctype not in _PNG_CHANNELS or bits not in (1, 2, 4, 8, 16):
+                raise FormatError(f"{source}: the PNG header declares colour type {ctype}, bit depth {bits}")
+            # OpenCV decodes palette and low-bit images to 8 bit, 3 channels
+            return ImageHeader("png", w, h, _PNG_CHANNELS[ctype], 16 if bits == 16 else 8)
+        if head[:2] in (b"II", b"MM"):
+            tags, _ = _tiff_tags(fh, source)
+            if 256 not in tags or 257 not in tags:
+                raise FormatError(f"{source}: the TIFF directory has no ImageWidth/ImageLength")
+            return ImageHeader("tiff", tags[256], tags[257], tags.get(277, 1), tags.get(258, 1))
+        if head[:3] == b"\xff\xd8\xff":
+            w, h, comps = _jpeg_header(fh, source)
+            return ImageHeader("jpeg", w, h, comps, 8)
+        if head[:4] == b"\x76\x2f\x31\x01":
+            w, h, channels = _exr_header(fh, source)
+            return ImageHeader("exr", w, h, channels, 32)
+    raise FormatError(f"{source} is not a PNG, TIFF, JPEG or EXR image (judged by its content, not its name)")
+
+
+def checked_image_header(path: PathLike, source: str, kinds=("png", "tiff", "jpeg"),
+                         max_pixels: int = MAX_PIXELS, working_bytes_per_pixel: float = 0.0) -> ImageHeader:
+    """The header of an image file, refused unless its kind is in ``kinds`` and it fits the budget.
+
+    The one check every image reader applies before decoding: the declared
+    pixel count against ``max_pixels`` (:data:`MAX_PIXELS`), channels (1-4)
+    and bits (at most 16 for integer images), and the decoded array plus
+    ``working_bytes_per_pixel`` against :func:`reflectlab.core.limits.memory_budget_bytes`.
+    """
+    head = read_image_header(path, source)
+    if head.kind not in kinds:
+        raise FormatError(f"{source} is a {head.kind.upper()} image; expected {' or '.join(k.upper() for k in kinds)}")
+    if not 1 <= head.channels <= (64 if head.kind == "exr" else 4):
+        raise FormatError(f"{source} declares {head.channels} channels per pixel; expected 1, 3 or 4")
+    if head.kind != "exr" and head.bits not in (1, 2, 4, 8, 16):
+        raise FormatError(f"{source} declares {head.bits} bits per sample; expected 8 or 16")
+    per_pixel = head.channels * max(1, head.bits // 8) + working_bytes_per_pixel
+    _limits.check_pixels(head.width, head.height, source, max_pixels, bytes_per_pixel=per_pixel)
+    return head
+
+
+def decode_image_file(path: Path, source: str, kinds=("png", "tiff", "jpeg"), max_pixels: int = MAX_PIXELS,
+                      working_bytes_per_pixel: float = 0.0) -> tuple[np.ndarray, ImageHeader]:
+    """Decode an integer image file after :func:`checked_image_header`; (OpenCV array, BGR order; header)."""
+    head = checked_image_header(path, source, kinds, max_pixels, working_bytes_per_pixel)
+    data = np.fromfile(str(path), dtype=np.uint8)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        img = None
+    if img is None:
+        raise FormatError(f"{source} is not a readable {head.kind.upper()} image")
+    if img.shape[0] != head.height or img.shape[1] != head.width:
+        # OpenCV read another page or frame than the header we checked: refuse rather than trust it
+        raise FormatError(f"{source}: the decoded image is {img.shape[1]}x{img.shape[0]} but its header "
+                          f"declares {head.width}x{head.height}")
+    return img, head
 
 
 def read_image(path: PathLike, what: str = "image") -> np.ndarray:
@@ -93,7 +315,8 @@ def read_image(path: PathLike, what: str = "image") -> np.ndarray:
     Parameters
     ----------
     path : path-like
-        PNG (or any format OpenCV reads, e.g. TIFF).
+        PNG, TIFF or JPEG (judged by content); the header is checked against
+        the pixel and memory budget before decoding (:func:`checked_image_header`).
     what : str
         Human name used in error messages.
 
@@ -105,18 +328,7 @@ def read_image(path: PathLike, what: str = "image") -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{what} {path} does not exist")
-    size = _png_size(path)
-    if size is not None and size[0] * size[1] > MAX_PIXELS:
-        raise FormatError(
-            f"{what} {path} declares {size[0]}x{size[1]} pixels, more than the limit of {MAX_PIXELS}"
-        )
-    data = np.fromfile(str(path), dtype=np.uint8)
-    try:
-        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    except cv2.error:
-        img = None
-    if img is None:
-        raise FormatError(f"{what} {path} is not a readable image (expected PNG, 8 or 16 bit)")
+    img, _ = decode_image_file(path, f"{what} {path}")
     if img.dtype not in (np.uint8, np.uint16):
         raise FormatError(f"{what} {path} has sample type {img.dtype}; expected 8 or 16 bit")
     if img.ndim == 3:
@@ -128,8 +340,8 @@ def read_image(path: PathLike, what: str = "image") -> np.ndarray:
     return img
 
 
-def write_png(path: PathLike, image: np.ndarray) -> None:
-    """Write an RGB or grey uint8/uint16 array as PNG, atomically."""
+def png_bytes(image: np.ndarray, what: str = "image") -> bytes:
+    """The PNG encoding of an RGB or grey uint8/uint16 array."""
     image = np.asarray(image)
     if image.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"PNG needs uint8 or uint16 samples, got {image.dtype}")
@@ -137,8 +349,15 @@ def write_png(path: PathLike, image: np.ndarray) -> None:
         image = np.ascontiguousarray(image[:, :, ::-1])
     ok, buf = cv2.imencode(".png", image)
     if not ok:
-        raise FormatError(f"could not encode {path} as PNG")
-    atomic_write_bytes(path, buf.tobytes())
+        raise FormatError(f"could not encode {what} as PNG")
+    return buf.tobytes()
+
+
+def write_png(path: PathLike, image: np.ndarray) -> bytes:
+    """Write an RGB or grey uint8/uint16 array as PNG, atomically; return the bytes written."""
+    data = png_bytes(image, str(path))
+    atomic_write_bytes(path, data)
+    return data
 
 
 def read_mask(path: PathLike, shape: tuple[int, int] | None = None, what: str = "mask") -> np.ndarray:

@@ -141,4 +141,45 @@ def load_light(path: PathLike) -> Light:
             raise FormatError(f"{path}: 'attenuation' must be an object with kq, kl, kc")
         att = Attenuation(*(float_vector(require(a, k, path, "light file attenuation"), 3, f"attenuation.{k}", path)
                             for k in ("kq", "kl", "kc")))
+        check_attenuation(att, a.get("range_mm"), path)
+    if np.any(np.abs(pos) > MAX_COORDINATE_MM):
+        raise FormatError(f"{path}: position_mm {pos.tolist()} lies more than {MAX_COORDINATE_MM:g} mm away; "
+                          "not a lab light's position in mm")
+    if cov is not None and (np.any(np.diag(cov) < 0) or not np.allclose(cov, cov.T, rtol=1e-6, atol=1e-12)):
+        raise FormatError(f"{path}: position_covariance_mm2 must be symmetric with non-negative variances")
     return Light(pos, cov, att, doc)
+
+
+#: Farthest coordinate (mm) a light or viewpoint file may state.
+MAX_COORDINATE_MM = 1e7
+#: Distances (mm) over which an attenuation without a "range_mm" must be a light's.
+DEFAULT_CHECK_RANGE_MM = (1.0, 10000.0)
+
+
+def check_attenuation(att: Attenuation, range_mm, path) -> None:
+    """Refuse an attenuation whose L(r) is not finite and positive over its range (``range_mm`` or 1..10000 mm).
+
+    Zero or negative kq, kl, kc are not refused one by one (a fit may give a
+    slightly negative kl): what must hold is 1/L(r) = kq r^2 + kl r + kc > 0
+    where the light is used, else every later intensity ratio is meaningless.
+    """
+    lo, hi = DEFAULT_CHECK_RANGE_MM
+    if range_mm is not None:
+        r = float_vector(range_mm, 2, "attenuation.range_mm", path)
+        if not (0 <= r[0] < r[1]):
+            raise FormatError(f"{path}: attenuation.range_mm must be [r_min, r_max] with 0 <= r_min < r_max, "
+                              f"found {r.tolist()}")
+        lo, hi = float(r[0]), float(r[1])
+    rs = np.linspace(lo, hi, 257)
+    # the parabola's lowest point, where it lies inside the range
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = np.where(att.kq > 0, -att.kl / (2 * att.kq), np.nan)
+    rs = np.concatenate([rs, vertex[np.isfinite(vertex) & (vertex > lo) & (vertex < hi)]])
+    inv = att.inverse(rs)
+    bad = ~(np.isfinite(inv) & (inv > 0))
+    if bad.any():
+        i, ch = np.argwhere(bad)[0]
+        raise FormatError(f"{path}: the attenuation gives 1/L(r) = kq r^2 + kl r + kc = {inv[i, ch]:.3g} at "
+                          f"r = {rs[i]:.1f} mm in the {('red', 'green', 'blue')[ch]} channel; it must be positive "
+                          f"over {lo:g}..{hi:g} mm (kq {att.kq.tolist()}, kl {att.kl.tolist()}, kc {att.kc.tolist()}):"
+                          " calibrate the light again")

@@ -14,6 +14,7 @@ import numpy as np
 
 from .errors import FormatError
 from .jsonio import atomic_write_json, float_vector, read_document, require
+from .validate import text, utf8_text
 
 MATERIAL_FORMAT = "reflectlab.material"
 MATERIAL_VERSION = 1
@@ -43,6 +44,9 @@ class Material:
         self.Rd = np.asarray(self.Rd, dtype=np.float64).reshape(3)
         self.Rs = np.asarray(self.Rs, dtype=np.float64).reshape(3)
         self.n = float(self.n)
+        # Every exporter writes the name as UTF-8 (MTL, USD, MaterialX, glTF): a lone
+        # surrogate (a JSON "\ud800", an undecodable command-line byte) is refused here.
+        self.name = utf8_text(str(self.name), "the material name", "material")
 
     def to_dict(self) -> dict:
         doc = dict(self.document)
@@ -64,7 +68,9 @@ def material_from_dict(doc: dict, source: str = "material") -> Material:
         raise FormatError(f"{source}: n must be a non-negative number, found {n!r}")
     if np.any(rd < 0) or np.any(rs < 0):
         raise FormatError(f"{source}: Rd and Rs must not be negative")
-    return Material(rd, rs, float(n), str(doc.get("name", "")), doc)
+    name = doc.get("name", "")
+    name = text(name, "name", source, max_len=256) if name is not None else ""
+    return Material(rd, rs, float(n), name, doc)
 
 
 def load_material(path: PathLike) -> Material:

@@ -602,10 +602,44 @@ def class_map_path(material_path: PathLike) -> Path:
 
 
 def save_fit(fit: ReflectanceFit, path: PathLike, name: str = "") -> Material:
-    """Write ``material.json`` and its class map PNG (uint8 codes) beside it."""
+    """Write ``material.json`` and its class map PNG (uint8 codes) beside it, as one unit.
+
+    Two files cannot be replaced by one rename: the class map is written
+    first and ``material.json`` (written last) records its SHA-256
+    (``class_map_sha256``), so a crash between the two leaves a pair that
+    :func:`read_class_map` refuses, never a material beside another fit's map.
+    """
+    import hashlib
+
     png = class_map_path(path)
-    write_png(png, fit.class_map)
+    data = write_png(png, fit.class_map)
     mat = fit.material(name)
     mat.document["class_map"] = png.name
+    mat.document["class_map_sha256"] = hashlib.sha256(data).hexdigest()
     mat.save(path)
     return mat
+
+
+def read_class_map(material_path: PathLike, document: dict, what: str = "class map") -> Optional[np.ndarray]:
+    """The class map a material (or materials) document names, checked against its recorded SHA-256.
+
+    Returns None when the document names none; raises :class:`FormatError` if
+    the named file is missing, or is not the one written with the document.
+    """
+    import hashlib
+
+    from .imageio import read_image
+
+    name = document.get("class_map")
+    if not name:
+        return None
+    if not isinstance(name, str) or Path(name).name != name:
+        raise FormatError(f"{material_path}: class_map must be a file name beside it, found {name!r}")
+    path = Path(material_path).with_name(name)
+    if not path.is_file():
+        raise FormatError(f"{material_path} names the {what} {name}, which does not exist beside it")
+    digest = document.get("class_map_sha256")
+    if digest is not None and hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+        raise FormatError(f"{path} is not the {what} written with {material_path} (another fit wrote it, or "
+                          "writing them was interrupted): fit again")
+    return read_image(path, what)

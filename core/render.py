@@ -87,6 +87,7 @@ from .light_model import Attenuation
 from .material import Material
 from .phong import unit
 from .progress import CancelToken, ProgressFn, check, report, sub_progress
+from .limits import check_samples
 from .raycast import CHUNK_RAYS, Hits, RayCaster
 
 MODES = ("physical", "paper")
@@ -461,11 +462,9 @@ def render_points(scene: RenderScene, points_mm: np.ndarray, normals: np.ndarray
     if secondary_shadows not in SECONDARY_SHADOWS:
         raise ReflectLabError(f"unknown secondary_shadows {secondary_shadows!r}: use vertex or exact")
     bounces = int(bounces)
-    samples = int(samples)
+    samples = check_samples(samples)
     if bounces < 0:
         raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
-    if samples < 1:
-        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
     if mode == "paper" and bounces > 1:
         raise ReflectLabError("the paper's eq. (7) is a single bounce: use --bounces 1 with --mode paper, "
                               "or --mode physical for more bounces")
@@ -751,8 +750,7 @@ def render_view(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, 
         if mode != "physical" or secondary_shadows != "vertex":
             raise ReflectLabError("receiver_step needs mode physical with secondary_shadows vertex")
         t0 = time.perf_counter()
-        if int(samples) < 1:
-            raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+        samples = check_samples(samples)
         fv = _FastView(scene, camera, bounces, receiver_step, seed, threads, cancel)
         report(progress, 0.05, "direct light")
         fv.add_pass(int(samples), 0)
@@ -1328,10 +1326,8 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     ------
     ProgressiveFrame, unpackable as ``total, direct, indirect, samples_so_far``.
     """
-    samples = int(samples)
-    if samples < 1:
-        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
-    max_samples = max(int(max_samples), samples)
+    samples = check_samples(samples)
+    max_samples = max(check_samples(max_samples, "max_samples"), samples)
     view = _FastView(scene, camera, bounces, step, seed, threads, cancel)
     if view.bounces == 0:
         report(progress, 1.0, "rendered")

@@ -19,15 +19,18 @@ from __future__ import annotations
 import io
 import os
 import shutil
-import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Mapping, Optional, Union
 
 import numpy as np
 
-from .errors import FormatError
+from .errors import FormatError, LimitError
+from .limits import MAX_PIXELS, check_memory
 from .imageio import read_image, read_mask, write_mask, write_png, parse_encoding
-from .jsonio import atomic_write_bytes, atomic_write_json, float_vector, read_document, require
+from .jsonio import (atomic_write_bytes, atomic_write_json, float_vector, make_temp_folder, read_document,  # noqa: F401
+                     recover_folder, replace_folder, require)
 from .scan import Scan, ScanMeta, validate_scan_arrays
 from . import validate as _v
 
@@ -45,24 +48,112 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+#: Most elements an array file may declare (a 64 Mpx plane of 4 values).
+MAX_ARRAY_ELEMENTS = 4 * MAX_PIXELS
+
+
+def read_npy_header(fh, source: str, available: int) -> tuple[tuple, np.dtype, bool]:
+    """(shape, dtype, fortran_order) of the ``.npy`` stream ``fh`` (positioned at its start), checked before any data is read.
+
+    Refused: no NumPy header, a malformed or oversized header, object (pickled)
+    arrays, more elements than :data:`MAX_ARRAY_ELEMENTS`, more bytes than the
+    ``available`` ones that follow the header, or more than the memory budget.
+    """
+    from numpy.lib import format as npformat
+
+    try:
+        version = npformat.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = npformat.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, fortran, dtype = npformat.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, EOFError, OSError, SyntaxError, TypeError) as exc:
+        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+            raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
+                              "which ReflectLab never loads; save it with numpy.save from a float array") from None
+        raise FormatError(f"{source} is not a readable .npy file ({str(exc)[:120]}); save it with numpy.save") from None
+    if dtype.hasobject:
+        raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
+                          "which ReflectLab never loads; save it with numpy.save from a float array")
+    if not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise FormatError(f"{source}: the .npy header declares the shape {shape}")
+    count = 1
+    for n in shape:
+        count *= n
+    if count > MAX_ARRAY_ELEMENTS:
+        raise LimitError(f"{source} declares an array of shape {shape} ({count} elements), more than the limit "
+                         f"of {MAX_ARRAY_ELEMENTS}: refused before reading")
+    nbytes = count * dtype.itemsize
+    left = available - fh.tell()
+    if nbytes > left:
+        raise FormatError(f"{source} declares an array of shape {shape} ({nbytes} bytes) but holds only "
+                          f"{max(left, 0)} bytes of data: the file is cut off or its header is wrong")
+    check_memory(2 * nbytes, f"the array of shape {shape}", source)
+    return tuple(shape), dtype, bool(fortran)
+
+
 def load_npy(path: PathLike, what: str) -> np.ndarray:
-    """Load a ``.npy`` file with ``allow_pickle=False`` and a clear error."""
+    """Load a ``.npy`` file with ``allow_pickle=False``, its header checked first (:func:`read_npy_header`)."""
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{what} {path} does not exist")
+    source = f"{what} {path}"
     with open(path, "rb") as fh:
-        magic = fh.read(6)
-    if magic != b"\x93NUMPY":
-        raise FormatError(f"{what} {path} is not a readable .npy file (no NumPy header); save it with numpy.save")
+        if fh.read(6) != b"\x93NUMPY":
+            raise FormatError(f"{source} is not a readable .npy file (no NumPy header); save it with numpy.save")
+        fh.seek(0)
+        read_npy_header(fh, source, os.fstat(fh.fileno()).st_size)
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
         if "pickle" in str(exc).lower():
-            raise FormatError(f"{what} {path} is not a plain numeric .npy array: it holds pickled objects, "
+            raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
                               "which ReflectLab never loads; save it with numpy.save from a float array") from None
-        raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
+        raise FormatError(f"{source} is not a readable .npy file ({exc})") from None
     except (OSError, EOFError) as exc:
-        raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
+        raise FormatError(f"{source} is not a readable .npy file ({exc})") from None
+
+
+def load_npz(path: PathLike, what: str, expected: Mapping[str, Optional[tuple]],
+             max_bytes: Optional[int] = None) -> dict:
+    """Arrays ``expected`` (name -> required shape, ``None`` entries free) of an ``.npz`` archive.
+
+    Each member's header is checked (:func:`read_npy_header`, and the shape
+    against ``expected``) before its data are decompressed, so a small archive
+    declaring a huge array is refused rather than inflated; a missing member
+    is an error naming it; members not asked for are never read.
+    """
+    path = Path(path)
+    source = f"{what} {path}"
+    if not path.is_file():
+        raise FormatError(f"{source} does not exist")
+    out = {}
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            for name, shape in expected.items():
+                member = f"{name}.npy"
+                if member not in names:
+                    raise FormatError(f"{source} lacks the array {name!r}")
+                info = z.getinfo(member)
+                with z.open(info) as fh:
+                    got, dtype, fortran = read_npy_header(fh, f"{source} array {name!r}", info.file_size)
+                    if shape is not None and len(shape) != len(got) or shape is not None and any(
+                            s is not None and s != g for s, g in zip(shape, got)):
+                        raise FormatError(f"{source}: array {name!r} has shape {got}, expected {shape}")
+                    count = int(np.prod(got)) if got else 1
+                    data = fh.read(count * dtype.itemsize)
+                    if len(data) != count * dtype.itemsize:
+                        raise FormatError(f"{source}: array {name!r} is cut off")
+                    flat = np.frombuffer(data, dtype=dtype)
+                    out[name] = (flat.reshape(got[::-1]).T if fortran else flat.reshape(got)).copy()
+    except zipfile.BadZipFile:
+        raise FormatError(f"{source} is not a readable .npz archive") from None
+    except (OSError, EOFError, zlib.error) as exc:
+        raise FormatError(f"{source} is not a readable .npz archive ({str(exc)[:100]})") from None
+    return out
 
 
 #: Range of a scan's relative exposure (gain x time); the virtual digitizer's is 1/16 .. 16.
@@ -192,12 +283,12 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
     """
     folder = Path(folder)
     validate_scan(scan, f"scan to be saved in {folder}")
+    recover_folder(folder)
     if folder.exists() and not folder.is_dir():
         raise FormatError(f"{folder} exists and is not a folder; choose another output path")
     if folder.is_dir() and any(folder.iterdir()) and not (folder / MANIFEST).is_file():
         raise FormatError(f"{folder} is a non-empty folder that is not a scan; refusing to replace it")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    tmp = make_temp_folder(folder)
     try:
         atomic_write_bytes(tmp / "points.npy", npy_bytes(scan.points_mm.astype(np.float32)))
         write_png(tmp / "image.png", scan.image)
@@ -215,22 +306,6 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
-
-
-def replace_folder(new: Path, target: Path) -> None:
-    """Put folder ``new`` in place of ``target`` by renames; the old one is restored on failure."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-        try:
-            os.replace(new, target)
-        except BaseException:
-            os.replace(old, target)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(new, target)
 
 
 def manifest_of(scan: Scan, extra_files: Optional[list] = None) -> dict:
@@ -271,6 +346,7 @@ def load_scan(folder: PathLike) -> Scan:
         For a missing, malformed or inconsistent file, naming it.
     """
     folder = Path(folder)
+    recover_folder(folder)  # a save that a crash interrupted is finished or undone first
     if not folder.is_dir():
         raise FormatError(f"scan folder {folder} does not exist (expected a folder holding {MANIFEST})")
     path = folder / MANIFEST

@@ -62,8 +62,9 @@ from typing import Any, Optional, Union
 
 import numpy as np
 
-from .errors import FormatError
+from .errors import FormatError, LimitError
 from .imageio import parse_encoding
+from .limits import MAX_PIXELS, MAX_SAMPLES, check_memory
 from .jsonio import read_document
 from .light_model import Attenuation, Light
 from .material import Material, material_from_dict
@@ -359,6 +360,12 @@ def load_scene(path: PathLike, overrides: Optional[dict] = None) -> Scene:
         device_model=device.string("model", "virtual digitizer"),
         serial_number=device.string("serial_number", ""),
     )
+    if digitizer.width_px * digitizer.height_px > MAX_PIXELS:
+        raise LimitError(f"{dg.file}: digitizer.width_px x height_px = {digitizer.width_px}x{digitizer.height_px} "
+                         f"pixels, more than the limit of {MAX_PIXELS}")
+    check_memory(digitizer.width_px * digitizer.height_px * RENDER_BYTES_PER_PIXEL,
+                 f"a {digitizer.width_px}x{digitizer.height_px} render", str(dg.file),
+                 "use fewer pixels (digitizer.width_px, height_px)")
     fwd = digitizer.look_at_mm - digitizer.viewpoint_mm
     if not np.linalg.norm(fwd) > 0:
         raise FormatError(f"{dg.file}: digitizer.look_at_mm must differ from digitizer.viewpoint_mm")
@@ -375,7 +382,7 @@ def load_scene(path: PathLike, overrides: Optional[dict] = None) -> Scene:
 
     rn = _Fields(doc.get("render", {}), "render", sources.get("render", path))
     bounces = rn.integer("bounces", 3, 0, 64)
-    samples = rn.integer("samples", 64, 1, 1 << 20)
+    samples = rn.integer("samples", 64, 1, MAX_SAMPLES)
 
     objs_raw = doc.get("objects")
     if objs_raw is None:
@@ -385,8 +392,9 @@ def load_scene(path: PathLike, overrides: Optional[dict] = None) -> Scene:
         raise FormatError(f"{obj_file}: 'objects' must be a list, found {type(objs_raw).__name__}")
     objects = []
     names = set()
+    budget = [MAX_SCENE_TRIANGLES]
     for i, raw in enumerate(objs_raw):
-        obj = _parse_object(raw, i, obj_file)
+        obj = _parse_object(raw, i, obj_file, budget)
         if obj.name in names:
             raise FormatError(f"{obj_file}: objects[{i}] repeats the name {obj.name!r}; names must be unique")
         names.add(obj.name)
@@ -394,7 +402,26 @@ def load_scene(path: PathLike, overrides: Optional[dict] = None) -> Scene:
     return Scene(path, digitizer, light, bounces, samples, objects, doc)
 
 
-def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
+#: Most triangles a scene may tessellate into (all objects together).
+MAX_SCENE_TRIANGLES = 8_000_000
+#: Bytes per triangle of the render scene (vertices, faces, normals, the ray tracer's BVH).
+TRIANGLE_BYTES = 256
+#: Bytes per pixel of a render (rays, hits, per-bounce terms, images).
+RENDER_BYTES_PER_PIXEL = 512
+
+
+def _charge_triangles(budget: list, count: float, where: str, file: Path) -> None:
+    # Checked on the count the fields imply, before any vertex is allocated.
+    if not count <= budget[0]:
+        raise LimitError(f"{file}: {where} would tessellate into {count:.3g} triangles; the scene may have at "
+                         f"most {MAX_SCENE_TRIANGLES} in all: use a larger cell_mm or fewer segments")
+    check_memory((MAX_SCENE_TRIANGLES - budget[0] + count) * TRIANGLE_BYTES, f"{where}'s {count:.3g} triangles",
+                 str(file), "use a larger cell_mm or fewer segments")
+    budget[0] -= count
+
+
+def _parse_object(raw: Any, i: int, file: Path, budget: Optional[list] = None) -> SceneObject:
+    budget = [MAX_SCENE_TRIANGLES] if budget is None else budget
     where = f"objects[{i}]"
     fo = _Fields(raw, where, file)
     name = fo.string("name", f"object{i + 1}")
@@ -409,13 +436,16 @@ def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
     material = material_from_dict(mat_raw, f"{file}: {fo.where}.material")
     material.name = name
     if kind == "cylinder":
-        v, f, n = tessellate_cylinder(
-            fo.vector("base_center_mm"), fo.vector("axis", nonzero=True),
-            fo.number("radius_mm", lo=0.0, lo_open=True, what="a positive number (mm)"),
-            fo.number("height_mm", lo=0.0, lo_open=True, what="a positive number (mm)"),
-            caps=fo.boolean("caps", True),
-            segments=fo.integer("segments", 720, 16, 100000),
-            cell_mm=fo.number("cell_mm", 4.0, lo=0.0, lo_open=True, what="a positive number (mm)"))
+        centre, axis = fo.vector("base_center_mm"), fo.vector("axis", nonzero=True)
+        radius = fo.number("radius_mm", lo=0.0, lo_open=True, what="a positive number (mm)")
+        height = fo.number("height_mm", lo=0.0, lo_open=True, what="a positive number (mm)")
+        caps = fo.boolean("caps", True)
+        segments = fo.integer("segments", 720, 16, 100000)
+        cell = fo.number("cell_mm", 4.0, lo=0.0, lo_open=True, what="a positive number (mm)")
+        rings = max(1.0, math.ceil(height / cell))
+        cap_rings = max(1.0, math.ceil(radius / cell)) if caps else 0.0
+        _charge_triangles(budget, 2 * segments * (rings + 2 * cap_rings), fo.where, file)
+        v, f, n = tessellate_cylinder(centre, axis, radius, height, caps=caps, segments=segments, cell_mm=cell)
     elif kind in ("plate", "box"):
         size = fo.vector("size_mm")
         if np.any(size <= 0):
@@ -427,9 +457,11 @@ def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
         else:
             rot = rotation_from_normal(fo.vector("normal", default=[0.0, 0.0, 1.0], nonzero=True),
                                        fo.vector("up", default=[0.0, 1.0, 0.0], nonzero=True))
-        v, f, n = tessellate_box(fo.vector("center_mm"), size, rot,
-                                 cell_mm=fo.number("cell_mm", 4.0, lo=0.0, lo_open=True,
-                                                   what="a positive number (mm)"))
+        cell = fo.number("cell_mm", 4.0, lo=0.0, lo_open=True, what="a positive number (mm)")
+        cells = [max(1.0, math.ceil(x / cell)) for x in size]
+        _charge_triangles(budget, 4 * (cells[0] * cells[1] + cells[1] * cells[2] + cells[0] * cells[2]),
+                          fo.where, file)
+        v, f, n = tessellate_box(fo.vector("center_mm"), size, rot, cell_mm=cell)
     elif kind == "sphere":
         v, f, n = tessellate_sphere(fo.vector("center_mm"),
                                     fo.number("radius_mm", lo=0.0, lo_open=True, what="a positive number (mm)"))
@@ -438,6 +470,7 @@ def _parse_object(raw: Any, i: int, file: Path) -> SceneObject:
         mesh_path = (file.parent / rel)
         transform = fo.matrix("transform", (4, 4), default=np.eye(4).tolist())
         v, f, n = load_mesh_file(mesh_path, transform, f"{file}: {fo.where}.path")
+        _charge_triangles(budget, len(f), fo.where, file)
     return SceneObject(name, kind, material, v, f, n, dict(raw))
 
 
@@ -571,8 +604,19 @@ def load_mesh_file(path: Path, transform: np.ndarray, what: str):
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{what}: mesh file {path} does not exist")
+    from .importers.meshes import MAX_MESH_BYTES, MESH_TYPES, _precheck
+
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in MESH_TYPES:
+        raise FormatError(f"{what}: mesh file {path} is not a {', '.join(MESH_TYPES)} file")
+    if path.stat().st_size > MAX_MESH_BYTES:
+        raise LimitError(f"{what}: mesh file {path} is larger than {MAX_MESH_BYTES} bytes")
+    data = path.read_bytes()
+    _precheck(data, kind, f"{what}: mesh file {path}")  # declared counts against the file's size
     try:
-        mesh = trimesh.load(str(path), force="mesh")
+        import io
+
+        mesh = trimesh.load(io.BytesIO(data), file_type=kind, force="mesh")
     except Exception as exc:  # trimesh raises many kinds for bad files
         raise FormatError(f"{what}: mesh file {path} is not a readable mesh ({exc})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:

@@ -122,3 +122,178 @@ def test_loaded_scan_with_viewpoint_among_points_is_refused(small_scan, tmp_path
     (folder / "scan.json").write_text(json.dumps(doc))
     with pytest.raises(FormatError, match="behind the viewpoint"):
         load_scan(folder)
+
+
+# -- the one image / array budget ---------------------------------------------------------------
+def _tiff(w, h, spp=3, bits=8):
+    import struct
+
+    entries = [(256, 4, 1, w), (257, 4, 1, h), (277, 3, 1, spp), (258, 3, 1, bits)]
+    return (b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", len(entries))
+            + b"".join(struct.pack("<HHII", *e) for e in entries) + b"\0" * 4 + b"\0" * 64)
+
+
+def _no_decode(monkeypatch):
+    import cv2
+
+    def no_decode(*a, **k):
+        raise AssertionError("the pixels were decoded")
+    monkeypatch.setattr(cv2, "imdecode", no_decode)
+
+
+@pytest.mark.parametrize("name", ["image.tif", "image.png"])  # TIFF bytes named .png are judged by content
+def test_huge_tiff_refused_on_the_scan_read_path(tmp_path, monkeypatch, name):
+    from reflectlab.core.imageio import read_image
+
+    (tmp_path / name).write_bytes(_tiff(30000, 30000))
+    _no_decode(monkeypatch)
+    with pytest.raises(FormatError, match="more than the limit of 64000000"):
+        read_image(tmp_path / name, "colour image")
+
+
+def test_scan_folder_whose_png_is_a_huge_tiff_is_refused(small_scan, tmp_path, monkeypatch):
+    folder = save_scan(small_scan, tmp_path / "s")
+    (folder / "image.png").write_bytes(_tiff(30000, 30000))
+    _no_decode(monkeypatch)
+    with pytest.raises(FormatError, match="declares 30000x30000 pixels"):
+        load_scan(folder)
+
+
+def test_tiff_with_many_channels_or_deep_samples_refused_before_decoding(tmp_path, monkeypatch):
+    from reflectlab.core.imageio import read_image
+    from reflectlab.core.importers.images import read_linear_image
+
+    _no_decode(monkeypatch)
+    (tmp_path / "a.tif").write_bytes(_tiff(100, 100, spp=60000))
+    with pytest.raises(FormatError, match="60000 channels"):
+        read_image(tmp_path / "a.tif")
+    (tmp_path / "b.tif").write_bytes(_tiff(100, 100, bits=64))
+    with pytest.raises(FormatError, match="64 bits per sample"):
+        read_linear_image(tmp_path / "b.tif")
+
+
+def test_memory_budget_refuses_an_image_within_the_pixel_limit(tmp_path, monkeypatch):
+    # 8000 x 8000 is within 64 Mpx; with 100 MiB to spare its linearisation (~3 GB) does not fit.
+    from reflectlab.core import limits
+    from reflectlab.core.importers.images import read_linear_image
+
+    monkeypatch.setattr(limits, "available_memory_bytes", lambda: 200 * 1024 ** 2)
+    (tmp_path / "a.tif").write_bytes(_tiff(8000, 8000))
+    _no_decode(monkeypatch)
+    with pytest.raises(FormatError, match="more than the 100.0 MiB this machine can spare"):
+        read_linear_image(tmp_path / "a.tif")
+
+
+def test_unknown_image_content_is_refused(tmp_path):
+    from reflectlab.core.imageio import read_image
+
+    import cv2
+
+    ok, buf = cv2.imencode(".bmp", np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "x.png").write_bytes(buf.tobytes())
+    with pytest.raises(FormatError, match="not a PNG, TIFF, JPEG or EXR image"):
+        read_image(tmp_path / "x.png")
+
+
+def test_npy_header_claiming_1e12_elements_is_refused(tmp_path):
+    from numpy.lib import format as npformat
+
+    from reflectlab.core.scan_io import load_npy
+
+    path = tmp_path / "points.npy"
+    with open(path, "wb") as fh:
+        npformat.write_array_header_1_0(fh, {"descr": "<f4", "fortran_order": False, "shape": (1000000, 1000000, 3)})
+        fh.write(b"\0" * 64)
+    with pytest.raises(FormatError, match="more than the limit"):
+        load_npy(path, "point grid")
+    with open(path, "wb") as fh:
+        npformat.write_array_header_1_0(fh, {"descr": "<f4", "fortran_order": False, "shape": (1000, 1000, 3)})
+        fh.write(b"\0" * 64)
+    with pytest.raises(FormatError, match="holds only 64 bytes of data"):
+        load_npy(path, "point grid")
+
+
+def test_npz_member_declaring_a_huge_array_is_refused_before_inflating(tmp_path):
+    import zipfile
+
+    from numpy.lib import format as npformat
+    import io
+
+    from reflectlab.core.scan_io import load_npz
+
+    buf = io.BytesIO()
+    npformat.write_array_header_1_0(buf, {"descr": "<f4", "fortran_order": False, "shape": (8000, 8000, 3)})
+    with zipfile.ZipFile(tmp_path / "p.npz", "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("total.npy", buf.getvalue() + b"\0" * (1 << 20))
+    with pytest.raises(FormatError, match=r"has shape \(8000, 8000, 3\), expected \(10, 12, 3\)|holds only"):
+        load_npz(tmp_path / "p.npz", "preview", {"total": (10, 12, 3)})
+    np.savez_compressed(tmp_path / "ok.npz", total=np.ones((10, 12, 3), np.float32), rgb=np.zeros((2, 2), np.uint8))
+    got = load_npz(tmp_path / "ok.npz", "preview", {"total": (10, 12, 3), "rgb": None})
+    assert got["total"].shape == (10, 12, 3) and got["rgb"].dtype == np.uint8
+    np.savez(tmp_path / "f.npz", a=np.asfortranarray(np.arange(6.0).reshape(2, 3)))
+    assert np.array_equal(load_npz(tmp_path / "f.npz", "x", {"a": (2, 3)})["a"], np.arange(6.0).reshape(2, 3))
+
+
+def test_deeply_nested_json_is_a_format_error(tmp_path):
+    from reflectlab.core.jsonio import read_document, read_json
+
+    (tmp_path / "deep.json").write_text("[" * 200000 + "]" * 200000)
+    with pytest.raises(FormatError, match="nested too deeply"):
+        read_json(tmp_path / "deep.json")
+    (tmp_path / "nan.json").write_text('{"format": "reflectlab.light", "version": 1, "position_mm": [NaN, 0, 0]}')
+    with pytest.raises(FormatError, match="NaN, which is not a finite number"):
+        read_document(tmp_path / "nan.json", "reflectlab.light", 1, "light file")
+    (tmp_path / "big.json").write_text("1" * 5000)
+    with pytest.raises(FormatError, match="not valid JSON"):
+        read_json(tmp_path / "big.json")
+
+
+def test_ply_list_count_typed_float_is_refused():
+    from reflectlab.core.importers.range_grid import range_grid_from_bytes
+
+    head = (b"ply\nformat binary_little_endian 1.0\nobj_info num_cols 2\nobj_info num_rows 2\n"
+            b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+            b"element range_grid 4\nproperty list float int vertex_indices\nend_header\n")
+    body = np.zeros(3, "<f4").tobytes() + np.array([np.nan, np.inf, 1e30, 0], "<f4").tobytes() + b"\0" * 16
+    with pytest.raises(FormatError, match="list length type 'float' must be an integer type"):
+        range_grid_from_bytes(head + body)
+
+
+def test_pcd_compressed_size_beyond_lzf_ratio_is_refused_before_allocating():
+    from reflectlab.core.importers.pcd import lzf_decompress, pcd_from_bytes
+    import struct
+
+    head = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 16000\nHEIGHT 4000\n"
+            b"POINTS 64000000\nDATA binary_compressed\n")
+    data = head + struct.pack("<II", 100, 64000000 * 12) + b"\x1f" + b"\0" * 99
+    with pytest.raises(FormatError, match="cannot decompress to the 768000000 declared"):
+        pcd_from_bytes(data)
+    with pytest.raises(FormatError, match="cannot decompress"):
+        lzf_decompress(b"\x00a", 4 * 1024 ** 3)
+    # a long self-overlapping back reference decodes like the byte-by-byte definition
+    data = bytes([0]) + b"a" + bytes([(7 << 5) | 0, 250, 0])
+    assert lzf_decompress(data, 1 + 259) == b"a" * 260
+
+
+def test_pcd_huge_record_is_refused():
+    from reflectlab.core.importers.pcd import pcd_from_bytes
+
+    head = (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 100000\nWIDTH 4\nHEIGHT 4\n"
+            b"POINTS 16\nDATA binary\n")
+    with pytest.raises(FormatError, match="not a point cloud's"):
+        pcd_from_bytes(head + b"\0" * 100)
+
+
+def test_e57_of_four_points_on_a_huge_grid_is_refused(tmp_path):
+    pye57 = pytest.importorskip("pye57")
+    from reflectlab.core.importers.e57 import read_e57
+
+    path = tmp_path / "s.e57"
+    e = pye57.E57(str(path), mode="w")
+    e.write_scan_raw({"cartesianX": np.arange(4.0), "cartesianY": np.zeros(4), "cartesianZ": np.ones(4),
+                      "rowIndex": np.array([0, 0, 7999, 7999], np.int32),
+                      "columnIndex": np.array([0, 7999, 0, 7999], np.int32)},
+                     rotation=np.array([1.0, 0, 0, 0]), translation=np.zeros(3))
+    e.close()
+    with pytest.raises(FormatError, match="4 points spread over a 8000x8000 grid"):
+        read_e57(path)

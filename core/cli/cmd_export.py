@@ -121,15 +121,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _report(args, material, out: Path) -> Path:
     from ..export.report import write_report
-    from ..imageio import read_image
-    from ..reflectance import FitSettings, fit_reflectance
+    from ..reflectance import FitSettings, fit_reflectance, read_class_map
 
     class_map = None
     name = material.document.get("class_map")
-    if name:
-        path = Path(args.material).with_name(str(name))
-        if path.is_file():
-            class_map = read_image(path, "class map")
+    if name and Path(args.material).with_name(str(name)).is_file():
+        class_map = read_class_map(args.material, material.document)
     pixels = None
     scan_ids = []
     if args.scan or args.region:

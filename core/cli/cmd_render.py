@@ -11,6 +11,7 @@ from ..errors import FormatError, GeometryError
 from ..imageio import encode_intensity, read_mask, write_png
 from ..jsonio import atomic_write_bytes
 from ..light_model import load_light
+from ..limits import check_samples
 from ..material import load_material
 from ..render import render_points, scan_render_scene
 from ..scan_io import load_scan, npy_bytes
@@ -87,8 +88,7 @@ def pixel_materials(specs, shape):
 def run(args: argparse.Namespace) -> int:
     if args.bounces < 0:
         raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
-    if args.samples < 1:
-        raise FormatError(f"--samples must be 1 or more, found {args.samples}")
+    check_samples(args.samples, "--samples")
     if args.k is not None and args.mode != "paper":
         raise FormatError("--k is the coefficient of the paper's eq. (7): use it with --mode paper")
     if args.mode == "paper" and args.bounces > 1:

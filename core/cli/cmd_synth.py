@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..limits import check_samples
 from ..resources import scene_path
 from ..scene import load_scene
 from ..synth import save_synth, synthesize
@@ -47,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.bounces is not None and args.bounces < 0:
         raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
-    if args.samples is not None and args.samples < 1:
-        raise FormatError(f"--samples must be 1 or more, found {args.samples}")
+    if args.samples is not None:
+        check_samples(args.samples, "--samples")
     if args.seed is not None and args.seed < 0:
         raise FormatError(f"--seed must be a non-negative integer, found {args.seed}")
     if args.erode < 0:

@@ -184,10 +184,9 @@ def parse_glb(data: bytes, source: str = "glb file") -> tuple[dict, bytes]:
         pos += 8 + clen
     if not chunks or chunks[0][0] != JSON_CHUNK:
         raise FormatError(f"{source}: the first chunk must be the JSON chunk")
-    try:
-        doc = json.loads(chunks[0][1].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        raise FormatError(f"{source}: the JSON chunk is not valid UTF-8 JSON") from None
+    from ..jsonio import parse_json
+
+    doc = parse_json(chunks[0][1], f"{source}: the JSON chunk")
     if not isinstance(doc, dict):
         raise FormatError(f"{source}: the JSON chunk is not an object")
     binary = chunks[1][1] if len(chunks) > 1 and chunks[1][0] == BIN_CHUNK else b""

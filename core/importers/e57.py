@@ -18,11 +18,14 @@ from typing import Union
 
 import numpy as np
 
-from ..errors import FormatError
+from ..errors import FormatError, LimitError
 from ..imageio import MAX_PIXELS
+from ..limits import check_memory
 from .grid import PointGrid, check_grid_size, unit_scale
 
 PathLike = Union[str, os.PathLike]
+#: Most grid cells per stored point of a structured scan (the rest are cells without a return).
+MAX_EMPTY_RATIO = 16
 
 
 def _pye57():
@@ -59,6 +62,8 @@ def read_e57(path: PathLike, scan_index: int = 0, units: str = "m") -> PointGrid
             rows = cols = None
         if rows is not None:
             check_grid_size(cols, rows, source)
+        # pye57 reads every field of every point into float64/int buffers
+        check_memory(npts * 12 * 8, f"scan {scan_index} of {npts} points", source)
         raw = e57.read_scan_raw(scan_index)
         rotation = np.asarray(header.rotation_matrix, dtype=np.float64) if header.has_pose() else np.eye(3)
         translation = np.asarray(header.translation, dtype=np.float64) if header.has_pose() else np.zeros(3)
@@ -88,6 +93,12 @@ def read_e57(path: PathLike, scan_index: int = 0, units: str = "m") -> PointGrid
     if rows is None or r.max() >= rows or c.max() >= cols:
         rows, cols = int(r.max()) + 1, int(c.max()) + 1
         check_grid_size(cols, rows, source)
+    if rows * cols > MAX_EMPTY_RATIO * r.size + 1024:
+        # a grid almost all empty is not a scanner's grid: 4 points with indices 7999 would
+        # otherwise allocate (and save) a 64 Mpx scan
+        raise LimitError(f"{source} scan {scan_index}: {r.size} points spread over a {cols}x{rows} grid "
+                         f"(fewer than 1 in {MAX_EMPTY_RATIO} cells filled); a structured scan stores "
+                         "(most of) its grid: check the rowIndex/columnIndex values")
     xyz = np.stack([raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]], axis=1).astype(np.float64)
     xyz = (xyz @ rotation.T + translation) * scale
     if "cartesianInvalidState" in raw:

@@ -6,9 +6,13 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import FormatError
-from ..imageio import MAX_PIXELS
+from ..errors import FormatError, LimitError
+from ..limits import MAX_PIXELS, check_memory
 from ..scan import Scan, ScanMeta
+
+#: Bytes per grid cell the readers take beyond the file's own bytes: float64 xyz
+#: working copy, the float32 grid, colours, masks.
+GRID_WORKING_BYTES = 24 + 12 + 3 + 8
 
 #: Unit names accepted by the grid readers and their size in mm.
 UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -27,7 +31,8 @@ def check_grid_size(width: int, height: int, source: str) -> None:
     if width < 1 or height < 1:
         raise FormatError(f"{source} declares a {width}x{height} grid; both sides must be at least 1")
     if width * height > MAX_PIXELS:
-        raise FormatError(f"{source} declares a {width}x{height} grid, more than the limit of {MAX_PIXELS} points")
+        raise LimitError(f"{source} declares a {width}x{height} grid, more than the limit of {MAX_PIXELS} points")
+    check_memory(width * height * GRID_WORKING_BYTES, f"the {width}x{height} point grid", source)
 
 
 @dataclass

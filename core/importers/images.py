@@ -17,15 +17,17 @@ largest code) is saturated.  EXR holds linear floats already (read with the
 is a float (default: none) and non-finite or negative values are flagged as
 well.
 
-Every reader parses the header first (PNG IHDR, TIFF IFD0 ImageWidth /
-ImageLength, classic and BigTIFF, EXR dataWindow) and refuses an image
-declaring more than :data:`reflectlab.core.imageio.MAX_PIXELS` pixels before
-any pixel is decoded or allocated.
+Every reader goes through :func:`reflectlab.core.imageio.checked_image_header`
+(PNG IHDR, TIFF IFD0 ImageWidth / ImageLength / SamplesPerPixel / BitsPerSample,
+classic and BigTIFF, JPEG SOF, EXR dataWindow and channels; the kind judged by
+content, not by the file's name) and refuses an image declaring more than
+:data:`reflectlab.core.limits.MAX_PIXELS` pixels, or more memory than
+:func:`reflectlab.core.limits.memory_budget_bytes` allows, before any pixel is
+decoded or allocated.
 """
 from __future__ import annotations
 
 import os
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
@@ -33,7 +35,9 @@ from typing import Optional, Union
 import numpy as np
 
 from ..errors import FormatError
-from ..imageio import MAX_PIXELS, decode_intensity, parse_encoding
+from ..imageio import (MAX_PIXELS, checked_image_header, decode_image_file, decode_intensity, exr_size,  # noqa: F401
+                       parse_encoding, read_image_header, tiff_size)
+from ..limits import check_pixels  # noqa: F401  (re-exported: the one pixel check)
 
 PathLike = Union[str, os.PathLike]
 
@@ -50,124 +54,15 @@ class LinearImage:
     encoding: str
 
 
-def _tiff_size(head: bytes) -> Optional[tuple[int, int]]:
-    if len(head) < 16 or head[:2] not in (b"II", b"MM"):
-        return None
-    e = "<" if head[:2] == b"II" else ">"
-    (magic,) = struct.unpack_from(e + "H", head, 2)
-    if magic == 42:
-        (ifd,) = struct.unpack_from(e + "I", head, 4)
-        entry, count_fmt, cnt_size, hdr = 12, "H", 2, "HHI"
-    elif magic == 43:
-        (ifd,) = struct.unpack_from(e + "Q", head, 8)
-        entry, count_fmt, cnt_size, hdr = 20, "Q", 8, "HHQ"
-    else:
-        return None
-    return ifd, e, entry, count_fmt, cnt_size, hdr, magic
-
-
-def tiff_size(data_or_file, source: str) -> tuple[int, int]:
-    """(width, height) from a TIFF's first IFD; :class:`FormatError` if unreadable."""
-    fh = data_or_file
-    head = fh.read(16)
-    info = _tiff_size(head)
-    if info is None:
-        raise FormatError(f"{source} is not a TIFF file")
-    ifd, e, entry, count_fmt, cnt_size, hdr, magic = info
-    fh.seek(ifd)
-    raw = fh.read(cnt_size)
-    if len(raw) != cnt_size:
-        raise FormatError(f"{source}: the TIFF directory offset {ifd} lies past the end of the file")
-    (n,) = struct.unpack(e + count_fmt, raw)
-    if n > 4096:
-        raise FormatError(f"{source}: the TIFF directory claims {n} entries")
-    table = fh.read(n * entry)
-    if len(table) != n * entry:
-        raise FormatError(f"{source}: the TIFF directory is cut off")
-    size = {}
-    for k in range(n):
-        tag, typ, _ = struct.unpack_from(e + hdr, table, k * entry)
-        voff = k * entry + struct.calcsize(e + hdr)
-        if tag in (256, 257):
-            if typ == 3:
-                (v,) = struct.unpack_from(e + "H", table, voff)
-            elif typ == 4:
-                (v,) = struct.unpack_from(e + "I", table, voff)
-            elif typ == 16 and magic == 43:
-                (v,) = struct.unpack_from(e + "Q", table, voff)
-            else:
-                raise FormatError(f"{source}: the TIFF image size has an unexpected type {typ}")
-            size[tag] = v
-    if 256 not in size or 257 not in size:
-        raise FormatError(f"{source}: the TIFF directory has no ImageWidth/ImageLength")
-    return size[256], size[257]
-
-
-def exr_size(fh, source: str) -> tuple[int, int]:
-    """(width, height) from an EXR header's dataWindow; :class:`FormatError` if unreadable."""
-    head = fh.read(8)
-    if len(head) < 8 or head[:4] != b"\x76\x2f\x31\x01":
-        raise FormatError(f"{source} is not an OpenEXR file")
-    for _ in range(1000):
-        name = _cstring(fh, source)
-        if name == b"":
-            break
-        _cstring(fh, source)
-        raw = fh.read(4)
-        if len(raw) != 4:
-            raise FormatError(f"{source}: the EXR header is cut off")
-        (size,) = struct.unpack("<i", raw)
-        if size < 0 or size > 1 << 24:
-            raise FormatError(f"{source}: an EXR header attribute declares {size} bytes")
-        value = fh.read(size)
-        if len(value) != size:
-            raise FormatError(f"{source}: the EXR header is cut off")
-        if name == b"dataWindow":
-            if size != 16:
-                raise FormatError(f"{source}: the EXR dataWindow is not a box2i")
-            x0, y0, x1, y1 = struct.unpack("<iiii", value)
-            return x1 - x0 + 1, y1 - y0 + 1
-    raise FormatError(f"{source}: the EXR header has no dataWindow")
-
-
-def _cstring(fh, source: str) -> bytes:
-    out = bytearray()
-    while True:
-        ch = fh.read(1)
-        if not ch:
-            raise FormatError(f"{source}: the EXR header is cut off")
-        if ch == b"\x00":
-            return bytes(out)
-        out += ch
-        if len(out) > 255:
-            raise FormatError(f"{source}: an EXR header name is longer than 255 bytes")
-
-
 def image_size(path: PathLike, source: str) -> tuple[str, int, int]:
-    """(kind, width, height) of a PNG, TIFF or EXR file from its header alone."""
-    with open(path, "rb") as fh:
-        head = fh.read(24)
-        fh.seek(0)
-        if head[:8] == b"\x89PNG\r\n\x1a\n":
-            if len(head) < 24 or head[12:16] != b"IHDR":
-                raise FormatError(f"{source}: the PNG has no IHDR header")
-            return "png", int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        if head[:2] in (b"II", b"MM"):
-            w, h = tiff_size(fh, source)
-            return "tiff", w, h
-        if head[:4] == b"\x76\x2f\x31\x01":
-            w, h = exr_size(fh, source)
-            return "exr", w, h
-    raise FormatError(f"{source} is not a PNG, TIFF or EXR image")
+    """(kind, width, height) of a PNG, TIFF, JPEG or EXR file from its header alone."""
+    head = read_image_header(path, source)
+    return head.kind, head.width, head.height
 
 
-def check_pixels(width: int, height: int, source: str, max_pixels: int = MAX_PIXELS) -> None:
-    """Refuse a declared image size beyond ``max_pixels`` (or non-positive)."""
-    if width < 1 or height < 1:
-        raise FormatError(f"{source} declares a {width}x{height} image")
-    if width * height > max_pixels:
-        raise FormatError(f"{source} declares {width}x{height} pixels, more than the limit of {max_pixels}: "
-                          "refused before decoding")
+#: Bytes per pixel the linearisation takes beyond the decoded codes: float64 RGB
+#: linear intensity, its float64 working copy, the saturation mask.
+LINEAR_WORKING_BYTES = 2 * 3 * 8 + 1
 
 
 def load_response(path: PathLike) -> np.ndarray:
@@ -233,19 +128,10 @@ def read_linear_image(path: PathLike, encoding: str = "srgb", response: Optional
     source = f"image {path}"
     if not path.is_file():
         raise FormatError(f"{source} does not exist")
-    kind, w, h = image_size(path, source)
-    check_pixels(w, h, source, max_pixels)
-    if kind == "exr":
+    head = checked_image_header(path, source, ("png", "tiff", "jpeg", "exr"), max_pixels, LINEAR_WORKING_BYTES)
+    if head.kind == "exr":
         return _read_exr(path, source, saturation_level)
-    import cv2
-
-    data = np.fromfile(str(path), dtype=np.uint8)
-    try:
-        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    except cv2.error:
-        img = None
-    if img is None:
-        raise FormatError(f"{source} is not a readable {kind.upper()} image")
+    img, _ = decode_image_file(path, source, ("png", "tiff", "jpeg"), max_pixels, LINEAR_WORKING_BYTES)
     if img.dtype not in (np.uint8, np.uint16):
         raise FormatError(f"{source} has {img.dtype} samples; integer images must be 8 or 16 bit "
                           "(float images: use EXR)")

@@ -19,17 +19,26 @@ from typing import Union
 
 import numpy as np
 
-from ..errors import FormatError
-from .grid import PointGrid, check_grid_size, unit_scale
+from ..errors import FormatError, LimitError
+from ..limits import check_memory
+from .grid import GRID_WORKING_BYTES, PointGrid, check_grid_size, unit_scale
 
 PathLike = Union[str, os.PathLike]
 MAX_PCD_BYTES = 4 * 1024 ** 3
+#: Largest expansion of LZF: 264 output bytes from a 2-byte back reference.
+LZF_MAX_RATIO = 132
 _TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
           ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
 
 
 def lzf_decompress(data: bytes, expected: int, source: str = "PCD") -> bytes:
     """LZF decompression (liblzf's format) to exactly ``expected`` bytes."""
+    # Each LZF back reference (2-3 input bytes) yields at most 264 bytes: a
+    # declared size beyond that ratio cannot come from these bytes.
+    if expected > LZF_MAX_RATIO * len(data) + 32:
+        raise LimitError(f"{source}: {len(data)} compressed bytes cannot decompress to the {expected} declared "
+                         f"(LZF expands at most {LZF_MAX_RATIO}-fold)")
+    check_memory(2 * expected, f"the decompressed data ({expected} bytes)", source)
     out = bytearray(expected)
     ip = op = 0
     n = len(data)
@@ -57,8 +66,13 @@ def lzf_decompress(data: bytes, expected: int, source: str = "PCD") -> bytes:
             length += 2
             if ref < 0 or op + length > expected:
                 raise FormatError(f"{source}: the compressed data are corrupt (back reference out of range)")
-            for k in range(length):  # may overlap itself: byte by byte
-                out[op + k] = out[ref + k]
+            if ref + length <= op:
+                out[op:op + length] = out[ref:ref + length]
+            else:  # overlaps itself: the distance-long pattern repeats
+                dist = op - ref
+                pattern = bytes(out[ref:op])
+                reps = -(-length // dist)
+                out[op:op + length] = (pattern * reps)[:length]
             op += length
     if op != expected:
         raise FormatError(f"{source}: the compressed data decompress to {op} bytes, expected {expected}")
@@ -111,6 +125,10 @@ def pcd_from_bytes(data: bytes, source: str = "PCD file", units: str = "m") -> P
         raise FormatError(f"{source}: unsupported TYPE/SIZE pair in {list(zip(types, sizes))}") from None
     body = data[pos:]
     record = sum(d.itemsize * c for d, c in zip(dts, counts))
+    if max(counts) > 1024 or record > 4096:
+        raise FormatError(f"{source}: a point record of {record} bytes ({sum(counts)} values) is not a point "
+                          "cloud's (COUNT at most 1024 per field)")
+    check_memory(npts * (record + GRID_WORKING_BYTES), f"the {width}x{height} point grid", source)
     cols: dict = {}
     if kind == "ascii":
         ncol = sum(counts)

@@ -78,6 +78,10 @@ def parse_ply_header(data: bytes, source: str) -> PlyHeader:
             if not elements:
                 raise FormatError(f"{source} header line {lineno}: a property before any element")
             if len(parts) == 5 and parts[1] == "list" and parts[2] in PLY_TYPES and parts[3] in PLY_TYPES:
+                if PLY_TYPES[parts[2]][0] == "f":
+                    # a float count can hold NaN, inf or 1e30: list lengths are integers
+                    raise FormatError(f"{source} header line {lineno}: the list length type {parts[2]!r} must be "
+                                      "an integer type (uchar, ushort, uint, ...)")
                 elements[-1].properties.append((parts[4], (parts[2], parts[3])))
             elif len(parts) == 3 and parts[1] in PLY_TYPES:
                 elements[-1].properties.append((parts[2], parts[1]))
