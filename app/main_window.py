@@ -128,6 +128,9 @@ class MainWindow(QMainWindow):
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
+        if self.autosave.others_running():
+            self.log("another ReflectLab window is running: each window autosaves into its own slot, and a "
+                     "session open in one is not saved over from another", level="info")
         if session_path:
             self.open_session(session_path)
         elif self.settings.get("calibration/path"):
@@ -1151,6 +1154,8 @@ class MainWindow(QMainWindow):
 
     def _replace_session(self, session: Session) -> None:
         self._disconnect_session()
+        if session is not self.session:
+            self.session.release()
         self.session = session
         self._connect_session()
         self.undo_stack.clear()
@@ -1181,8 +1186,8 @@ class MainWindow(QMainWindow):
     def open_session(self, path) -> bool:
         try:
             session = Session.load(path)
-        except ReflectLabError as exc:
-            self.error(f"cannot open the session: {exc}")
+        except Exception as exc:  # noqa: BLE001 - a bad file must never take the window down
+            self.error(f"cannot open the session: {_load_error_text(exc)}")
             self.settings.remove_recent(path)
             self._fill_recent()
             return False
@@ -1190,6 +1195,9 @@ class MainWindow(QMainWindow):
         self.settings.add_recent(path)
         self._fill_recent()
         self.log(f"opened {path}: {len(session.scans)} scans, {len(session.regions)} regions")
+        warning = session.hold(path)
+        if warning:
+            self.log(warning, level="warn")
         return True
 
     def save_session(self) -> bool:
@@ -1218,6 +1226,9 @@ class MainWindow(QMainWindow):
         self._fill_recent()
         self.autosave.clear()
         self.log(f"session saved to {path}")
+        warning = self.session.hold(path)
+        if warning:
+            self.log(warning, level="warn")
         return True
 
     def autosave_now(self) -> Optional[Path]:
@@ -1234,8 +1245,8 @@ class MainWindow(QMainWindow):
     def recover_autosave(self) -> bool:
         try:
             session = self.autosave.recover()
-        except ReflectLabError as exc:
-            self.error(str(exc))
+        except Exception as exc:  # noqa: BLE001 - a bad autosave must never take the window down
+            self.error(_load_error_text(exc))
             return False
         self._replace_session(session)
         self.log("recovered the newest autosave; save it to keep it")
@@ -1294,9 +1305,24 @@ class MainWindow(QMainWindow):
             self.bench.stop()
         # a clean exit needs no crash recovery
         self.autosave.clear()
+        self.autosave.close()
+        self.session.release()
         for view in (self.surface_view, self.preview_view, self.photo_view):
             try:
                 view.close()
             except RuntimeError:
                 pass
         event.accept()
+
+
+def _load_error_text(exc: BaseException) -> str:
+    """The message of a failed open/recover: the core's own, or one line for anything unexpected."""
+    if isinstance(exc, ReflectLabError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        return f"{exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else "")
+    if isinstance(exc, MemoryError):
+        return "out of memory while reading it"
+    if isinstance(exc, RecursionError):
+        return "its data are nested too deeply"
+    return f"unexpected {type(exc).__name__}: {str(exc)[:200]} (please report this)"

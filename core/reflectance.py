@@ -86,7 +86,7 @@ from typing import Optional, Union
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from .errors import FitError
+from .errors import FitError, FormatError
 from .imageio import write_png
 from .light_model import Light
 from .material import Material

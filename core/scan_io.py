@@ -52,7 +52,7 @@ def npy_bytes(array: np.ndarray) -> bytes:
 MAX_ARRAY_ELEMENTS = 4 * MAX_PIXELS
 
 
-def read_npy_header(fh, source: str, available: int) -> tuple[tuple, np.dtype, bool]:
+def read_npy_header(fh, source: str, available: int, expected: Optional[tuple] = None) -> tuple[tuple, np.dtype, bool]:
     """(shape, dtype, fortran_order) of the ``.npy`` stream ``fh`` (positioned at its start), checked before any data is read.
 
     Refused: no NumPy header, a malformed or oversized header, object (pickled)
@@ -79,6 +79,9 @@ def read_npy_header(fh, source: str, available: int) -> tuple[tuple, np.dtype, b
                           "which ReflectLab never loads; save it with numpy.save from a float array")
     if not all(isinstance(n, int) and n >= 0 for n in shape):
         raise FormatError(f"{source}: the .npy header declares the shape {shape}")
+    if expected is not None and (len(expected) != len(shape)
+                                 or any(e is not None and e != n for e, n in zip(expected, shape))):
+        raise FormatError(f"{source} has shape {tuple(shape)}, expected {tuple(expected)}")
     count = 1
     for n in shape:
         count *= n
@@ -139,10 +142,7 @@ def load_npz(path: PathLike, what: str, expected: Mapping[str, Optional[tuple]],
                     raise FormatError(f"{source} lacks the array {name!r}")
                 info = z.getinfo(member)
                 with z.open(info) as fh:
-                    got, dtype, fortran = read_npy_header(fh, f"{source} array {name!r}", info.file_size)
-                    if shape is not None and len(shape) != len(got) or shape is not None and any(
-                            s is not None and s != g for s, g in zip(shape, got)):
-                        raise FormatError(f"{source}: array {name!r} has shape {got}, expected {shape}")
+                    got, dtype, fortran = read_npy_header(fh, f"{source}: array {name!r}", info.file_size, shape)
                     count = int(np.prod(got)) if got else 1
                     data = fh.read(count * dtype.itemsize)
                     if len(data) != count * dtype.itemsize:

@@ -61,23 +61,29 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import secrets
 import shutil
+import stat
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
-from pathlib import Path
+from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Callable, Dict, List, Optional, Union
 
 import numpy as np
 
-from .errors import FormatError, ReflectLabError
+from . import locks
+from . import validate as _v
+from .errors import FormatError, LimitError, ReflectLabError
 from .imageio import read_mask, write_mask
-from .jsonio import atomic_write_bytes, atomic_write_json, read_document, require
+from .jsonio import (_fsync_dir, atomic_write_bytes, atomic_write_json, float_vector, make_temp_folder, read_document,
+                     read_json, recover_folder, remove_stale_temps, replace_folder, require)
 from .light_model import Light, load_light
 from .material import load_material
 from .reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
 from .scan import Scan
-from .scan_io import load_npy, load_scan, npy_bytes, replace_folder, save_scan
+from .scan_io import load_npy, load_npz, load_scan, npy_bytes, save_scan
 
 PathLike = Union[str, os.PathLike]
 
@@ -218,6 +224,7 @@ class Session:
         self.attenuation_fit: Optional[dict] = None
         self.previews: Dict[str, Preview] = {}
         self.compensations: Dict[str, CompensationRecord] = {}
+        self._lock = None  # the lock of the path this process holds open (hold)
         self.path: Optional[Path] = None
         self.dirty = False
         self._next_region_id = 1
@@ -466,16 +473,22 @@ class Session:
                                    npy_bytes(np.asarray(c.interreflection_map, np.float32)))
         atomic_write_json(folder / MANIFEST, self.to_manifest())
 
-    def save(self, path: PathLike, *, remember: bool = True) -> Path:
+    def save(self, path: PathLike, *, remember: bool = True, force: bool = False) -> Path:
         """Save atomically to a session folder, or to a ``.zip`` archive of it.
 
         With ``remember`` the session takes ``path`` as its own and becomes clean.
+        A session another process holds open (:meth:`hold`) is not overwritten
+        unless ``force``: the last writer would otherwise silently win.
         """
         path = Path(path)
+        other = locks.holder(lock_path(path))
+        if other is not None and not force:
+            raise FormatError(f"{path} is open in another ReflectLab ({locks.describe(other)}): saving would "
+                              "overwrite its work; save under another name, or close it there first")
+        recover_folder(path)
         if path.exists() and path.is_dir() and any(path.iterdir()) and not (path / MANIFEST).is_file():
             raise FormatError(f"{path} is a non-empty folder that is not a session; choose another name")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        tmp = make_temp_folder(path)
         try:
             self.write_tree(tmp)
             if path.suffix.lower() == ".zip":
@@ -492,9 +505,44 @@ class Session:
             self.path_changed.emit(path)
         return path
 
+    # -- who has the session open ---------------------------------------------
+    def hold(self, path: Optional[PathLike] = None) -> Optional[str]:
+        """Hold the lock of ``path`` (default: the session's path) while this process has it open.
+
+        Returns None, or a warning naming the other process that holds it
+        (then this one does not: saving there is refused, see :meth:`save`).
+        Holding another path releases the previous one.
+        """
+        path = Path(path) if path is not None else self.path
+        self.release()
+        if path is None:
+            return None
+        lock = locks.ProcessLock(lock_path(path))
+        try:
+            other = lock.acquire()
+        except OSError:
+            return None  # a read-only medium: nobody can save there either
+        if other is not None:
+            return (f"{path} is open in another ReflectLab ({locks.describe(other)}); saving it here is refused "
+                    "until that one closes it: save under another name to keep this window's changes")
+        self._lock = lock
+        return None
+
+    def release(self) -> None:
+        """Give up the lock taken by :meth:`hold`."""
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.release()
+            self._lock = None
+
     @classmethod
     def load(cls, path: PathLike) -> "Session":
         """Read a session folder or ``.zip`` written by :meth:`save`.
+
+        Nothing in the files is trusted: every path must lie inside the session
+        (absolute paths, ``..`` and symbolic links are refused), an archive is
+        extracted within a size budget, every array is checked on its header
+        and every manifest field on its type and range.
 
         Raises
         ------
@@ -502,23 +550,33 @@ class Session:
             Missing or malformed files (named), or a session from a newer ReflectLab.
         """
         path = Path(path)
+        _remove_dead_extractions()
         if path.is_file() and path.suffix.lower() == ".zip":
-            with tempfile.TemporaryDirectory(prefix="reflectlab-session-") as tmp:
-                try:
-                    with zipfile.ZipFile(path) as z:
-                        for member in z.namelist():
-                            target = (Path(tmp) / member).resolve()
-                            if not str(target).startswith(str(Path(tmp).resolve())):
-                                raise FormatError(f"session archive {path} holds a path outside itself: {member}")
-                        z.extractall(tmp)
-                except zipfile.BadZipFile:
-                    raise FormatError(f"session archive {path} is not a readable zip file") from None
-                session = cls._load_tree(Path(tmp), path)
+            tmp = Path(tempfile.mkdtemp(prefix=f"{EXTRACT_PREFIX}{os.getpid()}-"))
+            try:
+                _extract_archive(path, tmp)
+                session = cls._load_checked(tmp, path)
+            finally:
+                shutil.rmtree(tmp, ignore_errors=True)
         else:
-            session = cls._load_tree(path, path)
+            recover_folder(path)  # a save that a crash interrupted is finished or undone first
+            session = cls._load_checked(path, path)
         session.path = path
         session.dirty = False
         return session
+
+    @classmethod
+    def _load_checked(cls, folder: Path, shown: Path) -> "Session":
+        try:
+            return cls._load_tree(folder, shown)
+        except ReflectLabError:
+            raise
+        except RecursionError:
+            raise FormatError(f"session {shown}: its data are nested too deeply") from None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as exc:
+            # a safety net under the explicit checks: a malformed manifest is a FormatError, never a traceback
+            raise FormatError(f"session {shown}: the manifest is malformed ({type(exc).__name__}: "
+                              f"{str(exc)[:120]})") from None
 
     @classmethod
     def _load_tree(cls, folder: Path, shown: Path) -> "Session":
@@ -526,85 +584,325 @@ class Session:
             raise FormatError(f"session {shown} does not exist (expected a folder holding {MANIFEST} or a .zip)")
         if not (folder / MANIFEST).is_file():
             raise FormatError(f"{shown} is not a ReflectLab session: it has no {MANIFEST}")
+        _refuse_links(folder, shown)
         doc = read_document(folder / MANIFEST, SESSION_FORMAT, SESSION_VERSION, "session file")
+        where = f"session {shown}"
         s = cls()
-        for entry in require(doc, "scans", shown, "session file"):
-            name = str(entry["name"])
+        for i, entry in enumerate(_list(doc, "scans", where, required=True)):
+            f = f"scans[{i}]"
+            entry = _obj(entry, f, where)
+            name = _v.text(require(entry, "name", shown, "session file"), f"{f}.name", where, max_len=200)
+            if _safe_name(name) != name or name in s.scans:
+                raise FormatError(f"{where}: {f}.name {name!r} is not a unique plain scan name")
             kind = entry.get("kind", "object")
             if kind not in SCAN_KINDS:
-                raise FormatError(f"session {shown}: scan {name!r} has unknown kind {kind!r}")
-            s.scans[name] = ScanRecord(name, load_scan(folder / entry.get("folder", f"scans/{name}")), kind,
-                                       str(entry.get("placement", "")))
-        for entry in doc.get("regions", []):
-            scan_name = str(entry["scan"])
-            if scan_name not in s.scans:
-                raise FormatError(f"session {shown}: region {entry.get('name')!r} refers to scan {scan_name!r}, "
+                raise FormatError(f"{where}: scan {name!r} has unknown kind {kind!r}")
+            placement = _v.text(entry.get("placement", "") or "", f"{f}.placement", where, max_len=200)
+            scan_dir = _inside(folder, entry.get("folder", f"scans/{name}"), f"{f}.folder", where)
+            s.scans[name] = ScanRecord(name, load_scan(scan_dir), kind, placement)
+        for i, entry in enumerate(_list(doc, "regions", where)):
+            f = f"regions[{i}]"
+            entry = _obj(entry, f, where)
+            rid = _v.number(require(entry, "id", shown, "session file"), f"{f}.id", where, lo=1, hi=2 ** 31,
+                            integer=True)
+            if rid in s.regions:
+                raise FormatError(f"{where}: {f}.id {rid} repeats another region's id")
+            scan_name = entry.get("scan")
+            if not isinstance(scan_name, str) or scan_name not in s.scans:
+                raise FormatError(f"{where}: region {entry.get('name')!r} refers to scan {scan_name!r}, "
                                   "which the session does not hold")
             shape = s.scans[scan_name].scan.shape
-            mask = read_mask(folder / entry["mask"], shape, "region mask")
-            settings = settings_from_dict(entry.get("settings") or {})
+            name = _v.text(entry.get("name", f"region {rid}"), f"{f}.name", where, max_len=200)
+            purpose = entry.get("purpose", "material")
+            if purpose not in PURPOSES:
+                raise FormatError(f"{where}: {f}.purpose {purpose!r} is not one of {', '.join(PURPOSES)}")
+            mask = read_mask(_inside(folder, require(entry, "mask", shown, "session file"), f"{f}.mask", where),
+                             shape, "region mask")
+            endpoints = _endpoints(entry.get("endpoints_px", []), f"{f}.endpoints_px", where)
+            settings = settings_from_dict(_obj(entry.get("settings") or {}, f"{f}.settings", where),
+                                          f"{where}: {f}.settings")
             fit = None
             if entry.get("fit"):
-                fit = _load_fit(folder / entry["fit"], folder / "regions" / f"{entry['id']}.fit.npz", settings)
-            r = Region(int(entry["id"]), str(entry["name"]), scan_name, mask, entry.get("purpose", "material"),
-                       [list(map(float, p)) for p in entry.get("endpoints_px", [])], settings, fit,
-                       bool(entry.get("fit_stale", False)))
-            s.regions[r.id] = r
+                fit = _load_fit(_inside(folder, entry["fit"], f"{f}.fit", where),
+                                _inside(folder, f"regions/{rid}.fit.npz", f"{f} per-pixel file", where),
+                                settings, shape)
+            stale = entry.get("fit_stale", False)
+            if not isinstance(stale, bool):
+                raise FormatError(f"{where}: {f}.fit_stale must be true or false, found {stale!r}")
+            s.regions[rid] = Region(rid, name, scan_name, mask, purpose, endpoints, settings, fit, stale)
         if doc.get("light"):
-            s.light = load_light(folder / doc["light"])
+            s.light = load_light(_inside(folder, doc["light"], "light", where))
+        for key in ("light_position", "attenuation_fit"):
+            value = doc.get(key)
+            if value is not None:
+                _v.json_tree(_obj(value, key, where), key, where)
         s.light_position = doc.get("light_position")
         s.attenuation_fit = doc.get("attenuation_fit")
-        for entry in doc.get("previews", []):
-            with np.load(folder / entry["file"], allow_pickle=False) as z:
-                s.previews[entry["scan"]] = Preview(entry["scan"], z["total"], z["rgb"], dict(entry.get("metrics", {})))
-        for entry in doc.get("compensations", []) or []:
-            name = str(entry.get("scan"))
-            if name not in s.scans:
-                raise FormatError(f"session {shown}: a compensation refers to scan {name!r}, which the session "
+        for i, entry in enumerate(_list(doc, "previews", where)):
+            f = f"previews[{i}]"
+            entry = _obj(entry, f, where)
+            name = entry.get("scan")
+            if not isinstance(name, str) or name not in s.scans:
+                raise FormatError(f"{where}: {f} refers to scan {name!r}, which the session does not hold")
+            shape = s.scans[name].scan.shape + (3,)
+            arrays = load_npz(_inside(folder, require(entry, "file", shown, "session file"), f"{f}.file", where),
+                              "preview", {"total": shape, "rgb": shape})
+            metrics = _v.json_tree(_obj(entry.get("metrics") or {}, f"{f}.metrics", where), f"{f}.metrics", where)
+            s.previews[name] = Preview(name, arrays["total"], arrays["rgb"], dict(metrics))
+        for i, entry in enumerate(_list(doc, "compensations", where)):
+            f = f"compensations[{i}]"
+            entry = _obj(entry, f, where)
+            name = entry.get("scan")
+            if not isinstance(name, str) or name not in s.scans:
+                raise FormatError(f"{where}: a compensation refers to scan {name!r}, which the session "
                                   "does not hold")
             imap = None
             if entry.get("map"):
-                imap = load_npy(folder / entry["map"], "interreflection map")
+                imap = load_npy(_inside(folder, entry["map"], f"{f}.map", where), "interreflection map")
                 if imap.shape != s.scans[name].scan.shape + (3,):
                     raise FormatError(f"session {shown}: {entry['map']} has shape {imap.shape}, expected "
                                       f"{s.scans[name].scan.shape + (3,)} (the scan's pixels, 3 channels)")
-            s.compensations[name] = CompensationRecord(name, dict(entry.get("summary") or {}), imap)
-        s._next_region_id = max([int(doc.get("next_region_id", 1))] + [r.id + 1 for r in s.regions.values()])
+            summary = _v.json_tree(_obj(entry.get("summary") or {}, f"{f}.summary", where), f"{f}.summary", where)
+            regions = summary.get("regions")
+            if regions is not None and not isinstance(regions, dict):
+                raise FormatError(f"{where}: {f}.summary.regions must be an object")
+            s.compensations[name] = CompensationRecord(name, dict(summary), imap)
+        next_id = _v.number(doc.get("next_region_id", 1), "next_region_id", where, lo=1, hi=2 ** 31, integer=True)
+        s._next_region_id = max([next_id] + [r.id + 1 for r in s.regions.values()])
         return s
 
 
-def settings_from_dict(d: dict) -> FitSettings:
-    """FitSettings from its ``to_dict()`` (missing keys take the defaults)."""
+#: Most members a session archive may hold.
+MAX_ARCHIVE_MEMBERS = 100_000
+#: Largest expansion of a session archive as a whole (uncompressed / archive size) ...
+MAX_ARCHIVE_RATIO = 200
+#: ... except that an archive may always expand to this much.
+ARCHIVE_FLOOR_BYTES = 64 * 1024 ** 2
+#: Largest extracted session, whatever the archive's size.
+MAX_SESSION_BYTES = 32 * 1024 ** 3
+#: Prefix of the temporary folders archives are extracted into (with the extracting process's pid).
+EXTRACT_PREFIX = "reflectlab-session-"
+
+
+def lock_path(path: PathLike) -> Path:
+    """The lock file of a session at ``path`` (beside it: the session folder itself is replaced on save)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.lock")
+
+
+def _extract_archive(path: Path, dest: Path) -> None:
+    """Extract a session archive into ``dest``: every member a plain file inside, the total within budget."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+            if len(infos) > MAX_ARCHIVE_MEMBERS:
+                raise LimitError(f"session archive {path} holds {len(infos)} members, more than "
+                                 f"{MAX_ARCHIVE_MEMBERS}")
+            total = sum(i.file_size for i in infos)
+            try:
+                free = shutil.disk_usage(dest).free
+            except OSError:
+                free = MAX_SESSION_BYTES * 2
+            allowed = min(MAX_SESSION_BYTES, max(ARCHIVE_FLOOR_BYTES, MAX_ARCHIVE_RATIO * path.stat().st_size),
+                          free // 2)
+            if total > allowed:
+                raise LimitError(f"session archive {path} ({path.stat().st_size} bytes) declares {total} bytes "
+                                 f"of content, more than the {allowed} it may expand to (a zip bomb, or too little "
+                                 "free space for it): refused before extracting")
+            root = dest.resolve()
+            written = 0
+            for info in infos:
+                target = _archive_target(root, info, path)
+                if target is None:
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with z.open(info) as src, open(target, "wb") as dst:
+                    while True:
+                        chunk = src.read(1 << 20)
+                        if not chunk:
+                            break
+                        written += len(chunk)
+                        if written > allowed:
+                            raise LimitError(f"session archive {path} expands past {allowed} bytes")
+                        dst.write(chunk)
+    except zipfile.BadZipFile as exc:
+        raise FormatError(f"session archive {path} is not a readable zip file ({str(exc)[:80]})") from None
+    except (zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
+        raise FormatError(f"session archive {path} has a member that cannot be extracted "
+                          f"({type(exc).__name__}: {str(exc)[:80]})") from None
+
+
+def _archive_target(root: Path, info: zipfile.ZipInfo, path: Path) -> Optional[Path]:
+    name = info.filename
+    mode = (info.external_attr >> 16) & 0o170000
+    if mode == stat.S_IFLNK:
+        raise FormatError(f"session archive {path} holds a symbolic link ({name}); sessions hold plain files only")
+    parts = PurePosixPath(name.replace("\\", "/")).parts
+    if (not parts or name.startswith(("/", "\\")) or ".." in parts or PureWindowsPath(name).drive
+            or any(p in ("", ".") for p in parts)):
+        raise FormatError(f"session archive {path} holds a path outside itself: {name}")
+    target = root.joinpath(*parts)
+    if not str(target.resolve()).startswith(str(root) + os.sep):
+        raise FormatError(f"session archive {path} holds a path outside itself: {name}")
+    if info.is_dir():
+        target.mkdir(parents=True, exist_ok=True)
+        return None
+    if target.exists():
+        raise FormatError(f"session archive {path} holds {name} twice")
+    return target
+
+
+def _remove_dead_extractions() -> None:
+    # Extractions of processes killed mid-load stay in the temp folder: remove those of dead processes.
+    from .jsonio import _pid_alive
+
+    base = Path(tempfile.gettempdir())
+    try:
+        entries = list(base.glob(f"{EXTRACT_PREFIX}*"))
+    except OSError:
+        return
+    for p in entries:
+        pid = p.name[len(EXTRACT_PREFIX):].split("-", 1)[0]
+        if pid.isdigit() and not _pid_alive(int(pid)) and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _refuse_links(folder: Path, shown: Path) -> None:
+    """Refuse a session tree holding a symbolic link anywhere (it could reach files outside the session)."""
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        for name in dirs + files:
+            p = Path(root) / name
+            if p.is_symlink():
+                raise FormatError(f"session {shown} holds a symbolic link ({p.relative_to(folder)}); a session "
+                                  "holds plain files only, so that opening it never reads files outside it")
+
+
+def _inside(folder: Path, rel, field: str, where: str) -> Path:
+    """``folder / rel`` for a manifest path ``rel`` that stays inside the session (no absolute, ``..``, link)."""
+    if not isinstance(rel, str) or not rel or len(rel) > 1000:
+        raise FormatError(f"{where}: {field} must be a relative path inside the session, found {rel!r}")
+    parts = PurePosixPath(rel).parts
+    if (rel.startswith(("/", "\\")) or "\\" in rel or PureWindowsPath(rel).drive or ".." in parts
+            or "\x00" in rel or not parts):
+        raise FormatError(f"{where}: {field} {rel!r} is not a path inside the session (absolute paths and '..' "
+                          "are refused: a session never reads files outside itself)")
+    target = folder.joinpath(*parts)
+    probe = folder
+    for part in parts:
+        probe = probe / part
+        if probe.is_symlink():
+            raise FormatError(f"{where}: {field} {rel!r} goes through a symbolic link; refused")
+    return target
+
+
+def _list(doc: dict, key: str, where: str, required: bool = False) -> list:
+    value = doc.get(key)
+    if value is None:
+        if required:
+            raise FormatError(f"{where} lacks the required key {key!r}")
+        return []
+    if not isinstance(value, list):
+        raise FormatError(f"{where}: {key!r} must be a list, found {type(value).__name__}")
+    return value
+
+
+def _obj(value, field: str, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise FormatError(f"{where}: {field} must be an object, found {type(value).__name__}")
+    return value
+
+
+def _endpoints(value, field: str, where: str) -> list:
+    if not isinstance(value, list) or len(value) > 2:
+        raise FormatError(f"{where}: {field} must be a list of at most two [u, v] pixel positions")
+    out = []
+    for k, p in enumerate(value):
+        if not isinstance(p, list) or len(p) != 2:
+            raise FormatError(f"{where}: {field}[{k}] must be [u, v]")
+        out.append([_v.number(x, f"{field}[{k}]", where, lo=-1e6, hi=1e6) for x in p])
+    return out
+
+
+def settings_from_dict(d: dict, source: str = "fit settings") -> FitSettings:
+    """FitSettings from its ``to_dict()`` (missing keys take the defaults); each value checked."""
     base = FitSettings()
+    if not isinstance(d, dict):
+        raise FormatError(f"{source} must be an object")
+
+    def num(key, lo=None, hi=None, integer=False):
+        return _v.number(d.get(key, getattr(base, key)), key, source, lo=lo, hi=hi, integer=integer)
+
+    def flag(key):
+        value = d.get(key, getattr(base, key))
+        if not isinstance(value, bool):
+            raise FormatError(f"{source}: {key} must be true or false, found {value!r}")
+        return value
+
+    scales = d.get("scales_px", base.scales_px)
+    if not isinstance(scales, (list, tuple)) or not 1 <= len(scales) <= 16:
+        raise FormatError(f"{source}: scales_px must be a list of 1..16 pixel counts")
+    estimator = d.get("estimator", base.estimator)
     return FitSettings(
-        beta_threshold_deg=float(d.get("beta_threshold_deg", base.beta_threshold_deg)),
-        estimator=str(d.get("estimator", base.estimator)),
-        interreflection_detection=bool(d.get("interreflection_detection", base.interreflection_detection)),
-        tolerance_sigma=float(d.get("tolerance_sigma", base.tolerance_sigma)),
-        scales_px=tuple(int(x) for x in d.get("scales_px", base.scales_px)),
-        min_cos_alpha=float(d.get("min_cos_alpha", base.min_cos_alpha)),
-        min_cos_view=float(d.get("min_cos_view", base.min_cos_view)),
-        highlight=bool(d.get("highlight", base.highlight)))
+        beta_threshold_deg=float(num("beta_threshold_deg", 0.0, 90.0)),
+        estimator=_v.text(estimator, "estimator", source, max_len=64),
+        interreflection_detection=flag("interreflection_detection"),
+        tolerance_sigma=float(num("tolerance_sigma", 0.0, 1e3)),
+        scales_px=tuple(_v.number(x, "scales_px", source, lo=1, hi=4096, integer=True) for x in scales),
+        min_cos_alpha=float(num("min_cos_alpha", -1.0, 1.0)),
+        min_cos_view=float(num("min_cos_view", -1.0, 1.0)),
+        highlight=flag("highlight"))
 
 
-def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings) -> ReflectanceFit:
+_PIXEL_FIELDS = ("v", "u", "cls", "cos_alpha", "beta_deg", "r_mm", "I_over_L", "Is_over_L")
+
+
+def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings, shape: tuple) -> ReflectanceFit:
     mat = load_material(material_path)
     doc = mat.document
     unc = doc.get("uncertainty") or {}
+    if not isinstance(unc, dict):
+        raise FormatError(f"{material_path}: 'uncertainty' must be an object")
     if not npz_path.is_file():
         raise FormatError(f"the fit {material_path} has no per-pixel file {npz_path.name}")
-    with np.load(npz_path, allow_pickle=False) as z:
-        pixels = PixelTable(z["v"], z["u"], z["cls"], z["cos_alpha"], z["beta_deg"], z["r_mm"], z["I_over_L"],
-                            z["Is_over_L"])
-        class_map = z["class_map"]
+    arrays = load_npz(npz_path, "per-pixel fit file", {"class_map": tuple(shape), **{k: None for k in _PIXEL_FIELDS}})
+    n = arrays["v"].shape
+    ok = len(n) == 1 and n[0] <= shape[0] * shape[1]
+    for k in _PIXEL_FIELDS:
+        want = n + (3,) if k in ("I_over_L", "Is_over_L") else n
+        ok = ok and arrays[k].shape == want
+    if not ok:
+        raise FormatError(f"{npz_path}: the per-pixel arrays must have one length N (at most the scan's pixels): "
+                          "N values, or N x 3 for I_over_L and Is_over_L")
+    pixels = PixelTable(*(arrays[k] for k in _PIXEL_FIELDS))
+    class_map = arrays["class_map"]
     rr = doc.get("r_range_mm")
     lp = doc.get("light_position_mm")
+
+    def vec(value, length, name):
+        return float_vector(value, length, name, material_path)
+
+    def sigma(key):
+        value = unc.get(key)
+        if value is None:
+            return np.full(3, np.nan)
+        arr = np.asarray([np.nan if x is None else x for x in value], float) if isinstance(value, list) else None
+        if arr is None or arr.shape != (3,):
+            raise FormatError(f"{material_path}: uncertainty.{key} must be three numbers (or null)")
+        return arr
+
+    n_sigma = unc.get("n")
+    if n_sigma is not None:
+        n_sigma = _v.number(n_sigma, "uncertainty.n", str(material_path), lo=0.0)
+    counts = _v.json_tree(_obj(doc.get("counts", {}) or {}, "counts", str(material_path)), "counts",
+                          str(material_path))
+    residuals = _v.json_tree(_obj(doc.get("residuals", {}) or {}, "residuals", str(material_path)), "residuals",
+                             str(material_path))
     return ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
-                          np.asarray(unc.get("Rd", [np.nan] * 3), float), np.asarray(unc.get("Rs", [np.nan] * 3), float),
-                          float(unc.get("n", np.nan) if unc.get("n") is not None else np.nan),
-                          dict(doc.get("counts", {})), dict(doc.get("residuals", {})), settings, class_map, pixels,
-                          np.asarray(rr, float) if rr is not None else None, str(doc.get("scan_id", "")),
-                          np.asarray(lp, float) if lp is not None else None)
+                          sigma("Rd"), sigma("Rs"), float(np.nan if n_sigma is None else n_sigma),
+                          dict(counts), dict(residuals), settings, class_map, pixels,
+                          vec(rr, 2, "r_range_mm") if rr is not None else None,
+                          _v.text(doc.get("scan_id", "") or "", "scan_id", str(material_path), max_len=256),
+                          vec(lp, 3, "light_position_mm") if lp is not None else None)
 
 
 def _npz_bytes(arrays: dict) -> bytes:
@@ -627,9 +925,15 @@ def _zip_bytes(folder: Path) -> bytes:
 
 
 class AutosaveStore:
-    """Rotating autosaves of a session in ``folder``: ``autosave-1`` (newest) .. ``autosave-G``.
+    """Rotating autosaves of one process's session: ``FOLDER/slot-<pid>-<id>/autosave-1`` (newest) .. ``-G``.
 
-    A new autosave is written completely (atomic session save into
+    Each process (each workstation window) autosaves into its own slot and
+    holds the slot's lock while it lives, so two windows never overwrite or
+    clear each other's autosaves; a slot whose lock nobody holds belongs to a
+    process that ended without a clean exit, and its autosaves are offered
+    for recovery (:meth:`available`, :meth:`recover`).
+
+    A new autosave is written completely (atomic session save into the slot's
     ``autosave-new``) before the generations shift, so at every moment at
     least ``generations - 1`` complete autosaves exist, and a crash while
     writing never touches them.
@@ -645,17 +949,26 @@ class AutosaveStore:
             raise ReflectLabError("autosave keeps at least two generations")
         self.folder = Path(folder)
         self.generations = int(generations)
+        self.slot = self.folder / f"slot-{os.getpid()}-{secrets.token_hex(3)}"
+        self._lock = locks.ProcessLock(self.slot / ".lock")
+        self._adopted: List[Path] = []
 
-    def _gen(self, k: int) -> Path:
-        return self.folder / f"autosave-{k}"
+    def _gen(self, k: int, slot: Optional[Path] = None) -> Path:
+        return (slot or self.slot) / f"autosave-{k}"
+
+    def _claim(self) -> None:
+        if not self._lock.held:
+            self.slot.mkdir(parents=True, exist_ok=True)
+            if self._lock.acquire() is not None:  # pragma: no cover - the slot name is this process's own
+                raise ReflectLabError(f"the autosave slot {self.slot} is held by another process")
 
     def save(self, session: Session) -> Path:
         """Autosave ``session`` (it stays dirty and keeps its own path)."""
-        self.folder.mkdir(parents=True, exist_ok=True)
-        new = self.folder / "autosave-new"
+        self._claim()
+        new = self.slot / "autosave-new"
         if new.exists():
             shutil.rmtree(new, ignore_errors=True)
-        session.save(new, remember=False)
+        session.save(new, remember=False, force=True)
         # the session's own path is recorded so a recovery can offer to save there
         _patch_manifest(new, {"autosave_of": str(session.path) if session.path else None})
         last = self._gen(self.generations)
@@ -665,18 +978,54 @@ class AutosaveStore:
             if self._gen(k).exists():
                 os.replace(self._gen(k), self._gen(k + 1))
         os.replace(new, self._gen(1))
+        _fsync_dir(self.slot)
         return self._gen(1)
 
-    def available(self) -> List[Path]:
-        """Complete autosaves, newest first (a generation whose manifest is unreadable is skipped)."""
+    def orphan_slots(self) -> List[Path]:
+        """Slots of processes that ended without a clean exit (nobody holds their lock), newest first."""
         out = []
-        for k in range(1, self.generations + 1):
-            p = self._gen(k)
-            try:
-                read_document(p / MANIFEST, SESSION_FORMAT, SESSION_VERSION, "autosave")
-            except FormatError:
+        try:
+            entries = [p for p in self.folder.iterdir() if p.name.startswith("slot-") and p.is_dir()]
+        except OSError:
+            return out
+        for p in entries:
+            if p == self.slot or p.is_symlink() or locks.is_held(p / ".lock"):
                 continue
             out.append(p)
+        if self._gen(1, self.folder).is_dir():
+            out.append(self.folder)  # autosaves of ReflectLab before slots (autosave-1 in the folder itself)
+        return sorted(out, key=_newest_mtime, reverse=True)
+
+    def others_running(self) -> List[dict]:
+        """What is known of the other live processes autosaving into this folder."""
+        out = []
+        try:
+            entries = [p for p in self.folder.iterdir() if p.name.startswith("slot-") and p != self.slot]
+        except OSError:
+            return out
+        for p in entries:
+            owner = locks.holder(p / ".lock")
+            if owner is not None:
+                out.append(owner)
+        return out
+
+    def available(self) -> List[Path]:
+        """Complete autosaves, newest first: this process's, then those of ended processes.
+
+        A generation whose manifest is unreadable is skipped; another live
+        window's autosaves are never listed.
+        """
+        out = []
+        for slot in [self.slot] + self.orphan_slots():
+            for k in range(1, self.generations + 1):
+                p = self._gen(k, slot)
+                if not (p / MANIFEST).is_file():
+                    continue
+                try:
+                    read_document(p / MANIFEST, SESSION_FORMAT, SESSION_VERSION, "autosave")
+                except FormatError:
+                    continue
+                out.append(p)
         return out
 
     def recover(self) -> Session:
@@ -689,25 +1038,44 @@ class AutosaveStore:
                 errors.append(str(exc))
                 continue
             doc = read_document(p / MANIFEST, SESSION_FORMAT, SESSION_VERSION, "autosave")
-            s.path = Path(doc["autosave_of"]) if doc.get("autosave_of") else None
+            of = doc.get("autosave_of")
+            s.path = Path(of) if isinstance(of, str) and of else None
             s.dirty = True
+            if p.parent != self.slot and p.parent not in self._adopted:
+                self._adopted.append(p.parent)  # cleared with this process's own autosaves
             return s
         raise FormatError("no autosave could be recovered" + (": " + "; ".join(errors) if errors else ""))
 
     def clear(self) -> None:
-        """Remove every autosave (after a clean exit or an explicit save)."""
-        for p in [self._gen(k) for k in range(1, self.generations + 1)] + [self.folder / "autosave-new"]:
-            shutil.rmtree(p, ignore_errors=True)
+        """Remove this process's autosaves and those it recovered (after a clean exit or an explicit save)."""
+        for slot in [self.slot] + self._adopted:
+            for p in [self._gen(k, slot) for k in range(1, self.generations + 1)] + [slot / "autosave-new"]:
+                shutil.rmtree(p, ignore_errors=True)
+            remove_stale_temps(slot / "autosave-new")
+            if slot != self.folder and slot != self.slot:
+                shutil.rmtree(slot, ignore_errors=True)
+        self._adopted = []
+
+    def close(self) -> None:
+        """Release the slot (its autosaves stay, for a later recovery, unless :meth:`clear` removed them)."""
+        self._lock.release()
+        if self.slot.is_dir() and not any(p.name != ".lock" for p in self.slot.iterdir()):
+            shutil.rmtree(self.slot, ignore_errors=True)
+
+
+def _newest_mtime(p: Path) -> float:
+    try:
+        return max([p.stat().st_mtime] + [c.stat().st_mtime for c in p.iterdir()])
+    except OSError:
+        return 0.0
 
 
 def _patch_manifest(folder: Path, extra: dict) -> None:
-    import json
-
     path = folder / MANIFEST
-    doc = json.loads(path.read_text("utf-8"))
+    doc = read_json(path, "session file")
     doc.update(extra)
     atomic_write_json(path, doc)
 
 
-__all__ = ["Signal", "ScanRecord", "Region", "Preview", "CompensationRecord", "Session", "AutosaveStore", "settings_from_dict",
-           "SESSION_FORMAT", "SESSION_VERSION", "SCAN_KINDS", "PURPOSES"]
+__all__ = ["Signal", "ScanRecord", "Region", "Preview", "CompensationRecord", "Session", "AutosaveStore",
+           "settings_from_dict", "lock_path", "SESSION_FORMAT", "SESSION_VERSION", "SCAN_KINDS", "PURPOSES"]

@@ -124,7 +124,7 @@ def test_autosave_keeps_two_generations_and_recovers_past_a_broken_one(tmp_path,
     rec = store.recover()
     assert np.array_equal(rec.regions[r.id].mask, labels == 2) and rec.dirty
     # a crash that corrupted the newest generation: the older one is recovered
-    (tmp_path / "auto" / "autosave-1" / "session.json").write_text("{ truncated")
+    (store.available()[0] / "session.json").write_text("{ truncated")
     rec = store.recover()
     assert np.array_equal(rec.regions[r.id].mask, labels == 1)
     store.clear()
