@@ -69,7 +69,7 @@ def read_npy_header(fh, source: str, available: int, expected: Optional[tuple] =
             shape, fortran, dtype = npformat.read_array_header_2_0(fh)
         else:
             raise ValueError(f"unsupported .npy version {version}")
-    except (ValueError, EOFError, OSError, SyntaxError, TypeError) as exc:
+    except Exception as exc:  # numpy's header parser raises ValueError, SyntaxError, tokenize errors, ...
         if "pickle" in str(exc).lower() or "object" in str(exc).lower():
             raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
                               "which ReflectLab never loads; save it with numpy.save from a float array") from None

@@ -952,6 +952,16 @@ class AutosaveStore:
         self.slot = self.folder / f"slot-{os.getpid()}-{secrets.token_hex(3)}"
         self._lock = locks.ProcessLock(self.slot / ".lock")
         self._adopted: List[Path] = []
+        self.clean_orphans()
+
+    def clean_orphans(self) -> None:
+        """Remove what processes that ended left unfinished: half-written autosaves, empty slots, extractions."""
+        _remove_dead_extractions()
+        for slot in self.orphan_slots():
+            shutil.rmtree(slot / "autosave-new", ignore_errors=True)  # incomplete by definition
+            remove_stale_temps(slot / "autosave-new")
+            if slot != self.folder and not any(self._gen(k, slot).is_dir() for k in range(1, self.generations + 1)):
+                shutil.rmtree(slot, ignore_errors=True)
 
     def _gen(self, k: int, slot: Optional[Path] = None) -> Path:
         return (slot or self.slot) / f"autosave-{k}"

@@ -1,4 +1,4 @@
-"""Fuzzed inputs for every reader: only ReflectLabError (FormatError), no crash, no hang.
+"""Fuzzed inputs for every reader: only ReflectLabError (FormatError), no crash, no hang, bounded memory.
 
 Each reader gets ``FUZZ_EXAMPLES`` inputs (environment variable
 ``REFLECTLAB_FUZZ_EXAMPLES``, default below) drawn by hypothesis: half are
@@ -6,8 +6,13 @@ arbitrary bytes, half are mutations of a valid file (byte flips, a cut, an
 inserted run, a header number replaced by a huge or negative one), which reach
 past the first header check.  A reader that allocates by a declared count
 would hang or exhaust memory on the mutated headers; pytest-timeout bounds the
-file.  The default keeps this file under about a minute on two cores;
-``REFLECTLAB_FUZZ_EXAMPLES=10000`` runs the full 1e4 per reader.
+file.  Every run is under a memory cap (``ulimit -v``: the process's size now
+plus :data:`MEMORY_CAP_BYTES`), so a reader that allocates by a declared size
+fails with MemoryError (a test failure) instead of exhausting the machine;
+the readers see the cap through :func:`reflectlab.core.limits.memory_budget_bytes`
+and refuse such inputs with a FormatError.  The default keeps this file
+under about a minute on two cores; ``REFLECTLAB_FUZZ_EXAMPLES=10000`` runs the
+full 1e4 per reader.
 """
 from __future__ import annotations
 
@@ -35,6 +40,8 @@ from reflectlab.core.importers.range_grid import range_grid_from_bytes
 from reflectlab.core.material import Material
 
 FUZZ_EXAMPLES = int(os.environ.get("REFLECTLAB_FUZZ_EXAMPLES", "700"))
+#: Memory a fuzzed reader may take beyond what the process holds when the run starts.
+MEMORY_CAP_BYTES = 1536 * 1024 ** 2
 pytestmark = pytest.mark.timeout(600)
 MAT = Material([0.5, 0.3, 0.2], [0.2, 0.2, 0.1], 80.0, "m")
 _TMP = Path(tempfile.mkdtemp(prefix="reflectlab-fuzz-"))
@@ -119,11 +126,40 @@ def inputs(seed: bytes):
     return st.one_of(st.binary(max_size=4096), mutated(seed))
 
 
-def _fuzz(parse, seed: bytes):
+class memory_cap:
+    """Limit the process's address space to its size now plus ``extra`` bytes (RLIMIT_AS), then restore it."""
+
+    def __init__(self, extra: int = MEMORY_CAP_BYTES):
+        self.extra = extra
+
+    def __enter__(self):
+        try:
+            import resource
+        except ImportError:  # Windows: no cap
+            self.old = None
+            return self
+        self.old = resource.getrlimit(resource.RLIMIT_AS)
+        with open("/proc/self/statm") as fh:
+            size = int(fh.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+        hard = self.old[1]
+        soft = size + self.extra if hard == resource.RLIM_INFINITY else min(hard, size + self.extra)
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_AS, self.old)
+        return False
+
+
+def _fuzz(parse, seed: bytes, examples: int = 0):
     parse(seed)  # the seed itself must parse: the mutations start from a valid file
+    examples = examples or FUZZ_EXAMPLES
     calls = []
 
-    @settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None, derandomize=True,
+    @settings(max_examples=examples, deadline=None, database=None, derandomize=True,
               suppress_health_check=list(HealthCheck))
     @given(inputs(seed))
     def run(data):
@@ -133,9 +169,10 @@ def _fuzz(parse, seed: bytes):
         except ReflectLabError:
             pass
 
-    run()
+    with memory_cap():
+        run()
     # Hypothesis ran the full budget (it stops early only when a strategy is exhausted).
-    assert len(calls) >= FUZZ_EXAMPLES, f"only {len(calls)} fuzzed inputs ran"
+    assert len(calls) >= examples, f"only {len(calls)} fuzzed inputs ran"
 
 
 def _via_file(suffix: str, reader):
@@ -232,5 +269,85 @@ def test_fuzz_gltf_material_objects():
             pass
 
     calls = []
-    run()
+    with memory_cap():
+        run()
     assert len(calls) >= FUZZ_EXAMPLES, f"only {len(calls)} fuzzed inputs ran"
+
+
+# -- the scan, session and document readers, and the image path every reader shares ----------------
+def _small_scan():
+    from reflectlab.core.scan import Scan, ScanMeta
+
+    vv, uu = np.mgrid[0:6, 0:8].astype(np.float64)
+    pts = np.stack([uu - 4, 3 - vv, -600 + 0.1 * uu], axis=-1).astype(np.float32)
+    img = np.random.default_rng(2).integers(0, 256, (6, 8, 3), dtype=np.uint8)
+    return Scan(pts, img, np.array([0.0, 0.0, 20.0]), ScanMeta(device="fuzz", saturation_level=250))
+
+
+@pytest.mark.parametrize("ext", [".png", ".tif", ".jpg"])
+def test_fuzz_scan_image_reader(ext):
+    # imageio.read_image: the path load_scan, import-scan and the class maps take
+    from reflectlab.core.imageio import read_image
+
+    _fuzz(_via_file(ext, read_image), _seed_image(ext) if ext != ".jpg" else _seed_jpeg(), FUZZ_EXAMPLES // 4)
+
+
+def _seed_jpeg() -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.full((6, 7, 3), 100, np.uint8))
+    assert ok
+    return buf.tobytes()
+
+
+def test_fuzz_npy_reader():
+    from reflectlab.core.scan_io import load_npy, npy_bytes
+
+    _fuzz(_via_file(".npy", lambda p: load_npy(p, "point grid")), npy_bytes(_small_scan().points_mm),
+          FUZZ_EXAMPLES // 4)
+
+
+def test_fuzz_npz_reader():
+    from reflectlab.core.scan_io import load_npz
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, total=np.ones((6, 8, 3), np.float32), rgb=np.zeros((6, 8, 3), np.uint8))
+    _fuzz(_via_file(".npz", lambda p: load_npz(p, "preview", {"total": (6, 8, 3), "rgb": (6, 8, 3)})),
+          buf.getvalue(), FUZZ_EXAMPLES // 4)
+
+
+def test_fuzz_json_documents():
+    from reflectlab.core.light_model import Attenuation, Light, load_light
+    from reflectlab.core.material import load_material
+
+    light = _TMP / "seed-light.json"
+    Light(np.array([1.0, 2, 3]), np.eye(3), Attenuation([4e-6] * 3, [1e-4] * 3, [0.2] * 3)).save(light)
+    _fuzz(_via_file(".json", load_light), light.read_bytes(), FUZZ_EXAMPLES // 4)
+    MAT.save(_TMP / "seed-mat.json")
+    _fuzz(_via_file(".json", load_material), (_TMP / "seed-mat.json").read_bytes(), FUZZ_EXAMPLES // 4)
+
+
+def test_fuzz_scan_manifest():
+    import shutil
+
+    from reflectlab.core.scan_io import load_scan, save_scan
+
+    folder = _TMP / "fuzz-scan"
+    save_scan(_small_scan(), folder)
+    seed = (folder / "scan.json").read_bytes()
+
+    def parse(data: bytes):
+        (folder / "scan.json").write_bytes(data)
+        return load_scan(folder)
+    _fuzz(parse, seed, FUZZ_EXAMPLES // 4)
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_fuzz_session_archive():
+    from reflectlab.core.session import Session
+
+    s = Session()
+    name = s.add_scan(_small_scan(), "object", "obj")
+    s.add_region(name, mask=np.ones((6, 8), bool), name="all")
+    seed = s.save(_TMP / "seed.zip", remember=False).read_bytes()
+    _fuzz(_via_file(".zip", Session.load), seed, FUZZ_EXAMPLES // 6)

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from reflectlab.core.errors import FormatError
+from reflectlab.core.errors import FormatError, ReflectLabError
 from reflectlab.core.scan import Scan, ScanMeta
 from reflectlab.core.scan_io import load_scan, save_scan, validate_scan, validate_scan_metadata
 
@@ -297,3 +297,144 @@ def test_e57_of_four_points_on_a_huge_grid_is_refused(tmp_path):
     e.close()
     with pytest.raises(FormatError, match="4 points spread over a 8000x8000 grid"):
         read_e57(path)
+
+
+# -- scenes and sample counts ------------------------------------------------------------------
+def _scene(tmp_path, objects, digitizer=None, render=None):
+    from reflectlab.core.resources import scene_path
+
+    doc = {"format": "reflectlab.scene", "version": 1, "base": str(scene_path("lab")), "objects": objects}
+    if digitizer:
+        doc["digitizer"] = digitizer
+    if render:
+        doc["render"] = render
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+CYL = {"type": "cylinder", "name": "c", "base_center_mm": [0, -95, -620], "axis": [0, 1, 0], "radius_mm": 35.0,
+       "height_mm": 150.0, "material": {"Rd": [0.5] * 3, "Rs": [0.1] * 3, "n": 50}}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"cell_mm": 1e-6}, "would tessellate into .* triangles"),
+    ({"segments": 100000, "cell_mm": 0.01}, "would tessellate into"),
+])
+def test_scene_tessellation_is_bounded_before_allocating(tmp_path, change, message):
+    from reflectlab.core.scene import load_scene
+
+    with pytest.raises(FormatError, match=message):
+        load_scene(_scene(tmp_path, [dict(CYL, **change)]))
+    box = {"type": "box", "name": "b", "center_mm": [0, 0, -600], "size_mm": [100, 100, 100], "cell_mm": 1e-4,
+           "material": CYL["material"]}
+    with pytest.raises(FormatError, match="would tessellate into"):
+        load_scene(_scene(tmp_path, [box]))
+
+
+def test_scene_of_20000x20000_pixels_is_refused(tmp_path):
+    from reflectlab.core.scene import load_scene
+
+    with pytest.raises(FormatError, match="more than the limit of 64000000"):
+        load_scene(_scene(tmp_path, [CYL], digitizer={"width_px": 20000, "height_px": 20000}))
+    with pytest.raises(FormatError, match="samples must be an integer in 1..65536"):
+        load_scene(_scene(tmp_path, [CYL], render={"samples": 10 ** 8}))
+
+
+def test_samples_beyond_the_limit_are_refused_on_the_command_line(tmp_path, capsys):
+    from reflectlab.core.cli import main
+
+    assert main(["synth", "paper_pair", "-o", str(tmp_path / "o"), "--samples", "100000000"]) == 2
+    err = capsys.readouterr().err
+    assert "--samples = 100000000 is more than the limit of 65536" in err
+    from reflectlab.core.limits import check_samples
+
+    with pytest.raises(ReflectLabError, match="1 or more"):
+        check_samples(0)
+
+
+def test_material_name_with_a_lone_surrogate_is_refused(tmp_path):
+    from reflectlab.core.material import Material, load_material
+
+    (tmp_path / "m.json").write_text('{"format": "reflectlab.material", "version": 1, "name": "bad\\ud800",'
+                                     ' "Rd": [0.5, 0.5, 0.5], "Rs": [0.1, 0.1, 0.1], "n": 10}')
+    with pytest.raises(FormatError, match="not valid Unicode text"):
+        load_material(tmp_path / "m.json")
+    with pytest.raises(FormatError, match="not valid Unicode text"):
+        Material([0.5] * 3, [0.1] * 3, 10.0, "x\udcff")  # an undecodable byte of a command-line --name
+
+
+@pytest.mark.parametrize("att, message", [
+    ({"kq": [0, 0, 0], "kl": [0, 0, 0], "kc": [0, 0, 0]}, "must be positive"),
+    ({"kq": [-1e-6, 1e-6, 1e-6], "kl": [0, 0, 0], "kc": [0.1, 0.1, 0.1]}, "red channel"),
+    ({"kq": [1e-6] * 3, "kl": [0] * 3, "kc": [-0.5, 0.1, 0.1], "range_mm": [100, 900]}, "at r = 100.0 mm"),
+    ({"kq": [1e-6] * 3, "kl": [0] * 3, "kc": [0.1] * 3, "range_mm": [900, 100]}, "range_mm must be"),
+])
+def test_light_attenuation_must_give_a_positive_fall_off(tmp_path, att, message):
+    from reflectlab.core.light_model import load_light
+
+    doc = {"format": "reflectlab.light", "version": 1, "position_mm": [0, 0, 0], "attenuation": att}
+    (tmp_path / "l.json").write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match=message):
+        load_light(tmp_path / "l.json")
+
+
+def test_fitted_attenuation_with_a_negative_linear_term_still_loads(tmp_path):
+    from reflectlab.core.light_model import load_light
+
+    att = {"kq": [4e-6] * 3, "kl": [-1e-4] * 3, "kc": [0.2] * 3, "range_mm": [300, 800]}
+    (tmp_path / "l.json").write_text(json.dumps({"format": "reflectlab.light", "version": 1,
+                                                 "position_mm": [0, 0, 0], "attenuation": att}))
+    assert load_light(tmp_path / "l.json").attenuation.kl[0] == -1e-4
+
+
+# -- the CLI's top-level handler -----------------------------------------------------------------
+def _full_disk(monkeypatch):
+    import errno
+    import os
+
+    def no_space(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(os, "fsync", no_space)
+
+
+def test_full_disk_in_cli_writers_gives_a_message_and_status_3(small_scan, tmp_path, monkeypatch, capsys):
+    from reflectlab.core.cli import main
+    from reflectlab.core.imageio import write_png
+    from reflectlab.core.material import Material
+
+    np.save(tmp_path / "xyz.npy", small_scan.points_mm)
+    write_png(tmp_path / "rgb.png", small_scan.image)
+    Material([0.5] * 3, [0.1] * 3, 10.0, "m").save(tmp_path / "m.json")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    _full_disk(monkeypatch)
+    runs = [["import-scan", "--xyz", str(tmp_path / "xyz.npy"), "--image", str(tmp_path / "rgb.png"),
+             "--viewpoint", "0,0,20", "-o", str(tmp_path / "scan")],
+            ["export", str(tmp_path / "m.json"), "--format", "mtl", "-o", str(tmp_path / "m.mtl")],
+            ["export", str(tmp_path / "m.json"), "--format", "mtlx", "-o", str(tmp_path / "m.mtlx")],
+            ["export", str(tmp_path / "m.json"), "--format", "report", "-o", str(tmp_path / "rep")]]
+    for argv in runs:
+        assert main(argv) == 3, argv
+        err = capsys.readouterr().err
+        assert "reflectlab: error: No space left on device" in err and "free some space" in err, err
+        assert "Traceback" not in err
+    # nothing half-written is left beside the inputs (an empty report folder at most)
+    left = sorted(p.name for p in tmp_path.iterdir() if p.name not in before)
+    assert all(not p.startswith(".") for p in left) and set(left) <= {"rep"}
+
+
+def test_memory_and_recursion_errors_become_messages(monkeypatch, capsys):
+    from reflectlab.core import cli
+
+    def boom(exc):
+        def run(args):
+            raise exc
+        return run
+    for exc, code, text in ((MemoryError(), 3, "out of memory"), (RecursionError(), 2, "nested too deeply"),
+                            (PermissionError(13, "Permission denied", "/x/y"), 3, "Permission denied: /x/y")):
+        parser = cli.build_parser()
+        args = parser.parse_args(["ports"])
+        args.func = boom(exc)
+        monkeypatch.setattr(cli, "build_parser", lambda a=args: type("P", (), {"parse_args": lambda self, v: a})())
+        assert cli.main([]) == code
+        assert text in capsys.readouterr().err

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -39,6 +40,7 @@ import numpy as np
 from reflectlab.core.errors import FormatError, ReflectLabError
 from reflectlab.core.export.light import light_export_dict
 from reflectlab.core.export.mesh import ExportMesh
+from reflectlab.core.jsonio import output_mode
 from reflectlab.core.light_model import Attenuation, Light
 from reflectlab.core.material import Material, material_from_dict
 
@@ -160,6 +162,7 @@ def write_scene(path, light: Light, material: Material, mesh: ExportMesh) -> Pat
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.vtp")
     poly.save(str(tmp), binary=True)
+    os.chmod(tmp, output_mode(path))  # the umask's mode, or that of the file it replaces
     tmp.replace(path)
     return path
 
