@@ -172,10 +172,10 @@ def check_attenuation(att: Attenuation, range_mm, path) -> None:
         lo, hi = float(r[0]), float(r[1])
     rs = np.linspace(lo, hi, 257)
     # the parabola's lowest point, where it lies inside the range
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(all="ignore"):  # absurd coefficients overflow: refused below as not finite
         vertex = np.where(att.kq > 0, -att.kl / (2 * att.kq), np.nan)
-    rs = np.concatenate([rs, vertex[np.isfinite(vertex) & (vertex > lo) & (vertex < hi)]])
-    inv = att.inverse(rs)
+        rs = np.concatenate([rs, vertex[np.isfinite(vertex) & (vertex > lo) & (vertex < hi)]])
+        inv = att.inverse(rs)
     bad = ~(np.isfinite(inv) & (inv > 0))
     if bad.any():
         i, ch = np.argwhere(bad)[0]

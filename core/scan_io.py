@@ -158,6 +158,8 @@ def load_npz(path: PathLike, what: str, expected: Mapping[str, Optional[tuple]],
 
 #: Range of a scan's relative exposure (gain x time); the virtual digitizer's is 1/16 .. 16.
 EXPOSURE_RANGE = (1e-6, 1e6)
+#: Farthest viewpoint coordinate accepted (mm).
+MAX_COORDINATE_MM = 1e7
 #: Longest device, serial number, scan id or time text accepted.
 MAX_META_TEXT = 256
 
@@ -238,7 +240,8 @@ def points_behind_viewpoint(points_mm: np.ndarray, viewpoint_mm: np.ndarray) -> 
     if not len(pts):
         return 0
     rays = pts - np.asarray(viewpoint_mm, np.float64)
-    norms = np.linalg.norm(rays, axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(rays, axis=1)
     ok = norms > 0
     if not ok.any():
         return int(len(pts))
@@ -261,6 +264,9 @@ def validate_scan(scan: Scan, source: str) -> Scan:
     if scan.points_mm.dtype != np.float32:
         raise FormatError(f"{source}: the point grid must be float32 (mm), found {scan.points_mm.dtype}")
     validate_scan_meta(scan.meta, scan.max_code, source)
+    if np.any(np.abs(scan.viewpoint_mm) > MAX_COORDINATE_MM):
+        raise FormatError(f"{source}: the viewpoint {scan.viewpoint_mm.tolist()} lies more than "
+                          f"{MAX_COORDINATE_MM:g} mm away; not a digitizer's position in mm")
     behind = points_behind_viewpoint(scan.points_mm, scan.viewpoint_mm)
     if behind:
         raise FormatError(f"{source}: {behind} measured points lie behind the viewpoint "
