@@ -401,3 +401,21 @@ def test_outputs_honour_the_umask_and_keep_a_replaced_files_mode(small_scan, ses
         assert (tmp_path / "scan").stat().st_mode & 0o777 == 0o775
     finally:
         os.umask(old)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the crash is injected in a forked process")
+def test_crash_at_every_step_of_an_autosave_leaves_one_to_recover(session, tmp_path):
+    folder = tmp_path / "auto"
+    first = AutosaveStore(folder)
+    first.save(session)
+    first.close()  # as if that window had died: its slot is an orphan now
+    session.add_region("obj-1", name="second")
+
+    def autosave():
+        AutosaveStore(folder).save(session)
+    total = len(_steps_of(lambda: AutosaveStore(tmp_path / "probe").save(session)))
+    assert total > 10
+    for k in range(1, total + 1):
+        assert _crash_at(k, autosave) == 17
+        rec = AutosaveStore(folder).recover()  # a later start finds a complete autosave
+        assert len(rec.regions) in (1, 2), k
