@@ -82,6 +82,7 @@ from .jsonio import (_fsync_dir, atomic_write_bytes, atomic_write_json, float_ve
 from .light_model import Light, load_light
 from .material import load_material
 from .reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
+from .uncertainty import budget_from_document
 from .scan import Scan
 from .scan_io import load_npy, load_npz, load_scan, npy_bytes, save_scan
 
@@ -850,7 +851,8 @@ def settings_from_dict(d: dict, source: str = "fit settings") -> FitSettings:
         scales_px=tuple(_v.number(x, "scales_px", source, lo=1, hi=4096, integer=True) for x in scales),
         min_cos_alpha=float(num("min_cos_alpha", -1.0, 1.0)),
         min_cos_view=float(num("min_cos_view", -1.0, 1.0)),
-        highlight=flag("highlight"))
+        highlight=flag("highlight"),
+        min_relative_excess=float(num("min_relative_excess", 0.0, 10.0)))
 
 
 _PIXEL_FIELDS = ("v", "u", "cls", "cos_alpha", "beta_deg", "r_mm", "I_over_L", "Is_over_L")
@@ -897,12 +899,15 @@ def _load_fit(material_path: Path, npz_path: Path, settings: FitSettings, shape:
                           str(material_path))
     residuals = _v.json_tree(_obj(doc.get("residuals", {}) or {}, "residuals", str(material_path)), "residuals",
                              str(material_path))
-    return ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
-                          sigma("Rd"), sigma("Rs"), float(np.nan if n_sigma is None else n_sigma),
-                          dict(counts), dict(residuals), settings, class_map, pixels,
-                          vec(rr, 2, "r_range_mm") if rr is not None else None,
-                          _v.text(doc.get("scan_id", "") or "", "scan_id", str(material_path), max_len=256),
-                          vec(lp, 3, "light_position_mm") if lp is not None else None)
+    fit = ReflectanceFit(np.asarray(mat.Rd, float), np.asarray(mat.Rs, float), float(mat.n),
+                         sigma("Rd"), sigma("Rs"), float(np.nan if n_sigma is None else n_sigma),
+                         dict(counts), dict(residuals), settings, class_map, pixels,
+                         vec(rr, 2, "r_range_mm") if rr is not None else None,
+                         _v.text(doc.get("scan_id", "") or "", "scan_id", str(material_path), max_len=256),
+                         vec(lp, 3, "light_position_mm") if lp is not None else None)
+    budget = budget_from_document(doc)          # fits saved before budgets existed have none
+    fit.budget = budget if budget.parameters else None
+    return fit
 
 
 def _npz_bytes(arrays: dict) -> bytes:

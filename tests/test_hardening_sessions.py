@@ -185,7 +185,10 @@ def test_fuzzed_manifests_raise_only_format_errors(session, tmp_path):
         for path, value in edits:
             node = doc
             for key in path[:-1]:
-                node = node[key] if isinstance(node, dict) or (isinstance(node, list) and len(node) > key) else None
+                if isinstance(key, int):
+                    node = node[key] if isinstance(node, list) and len(node) > key else None
+                else:
+                    node = node.get(key) if isinstance(node, dict) else None
                 if node is None:
                     break
             if isinstance(node, dict):
