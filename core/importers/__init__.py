@@ -13,7 +13,8 @@ module              reads
 ==================  ============================================================
 
 Every reader refuses a header that declares more than
-:data:`reflectlab.core.imageio.MAX_PIXELS` grid cells (or more elements than
-the file's bytes can hold) before allocating anything, and raises only
+:data:`reflectlab.core.limits.MAX_PIXELS` grid cells, more memory than
+:func:`reflectlab.core.limits.memory_budget_bytes` allows (or more elements
+than the file's bytes can hold) before allocating anything, and raises only
 :class:`~reflectlab.core.errors.FormatError` for a malformed file.
 """
