@@ -294,6 +294,9 @@ def load_calibration(path: PathLike) -> Calibration:
     wr = float_vector(doc["working_range_mm"], 2, "working_range_mm", path)
     if not (0 < wr[0] < wr[1]):
         raise FormatError(f"{path}: working_range_mm must be [lo, hi] with 0 < lo < hi, found {wr.tolist()}")
+    from .light_model import check_attenuation
+
+    check_attenuation(att, wr.tolist(), path)  # L(r) finite and positive where the calibration is used
     scans = doc.get("scans", [])
     if not isinstance(scans, list) or not all(isinstance(s, dict) for s in scans):
         raise FormatError(f"{path}: 'scans' must be a list of objects")

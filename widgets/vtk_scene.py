@@ -40,7 +40,7 @@ import numpy as np
 from reflectlab.core.errors import FormatError, ReflectLabError
 from reflectlab.core.export.light import light_export_dict
 from reflectlab.core.export.mesh import ExportMesh
-from reflectlab.core.jsonio import output_mode
+from reflectlab.core.jsonio import output_mode, parse_json
 from reflectlab.core.light_model import Attenuation, Light
 from reflectlab.core.material import Material, material_from_dict
 
@@ -175,14 +175,14 @@ def load_scene(path, **kwargs):
         raise FormatError(f"VTK scene {path} does not exist")
     try:
         poly = pv.read(str(path))
-        mdoc = json.loads(str(poly.field_data["reflectlab_material"][0]))
-        ldoc = json.loads(str(poly.field_data["reflectlab_light"][0]))
-    except (KeyError, IndexError, ValueError) as exc:
-        raise FormatError(f"{path} is not a ReflectLab VTK scene ({exc})") from None
-    material = material_from_dict(mdoc, str(path))
-    ch = ldoc["channels"]
-    att = Attenuation(*[[ch[c][k] for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
-    light = Light(np.asarray(ldoc["position_mm"], float), None, att)
+        mdoc = parse_json(str(poly.field_data["reflectlab_material"][0]).encode("utf-8", "replace"), str(path))
+        ldoc = parse_json(str(poly.field_data["reflectlab_light"][0]).encode("utf-8", "replace"), str(path))
+        material = material_from_dict(mdoc, str(path))
+        ch = ldoc["channels"]
+        att = Attenuation(*[[float(ch[c][k]) for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
+        light = Light(np.asarray(ldoc["position_mm"], float), None, att)
+    except (KeyError, IndexError, ValueError, TypeError) as exc:
+        raise FormatError(f"{path} is not a ReflectLab VTK scene ({type(exc).__name__}: {str(exc)[:80]})") from None
     faces = np.asarray(poly.faces).reshape(-1, 4)[:, 1:]
     mesh = ExportMesh(np.asarray(poly.points, float), faces, np.asarray(poly.point_data["Normals"], float))
     return build_plotter(light, material, mesh, **kwargs), light, material, mesh
