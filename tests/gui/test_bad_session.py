@@ -55,3 +55,37 @@ def test_bad_sessions_open_with_a_message_and_the_window_stays_up(qtbot, app_set
     assert w.open_session(str(tmp_path / "good.rlsession"))
     assert list(w.session.scans) == ["obj-1"]
     w.close()
+
+
+_HOLDER = """
+import sys, time
+from reflectlab.core.session import Session
+s = Session()  # kept alive: the lock lives as long as the session object holds it
+print(s.hold(sys.argv[1]), flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_session_open_in_another_process_is_warned_about_and_not_saved_over(qtbot, app_settings, tmp_path,
+                                                                             small_scan):
+    import subprocess
+    import sys
+
+    s = Session()
+    s.add_scan(small_scan, "object", "obj")
+    path = s.save(tmp_path / "shared.rlsession", remember=False)
+    child = subprocess.Popen([sys.executable, "-c", _HOLDER, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "None"
+        w = MainWindow(settings=app_settings, autosave_dir=tmp_path / "a", confirm_close=False)
+        qtbot.addWidget(w)
+        assert w.open_session(str(path))
+        assert f"is open in another ReflectLab (process {child.pid}" in w.log_view.toPlainText()
+        w.session.add_scan(small_scan, "object", "obj2")
+        assert w.save_session_to(str(path)) is False  # refused, with the reason in the log
+        assert "saving would overwrite its work" in w.log_view.toPlainText()
+        assert w.save_session_to(str(tmp_path / "mine.rlsession"))
+        w.close()
+    finally:
+        child.kill()
+        child.wait()
