@@ -80,6 +80,7 @@ from .imageio import read_mask, write_mask
 from .jsonio import (_fsync_dir, atomic_write_bytes, atomic_write_json, float_vector, make_temp_folder, read_document,
                      read_json, recover_folder, remove_stale_temps, replace_folder, require)
 from .light_model import Light, load_light
+from .limits import check_memory
 from .material import load_material
 from .reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
 from .uncertainty import budget_from_document
@@ -589,6 +590,7 @@ class Session:
         doc = read_document(folder / MANIFEST, SESSION_FORMAT, SESSION_VERSION, "session file")
         where = f"session {shown}"
         s = cls()
+        _check_scans_fit_memory(folder, _list(doc, "scans", where, required=True), where)
         for i, entry in enumerate(_list(doc, "scans", where, required=True)):
             f = f"scans[{i}]"
             entry = _obj(entry, f, where)
@@ -683,6 +685,30 @@ ARCHIVE_FLOOR_BYTES = 64 * 1024 ** 2
 MAX_SESSION_BYTES = 32 * 1024 ** 3
 #: Prefix of the temporary folders archives are extracted into (with the extracting process's pid).
 EXTRACT_PREFIX = "reflectlab-session-"
+
+
+#: Bytes a loaded scan takes per pixel (points float32 x 3, 16-bit RGB, mask) and its session
+#: data (region masks, fits, previews, normals computed later): a generous round figure.
+SESSION_BYTES_PER_PIXEL = 64
+
+
+def _check_scans_fit_memory(folder: Path, entries: list, where: str) -> None:
+    """Refuse a session whose scans together (from their manifests' sizes) would not fit in memory."""
+    total = 0
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            continue  # refused with its field named when it is loaded
+        name = entry.get("name")
+        rel = entry.get("folder", f"scans/{name}")
+        try:
+            manifest = _inside(folder, rel, f"scans[{i}].folder", where) / "scan.json"
+            doc = read_json(manifest, "scan manifest") if manifest.is_file() else {}
+        except FormatError:
+            continue
+        w, h = (doc.get("width_px"), doc.get("height_px")) if isinstance(doc, dict) else (None, None)
+        if isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0:
+            total += w * h * SESSION_BYTES_PER_PIXEL
+    check_memory(total, f"its {len(entries)} scans", where, "open it on a machine with more memory, or split it")
 
 
 def lock_path(path: PathLike) -> Path:

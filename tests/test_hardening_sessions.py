@@ -422,3 +422,14 @@ def test_crash_at_every_step_of_an_autosave_leaves_one_to_recover(session, tmp_p
         assert _crash_at(k, autosave) == 17
         rec = AutosaveStore(folder).recover()  # a later start finds a complete autosave
         assert len(rec.regions) in (1, 2), k
+
+
+def test_session_whose_scans_together_exceed_memory_is_refused(session, tmp_path, monkeypatch):
+    from reflectlab.core import limits
+
+    folder = session.save(tmp_path / "s.rlsession")
+    assert Session.load(folder).scans
+    # each scan would pass on its own; the manifests' sizes add up past the budget
+    monkeypatch.setattr(limits, "available_memory_bytes", lambda: 10 * 12 * 64)
+    with pytest.raises(FormatError, match="its 1 scans needs .* of memory"):
+        Session.load(folder)
