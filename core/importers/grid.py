@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import FormatError, LimitError
 from ..limits import MAX_PIXELS, check_memory
-from ..scan import Scan, ScanMeta
+from ..scan import Scan
 
 #: Bytes per grid cell the readers take beyond the file's own bytes: float64 xyz
 #: working copy, the float32 grid, colours, masks.

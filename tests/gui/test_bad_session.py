@@ -4,9 +4,6 @@ from __future__ import annotations
 import json
 import zipfile
 
-import numpy as np
-import pytest
-
 from reflectlab.app.main_window import MainWindow
 from reflectlab.core.session import Session
 
