@@ -255,6 +255,10 @@ def points_behind_viewpoint(points_mm: np.ndarray, viewpoint_mm: np.ndarray) -> 
 def validate_scan(scan: Scan, source: str) -> Scan:
     """Check a whole scan (arrays, metadata, viewpoint in front of the points); return it.
 
+    A scan whose ``extra`` says ``"panoramic": true`` (a terrestrial scanner's
+    360-degree grid, as the E57 importer marks one) has points all around its
+    viewpoint by nature and is exempt from the "behind the viewpoint" test.
+
     Raises
     ------
     FormatError
@@ -267,7 +271,8 @@ def validate_scan(scan: Scan, source: str) -> Scan:
     if np.any(np.abs(scan.viewpoint_mm) > MAX_COORDINATE_MM):
         raise FormatError(f"{source}: the viewpoint {scan.viewpoint_mm.tolist()} lies more than "
                           f"{MAX_COORDINATE_MM:g} mm away; not a digitizer's position in mm")
-    behind = points_behind_viewpoint(scan.points_mm, scan.viewpoint_mm)
+    behind = 0 if scan.meta.extra.get("panoramic") is True else points_behind_viewpoint(scan.points_mm,
+                                                                                         scan.viewpoint_mm)
     if behind:
         raise FormatError(f"{source}: {behind} measured points lie behind the viewpoint "
                           f"{np.round(scan.viewpoint_mm, 3).tolist()} mm, which a sensor there cannot see: "

@@ -438,3 +438,26 @@ def test_memory_and_recursion_errors_become_messages(monkeypatch, capsys):
         monkeypatch.setattr(cli, "build_parser", lambda a=args: type("P", (), {"parse_args": lambda self, v: a})())
         assert cli.main([]) == code
         assert text in capsys.readouterr().err
+
+
+def test_a_panoramic_e57_keeps_points_all_around_its_origin(tmp_path):
+    pye57 = pytest.importorskip("pye57")
+    from reflectlab.core.importers.e57 import read_e57
+
+    # a 4 x 8 grid of points on a cylinder around the scanner's origin (a 360-degree scan)
+    r, c = np.mgrid[0:4, 0:8]
+    th = 2 * np.pi * c.ravel() / 8
+    path = tmp_path / "pano.e57"
+    e = pye57.E57(str(path), mode="w")
+    e.write_scan_raw({"cartesianX": 2.0 * np.cos(th), "cartesianY": 2.0 * np.sin(th),
+                      "cartesianZ": r.ravel() * 0.1, "rowIndex": r.ravel().astype(np.int32),
+                      "columnIndex": c.ravel().astype(np.int32)},
+                     rotation=np.array([1.0, 0, 0, 0]), translation=np.zeros(3))
+    e.close()
+    scan = read_e57(path).to_scan()
+    assert scan.meta.extra["panoramic"] is True
+    save_scan(scan, tmp_path / "s")
+    assert load_scan(tmp_path / "s").meta.extra["panoramic"] is True
+    # the same points with a viewpoint given by hand (not the file's origin) are refused
+    with pytest.raises(FormatError, match="behind the viewpoint"):
+        read_e57(path).to_scan(viewpoint_mm=[0.0, 0.0, 0.0])

@@ -80,4 +80,11 @@ class PointGrid:
             fields["saturation_level"] = saturation_level
         meta = validate_scan_metadata(fields, max_code, self.source or "the imported scan")
         eye = np.asarray(eye, dtype=np.float64).reshape(-1)
+        if self.extra.get("format") == "e57" and viewpoint_mm is None and eye.shape == (3,):
+            from ..scan_io import points_behind_viewpoint
+
+            # An E57 pose's translation is the scanner's origin: points all around it are a
+            # terrestrial scanner's panorama, not a wrong viewpoint.
+            if points_behind_viewpoint(self.points_mm, eye):
+                meta.extra["panoramic"] = True
         return validate_scan(Scan(self.points_mm, img, eye, meta), self.source or "the imported scan")
