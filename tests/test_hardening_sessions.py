@@ -433,3 +433,20 @@ def test_session_whose_scans_together_exceed_memory_is_refused(session, tmp_path
     monkeypatch.setattr(limits, "available_memory_bytes", lambda: 10 * 12 * 64)
     with pytest.raises(FormatError, match="its 1 scans needs .* of memory"):
         Session.load(folder)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the crash is injected in a forked process")
+def test_crash_at_every_step_of_a_zip_save_leaves_the_old_or_the_new(session, tmp_path):
+    path = tmp_path / "s.zip"
+    session.save(path, remember=False)
+    old = Session.load(path)
+    session.add_region("obj-1", name="second")
+    total = len(_steps_of(lambda: session.save(path, remember=False)))
+    old.save(path, remember=False)
+    seen = set()
+    for k in range(1, total + 1):
+        assert _crash_at(k, lambda: session.save(path, remember=False)) == 17
+        seen.add(len(Session.load(path).regions))
+        old.save(path, remember=False)  # the next save (the old state again) cleans the dead writer's temporaries
+        assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")) == ["s.zip"], k
+    assert seen == {1, 2}
