@@ -235,21 +235,26 @@ def points_behind_viewpoint(points_mm: np.ndarray, viewpoint_mm: np.ndarray) -> 
     point it measured lies in front.  A viewpoint given in another frame, or
     a sign flipped, puts many points behind it.
     """
-    pts = np.asarray(points_mm, np.float64).reshape(-1, 3)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    if not len(pts):
+    pts = np.asarray(points_mm).reshape(-1, 3)
+    eye = np.asarray(viewpoint_mm, np.float64)
+    # the mean viewing direction from a subsample (the axis needs no more), then one product over all
+    # points (a NaN row compares False: unmeasured pixels are not counted)
+    sample = pts[::max(1, len(pts) // 4096)].astype(np.float64)
+    sample = sample[np.isfinite(sample).all(axis=1)] - eye
+    if not len(sample):
         return 0
-    rays = pts - np.asarray(viewpoint_mm, np.float64)
     with np.errstate(over="ignore", invalid="ignore"):
-        norms = np.linalg.norm(rays, axis=1)
-    ok = norms > 0
-    if not ok.any():
-        return int(len(pts))
-    axis = (rays[ok] / norms[ok, None]).mean(axis=0)
-    length = float(np.linalg.norm(axis))
-    if length < 1e-9:
-        return int(len(pts))
-    return int(np.count_nonzero(rays @ (axis / length) <= 0.0))
+        norms = np.linalg.norm(sample, axis=1)
+        ok = norms > 0
+        if not ok.any():
+            return int(np.count_nonzero(~np.isnan(pts).any(axis=1)))
+        axis = (sample[ok] / norms[ok, None]).mean(axis=0)
+        length = float(np.linalg.norm(axis))
+        if not length > 1e-9:
+            return int(np.count_nonzero(~np.isnan(pts).any(axis=1)))
+        axis = axis / length
+        depth = pts @ axis.astype(pts.dtype) if pts.dtype.kind == "f" else pts.astype(np.float64) @ axis
+        return int(np.count_nonzero(depth <= float(eye @ axis)))
 
 
 def validate_scan(scan: Scan, source: str) -> Scan:
