@@ -113,6 +113,8 @@ def test_newer_version_refused(tmp_path):
     (lambda d: d["light"].pop("kq"), "lacks the required key 'kq'"),
     (lambda d: d["light"].update(position_covariance_mm2=[[1]]), "3x3 matrix"),
     (lambda d: d.update(working_range_mm=[700, 300]), "0 < lo < hi"),
+    (lambda d: d["light"].update(kq=[0, 0, 0], kl=[0, 0, 0], kc=[0, 0, 0]), "1/L\\(r\\).* must be positive"),
+    (lambda d: d["light"].update(kc=[-5, 1, 1]), "red channel"),
     (lambda d: d.update(digitizer="VL-0001"), "'digitizer' must be an object"),
     (lambda d: d.update(format="reflectlab.light"), "is not a calibration file"),
     (lambda d: d.update(scans={}), "'scans' must be a list"),
