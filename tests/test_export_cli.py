@@ -66,7 +66,8 @@ def test_export_report_without_scan_has_json_and_csv(files):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--format", "gltf", "-o", "x.gltf"], "writes .glb"),
+    (["--format", "gltf", "-o", "x.png"], "writes FILE.glb or FILE.gltf, not x.png: name the output x.glb"),
+    (["--format", "usda", "-o", "x.usdc"], "name the output x.usda (or x.usd)"),
     (["--format", "mtl", "-o", "x.obj"], "an OBJ needs a mesh"),
     (["--format", "light", "-o", "x.json"], "needs the light"),
     (["--format", "vtk", "-o", "x.vtp"], "needs the light"),

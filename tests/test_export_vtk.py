@@ -38,7 +38,7 @@ import vtk  # noqa: E402
 from scipy.ndimage import binary_erosion  # noqa: E402
 
 from reflectlab.core.export.gltf import write_glb  # noqa: E402
-from reflectlab.core.export.mesh import preview_sphere  # noqa: E402
+from reflectlab.core.export.mesh import ExportMesh, preview_sphere  # noqa: E402
 from reflectlab.core.export.obj_mtl import write_obj  # noqa: E402
 from reflectlab.core.light_model import Attenuation, Light  # noqa: E402
 from reflectlab.core.material import Material  # noqa: E402
@@ -185,5 +185,17 @@ def test_vtk_scene_file_round_trip_reproduces_the_direct_render(tmp_path, mesh):
 def test_vtk_scene_refuses_another_suffix(tmp_path, mesh):
     from reflectlab.core.errors import FormatError
 
-    with pytest.raises(FormatError, match=r"\.vtp"):
-        vtk_scene.write_scene(tmp_path / "scene.vtk", LIGHT, DIFFUSE, mesh)
+    with pytest.raises(FormatError, match=r"SCENE\.vtp .*or SCENE\.vtk"):
+        vtk_scene.write_scene(tmp_path / "scene.obj", LIGHT, DIFFUSE, mesh)
+
+
+@pytest.mark.parametrize("suffix", [".vtp", ".vtk"])
+def test_vtk_scene_of_several_parts_round_trips(tmp_path, mesh, suffix):
+    """Two surfaces in two materials: each triangle keeps its material, in XML and in legacy files."""
+    shifted = ExportMesh(mesh.vertices_mm + [150.0, 0.0, 0.0], mesh.faces[:100], mesh.normals)
+    path = vtk_scene.write_scene_parts(tmp_path / f"two{suffix}", LIGHT, [(DIFFUSE, mesh), (COLOURED, shifted)])
+    light, parts = vtk_scene.load_scene_parts(path)
+    assert np.allclose(light.position_mm, LIGHT.position_mm)
+    assert [len(m.faces) for _, m in parts] == [len(mesh.faces), 100]
+    assert np.allclose(parts[0][0].Rd, DIFFUSE.Rd) and np.allclose(parts[1][0].Rs, COLOURED.Rs)
+    assert np.allclose(parts[1][1].vertices_mm[:, 0].min(), shifted.vertices_mm[np.unique(shifted.faces), 0].min())

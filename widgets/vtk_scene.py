@@ -25,7 +25,10 @@ The material
 A scene file (``--format vtk``) is a ``.vtp`` PolyData of the mesh (points in
 mm, point normals) whose field data hold the material and the light as JSON
 strings (``reflectlab_material``, ``reflectlab_light``);
-:func:`load_scene` rebuilds the plotter from it.
+:func:`load_scene` rebuilds the plotter from it.  A scene of several regions
+(:func:`write_scene_parts`) appends their surfaces, the cell array
+``reflectlab_material_index`` naming each triangle's material in the field data's
+``reflectlab_materials`` list (:func:`load_scene_parts` splits them again).
 """
 from __future__ import annotations
 
@@ -150,18 +153,76 @@ def render_linear(plotter) -> np.ndarray:
 
 
 def write_scene(path, light: Light, material: Material, mesh: ExportMesh) -> Path:
-    """Write the scene as a ``.vtp`` with the material and light in its field data."""
+    """Write the scene as a ``.vtp`` (or legacy ``.vtk``) with the material and light in its field data."""
+    return write_scene_parts(path, light, [(material, mesh)])
+
+
+def write_scene_parts(path, light: Light, parts: Sequence[tuple]) -> Path:
+    """Write several surfaces, each in its material, under the light as one scene file.
+
+    The surfaces are appended into one PolyData; the cell array ``reflectlab_material_index``
+    says which material (field data ``reflectlab_materials``, JSON strings in that order)
+    each triangle has. ``reflectlab_material`` keeps the first material for older readers.
+    """
+    pv = _pyvista()
     path = Path(path)
-    if path.suffix.lower() != ".vtp":
-        raise FormatError(f"a VTK scene is written as .vtp, not {path.name}: name the output SCENE.vtp")
-    poly = polydata(mesh)
-    poly.field_data["reflectlab_material"] = [json.dumps(material.to_dict(), default=float)]
+    if path.suffix.lower() not in (".vtp", ".vtk"):
+        raise FormatError(f"a VTK scene is written as SCENE.vtp (XML PolyData) or SCENE.vtk (legacy), not "
+                          f"{path.name}: name the output accordingly")
+    if not parts or any(mesh is None for _, mesh in parts):
+        raise FormatError("a VTK scene needs a surface for every material")
+    polys = []
+    for k, (_, mesh) in enumerate(parts):
+        poly = polydata(mesh)
+        poly.cell_data["reflectlab_material_index"] = np.full(poly.n_cells, k, dtype=np.int32)
+        poly.cell_data.active_scalars_name = None
+        polys.append(poly)
+    poly = polys[0] if len(polys) == 1 else pv.merge(polys, merge_points=False)
+    poly.point_data.active_scalars_name = None
+    poly.cell_data.active_scalars_name = None
+    docs = [json.dumps(m.to_dict(), default=float) for m, _ in parts]
+    poly.field_data["reflectlab_material"] = [docs[0]]
+    poly.field_data["reflectlab_materials"] = docs
     poly.field_data["reflectlab_light"] = [json.dumps(light_export_dict(light))]
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.vtp")
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix.lower()}")
     poly.save(str(tmp), binary=True)
     tmp.replace(path)
     return path
+
+
+def load_scene_parts(path):
+    """The light and the (material, mesh) parts of a scene file written by :func:`write_scene_parts`."""
+    pv = _pyvista()
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"VTK scene {path} does not exist")
+    try:
+        poly = pv.read(str(path))
+        if "reflectlab_materials" in poly.field_data:
+            mdocs = [json.loads(str(x)) for x in poly.field_data["reflectlab_materials"]]
+        else:
+            mdocs = [json.loads(str(poly.field_data["reflectlab_material"][0]))]
+        ldoc = json.loads(str(poly.field_data["reflectlab_light"][0]))
+    except (KeyError, IndexError, ValueError) as exc:
+        raise FormatError(f"{path} is not a ReflectLab VTK scene ({exc})") from None
+    materials = [material_from_dict(d, str(path)) for d in mdocs]
+    ch = ldoc["channels"]
+    att = Attenuation(*[[ch[c][k] for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
+    light = Light(np.asarray(ldoc["position_mm"], float), None, att)
+    faces = np.asarray(poly.faces).reshape(-1, 4)[:, 1:]
+    index = (np.asarray(poly.cell_data["reflectlab_material_index"]) if "reflectlab_material_index" in poly.cell_data
+             else np.zeros(len(faces), int))
+    points = np.asarray(poly.points, float)
+    normals = np.asarray(poly.point_data["Normals"], float)
+    parts = []
+    for k, material in enumerate(materials):
+        f = faces[index == k]
+        used = np.unique(f)
+        remap = np.full(len(points), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        parts.append((material, ExportMesh(points[used], remap[f], normals[used])))
+    return light, parts
 
 
 def load_scene(path, **kwargs):

@@ -2,15 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 from pathlib import Path
 
 from ..errors import FormatError, ReflectLabError
 from ..material import load_material
 
 FORMATS = ("mtl", "gltf", "mtlx", "usda", "vtk", "light", "report")
-SUFFIXES = {"mtl": (".mtl", ".obj"), "gltf": (".glb",), "mtlx": (".mtlx",), "usda": (".usda",), "vtk": (".vtp",),
-            "light": (".json",)}
 
 
 def register(sub) -> None:
@@ -18,8 +15,9 @@ def register(sub) -> None:
         "export",
         help="write a material (and light, mesh, report) as OBJ/MTL, glTF, MaterialX, USD or a VTK scene",
         description="Export a fitted material.json. mtl: FILE.mtl (Kd, Ks, Ns, illum 2) or FILE.obj (+ FILE.mtl, "
-        "needs --scan and --region); gltf: FILE.glb (KHR_materials_specular + KHR_materials_ior); mtlx: MaterialX "
-        "standard_surface; usda: USD Preview Surface; vtk: FILE.vtp scene with the light as three RGB point lights "
+        "needs --scan and --region); gltf: FILE.glb or FILE.gltf (text, buffer embedded; KHR_materials_specular + "
+        "KHR_materials_ior); mtlx: FILE.mtlx, MaterialX standard_surface; usda: FILE.usda or FILE.usd, USD Preview "
+        "Surface (text); vtk: FILE.vtp or FILE.vtk scene with the light as three RGB point lights "
         "(needs --light and pyvista); light: FILE.json with position and per-channel attenuation (needs --light); "
         "report: a folder with report.json, classes.csv and plots (plots need --scan, --region and --light). "
         "How Rd, Rs and n map into each format: docs/formats.md, 'Export and import'.",
@@ -60,61 +58,29 @@ def _need_light(args, what: str):
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..pipelines.export import ExportPart, check_output, write_export
+
     material = load_material(args.material)
-    out = Path(args.output)
     fmt = args.format
-    if fmt in SUFFIXES and out.suffix.lower() not in SUFFIXES[fmt]:
-        raise FormatError(f"--format {fmt} writes {' or '.join(SUFFIXES[fmt])} files, not {out.name}: "
-                          f"name the output accordingly")
-    notes = []
-    if fmt in ("gltf", "mtlx", "usda"):
-        from ..export.pbr import pbr_from_material
-
-        notes = pbr_from_material(material).approximations
-    if fmt == "mtl":
-        from ..export.obj_mtl import write_mtl, write_obj
-
-        if out.suffix.lower() == ".mtl":
-            write_mtl(out, [material])
-            written = [out]
-        else:
-            mesh, _, _ = _mesh(args)
+    out = check_output(fmt, args.output)
+    if fmt == "report":
+        written = [_report(args, material, out)]
+        notes: list = []
+    else:
+        light = _need_light(args, fmt) if fmt in ("vtk", "light") else None
+        mesh = None
+        if fmt == "mtl" and out.suffix.lower() == ".obj":
+            mesh = _mesh(args)[0]
             if mesh is None:
                 raise FormatError("an OBJ needs a mesh: add --scan SCAN --region MASK.png (or write FILE.mtl alone)")
-            written = list(write_obj(out, mesh, material, with_colors=args.vertex_colors))
-    elif fmt == "gltf":
-        from ..export.gltf import write_glb
-
-        written = [write_glb(out, material, _mesh(args)[0])]
-    elif fmt == "mtlx":
-        from ..export.materialx import write_mtlx
-
-        written = [write_mtlx(out, material)]
-    elif fmt == "usda":
-        from ..export.usd import write_usda
-
-        written = [write_usda(out, material, _mesh(args)[0])]
-    elif fmt == "light":
-        from ..export.light import write_light_export
-
-        written = [write_light_export(out, _need_light(args, fmt), args.light)]
-    elif fmt == "vtk":
-        light = _need_light(args, fmt)
-        mesh = _mesh(args)[0]
-        if mesh is None:
-            from ..export.mesh import preview_sphere
-
-            mesh = preview_sphere()
-            notes.append("no --scan: the scene shows the material on a 50 mm preview sphere at [0, 0, -600] mm")
-        try:
-            vtk_scene = importlib.import_module("reflectlab.widgets.vtk_scene")
-        except ImportError as exc:
-            raise ReflectLabError(f"--format vtk needs VTK and pyvista: pip install 'reflectlab[gui]' ({exc})") from None
-        written = [vtk_scene.write_scene(out, light, material, mesh)]
-    else:
-        written = [_report(args, material, out)]
+        elif fmt in ("gltf", "usda", "vtk"):
+            mesh = _mesh(args)[0]
+        part = ExportPart(material.name or Path(args.material).stem, material, mesh)
+        result = write_export(fmt, out, [part], light=light, light_source=str(args.light or ""),
+                              vertex_colors=args.vertex_colors)
+        written, notes = result.written, result.notes
     for note in notes:
-        print(f"approximation: {note}")
+        print(note if "preview sphere" in note else f"approximation: {note}")
     print("wrote " + ", ".join(str(w) for w in written))
     return 0
 

@@ -25,12 +25,13 @@ Vertex colours are not written: glTF multiplies COLOR_0 into the base colour.
 """
 from __future__ import annotations
 
+import base64
 import json
 import math
 import os
 import struct
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -74,41 +75,63 @@ def _pad(data: bytes, fill: bytes) -> bytes:
     return data + fill * ((-len(data)) % 4)
 
 
-def glb_bytes(material: Material, mesh: Optional[ExportMesh] = None) -> bytes:
-    """The .glb file of ``material`` and, optionally, ``mesh``."""
+#: A part of an exported scene: a material and, optionally, the surface it covers.
+Part = Tuple[Material, Optional[ExportMesh]]
+
+
+def _mesh_buffers(mesh: ExportMesh) -> list:
+    pos = (mesh.vertices_mm / 1000.0).astype("<f4")
+    nrm = (mesh.normals / np.linalg.norm(mesh.normals, axis=1, keepdims=True)).astype("<f4")
+    idx = mesh.faces.astype("<u4").reshape(-1)
+    return [pos, nrm, idx]
+
+
+def gltf_document(parts: Sequence[Part]) -> Tuple[dict, bytes]:
+    """The glTF JSON document and binary buffer of ``parts`` (one material, node and mesh each).
+
+    Parts without a mesh (or with an empty one) contribute only their material.
+    """
     doc: dict = {
         "asset": {"version": "2.0", "generator": f"ReflectLab {__version__}"},
         "extensionsUsed": ["KHR_materials_ior", "KHR_materials_specular"],
-        "materials": [material_json(material)],
+        "materials": [material_json(m) for m, _ in parts],
     }
     binary = b""
-    if mesh is not None and len(mesh.faces):
-        pos = (mesh.vertices_mm / 1000.0).astype("<f4")
-        nrm = mesh.normals / np.linalg.norm(mesh.normals, axis=1, keepdims=True)
-        nrm = nrm.astype("<f4")
-        idx = mesh.faces.astype("<u4").reshape(-1)
-        parts = [pos.tobytes(), nrm.tobytes(), idx.tobytes()]
-        offsets = []
-        for part in parts:
-            offsets.append(len(binary))
-            binary = _pad(binary + part, b"\x00")
-        doc["buffers"] = [{"byteLength": len(binary)}]
-        doc["bufferViews"] = [
-            {"buffer": 0, "byteOffset": offsets[0], "byteLength": len(parts[0]), "target": 34962},
-            {"buffer": 0, "byteOffset": offsets[1], "byteLength": len(parts[1]), "target": 34962},
-            {"buffer": 0, "byteOffset": offsets[2], "byteLength": len(parts[2]), "target": 34963},
-        ]
-        doc["accessors"] = [
-            {"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+    views: list = []
+    accessors: list = []
+    meshes: list = []
+    for k, (material, mesh) in enumerate(parts):
+        if mesh is None or not len(mesh.faces):
+            continue
+        pos, nrm, idx = _mesh_buffers(mesh)
+        first = len(accessors)
+        for arr, target in ((pos, 34962), (nrm, 34962), (idx, 34963)):
+            views.append({"buffer": 0, "byteOffset": len(binary), "byteLength": arr.nbytes, "target": target})
+            binary = _pad(binary + arr.tobytes(), b"\x00")
+        accessors += [
+            {"bufferView": first, "componentType": 5126, "count": len(pos), "type": "VEC3",
              "min": pos.min(axis=0).astype(float).tolist(), "max": pos.max(axis=0).astype(float).tolist()},
-            {"bufferView": 1, "componentType": 5126, "count": len(nrm), "type": "VEC3"},
-            {"bufferView": 2, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
+            {"bufferView": first + 1, "componentType": 5126, "count": len(nrm), "type": "VEC3"},
+            {"bufferView": first + 2, "componentType": 5125, "count": len(idx), "type": "SCALAR"},
         ]
-        doc["meshes"] = [{"name": "measured_surface", "primitives": [
-            {"attributes": {"POSITION": 0, "NORMAL": 1}, "indices": 2, "material": 0, "mode": 4}]}]
-        doc["nodes"] = [{"name": "measured_surface", "mesh": 0}]
-        doc["scenes"] = [{"nodes": [0]}]
+        name = "measured_surface" if len(parts) == 1 else f"{material.name or 'surface'}_surface"
+        meshes.append({"name": name, "primitives": [
+            {"attributes": {"POSITION": first, "NORMAL": first + 1}, "indices": first + 2, "material": k,
+             "mode": 4}]})
+    if meshes:
+        doc["buffers"] = [{"byteLength": len(binary)}]
+        doc["bufferViews"] = views
+        doc["accessors"] = accessors
+        doc["meshes"] = meshes
+        doc["nodes"] = [{"name": m["name"], "mesh": i} for i, m in enumerate(meshes)]
+        doc["scenes"] = [{"nodes": list(range(len(meshes)))}]
         doc["scene"] = 0
+    return doc, binary
+
+
+def glb_parts_bytes(parts: Sequence[Part]) -> bytes:
+    """The .glb file of several materials and their surfaces."""
+    doc, binary = gltf_document(parts)
     text = _pad(json.dumps(doc, allow_nan=False).encode("utf-8"), b" ")
     out = struct.pack("<I", len(text)) + struct.pack("<I", JSON_CHUNK) + text
     if binary:
@@ -116,10 +139,35 @@ def glb_bytes(material: Material, mesh: Optional[ExportMesh] = None) -> bytes:
     return GLB_MAGIC + struct.pack("<II", 2, 12 + len(out)) + out
 
 
+def glb_bytes(material: Material, mesh: Optional[ExportMesh] = None) -> bytes:
+    """The .glb file of ``material`` and, optionally, ``mesh``."""
+    return glb_parts_bytes([(material, mesh)])
+
+
+def gltf_text(parts: Sequence[Part]) -> str:
+    """A text ``.gltf`` of ``parts``: the same document as the .glb, its buffer embedded as a base64 data URI."""
+    doc, binary = gltf_document(parts)
+    if binary:
+        doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(binary).decode("ascii")
+    return json.dumps(doc, allow_nan=False, indent=1) + "\n"
+
+
 def write_glb(path: PathLike, material: Material, mesh: Optional[ExportMesh] = None) -> Path:
     """Write a .glb atomically; return its path."""
+    return write_gltf_parts(path, [(material, mesh)])
+
+
+def write_gltf_parts(path: PathLike, parts: Sequence[Part]) -> Path:
+    """Write ``parts`` atomically as binary glTF (``.glb``) or text glTF (``.gltf``), as the name says."""
     path = Path(path)
-    atomic_write_bytes(path, glb_bytes(material, mesh))
+    suffix = path.suffix.lower()
+    if suffix == ".gltf":
+        atomic_write_bytes(path, gltf_text(parts).encode("utf-8"))
+    elif suffix == ".glb":
+        atomic_write_bytes(path, glb_parts_bytes(parts))
+    else:
+        raise FormatError(f"glTF is written as FILE.glb (binary) or FILE.gltf (text with an embedded buffer), "
+                          f"not {path.name}: name the output accordingly")
     return path
 
 
@@ -229,9 +277,45 @@ def read_glb(path: PathLike) -> tuple[list, Optional[ExportMesh]]:
     return glb_contents(path.read_bytes(), f"glb file {path}")
 
 
+def read_gltf(path: PathLike) -> tuple[list, Optional[ExportMesh]]:
+    """Read a .glb or a text .gltf whose buffer is embedded (a data URI): materials and first mesh."""
+    path = Path(path)
+    if path.suffix.lower() != ".gltf":
+        return read_glb(path)
+    if not path.is_file():
+        raise FormatError(f"glTF file {path} does not exist")
+    if path.stat().st_size > MAX_GLB_BYTES:
+        raise FormatError(f"glTF file {path} is larger than {MAX_GLB_BYTES} bytes")
+    source = f"glTF file {path}"
+    try:
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise FormatError(f"{source} is not valid UTF-8 JSON") from None
+    if not isinstance(doc, dict):
+        raise FormatError(f"{source}: the document is not an object")
+    binary = b""
+    buffers = doc.get("buffers") or []
+    if buffers:
+        uri = buffers[0].get("uri", "") if isinstance(buffers[0], dict) else ""
+        prefix = "data:application/octet-stream;base64,"
+        if not isinstance(uri, str) or not uri.startswith(prefix):
+            raise FormatError(f"{source}: only an embedded buffer (a base64 data URI) is read; convert the file "
+                              "to .glb or embed its buffer")
+        try:
+            binary = base64.b64decode(uri[len(prefix):], validate=True)
+        except ValueError:
+            raise FormatError(f"{source}: the embedded buffer is not valid base64") from None
+    return gltf_contents(doc, binary, source)
+
+
 def glb_contents(data: bytes, source: str = "glb file") -> tuple[list, Optional[ExportMesh]]:
     """Materials and first mesh of .glb bytes (see :func:`read_glb`)."""
     doc, binary = parse_glb(data, source)
+    return gltf_contents(doc, binary, source)
+
+
+def gltf_contents(doc: dict, binary: bytes, source: str = "glTF file") -> tuple[list, Optional[ExportMesh]]:
+    """Materials and first mesh of a parsed glTF document and its binary buffer."""
     mats = doc.get("materials", [])
     if not isinstance(mats, list):
         raise FormatError(f"{source}: 'materials' must be a list")

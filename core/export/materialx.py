@@ -30,7 +30,7 @@ import math
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import Union
+from typing import Sequence, Union
 
 import numpy as np
 
@@ -38,7 +38,7 @@ from ..errors import FormatError
 from ..jsonio import atomic_write_bytes
 from ..material import Material
 from .pbr import f0_from_ior, material_from_pbr, pbr_from_material
-from .usd import prim_name
+from .usd import unique_prim_names
 
 PathLike = Union[str, os.PathLike]
 MATERIALX_VERSION = "1.39"
@@ -53,10 +53,8 @@ def _f(x: float) -> str:
     return repr(x)
 
 
-def mtlx_text(material: Material) -> str:
-    """The MaterialX document of ``material``."""
+def _surface_lines(material: Material, name: str) -> list:
     p = pbr_from_material(material)
-    name = prim_name(material.name)
     inputs = [
         ("base", "float", "1.0"),
         ("base_color", "color3", ", ".join(_f(x) for x in p.base_color)),
@@ -68,8 +66,7 @@ def mtlx_text(material: Material) -> str:
         ("specular_IOR", "float", _f(p.ior)),
     ]
     notes = "; ".join(p.approximations) or "none"
-    lines = ['<?xml version="1.0"?>', f'<materialx version="{MATERIALX_VERSION}">',
-             f"  <!-- ReflectLab material export. Measured (eq. 1): Rd = {', '.join(_f(x) for x in material.Rd)}; "
+    lines = [f"  <!-- ReflectLab material export. Measured (eq. 1): Rd = {', '.join(_f(x) for x in material.Rd)}; "
              f"Rs = {', '.join(_f(x) for x in material.Rs)}; n = {_f(material.n)}. "
              "base_color = Rd; specular_color * f0(specular_IOR) = 8 Rs / (n + 2); "
              f"specular_roughness = (2 / (n + 2))^(1/4). Approximations: {notes} -->",
@@ -77,14 +74,35 @@ def mtlx_text(material: Material) -> str:
     lines += [f'    <input name="{k}" type="{t}" value="{v}" />' for k, t, v in inputs]
     lines += ["  </standard_surface>", f'  <surfacematerial name="{name}" type="material">',
               f'    <input name="surfaceshader" type="surfaceshader" nodename="SR_{name}" />',
-              "  </surfacematerial>", "</materialx>"]
+              "  </surfacematerial>"]
+    return lines
+
+
+def mtlx_parts_text(materials: Sequence[Material]) -> str:
+    """One MaterialX document holding a standard_surface and a surfacematerial per material."""
+    lines = ['<?xml version="1.0"?>', f'<materialx version="{MATERIALX_VERSION}">']
+    for material, name in zip(materials, unique_prim_names(materials)):
+        lines += _surface_lines(material, name)
+    lines.append("</materialx>")
     return "\n".join(lines) + "\n"
+
+
+def mtlx_text(material: Material) -> str:
+    """The MaterialX document of ``material``."""
+    return mtlx_parts_text([material])
 
 
 def write_mtlx(path: PathLike, material: Material) -> Path:
     """Write a .mtlx document atomically; return its path."""
+    return write_mtlx_parts(path, [material])
+
+
+def write_mtlx_parts(path: PathLike, materials: Sequence[Material]) -> Path:
+    """Write several materials as one .mtlx document atomically; return its path."""
     path = Path(path)
-    atomic_write_bytes(path, mtlx_text(material).encode("utf-8"))
+    if path.suffix.lower() != ".mtlx":
+        raise FormatError(f"MaterialX is written as FILE.mtlx, not {path.name}: name the output accordingly")
+    atomic_write_bytes(path, mtlx_parts_text(materials).encode("utf-8"))
     return path
 
 

@@ -57,8 +57,8 @@ def mtl_text(materials: Sequence[Material]) -> str:
     """The MTL file for ``materials`` (names from :func:`material_label`)."""
     lines = ["# ReflectLab material export: eq. (1) as illum 2 (Blinn-Phong with the half-vector)",
              "# Kd = Rd, Ks = Rs (linear RGB), Ns = n (exponent of cos(beta), beta = angle(N, H))"]
-    for i, m in enumerate(materials):
-        lines += ["", f"newmtl {material_label(m, i)}", "Ka 0.0 0.0 0.0",
+    for m, label in zip(materials, unique_labels(materials)):
+        lines += ["", f"newmtl {label}", "Ka 0.0 0.0 0.0",
                   "Kd " + " ".join(_num(x) for x in m.Rd),
                   "Ks " + " ".join(_num(x) for x in m.Rs),
                   f"Ns {_num(m.n)}", "illum 2", "d 1.0"]
@@ -72,6 +72,18 @@ def write_mtl(path: PathLike, materials: Sequence[Material]) -> Path:
     return path
 
 
+def unique_labels(materials: Sequence[Material]) -> list:
+    """Distinct MTL names for ``materials`` (a repeated name gets ``_2``, ``_3``, ...)."""
+    labels: list = []
+    for i, m in enumerate(materials):
+        base = material_label(m, i)
+        label, k = base, 2
+        while label in labels:
+            label, k = f"{base}_{k}", k + 1
+        labels.append(label)
+    return labels
+
+
 def write_obj(path: PathLike, mesh: ExportMesh, material: Material, with_colors: bool = True) -> tuple[Path, Path]:
     """Write ``path`` (.obj) and the MTL beside it (same stem, ``.mtl``).
 
@@ -79,19 +91,45 @@ def write_obj(path: PathLike, mesh: ExportMesh, material: Material, with_colors:
     -------
     (obj_path, mtl_path)
     """
+    return write_obj_parts(path, [(material, mesh)], with_colors)
+
+
+def write_obj_parts(path: PathLike, parts: Sequence[tuple], with_colors: bool = True) -> tuple[Path, Path]:
+    """Write several surfaces, each with its material (``g`` + ``usemtl`` groups), and the MTL beside them.
+
+    Parameters
+    ----------
+    parts : sequence of (Material, ExportMesh); every part needs a mesh.
+
+    Returns
+    -------
+    (obj_path, mtl_path)
+    """
     path = Path(path)
+    if path.suffix.lower() != ".obj":
+        raise FormatError(f"an OBJ is written as FILE.obj (with FILE.mtl beside it), not {path.name}")
+    materials = [m for m, _ in parts]
+    labels = unique_labels(materials)
+    for (m, mesh), label in zip(parts, labels):
+        if mesh is None:
+            raise FormatError(f"an OBJ needs a surface for every material; {label} has none")
     mtl_path = path.with_suffix(".mtl")
-    write_mtl(mtl_path, [material])
     out = ["# ReflectLab mesh export, millimetres, digitizer frame", f"mtllib {mtl_path.name}"]
-    colors = mesh.colors if with_colors else None
-    for k, v in enumerate(mesh.vertices_mm):
-        row = "v " + " ".join(_num(x) for x in v)
-        if colors is not None:
-            row += " " + " ".join(_num(x) for x in colors[k])
-        out.append(row)
-    out.extend("vn " + " ".join(_num(x) for x in nv) for nv in mesh.normals)
-    out.append(f"usemtl {material_label(material)}")
-    out.extend(f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in mesh.faces + 1)
+    offset = 0
+    for (material, mesh), label in zip(parts, labels):
+        colors = mesh.colors if with_colors else None
+        if len(parts) > 1:
+            out.append(f"g {label}")
+        for k, v in enumerate(mesh.vertices_mm):
+            row = "v " + " ".join(_num(x) for x in v)
+            if colors is not None:
+                row += " " + " ".join(_num(x) for x in colors[k])
+            out.append(row)
+        out.extend("vn " + " ".join(_num(x) for x in nv) for nv in mesh.normals)
+        out.append(f"usemtl {label}")
+        out.extend(f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in mesh.faces + 1 + offset)
+        offset += len(mesh.vertices_mm)
+    write_mtl(mtl_path, materials)
     atomic_write_bytes(path, ("\n".join(out) + "\n").encode("utf-8"))
     return path, mtl_path
 

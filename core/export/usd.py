@@ -31,7 +31,7 @@ import math
 import os
 import re
 from pathlib import Path
-from typing import Optional, Union
+from typing import Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -65,26 +65,11 @@ def _tuple(v) -> str:
     return "(" + ", ".join(_f(x) for x in v) + ")"
 
 
-def usda_text(material: Material, mesh: Optional[ExportMesh] = None) -> str:
-    """The .usda layer of ``material`` and, optionally, ``mesh`` (see the module docstring)."""
+def _material_lines(material: Material, name: str) -> list:
     p = pbr_from_material(material)
-    name = prim_name(material.name)
     mpath = f"/ReflectLab/Materials/{name}"
     notes = "; ".join(p.approximations) or "none"
-    lines = [
-        "#usda 1.0",
-        "(",
-        '    defaultPrim = "ReflectLab"',
-        "    metersPerUnit = 0.001",
-        '    upAxis = "Y"',
-        '    doc = """ReflectLab material export: diffuseColor = Rd, specularColor = F0 = 8 Rs/(n+2), '
-        'roughness = (2/(n+2))^(1/4) (Blinn-Phong/Beckmann equivalence)"""',
-        ")",
-        "",
-        'def Xform "ReflectLab"',
-        "{",
-        '    def Scope "Materials"',
-        "    {",
+    return [
         f'        def Material "{name}" (',
         "            customData = {",
         f"                double3 Rd = {_tuple(material.Rd)}",
@@ -108,35 +93,88 @@ def usda_text(material: Material, mesh: Optional[ExportMesh] = None) -> str:
         "                token outputs:surface",
         "            }",
         "        }",
+    ]
+
+
+def _mesh_lines(mesh: ExportMesh, prim: str, material_path: str) -> list:
+    return [
+        "",
+        f'    def Mesh "{prim}" (',
+        '        prepend apiSchemas = ["MaterialBindingAPI"]',
+        "    )",
+        "    {",
+        "        uniform bool doubleSided = 1",
+        f"        int[] faceVertexCounts = [{', '.join(['3'] * len(mesh.faces))}]",
+        f"        int[] faceVertexIndices = [{', '.join(str(int(i)) for i in mesh.faces.reshape(-1))}]",
+        f"        rel material:binding = <{material_path}>",
+        "        normal3f[] normals = [" + ", ".join(_tuple(v) for v in mesh.normals) + '] (',
+        '            interpolation = "vertex"',
+        "        )",
+        "        uniform token orientation = \"rightHanded\"",
+        "        point3f[] points = [" + ", ".join(_tuple(v) for v in mesh.vertices_mm) + "]",
+        '        uniform token subdivisionScheme = "none"',
         "    }",
     ]
-    if mesh is not None and len(mesh.faces):
-        lines += [
-            "",
-            '    def Mesh "measured_surface" (',
-            '        prepend apiSchemas = ["MaterialBindingAPI"]',
-            "    )",
-            "    {",
-            "        uniform bool doubleSided = 1",
-            f"        int[] faceVertexCounts = [{', '.join(['3'] * len(mesh.faces))}]",
-            f"        int[] faceVertexIndices = [{', '.join(str(int(i)) for i in mesh.faces.reshape(-1))}]",
-            f"        rel material:binding = <{mpath}>",
-            "        normal3f[] normals = [" + ", ".join(_tuple(v) for v in mesh.normals) + '] (',
-            '            interpolation = "vertex"',
-            "        )",
-            "        uniform token orientation = \"rightHanded\"",
-            "        point3f[] points = [" + ", ".join(_tuple(v) for v in mesh.vertices_mm) + "]",
-            '        uniform token subdivisionScheme = "none"',
-            "    }",
-        ]
+
+
+def unique_prim_names(materials: Sequence[Material]) -> list:
+    """Distinct prim names for ``materials`` (a repeated name gets ``_2``, ``_3``, ...)."""
+    names: list = []
+    for i, m in enumerate(materials):
+        base = prim_name(m.name, "reflectlab_material" if len(materials) == 1 else f"material_{i + 1}")
+        name, k = base, 2
+        while name in names:
+            name, k = f"{base}_{k}", k + 1
+        names.append(name)
+    return names
+
+
+def usda_parts_text(parts: Sequence[Tuple[Material, Optional[ExportMesh]]]) -> str:
+    """The .usda layer of several materials, each bound to its surface (see the module docstring)."""
+    names = unique_prim_names([m for m, _ in parts])
+    lines = [
+        "#usda 1.0",
+        "(",
+        '    defaultPrim = "ReflectLab"',
+        "    metersPerUnit = 0.001",
+        '    upAxis = "Y"',
+        '    doc = """ReflectLab material export: diffuseColor = Rd, specularColor = F0 = 8 Rs/(n+2), '
+        'roughness = (2/(n+2))^(1/4) (Blinn-Phong/Beckmann equivalence)"""',
+        ")",
+        "",
+        'def Xform "ReflectLab"',
+        "{",
+        '    def Scope "Materials"',
+        "    {",
+    ]
+    for (material, _), name in zip(parts, names):
+        lines += _material_lines(material, name)
+    lines.append("    }")
+    for (material, mesh), name in zip(parts, names):
+        if mesh is not None and len(mesh.faces):
+            prim = "measured_surface" if len(parts) == 1 else f"{name}_surface"
+            lines += _mesh_lines(mesh, prim, f"/ReflectLab/Materials/{name}")
     lines.append("}")
     return "\n".join(lines) + "\n"
 
 
+def usda_text(material: Material, mesh: Optional[ExportMesh] = None) -> str:
+    """The .usda layer of ``material`` and, optionally, ``mesh`` (see the module docstring)."""
+    return usda_parts_text([(material, mesh)])
+
+
 def write_usda(path: PathLike, material: Material, mesh: Optional[ExportMesh] = None) -> Path:
     """Write a .usda layer atomically; return its path."""
+    return write_usda_parts(path, [(material, mesh)])
+
+
+def write_usda_parts(path: PathLike, parts: Sequence[Tuple[Material, Optional[ExportMesh]]]) -> Path:
+    """Write several materials and their surfaces as a text USD layer (``.usda``, or ``.usd`` holding text)."""
     path = Path(path)
-    atomic_write_bytes(path, usda_text(material, mesh).encode("utf-8"))
+    if path.suffix.lower() not in (".usda", ".usd"):
+        raise FormatError(f"USD is written as a text layer FILE.usda (or FILE.usd, which USD reads as text too), "
+                          f"not {path.name}: name the output accordingly")
+    atomic_write_bytes(path, usda_parts_text(parts).encode("utf-8"))
     return path
 
 
