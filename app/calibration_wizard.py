@@ -286,7 +286,7 @@ class CalibrationWizard(QWizard):
         last = str(self.main.settings.get("calibration/path") or "")
         if last:
             return last
-        return str(Path(self.main.settings.qs.fileName()).parent / "reflectlab-calibration.json")
+        return str(self.main.settings.data_dir() / "reflectlab-calibration.json")
 
     def placement(self) -> str:
         return self.bench.placement if self.bench is not None else ""

@@ -36,7 +36,26 @@ OBJECT_SCENES = ("paper_pair", "paper_pair_alone")
 PLATE_COUNT = 5
 
 
-from ..core.digitizer.sim import scan_source_for  # noqa: E402  (re-exported for the app and its tests)
+def __getattr__(name: str):
+    # scan_source_for is re-exported for the app and its tests, imported on first use: the
+    # simulator's package is not needed to import the workstation (nor its pty code on Windows).
+    if name == "scan_source_for":
+        from ..core.digitizer.sim import scan_source_for
+
+        return scan_source_for
+    raise AttributeError(name)
+
+
+def pty_available() -> bool:
+    """Whether this system has pseudo-terminals (POSIX); elsewhere the virtual digitizer is served on TCP."""
+    if not hasattr(os, "openpty"):
+        return False
+    try:
+        import termios  # noqa: F401
+        import tty  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _child_setup() -> None:
@@ -52,7 +71,7 @@ def _child_setup() -> None:
 
 
 class ProcessBench:
-    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty.
+    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty (TCP where there is none).
 
     The default bench of the workstation: the virtual lab renders each new
     placement in the child, so its rendering never competes with the GUI for
@@ -77,7 +96,10 @@ class ProcessBench:
         import time
 
         self._log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
-        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", "--pty", "--scene", scene,
+        # Windows has no pseudo-terminals: there the child serves the same protocol on a local TCP
+        # port (socket://127.0.0.1:N), which the driver opens like any pyserial URL.
+        where = ["--pty"] if pty_available() else ["--tcp", "127.0.0.1:0"]
+        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", *where, "--scene", scene,
                "--baud", str(int(baud)), "--control", "127.0.0.1:0", "--scan-seconds", str(float(scan_seconds)),
                "--quality", quality]
         if size is not None:
@@ -96,8 +118,9 @@ class ProcessBench:
             time.sleep(0.05)
             self._log.seek(0)
             for line in self._log.read().splitlines():
-                if "serving on PTY " in line:
-                    self._address = line.split("serving on PTY ", 1)[1].split()[0]
+                served = [k for k in ("PTY", "TCP") if f"serving on {k} " in line]
+                if served:
+                    self._address = line.split(f"serving on {served[0]} ", 1)[1].split()[0]
                 elif "lab control (simulator only) on " in line:
                     self._control = line.rsplit(" ", 1)[1]
         if not (self._address and self._control):

@@ -96,8 +96,9 @@ class MainWindow(QMainWindow):
         self.scan_sink = None
         self.wizard = None
         self.loaded_calibration = None
+        self.last_export = None   # the ExportResult of the last export
         if autosave_dir is None:
-            autosave_dir = Path(self.settings.qs.fileName()).parent / "reflectlab-autosave"
+            autosave_dir = self.settings.data_dir() / "reflectlab-autosave"
         self.autosave = AutosaveStore(autosave_dir)
         self._autosaved_revision = -1
 
@@ -171,6 +172,8 @@ class MainWindow(QMainWindow):
         self.tree.setColumnWidth(0, 210)
         self.tree.itemSelectionChanged.connect(self._on_tree_selection)
         self.tree.itemDoubleClicked.connect(self._on_tree_double_click)
+        self.tree.setContextMenuPolicy(Qt.CustomContextMenu)
+        self.tree.customContextMenuRequested.connect(self._on_tree_menu)
         lay.addWidget(self.tree, 1)
         row = QHBoxLayout()
         self.new_region_button = QPushButton("New region")
@@ -254,6 +257,9 @@ class MainWindow(QMainWindow):
         self.act_recover = self._action(m, "Recover autosave", self.recover_autosave)
         m.addSeparator()
         self._action(m, "Import scan folder…", self.import_scan_dialog)
+        self.act_export = self._action(m, "&Export material(s)…", self.export_dialog, "Ctrl+E",
+                                       tip="the fitted materials (with their surfaces, the light) as OBJ/MTL, glTF, "
+                                           "MaterialX, USD, a VTK scene, a light file or a report")
         m.addSeparator()
         self._action(m, "&Quit", self.close, QKeySequence.Quit)
         self._fill_recent()
@@ -778,6 +784,110 @@ class MainWindow(QMainWindow):
         key = item.data(0, Qt.UserRole)
         if key and key[0] == "region":
             self.rename_region()
+
+    def _on_tree_menu(self, pos) -> None:
+        from PySide6.QtWidgets import QMenu
+
+        item = self.tree.itemAt(pos)
+        key = item.data(0, Qt.UserRole) if item is not None else None
+        ids = self._export_ids_for(key)
+        menu = QMenu(self)
+        act = menu.addAction("Export material(s)…", lambda: self.export_dialog(ids))
+        act.setEnabled(bool(ids))
+        if key and key[0] == "region":
+            menu.addAction("Rename…", self.rename_region)
+        menu.popup(self.tree.viewport().mapToGlobal(pos))
+        self._tree_menu = menu
+
+    def _export_ids_for(self, key) -> list:
+        """The fitted material regions a tree item stands for (a region, or every one of a scan)."""
+        if not key:
+            return []
+        if key[0] == "region":
+            r = self.session.regions.get(key[1])
+            return [r.id] if r is not None and r.purpose == "material" and r.fit is not None else []
+        if key[0] == "scan":
+            return [r.id for r in self.session.fitted_regions(key[1])]
+        return []
+
+    # ------------------------------------------------------------------ export
+    def export_dialog(self, region_ids=None):
+        """File ▸ Export material(s): choose regions, format and folder, then export in a worker."""
+        from .export_dialog import ExportDialog
+
+        regions = [(r.id, r.name, r.scan_name, r.fit is not None)
+                   for r in self.session.regions.values() if r.purpose == "material"]
+        if not any(fitted for *_, fitted in regions):
+            self.error("nothing to export yet: fit a material region first (Fit ▸ Fit region or Fit all)")
+            return None
+        if not region_ids:
+            region_ids = [r.id for r in self.session.fitted_regions(self.current_scan)] if self.current_scan else []
+        folder = self.settings.get("export/folder") or (str(self.session.path.parent) if self.session.path
+                                                        else str(Path.home()))
+        dialog = ExportDialog(regions, region_ids, folder, self.session.light is not None
+                              and self.session.light.attenuation is not None, self)
+        self._export_dialog = dialog
+
+        def accepted():
+            c = dialog.choice()
+            self.settings.set("export/folder", str(c.folder))
+            self.export_regions(c.region_ids, c.fmt, c.folder, combine=c.combine, suffix=c.suffix or None,
+                                scene_name=c.scene_name)
+
+        dialog.accepted.connect(accepted)
+        dialog.open()
+        return dialog
+
+    def export_regions(self, region_ids, fmt: str, folder, combine: bool = True, suffix=None,
+                       scene_name: Optional[str] = None, overwrite: Optional[bool] = None):
+        """Export fitted regions with :func:`~reflectlab.core.pipelines.export.export_parts` in a worker.
+
+        ``overwrite``: None asks before replacing existing files, True replaces, False refuses.
+        """
+        from ..core.pipelines.export import (FORMATS, ExportPart, export_parts, planned_outputs, region_part,
+                                             session_region_inputs)
+
+        try:
+            inputs = session_region_inputs(self.session, list(region_ids))
+            f = FORMATS[fmt]
+            scans = sorted({self.session.regions[rid].scan_name for rid in region_ids})
+            scene = scene_name or (scans[0] if len(scans) == 1 else "session")
+            targets = planned_outputs(fmt, folder, [ExportPart(n, None) for n, *_ in inputs], combine, scene,
+                                      suffix)
+        except (ReflectLabError, KeyError) as exc:
+            self.error(f"export: {exc}")
+            return None
+        existing = [t for t in targets if t.exists()]
+        if existing and overwrite is not True:
+            if overwrite is False or QMessageBox.question(
+                    self, "Replace files?", "These exist already and would be replaced:\n"
+                    + "\n".join(str(t) for t in existing)) != QMessageBox.Yes:
+                self.log("export cancelled: " + ", ".join(t.name for t in existing) + " exist(s) already",
+                         level="warn")
+                return None
+        light = self.session.light
+        with_mesh = f.mesh != "no"
+        source = str(self.settings.get("calibration/path") or "the session's light") if light is not None else ""
+
+        def work(ctx):
+            from ..core.progress import check, sub_progress
+
+            parts = []
+            for k, (name, fit, scan, mask) in enumerate(inputs):
+                check(ctx.cancel)
+                ctx.progress(0.6 * k / len(inputs), f"surface of {name}")
+                parts.append(region_part(name, fit, scan, mask, with_mesh))
+            return export_parts(fmt, folder, parts, combine=combine, scene_name=scene, suffix=suffix,
+                                light=light, light_source=source, progress=sub_progress(ctx.progress, 0.6, 1.0),
+                                cancel=ctx.cancel)
+
+        def done(result):
+            self.log(f"exported {len(inputs)} region(s) as {f.title}: " + ", ".join(str(p) for p in result.written))
+            for note in result.notes:
+                self.log(f"  approximation: {note}")
+            self.last_export = result
+
+        return self._run("export", work, done)
 
     # ------------------------------------------------------------------ calibration
     def estimate_light_position(self) -> None:

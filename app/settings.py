@@ -44,10 +44,25 @@ class AppSettings:
     """
 
     def __init__(self, path: Optional[str] = None) -> None:
+        self.path = Path(path) if path else None
         if path:
             self.qs = QSettings(str(path), QSettings.IniFormat)
         else:
             self.qs = QSettings("ReflectLab", "workstation")
+
+    def data_dir(self) -> Path:
+        """Where the workstation keeps its files (autosaves): beside an ini file given explicitly,
+        else the per-user application-data folder QStandardPaths names for this system
+        (``~/.local/share/ReflectLab/...`` on Linux, ``%LOCALAPPDATA%\\ReflectLab\\...`` on Windows).
+        Never derived from QSettings.fileName(), which on Windows is a registry key."""
+        if self.path is not None:
+            return self.path.resolve().parent
+        from PySide6.QtCore import QStandardPaths
+
+        base = QStandardPaths.writableLocation(QStandardPaths.AppLocalDataLocation)
+        if not base:
+            base = str(Path.home() / ".reflectlab")
+        return Path(base)
 
     def get(self, key: str) -> Any:
         default = DEFAULTS.get(key)

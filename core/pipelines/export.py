@@ -316,6 +316,14 @@ def export_parts(fmt: str, folder, parts: Sequence[ExportPart], *, combine: bool
     return result
 
 
+def region_part(name: str, fit, scan, mask, with_mesh: bool = True) -> ExportPart:
+    """The export part of one fitted region: its material, measured surface and the fit's tables."""
+    from ..export.mesh import mesh_from_scan_region
+
+    mesh = mesh_from_scan_region(scan, mask) if with_mesh else None
+    return ExportPart(name, fit.material(name), mesh, fit.class_map, fit.pixels, [scan.meta.scan_id])
+
+
 def session_parts(session, region_ids: Sequence[int], with_mesh: bool = True, progress: Optional[Callable] = None,
                   cancel=None) -> List[ExportPart]:
     """The export parts of fitted regions of a :class:`~reflectlab.core.session.Session`.
@@ -325,22 +333,31 @@ def session_parts(session, region_ids: Sequence[int], with_mesh: bool = True, pr
     region_ids : material regions with a fit (a region without one is refused, naming it).
     with_mesh : build each region's measured surface (:func:`~reflectlab.core.export.mesh.mesh_from_scan_region`).
     """
-    from ..export.mesh import mesh_from_scan_region
-
     parts = []
-    for k, rid in enumerate(region_ids):
+    for k, (name, fit, scan, mask) in enumerate(session_region_inputs(session, region_ids)):
         check_cancel(cancel)
-        region = session.regions.get(rid)
-        if region is None:
-            raise FormatError(f"region {rid} is not in the session")
-        if region.fit is None:
-            raise FormatError(f"{region.name} is not fitted: fit it first (Fit ▸ Fit region), then export")
         if progress is not None:
-            progress(k / max(1, len(region_ids)), f"surface of {region.name}")
-        scan = session.scans[region.scan_name].scan
-        mesh = mesh_from_scan_region(scan, region.mask) if with_mesh else None
-        parts.append(ExportPart(region.name, region.fit.material(region.name), mesh, region.fit.class_map,
-                                region.fit.pixels, [scan.meta.scan_id]))
+            progress(k / max(1, len(region_ids)), f"surface of {name}")
+        parts.append(region_part(name, fit, scan, mask, with_mesh))
     if progress is not None:
         progress(1.0, "surfaces built")
     return parts
+
+
+def session_region_inputs(session, region_ids: Sequence[int]) -> list:
+    """``(name, fit, scan, mask copy)`` of each region, checked: it exists, is a material region and is fitted.
+
+    Taken apart from :func:`region_part` so that a GUI can take this snapshot on its own thread
+    and build the surfaces in a worker.
+    """
+    out = []
+    for rid in region_ids:
+        region = session.regions.get(rid)
+        if region is None:
+            raise FormatError(f"region {rid} is not in the session")
+        if region.purpose != "material":
+            raise FormatError(f"{region.name} is a {region.purpose} region: only material regions are exported")
+        if region.fit is None:
+            raise FormatError(f"{region.name} is not fitted: fit it first (Fit ▸ Fit region), then export")
+        out.append((region.name, region.fit, session.scans[region.scan_name].scan, region.mask.copy()))
+    return out

@@ -34,7 +34,6 @@ import select
 import socket
 import threading
 import time
-import tty
 from collections import deque
 from dataclasses import asdict
 from pathlib import Path
@@ -72,6 +71,8 @@ class PtyTransport:
         self.path: Optional[str] = None
 
     def plug(self) -> None:
+        import tty  # POSIX only: imported here so that the TCP transport serves where there is no pty
+
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no line editing, no CR/LF translation, no signals
         os.set_blocking(master, False)
