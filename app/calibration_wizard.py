@@ -268,7 +268,7 @@ class CalibrationWizard(QWizard):
     # -- helpers the pages use ----------------------------------------------------
     def default_port(self) -> str:
         panel = getattr(self.main, "device_panel", None)
-        return panel.port_combo.currentText() if panel is not None else ""
+        return panel.current_url() if panel is not None else ""
 
     def default_baud(self) -> int:
         panel = getattr(self.main, "device_panel", None)

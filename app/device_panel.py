@@ -295,6 +295,8 @@ class DeviceController(QObject):
         super().__init__(parent)
         self.tasks = tasks
         self.driver: Optional[DigitizerDriver] = None
+        #: the URL of the last connect
+        self.url = ""
         self.state = LinkState.DISCONNECTED.value
         #: The connected digitizer's identity (model, serial_number, firmware, protocol_version), or None.
         self.identity: Optional[dict] = None
@@ -333,24 +335,55 @@ class DeviceController(QObject):
     def connected(self) -> bool:
         return self.driver is not None and self.driver.is_open
 
-    def connect_to(self, url: str, baudrate: int = 921600) -> bool:
+    def connect_to(self, url: str, baudrate: int = 921600, expect_serial: Optional[str] = None,
+                   on_mismatch: Optional[Callable[[str], None]] = None) -> bool:
+        """Connect to ``url`` in a worker (a connect still under way is cancelled: the new choice wins).
+
+        With ``expect_serial`` the port is used only if it answers IDENTIFY with that serial number;
+        otherwise it is closed again and ``on_mismatch(message)`` is called (on the GUI thread).
+        """
+        if self.busy and self._task is not None and self._task.name == "connect":
+            # The user chose another port while the last one was still being tried (a port that
+            # does not answer takes its retries): drop that attempt and connect to the new choice.
+            old, task = self.driver, self._task
+            task.cancel()
+            if old is not None:
+                old.close()
+            task.done.connect(lambda: self.connect_to(url, baudrate, expect_serial, on_mismatch))
+            return True
         if self.driver is not None:
             self.driver.close() if not self.busy else None
         self.driver = DigitizerDriver(url, baudrate=baudrate, listener=self._listener)
+        self.url = url
         driver = self.driver
 
         def work(ctx):
             info = driver.connect()
+            if expect_serial is not None and info.serial_number != expect_serial:
+                driver.close()
+                return info, None
             return info, driver.get_settings()
 
         def ok(result):
             info, settings = result
+            if settings is None:
+                message = (f"{url} answered as {info.model} serial {info.serial_number}, not the remembered "
+                           f"digitizer (serial {expect_serial}); it was not used")
+                self.identity = None
+                self.identityChanged.emit("")
+                if on_mismatch is not None:
+                    on_mismatch(message)
+                return
             self.identity = _identity(info)
             self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware} · "
                                       f"protocol {info.protocol_version}")
             self.settingsChanged.emit(settings)
 
-        return self._run("connect", work, ok)
+        started = self._run("connect", work, ok)
+        if started and expect_serial is not None and on_mismatch is not None and self._task is not None:
+            self._task.failed.connect(lambda m: on_mismatch(f"{url} did not answer as the remembered digitizer "
+                                                            f"(serial {expect_serial}): {m}"))
+        return started
 
     def disconnect_device(self) -> None:
         if self.busy and self._task is not None:
@@ -585,24 +618,47 @@ class DevicePanel(QWidget):
 
     # -- ports ----------------------------------------------------------------
     def refresh_ports(self, keep: str = "") -> None:
+        """Fill the port list: the virtual digitizer (labelled) first, then every port the OS reports,
+        each shown with its description; ``keep`` (a URL) stays selected, added if it is not listed."""
         self.port_combo.clear()
         if self.bench is not None:
-            self.port_combo.addItem(self.bench.address, "virtual digitizer")
-            self.port_combo.setItemData(0, "the built-in virtual digitizer (pseudo-terminal)", Qt.ToolTipRole)
+            self.port_combo.addItem(f"{self.bench.address} — virtual digitizer (built-in)", self.bench.address)
+            self.port_combo.setItemData(0, "the built-in virtual digitizer (ReflectLab's simulator, started with "
+                                           "the workstation)", Qt.ToolTipRole)
         for p in list_candidate_ports():
-            self.port_combo.addItem(p.device)
+            if self.bench is not None and p.device == self.bench.address:
+                continue
+            detail = " ".join(x for x in (p.description if p.description not in ("", "n/a") else "", p.usb_id) if x)
+            self.port_combo.addItem(f"{p.device} — {detail}" if detail else p.device, p.device)
             self.port_combo.setItemData(self.port_combo.count() - 1,
-                                        f"{p.description} {p.usb_id}".strip(), Qt.ToolTipRole)
+                                        "; ".join(x for x in (p.description, p.manufacturer or "", p.usb_id,
+                                                             f"serial {p.serial_number}" if p.serial_number else "")
+                                                  if x), Qt.ToolTipRole)
         if keep:
-            i = self.port_combo.findText(keep)
+            i = self.port_combo.findData(keep)
             if i < 0:
-                self.port_combo.insertItem(0, keep)
+                self.port_combo.insertItem(0, keep, keep)
                 i = 0
             self.port_combo.setCurrentIndex(i)
 
+    def current_url(self) -> str:
+        """The URL to connect to: the chosen list entry's port, or what the user typed."""
+        text = self.port_combo.currentText().strip()
+        i = self.port_combo.currentIndex()
+        if i >= 0 and text == self.port_combo.itemText(i).strip():
+            return str(self.port_combo.itemData(i) or text)
+        return text
+
+    def select_url(self, url: str) -> None:
+        """Select ``url`` in the list (added if it is not there)."""
+        self.refresh_ports(url)
+
+    def is_virtual(self, url: str) -> bool:
+        return self.bench is not None and url == self.bench.address
+
     # -- actions --------------------------------------------------------------
     def _on_connect(self) -> None:
-        url = self.port_combo.currentText().strip()
+        url = self.current_url()
         if not url:
             self._on_error("choose a port (or type a URL such as socket://host:port) first")
             return

@@ -63,8 +63,8 @@ def create_window(args: argparse.Namespace, confirm_close: bool = True):
     window = MainWindow(bench=bench, port=args.port or "", settings=AppSettings(args.settings),
                         autosave_dir=args.autosave_dir, session_path=args.session, confirm_close=confirm_close)
     window.device_panel.baud_spin.setValue(args.baud)
-    if not args.no_connect and (bench is not None or args.port):
-        window.device_panel._on_connect()
+    if not args.no_connect:
+        window.connect_at_start(args.port or "")
     return window
 
 

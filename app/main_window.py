@@ -97,6 +97,7 @@ class MainWindow(QMainWindow):
         self.wizard = None
         self.loaded_calibration = None
         self.last_export = None   # the ExportResult of the last export
+        self.port_question = None   # the question asked when a remembered port is another device
         if autosave_dir is None:
             autosave_dir = self.settings.data_dir() / "reflectlab-autosave"
         self.autosave = AutosaveStore(autosave_dir)
@@ -185,7 +186,10 @@ class MainWindow(QMainWindow):
         lay.addLayout(row)
         self.session_dock = self._dock("Session", panel, Qt.LeftDockWidgetArea)
         # device
-        self.device_panel = DevicePanel(self.device, self.bench, port or self.settings.get("device/port"))
+        # The list starts on --port, else on the virtual digitizer; a remembered real port is tried
+        # (and kept only if it identifies as the remembered device) by connect_at_start.
+        self.device_panel = DevicePanel(self.device, self.bench, port or (self.bench.address if self.bench else
+                                                                          self.settings.get("device/port")))
         self.device_dock = self._dock("Device", self.device_panel, Qt.LeftDockWidgetArea)
         self.device.scanned.connect(self._on_scanned)
         self.device.failed.connect(lambda m: self.log(m, level="error"))
@@ -1365,6 +1369,53 @@ class MainWindow(QMainWindow):
         self.fit_panel.show_settings(self._default_settings())
         self.log("preferences reset to their defaults")
 
+    # ------------------------------------------------------------------ device at start
+    def connect_at_start(self, port: str = "") -> None:
+        """Connect as a plain start should: ``port`` if given; else a remembered real digitizer only if it
+        answers IDENTIFY with the remembered serial number (else the user is asked); else the virtual one."""
+        panel = self.device_panel
+        if port:
+            panel.select_url(port)
+            panel._on_connect()
+            return
+        remembered = str(self.settings.get("device/port") or "")
+        serial = str(self.settings.get("device/serial") or "")
+        if remembered and serial and not panel.is_virtual(remembered):
+            self.log(f"trying the remembered digitizer {remembered} (serial {serial})")
+            self.device.connect_to(remembered, panel.baud_spin.value(), expect_serial=serial,
+                                   on_mismatch=self._on_remembered_port_mismatch)
+            return
+        if self.bench is not None:
+            panel.select_url(self.bench.address)
+            panel._on_connect()
+
+    def _on_remembered_port_mismatch(self, message: str) -> None:
+        self.log(message, level="warn")
+        panel = self.device_panel
+        if self.bench is None:
+            panel._on_error(message + ": choose the digitizer's port and press Connect")
+            return
+        panel.select_url(self.bench.address)
+        box = QMessageBox(QMessageBox.Question, "Which digitizer?",
+                          message + ".\n\nConnect to the built-in virtual digitizer instead? (No: choose a port "
+                          "in the Device tab.)", QMessageBox.Yes | QMessageBox.No, self)
+        box.setObjectName("portQuestion")
+        box.finished.connect(lambda r: panel._on_connect() if r == QMessageBox.Yes else
+                             self.device_dock.raise_())
+        self.port_question = box
+        box.open()
+
+    def _remember_device(self) -> None:
+        """Remember a real digitizer's port and serial number (the virtual one is never remembered:
+        its pty changes every start and may belong to another program next time)."""
+        url = self.device.url if self.device.identity else ""
+        if url and not self.device_panel.is_virtual(url):
+            self.settings.set("device/port", url)
+            self.settings.set("device/serial", str(self.device.identity.get("serial_number", "")))
+        elif url:
+            self.settings.set("device/port", "")
+            self.settings.set("device/serial", "")
+
     # ------------------------------------------------------------------ screenshots
     def screenshot(self) -> np.ndarray:
         """(H, W, 3) uint8 of the whole window, with the 3D view's GL content painted in."""
@@ -1396,7 +1447,7 @@ class MainWindow(QMainWindow):
             self.wizard.reject()   # its scans are in the session already; this ends its tasks and 3D view
         self.settings.set("window/geometry", self.saveGeometry())
         self.settings.set("window/state", self.saveState())
-        self.settings.set("device/port", self.device_panel.port_combo.currentText())
+        self._remember_device()
         self.settings.sync()
         self.tasks.shutdown(4.0)
         self.device.close()

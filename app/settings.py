@@ -3,7 +3,8 @@
 Keys (all optional; missing keys read as their default)::
 
     recent_sessions    list of paths, newest first (at most MAX_RECENT)
-    device/port        last port or URL;  device/baud
+    device/port        the last real digitizer's port or URL ("" = the virtual one);  device/baud
+    device/serial      its serial number (the port is reused only if it still identifies so)
     fit/beta_t_deg, fit/estimator, fit/detection
     view/brush_radius_px
     preview/bounces, preview/samples
@@ -20,6 +21,7 @@ from PySide6.QtCore import QSettings
 MAX_RECENT = 8
 DEFAULTS = {
     "device/port": "",
+    "device/serial": "",
     "device/baud": 921600,
     "fit/beta_t_deg": 20.0,
     "fit/estimator": "default",
