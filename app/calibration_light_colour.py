@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import (QDoubleSpinBox, QGridLayout, QHBoxLayout, QHeaderView, QLabel,
-                               QPushButton, QSpinBox, QTableWidgetItem)
+                               QPushButton, QTableWidgetItem)
 
 from ..widgets.plots import FalloffPlot
 from ..widgets.range_coverage import RangeCoverageBar
@@ -51,16 +51,31 @@ class PlatePage(StepPage):
         rng.addStretch(1)
         grid.addLayout(rng, 1, 0, 1, 2)
         row = QHBoxLayout()
-        self.plate_spin = QSpinBox()
-        self.plate_spin.setRange(1, wizard.plate_count())
+        # the virtual lab's plate: the same state as the device tab's (LabControls), in mm from the lamp
+        self.lab = wizard.lab_controls()
+        self.plate_spin = QDoubleSpinBox()
+        self.plate_spin.setObjectName("wizardPlateDistance")
+        self.plate_spin.setDecimals(0)
+        self.plate_spin.setSingleStep(10.0)
+        self.plate_spin.setSuffix(" mm from the lamp")
+        self.plate_spin.setKeyboardTracking(False)
+        from .device_panel import PLATE_RANGE_MM
+
+        self.plate_spin.setRange(*PLATE_RANGE_MM)
         self.place_button = QPushButton("Place plate (virtual lab)")
-        self.plate_label = QLabel("distance")
+        self.proposed_button = QPushButton("")
+        self.proposed_button.setObjectName("wizardPlaceProposed")
+        self.proposed_button.setToolTip("put the virtual lab's plate where the coverage advice says (one click)")
+        self.plate_label = QLabel("plate at")
+        virtual = wizard.bench is not None and self.lab is not None
         for w in (self.plate_label, self.plate_spin, self.place_button):
-            w.setVisible(wizard.bench is not None)
+            w.setVisible(virtual)
+        self.proposed_button.setVisible(False)
         self.scan_button = QPushButton("Scan plate")
         self.scan_button.setObjectName("wizardScanPlate")
         self.remove_button = QPushButton("Remove selected scan")
-        for w in (self.plate_label, self.plate_spin, self.place_button, self.scan_button, self.remove_button):
+        for w in (self.proposed_button, self.plate_label, self.plate_spin, self.place_button, self.scan_button,
+                  self.remove_button):
             row.addWidget(w)
         row.addStretch(1)
         grid.addLayout(row, 2, 0, 1, 2)
@@ -86,11 +101,30 @@ class PlatePage(StepPage):
         grid.setColumnStretch(0, 2)
         grid.setColumnStretch(1, 3)
 
-        self.place_button.clicked.connect(lambda: self.place(f"plate {self.plate_spin.value()}"))
+        self.place_button.clicked.connect(lambda: self.place(f"plate-at {self.plate_spin.value():g}"))
+        self.proposed_button.clicked.connect(self.place_proposed)
+        if self.lab is not None:
+            self.plate_spin.setValue(self.lab.plate_distance_mm)
+            self.plate_spin.valueChanged.connect(self.lab.set_plate_distance)
+            self.lab.changed.connect(self._on_lab_changed)
         self.scan_button.clicked.connect(self.scan)
         self.remove_button.clicked.connect(self.remove_selected)
         self.lo_spin.editingFinished.connect(self._range_edited)
         self.hi_spin.editingFinished.connect(self._range_edited)
+
+    def _on_lab_changed(self) -> None:
+        if abs(self.plate_spin.value() - self.lab.plate_distance_mm) > 0.5:
+            self.plate_spin.blockSignals(True)
+            self.plate_spin.setValue(self.lab.plate_distance_mm)
+            self.plate_spin.blockSignals(False)
+
+    def place_proposed(self) -> None:
+        """Place the virtual plate at the distance the coverage advice proposes."""
+        cov = self.state.coverage
+        if cov is None or cov.target_mm is None or self.lab is None:
+            return
+        self.lab.set_plate_distance(cov.target_mm)
+        self.place(f"plate-at {self.lab.plate_distance_mm:g}")
 
     def initializePage(self) -> None:  # noqa: N802
         st = self.state
@@ -249,6 +283,10 @@ class PlatePage(StepPage):
         if cov is not None:
             self.advice.setStyleSheet(OK_STYLE if cov.complete else WARN_STYLE)
             self.advice.setText(cov.advice)
+        target = cov.target_mm if cov is not None else None
+        self.proposed_button.setVisible(target is not None and self.lab is not None and self.wiz.bench is not None)
+        if target is not None:
+            self.proposed_button.setText(f"Place plate at {target:.0f} mm (proposed)")
         elif st.working_range_mm is None:
             self.advice.setText("solve the light position first (Back): the distances are measured from the lamp")
         fit = st.attenuation

@@ -274,10 +274,10 @@ class CalibrationWizard(QWizard):
         panel = getattr(self.main, "device_panel", None)
         return int(panel.baud_spin.value()) if panel is not None else 921600
 
-    def plate_count(self) -> int:
-        from .device_panel import PLATE_COUNT
-
-        return PLATE_COUNT
+    def lab_controls(self):
+        """The virtual lab's shared state (the device tab's :class:`~.device_panel.LabControls`), or None."""
+        panel = getattr(self.main, "device_panel", None)
+        return getattr(panel, "lab", None)
 
     def settings_get(self, key: str):
         return self.main.settings.get(key)

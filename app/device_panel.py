@@ -21,6 +21,8 @@ import os
 
 from typing import Callable, Optional
 
+import numpy as np
+
 from PySide6.QtCore import QObject, Qt, Signal
 from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
                                QPushButton, QSizePolicy, QSpinBox, QVBoxLayout, QWidget)
@@ -32,8 +34,9 @@ from ..core.errors import ReflectLabError
 from .workers import TaskManager
 
 #: Scenes of the demo lab a user can place in front of the virtual digitizer.
-OBJECT_SCENES = ("paper_pair", "paper_pair_alone")
-PLATE_COUNT = 5
+OBJECT_SCENES = ("paper_pair", "paper_pair_alone", "corner", "dark_channel")
+#: Where the white plate can go in the virtual lab (its centre's distance from the lamp, mm).
+PLATE_RANGE_MM = (200.0, 1500.0)
 
 
 def __getattr__(name: str):
@@ -473,6 +476,63 @@ class DeviceController(QObject):
                 pass
 
 
+class LabControls(QObject):
+    """The virtual lab's hand-made state, shared by the device tab and the calibration wizard.
+
+    ``plate_distance_mm`` is where the white plate goes next (its centre's distance from the lamp);
+    ``placement`` what stands in front of the digitizer. Every view shows these and edits them
+    through :meth:`set_plate_distance` / :meth:`place`, and follows ``changed``.
+    """
+
+    changed = Signal()
+    failed = Signal(str)
+
+    def __init__(self, bench=None, parent: Optional[QObject] = None) -> None:
+        super().__init__(parent)
+        self.bench = bench
+        self.plate_distance_mm = 570.0
+        self.placement = bench.placement if bench is not None else ""
+
+    def set_plate_distance(self, distance_mm: float) -> None:
+        d = min(PLATE_RANGE_MM[1], max(PLATE_RANGE_MM[0], round(float(distance_mm), 1)))
+        if d != self.plate_distance_mm:
+            self.plate_distance_mm = d
+            self.changed.emit()
+
+    def eye_distance_mm(self, lamp_distance_mm: Optional[float] = None) -> Optional[float]:
+        """The plate centre's distance from the digitizer for a lamp distance (None if impossible)."""
+        from ..core.digitizer.sim.placements import plate_centre_mm, _lab_geometry
+
+        try:
+            c = plate_centre_mm(self.plate_distance_mm if lamp_distance_mm is None else lamp_distance_mm)
+        except ReflectLabError:
+            return None
+        return float(np.linalg.norm(c - _lab_geometry()[1]))
+
+    def lamp_distance_for_eye_mm(self, eye_distance_mm: float) -> float:
+        from ..core.digitizer.sim.placements import plate_lamp_distance_mm
+
+        return plate_lamp_distance_mm(eye_distance_mm)
+
+    def place(self, command: str) -> str:
+        """A lab-control command (``cylinders``, ``plate-at D``, ``object NAME``); returns the reply."""
+        if self.bench is None:
+            return "error no virtual lab: place it by hand"
+        reply = self.bench.control(command)
+        if reply.startswith("ok"):
+            self.placement = self.bench.placement
+            self.changed.emit()
+        else:
+            self.failed.emit(reply[len("error "):] if reply.startswith("error ") else reply)
+        return reply
+
+    def place_plate(self, distance_mm: Optional[float] = None) -> str:
+        """Put the white plate ``distance_mm`` (default: the current choice) from the lamp."""
+        if distance_mm is not None:
+            self.set_plate_distance(distance_mm)
+        return self.place(f"plate-at {self.plate_distance_mm:g}")
+
+
 _SETTING_LABELS = {"laser_power": "Laser power (%)", "focus_distance_mm": "Focus distance (mm)",
                    "exposure": "Exposure", "gain": "Gain", "scan_mode": "Scan mode"}
 _STATE_WORDS = {"disconnected": "not connected", "connecting": "connecting…", "idle": "ready",
@@ -565,18 +625,28 @@ class DevicePanel(QWidget):
         self.error_label.setStyleSheet("color: #b00020;")
         lay.addWidget(self.error_label)
 
+        self.lab = LabControls(bench, self)
         self.lab_box = QGroupBox("Virtual lab (simulator only)")
         ll = QFormLayout(self.lab_box)
         self.place_cylinders_button = QPushButton("Place the three cylinders")
         ll.addRow(self.place_cylinders_button)
-        self.plate_spin = QSpinBox()
-        self.plate_spin.setRange(1, PLATE_COUNT)
+        self.plate_spin = QDoubleSpinBox()
+        self.plate_spin.setObjectName("plateDistanceLamp")
+        self.plate_eye_spin = QDoubleSpinBox()
+        self.plate_eye_spin.setObjectName("plateDistanceDigitizer")
+        for sp in (self.plate_spin, self.plate_eye_spin):
+            sp.setDecimals(0)
+            sp.setSingleStep(10.0)
+            sp.setSuffix(" mm")
+            sp.setKeyboardTracking(False)
+        self.plate_spin.setRange(*PLATE_RANGE_MM)
+        self.plate_eye_spin.setRange(60.0, 2000.0)
+        self.plate_spin.setToolTip("the white plate's centre, measured from the lamp (what the wizard proposes)")
+        self.plate_eye_spin.setToolTip("the same placement measured from the digitizer, along its optical axis")
+        ll.addRow("Plate from the lamp", self.plate_spin)
+        ll.addRow("  from the digitizer", self.plate_eye_spin)
         self.place_plate_button = QPushButton("Place white plate")
-        prow = QHBoxLayout()
-        prow.addWidget(QLabel("distance"))
-        prow.addWidget(self.plate_spin)
-        prow.addWidget(self.place_plate_button, 1)
-        ll.addRow(prow)
+        ll.addRow(self.place_plate_button)
         self.object_combo = QComboBox()
         self.object_combo.addItems(OBJECT_SCENES)
         self.place_object_button = QPushButton("Place object")
@@ -606,8 +676,15 @@ class DevicePanel(QWidget):
         self.scan_button.clicked.connect(self._on_scan)
         self.cancel_button.clicked.connect(controller.cancel)
         self.place_cylinders_button.clicked.connect(lambda: self.place("cylinders"))
-        self.place_plate_button.clicked.connect(lambda: self.place(f"plate {self.plate_spin.value()}"))
+        self.place_plate_button.clicked.connect(lambda: self.place(f"plate-at {self.lab.plate_distance_mm:g}"))
         self.place_object_button.clicked.connect(lambda: self.place(f"object {self.object_combo.currentText()}"))
+        self.plate_spin.valueChanged.connect(self.lab.set_plate_distance)
+        self.plate_eye_spin.valueChanged.connect(
+            lambda v: self.lab.set_plate_distance(self.lab.lamp_distance_for_eye_mm(v)))
+        self.lab.changed.connect(self._on_lab_changed)
+        self.lab.failed.connect(self._on_error)
+        if bench is not None:
+            self._on_lab_changed()
         controller.stateChanged.connect(self._on_state)
         controller.identityChanged.connect(lambda text: self.identity_label.setText(text or "—"))
         controller.settingsChanged.connect(self._on_settings)
@@ -678,15 +755,29 @@ class DevicePanel(QWidget):
 
     def place(self, command: str) -> str:
         """A lab-control action on the virtual bench; returns its reply."""
-        if self.bench is None:
-            return "error no virtual bench"
-        reply = self.bench.control(command)
+        reply = self.lab.place(command)
         if reply.startswith("ok"):
-            self.placement_label.setText(self.bench.placement)
-            self.placementChanged.emit(self.bench.placement)
-        else:
-            self._on_error(reply[len("error "):] if reply.startswith("error ") else reply)
+            self.placementChanged.emit(self.lab.placement)
         return reply
+
+    def _on_lab_changed(self) -> None:
+        """Show the shared lab state (the wizard may have changed it)."""
+        lab = self.lab
+        for sp, value in ((self.plate_spin, lab.plate_distance_mm), (self.plate_eye_spin, lab.eye_distance_mm())):
+            if value is not None and abs(sp.value() - value) > 0.5:
+                sp.blockSignals(True)
+                sp.setValue(value)
+                sp.blockSignals(False)
+        text = lab.placement
+        from ..core.digitizer.sim.placements import plate_distances_mm
+
+        try:
+            dist = plate_distances_mm(text) if text.startswith("plate") else None
+        except ReflectLabError:
+            dist = None
+        if dist is not None:
+            text += f" ({dist[0]:.0f} mm from the lamp, {dist[1]:.0f} mm from the digitizer)"
+        self.placement_label.setText(text)
 
     # -- controller -> view ---------------------------------------------------
     def _on_state(self, state: str, detail: str) -> None:

@@ -457,6 +457,8 @@ class PlateCoverage:
     scan_median_distances_mm : per-scan median r.
     complete : no missing bin and at least three distinct distances.
     advice : str, what to scan next (starts with "covered: accept" when complete).
+    target_mm : float or None, the distance from the lamp the advice proposes for the next plate
+        (None when complete).
     """
 
     required_mm: Tuple[float, float]
@@ -469,6 +471,7 @@ class PlateCoverage:
     min_pixels_per_bin: int
     complete: bool
     advice: str
+    target_mm: Optional[float] = None
 
     def to_dict(self) -> dict:
         return {"required_mm": [float(self.required_mm[0]), float(self.required_mm[1])],
@@ -529,6 +532,7 @@ def plate_coverage(distances_per_scan: Sequence[np.ndarray], required_mm, *, bin
     lo, hi = (float(x) for x in required_mm)
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
         raise FormatError(f"the required range of r must be 0 < lo < hi mm, got {lo}-{hi}")
+    target = None
     bin_count = max(int(bin_count), 1)
     edges = np.geomspace(lo, hi, bin_count + 1)
     scans = [np.asarray(d, float).ravel() for d in distances_per_scan]
@@ -568,4 +572,4 @@ def plate_coverage(distances_per_scan: Sequence[np.ndarray], required_mm, *, bin
                   f"(median r about {where} mm); three coefficients need three: place the plate about {target} mm "
                   "from the lamp")
     return PlateCoverage((lo, hi), edges, counts, covered, missing, distinct, medians, int(min_pixels_per_bin),
-                         bool(complete), advice)
+                         bool(complete), advice, None if complete or target is None else float(target))

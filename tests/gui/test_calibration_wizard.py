@@ -24,6 +24,8 @@ from reflectlab.core.scene import load_scene
 SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 TRUE_P = np.array([-131.8, -41.4, -112.8])
+#: the shipped plate_K scenes' distances from the lamp (mm), placed as plate-at placements
+PLATE_MM = {1: 250, 2: 410, 3: 570, 4: 730, 5: 890}
 FAST_BAUD = 12_000_000
 
 
@@ -167,7 +169,7 @@ def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, l
     for k in (2, 3, 4, 1, 5):
         if wiz.button(QWizard.NextButton).isEnabled():
             break
-        page.plate_spin.setValue(k)
+        page.plate_spin.setValue(PLATE_MM[k])
         click(qtbot, page.place_button)
         n = len(st.plates)
         click(qtbot, page.scan_button)
@@ -297,7 +299,8 @@ def _to_plates(qtbot, window):
 
 def _scan_plate(qtbot, wiz, page, k):
     n = len(wiz.state.plates)
-    page.plate_spin.setValue(k)
+    if k is not None:
+        page.plate_spin.setValue(PLATE_MM[k])
     click(qtbot, page.place_button)
     click(qtbot, page.scan_button)
     try:
@@ -331,12 +334,38 @@ def test_too_few_plate_distances_say_which_is_missing(qtbot, small_lab):
     wiz.close()
 
 
+def test_the_proposed_plate_distance_is_one_click_away_and_shared_with_the_device_tab(qtbot, small_lab):
+    wiz, page = _to_plates(qtbot, small_lab)
+    panel = small_lab.device_panel
+    target = wiz.state.coverage.target_mm
+    assert target is not None and page.proposed_button.isVisible()
+    assert f"{target:.0f} mm" in page.proposed_button.text() and f"{target:.0f} mm" in page.advice.text()
+    click(qtbot, page.proposed_button)
+    assert panel.lab.placement == f"plate_at_{target:g}mm"
+    assert panel.plate_spin.value() == pytest.approx(target) and page.plate_spin.value() == pytest.approx(target)
+    assert f"{target:.0f} mm from the lamp" in panel.placement_label.text()
+    assert "mm from the digitizer" in panel.placement_label.text()
+    # one state: the device tab's distance is the wizard's, both ways, also when given from the digitizer
+    panel.plate_spin.setValue(700)
+    assert page.plate_spin.value() == 700
+    page.plate_spin.setValue(450)
+    assert panel.plate_spin.value() == 450
+    eye = panel.plate_eye_spin.value()
+    panel.plate_eye_spin.setValue(eye + 100)
+    assert page.plate_spin.value() > 450 + 50
+    # the proposed placement scans: its pixels lie around the proposed distance
+    _scan_plate(qtbot, wiz, page, None)
+    med = wiz.state.plates[-1].summary()[0]
+    assert abs(med - page.plate_spin.value()) < 60, med
+    wiz.close()
+
+
 def test_device_lost_mid_scan_keeps_the_scans_and_reconnects(qtbot, small_lab):
     w = small_lab
     wiz, page = _to_plates(qtbot, w)
     _scan_plate(qtbot, wiz, page, 2)
     assert len(wiz.state.plates) == 1
-    page.plate_spin.setValue(3)
+    page.plate_spin.setValue(PLATE_MM[3])
     click(qtbot, page.place_button)
     w.bench.lab.job().join(60.0)
     click(qtbot, page.scan_button)

@@ -17,6 +17,8 @@ from scipy import ndimage
 from reflectlab.app.device_panel import VirtualBench, scan_source_for
 from reflectlab.app.main_window import MainWindow
 
+#: the shipped plate_K scenes' distances from the lamp (mm), as plate-at placements
+PLATE_MM = {1: 250, 2: 410, 3: 570, 4: 730, 5: 890}
 W, H = 160, 120
 SOURCE = dict(width_px=W, height_px=H, bounces=1, samples=16)
 SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
@@ -180,9 +182,9 @@ def test_whole_lab_session(qtbot, lab_window, tmp_path):
 
     # 2. light colour: the white plate at three distances
     for k in (1, 3, 5):
-        w.device_panel.plate_spin.setValue(k)
+        w.device_panel.plate_spin.setValue(PLATE_MM[k])
         qtbot.mouseClick(w.device_panel.place_plate_button, Qt.LeftButton)
-        assert w.device_panel.placement_label.text() == f"plate_{k}"
+        assert w.device_panel.placement_label.text().startswith(f"plate_at_{PLATE_MM[k]}mm ({PLATE_MM[k]} mm from the lamp")
         scan(qtbot, w)
     qtbot.keyClick(w, Qt.Key_K, Qt.ControlModifier)
     wait_idle(qtbot, w)

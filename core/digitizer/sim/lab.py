@@ -27,15 +27,11 @@ ScanSource = Callable[..., Scan]
 
 
 def synth_scan_source(scene: str, progress=None, cancel=None) -> Scan:
-    """Render the shipped scene ``scene`` (or a scene file path) with the virtual lab."""
-    from pathlib import Path
-
-    from ...resources import scene_path
-    from ...scene import load_scene
+    """Render the shipped scene ``scene`` (a scene file path, or a placement such as ``plate_at_510mm``)."""
     from ...synth import synthesize
+    from .placements import load_placement
 
-    path = Path(scene) if scene.endswith(".json") and Path(scene).is_file() else scene_path(scene)
-    return synthesize(load_scene(path), progress=progress, cancel=cancel).scan
+    return synthesize(load_placement(scene), progress=progress, cancel=cancel).scan
 
 
 def scan_source_for(width_px=None, height_px=None, bounces=None, samples=None):
@@ -53,11 +49,10 @@ def scan_source_for(width_px=None, height_px=None, bounces=None, samples=None):
         overrides["render"] = render
 
     def source(scene: str, progress=None, cancel=None) -> Scan:
-        from ...resources import scene_path
-        from ...scene import load_scene
         from ...synth import synthesize
+        from .placements import load_placement
 
-        return synthesize(load_scene(scene_path(scene), overrides=overrides), progress=progress, cancel=cancel).scan
+        return synthesize(load_placement(scene, overrides), progress=progress, cancel=cancel).scan
 
     return source
 

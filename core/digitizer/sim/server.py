@@ -16,6 +16,7 @@ shares the device's wire.  Commands (one per line, reply ``ok ...`` or
     place SCENE        put a shipped scene (or scene file) in front of the digitizer
     cylinders          = place calib_cylinders
     plate K            = place plate_K (the white plate at distance K)
+    plate-at D         the white plate with its centre D mm from the lamp (placements.py)
     object NAME        = place NAME
     clear              take everything away
     scene              the current placement
@@ -348,6 +349,16 @@ class DigitizerSimulator:
                     return "error usage: plate K (K = distance index, e.g. plate 3)"
                 self.lab.place(f"plate_{int(arg)}")
                 return f"ok placed plate_{int(arg)}"
+            if cmd == "plate-at":
+                from .placements import plate_distances_mm, plate_placement
+
+                try:
+                    name = plate_placement(float(arg))
+                except ValueError:
+                    return "error usage: plate-at D (D = the plate centre's distance from the lamp in mm)"
+                lamp, eye = plate_distances_mm(name)
+                self.lab.place(name)
+                return f"ok placed {name} ({lamp:.0f} mm from the lamp, {eye:.0f} mm from the digitizer)"
             if cmd == "clear":
                 self.lab.clear()
                 return "ok cleared"
