@@ -270,6 +270,9 @@ class CylinderPage(StepPage):
             self.view.reset_camera(extra_points_mm=[res.position_mm])   # the light in view, with the planes
             skipped = [st.segments[i].name for i in st.problems]
             note = f" ({', '.join(skipped)} left out: no streak)" if skipped else ""
+            note += self._change_note(res, picks, method)
+            self._last_solved = (np.asarray(res.position_mm, float).copy(), [None if q is None else list(q)
+                                                                               for q in picks])
             self.say(f"light position solved from {len(masks)} cylinders{note}: press Next for the light colour",
                      OK_STYLE)
             self.wiz.main.log(f"calibration wizard: light position {_fmt(res.position_mm, 2)} mm ± "
@@ -278,6 +281,23 @@ class CylinderPage(StepPage):
 
         if self.run("solving for the light position", work, done):
             st.light_error = ""
+
+    def _change_note(self, res, picks, method: str) -> str:
+        """Say how P moved since the last solve when the endpoints changed (and why it did not move)."""
+        last = getattr(self, "_last_solved", None)
+        if last is None:
+            return ""
+        before, old_picks = last
+        new_picks = [None if q is None else list(q) for q in picks]
+        if new_picks == old_picks:
+            return ""
+        moved = float(np.linalg.norm(np.asarray(res.position_mm, float) - before))
+        sigma = float(np.linalg.norm(res.uncertainty_mm))
+        if moved < max(0.05, 0.1 * sigma) and method == "streak":
+            return (f"; P moved only {moved:.2f} mm with the new endpoints: the streak method fits every sample of "
+                    "the detected streaks and takes the endpoints only as its starting construction — choose the "
+                    "paper method to construct P from the endpoints themselves")
+        return f"; P moved {moved:.2f} mm with the new endpoints (1σ {sigma:.2f} mm)"
 
     # -- views ----------------------------------------------------------------------
     def _show_markers(self) -> None:

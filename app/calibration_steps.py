@@ -64,6 +64,19 @@ class StepPage(QWizardPage):
         self.reconnect_button = QPushButton("Reconnect")
         self.reconnect_button.setVisible(False)
         self.reconnect_button.clicked.connect(self._reconnect)
+        # A scan this page asked for runs in the device controller: its progress is shown here too,
+        # so that the page's strip and the status bar show the same job at the same fraction.
+        wizard.device.scanProgress.connect(self._on_scan_progress)
+        wizard.device.busyChanged.connect(self._on_device_busy)
+
+    def _on_scan_progress(self, fraction: float, message: str) -> None:
+        if self.task is None and self.wiz._scan_page is self:
+            self._on_progress(fraction, message)
+
+    def _on_device_busy(self, busy: bool) -> None:
+        if not busy and self.task is None:
+            self.progress.setValue(0)
+            self.progress_label.setText("")
 
     def status_row(self) -> QWidget:
         w = QWidget()

@@ -324,9 +324,33 @@ class FitPanel(QWidget):
         finally:
             self._updating = False
 
+    def show_calibration_region(self, name: str, purpose: str) -> None:
+        """A cylinder or plate region: it serves the light calibration and is not a material fit."""
+        use = {"cylinder": "the light position (Calibrate ▸ Estimate light position, or the wizard)",
+               "plate": "the light's colour and fall-off (Calibrate ▸ Fit light colour)"}.get(purpose, "calibration")
+        self.results.setHtml(f"<b>{name}</b> is a calibration {purpose} region: it serves {use}, not a material "
+                             "fit. Select a region of an object scan to fit its material.")
+        self.cosine_plot.clear_data()
+        self.highlight_plot.clear_data()
+        self.fit_button.setEnabled(False)
+
+    def show_compensation_used(self, summary: Optional[dict]) -> None:
+        """Tick the compensation switch (with the loop's bounces and surroundings) for a scan that was
+        fitted with it, so that a reopened session shows how its fits were made."""
+        loop = (summary or {}).get("compensation") or {}
+        if not loop:
+            return
+        self.compensate_check.setChecked(True)
+        if loop.get("bounces"):
+            self.bounces_spin.setValue(int(loop["bounces"]))
+        source = str(((summary or {}).get("surroundings") or {}).get("source", ""))
+        if source in ("fitted", "none"):
+            self.surroundings_combo.setCurrentText(source)
+
     def show_fit(self, name: str, fit: Optional[ReflectanceFit], stale: bool = False,
                  compensation: Optional[dict] = None, summary: Optional[dict] = None) -> None:
         """Show a region's fit; ``compensation``/``summary`` when it is a compensated fit."""
+        self.fit_button.setEnabled(True)
         if fit is None:
             self.results.setHtml(f"<b>{name}</b>: not fitted yet — press Fit")
             self.cosine_plot.clear_data()

@@ -35,7 +35,7 @@ import numpy as np
 from PySide6.QtCore import QByteArray, QPoint, Qt, QTimer
 from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter, QUndoStack
 from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QHBoxLayout, QInputDialog, QLabel,
-                               QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSplitter,
+                               QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSizePolicy, QSplitter,
                                QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
 
 from ..core.errors import ReflectLabError
@@ -123,10 +123,6 @@ class MainWindow(QMainWindow):
             self.restoreState(state)
         self._update_title()
         self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
-        # A first session starts with the light calibration: say what to do first.
-        self.log("next: calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press "
-                 "Scan (toolbar, or the Device tab) to scan the three calibration cylinders, select each with the "
-                 "lasso (L) and estimate the light position (Ctrl+L); README: 'A measurement in the workstation'")
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
@@ -136,6 +132,8 @@ class MainWindow(QMainWindow):
             # a later session starts from the last saved calibration (warned about when old)
             self.load_calibration(self.settings.get("calibration/path"), quiet_missing=True)
             self.session.mark_clean()   # nothing of the user's yet: closing need not ask
+        # say what to do next, from the state (a loaded calibration or session skips what is done)
+        self.log("next: " + self.next_step())
         self.device.identityChanged.connect(self._check_calibration_device)
         # Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window:
         # move it out of the cyclic collector's reach, so that a full collection triggered by a
@@ -223,6 +221,11 @@ class MainWindow(QMainWindow):
 
     def _build_status(self) -> None:
         sb = self.statusBar()
+        self.hint_label = QLabel("")
+        self.hint_label.setObjectName("nextStepHint")
+        self.hint_label.setMinimumWidth(200)
+        self.hint_label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
+        sb.addWidget(self.hint_label, 1)
         self.progress_label = QLabel("")
         self.progress_label.setFixedWidth(320)
         self.progress_bar = ProgressStrip()
@@ -359,6 +362,9 @@ class MainWindow(QMainWindow):
         s.compensation_changed.connect(self._on_compensation_changed)
         s.dirty_changed.connect(lambda d: self._update_title())
         s.path_changed.connect(lambda p: self._update_title())
+        for sig in (s.scans_changed, s.regions_changed, s.region_changed, s.fit_changed, s.light_changed,
+                    s.preview_changed):
+            sig.connect(self._update_hint)
 
     def _disconnect_session(self) -> None:
         for sig in (self.session.scans_changed, self.session.regions_changed, self.session.region_changed,
@@ -384,6 +390,40 @@ class MainWindow(QMainWindow):
     def _update_title(self) -> None:
         name = self.session.path.name if self.session.path else "untitled"
         self.setWindowTitle(f"ReflectLab — {name}{' *' if self.session.dirty else ''}")
+
+    def next_step(self) -> str:
+        """What the user should do next, from the session's state (the hint in the log and status bar)."""
+        s = self.session
+        light = s.light
+        if light is None:
+            return ("calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press Scan "
+                    "(F5) to scan the three calibration cylinders, select each with the lasso (L) and estimate the "
+                    "light position (Ctrl+L); README: 'A measurement in the workstation'")
+        if light.attenuation is None:
+            return ("calibrate the light's colour: place the white plate at three or more distances from the lamp, "
+                    "scan each and press Calibrate ▸ Fit light colour (Ctrl+K)")
+        objects = [rec.name for rec in s.scans.values() if rec.kind == "object"]
+        if not objects:
+            return "the light is calibrated: place the object in front of the digitizer and press Scan (F5)"
+        scan = self.current_scan if self.current_scan in objects else objects[-1]
+        regions = [r for r in s.regions_of(scan, "material") if r.pixel_count]
+        if not regions:
+            return (f"select a region of uniform material on {scan} (lasso L, box B or brush R in the photo or the "
+                    "3D view; Ctrl+Shift+N starts the next region)")
+        if any(r.fit is None or r.fit_stale for r in regions):
+            return "fit the regions: Fit ▸ Fit all regions (Ctrl+Shift+F)"
+        if scan not in s.previews:
+            return ("compare a render with the photo: Fit ▸ Preview (Ctrl+R); or export the materials: File ▸ "
+                    "Export material(s) (Ctrl+E)")
+        return "export the materials: File ▸ Export material(s) (Ctrl+E); save the session: File ▸ Save (Ctrl+S)"
+
+    def _update_hint(self, *_args) -> None:
+        if self._closed or not hasattr(self, "hint_label"):
+            return
+        text = self.next_step()
+        self.hint_label.setToolTip("next: " + text)
+        metrics = self.hint_label.fontMetrics()
+        self.hint_label.setText(metrics.elidedText("next: " + text, Qt.ElideRight, self.hint_label.width() - 4))
 
     def _set_busy(self, busy: bool) -> None:
         self.progress_bar.setVisible(busy)
@@ -465,10 +505,13 @@ class MainWindow(QMainWindow):
             self.preview_view.set_mask(union)
             self.preview_view.set_render(prev.rgb)
             self.preview_view.set_metrics(prev.metrics)
-        regions = self.session.regions_of(name)
+        # a material region first: that is what the fit panel offers to fit
+        regions = sorted(self.session.regions_of(name), key=lambda r: r.purpose != "material")
         self._select_region(regions[0].id if regions else None)
         comp = self._compensation_record(name)
         self.fit_panel.show_convergence(comp.summary if comp is not None else None)
+        if comp is not None:
+            self.fit_panel.show_compensation_used(comp.summary)
         self._update_heatmap()
         if name in self._meshes:
             self._show_mesh(name)
@@ -480,6 +523,7 @@ class MainWindow(QMainWindow):
             self._run("mesh", lambda ctx: mesh_job(scan), lambda result, n=name: self._on_mesh(n, result))
         self._update_scene_extras()
         self._refresh_tree()
+        self._update_hint()
 
     def _on_mesh(self, name: str, result) -> None:
         self._meshes[name] = result
@@ -682,6 +726,9 @@ class MainWindow(QMainWindow):
             self._show_fit_in_panel(region)
 
     def _show_fit_in_panel(self, region) -> None:
+        if region.purpose != "material":
+            self.fit_panel.show_calibration_region(region.name, region.purpose)
+            return
         entry = self.session.compensation_of(region.id)
         rec = self._compensation_record(region.scan_name)
         self.fit_panel.show_fit(region.name, region.fit, region.fit_stale, entry,
@@ -721,7 +768,7 @@ class MainWindow(QMainWindow):
                 it.setData(0, Qt.UserRole, ("scan", rec.name))
                 for r in s.regions_of(rec.name):
                     state = ("fit stale" if r.fit_stale else f"n={r.fit.n:.0f}") if r.fit is not None else \
-                        (f"{len(r.endpoints_px)} endpoints" if r.purpose == "cylinder" else "not fitted")
+                        (self._endpoints_state(r) if r.purpose == "cylinder" else "not fitted")
                     ri = QTreeWidgetItem(it, [f"{r.name} ({r.pixel_count} px)", state])
                     ri.setData(0, Qt.UserRole, ("region", r.id))
             cal = QTreeWidgetItem(self.tree, ["Calibration", ""])
@@ -745,6 +792,16 @@ class MainWindow(QMainWindow):
                                    (("scan", self.current_scan) if self.current_scan else None))
         finally:
             self.tree.blockSignals(False)
+
+    def _endpoints_state(self, region) -> str:
+        """What the tree says of a cylinder region's streak endpoints: picked by the user, detected by the
+        last solve, or to be detected (no picks: the estimator finds them on the streak itself)."""
+        if len(region.endpoints_px) == 2:
+            return "2 endpoints picked"
+        for c in (self.session.light_position or {}).get("cylinders", []):
+            if c.get("name") == region.name and c.get("endpoints_px"):
+                return f"{len(c['endpoints_px'])} endpoints {c.get('endpoints_source') or 'detected'}"
+        return "endpoints: detected at solve"
 
     def _select_tree_item(self, key) -> None:
         if key is None:
@@ -926,8 +983,11 @@ class MainWindow(QMainWindow):
             self.session.attenuation_fit = None
             pos = ", ".join(f"{x:.1f}" for x in res.position_mm)
             unc = ", ".join(f"{x:.2f}" for x in res.uncertainty_mm)
+            picked = sum(1 for e in endpoints if e is not None)
+            how = (f"; {picked} cylinder(s) with your endpoint picks, which the streak method takes only as its "
+                   "starting construction (it fits every streak sample)" if picked and res.method == "streak" else "")
             self.log(f"light position [{pos}] mm ± [{unc}] (1σ) by the {res.method} method from "
-                     f"{len(masks)} cylinders, {res.sample_count} streak samples; now scan the white plate and "
+                     f"{len(masks)} cylinders, {res.sample_count} streak samples{how}; now scan the white plate and "
                      "fit the light colour")
 
         self._run("light position", work, done)
@@ -1275,7 +1335,9 @@ class MainWindow(QMainWindow):
         self.current_scan = None
         self.active_region = None
         self._on_light_changed()
-        first = next(iter(session.scans), None)
+        # the measurement, not the calibration: the newest object scan (with its regions) if there is one
+        objects = [rec.name for rec in session.scans.values() if rec.kind == "object"]
+        first = objects[-1] if objects else next(iter(session.scans), None)
         self.show_scan(first)
         self._update_title()
 
