@@ -666,6 +666,12 @@ class DevicePanel(QWidget):
             label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.port_combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
         self.port_combo.setMinimumContentsLength(12)
+        # a long entry ("/dev/pts/3 — virtual digitizer (built-in)") is elided in a narrow dock: the
+        # whole of it is in the tooltip and the open list
+        self.port_combo.setProperty("elides", True)
+        self.port_combo.currentIndexChanged.connect(
+            lambda _i: self.port_combo.setToolTip(self.port_combo.currentText()))
+        self.port_combo.view().setMinimumWidth(320)
 
         self.refresh_ports(default_port or (bench.address if bench else ""))
         self.refresh_button.clicked.connect(lambda: self.refresh_ports(self.port_combo.currentText()))

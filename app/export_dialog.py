@@ -164,6 +164,11 @@ class ExportDialog(QDialog):
             "<br><b>Needs the calibrated light</b>" + ("" if self.have_light else
                                                        " — <span style='color:#b00020'>not calibrated yet</span>"))
         self.info_label.setText(f"<b>{f.title}</b>: {mesh}.<br>{f.meaning}<br><i>Limits:</i> {f.limits}{need}")
+        # the dialog grows with the text (a longer description must not be cut)
+        self.info_label.setMinimumHeight(self.info_label.heightForWidth(max(self.info_label.width(), 520)))
+        self.layout().activate()
+        if self.height() < self.sizeHint().height():
+            self.resize(self.width(), self.sizeHint().height())
         self._update()
 
     def _update(self) -> None:

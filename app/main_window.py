@@ -35,8 +35,9 @@ import numpy as np
 from PySide6.QtCore import QByteArray, QPoint, Qt, QTimer
 from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter, QUndoStack
 from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QHBoxLayout, QInputDialog, QLabel,
-                               QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSizePolicy, QSplitter,
-                               QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
+                               QHeaderView, QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSizePolicy,
+                               QSplitter,
+                               QTabBar, QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
 
 from ..core.errors import ReflectLabError
 from ..core.light_model import load_light
@@ -53,6 +54,83 @@ from .workers import (TaskManager, compensate_regions, compensation_record, disp
 
 TOOLS = (("none", "Navigate", "N"), ("box", "Box select", "B"), ("lasso", "Lasso select", "L"),
          ("brush", "Brush", "R"), ("pick", "Pick endpoint", "P"))
+#: The toolbar's short labels of the tools (the menu keeps the long ones).
+TOOL_SHORT = {"box": "Box", "lasso": "Lasso", "pick": "Pick"}
+
+
+def _captioned(view: QWidget, title: str, hint: str, name: str) -> QWidget:
+    """``view`` under a one-line caption: its name in bold and a short hint (elided when narrow, whole in the
+    tooltip)."""
+    box = QWidget()
+    lay = QVBoxLayout(box)
+    lay.setContentsMargins(2, 2, 2, 0)
+    lay.setSpacing(2)
+    caption = _ElidedLabel(f"<b>{title}</b> — {hint}", f"{title}: {hint}")
+    caption.setObjectName(name)
+    lay.addWidget(caption)
+    lay.addWidget(view, 1)
+    return box
+
+
+class _ElidedLabel(QLabel):
+    """A one-line label that elides its plain text to its width (the whole text in the tooltip)."""
+
+    def __init__(self, rich: str, plain: str) -> None:
+        super().__init__()
+        self._rich, self._plain = rich, plain
+        self.setToolTip(plain)
+        self.setProperty("elides", True)
+        self.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Fixed)
+        self.setMinimumWidth(40)
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        fits = self.fontMetrics().horizontalAdvance(self._plain) + 8 <= self.width()
+        self.setText(self._rich if fits else self.fontMetrics().elidedText(self._plain, Qt.ElideRight,
+                                                                             self.width() - 4))
+
+
+def _scrolling(widget: QWidget, width_px: int = 0, sideways: bool = False):
+    """``widget`` in a scroll area that fits its width (so a tall panel scrolls instead of setting the
+    window's minimum height); ``width_px``: the width it asks for first (its dock's initial width);
+    ``sideways``: it may also scroll sideways when the dock is narrower than it (else it sets the
+    dock's minimum width)."""
+    from PySide6.QtCore import QSize
+    from PySide6.QtWidgets import QFrame, QScrollArea
+
+    class _Area(QScrollArea):
+        def sizeHint(self) -> QSize:  # noqa: N802
+            hint = super().sizeHint()
+            return QSize(max(width_px, self.minimumSizeHint().width()), hint.height()) if width_px else hint
+
+        def resizeEvent(self, ev) -> None:  # noqa: N802
+            super().resizeEvent(ev)
+            self._fit_widget()
+
+        def _fit_widget(self) -> None:
+            # The widget takes the viewport's width and at least its height (more only down to its
+            # minimum: then it scrolls). Not widgetResizable, which asks the panel's height-for-width
+            # and got the plots' (QGraphicsView) size hints: a 1700 px panel in a 1000 px dock.
+            inner = self.widget()
+            if inner is None or sideways:
+                return
+            vp = self.viewport().size()
+            inner.resize(vp.width(), max(vp.height(), inner.minimumSizeHint().height()))
+
+        def minimumSizeHint(self) -> QSize:  # noqa: N802
+            # the panel's own minimum width plus the vertical scroll bar: never cut on the right
+            inner = self.widget().minimumSizeHint() if self.widget() is not None else QSize(0, 0)
+            if sideways:
+                return QSize(min(width_px or 200, inner.width()), 120)
+            return QSize(inner.width() + self.verticalScrollBar().sizeHint().width() + 2, 120)
+
+    area = _Area()
+    area.setWidget(widget)
+    area.setWidgetResizable(sideways)
+    area.setFrameShape(QFrame.NoFrame)
+    area.setHorizontalScrollBarPolicy(Qt.ScrollBarAsNeeded if sideways else Qt.ScrollBarAlwaysOff)
+    area.setObjectName(f"{widget.objectName() or type(widget).__name__}Scroll")
+    return area
 
 
 class MainWindow(QMainWindow):
@@ -121,6 +199,9 @@ class MainWindow(QMainWindow):
         state = self.settings.qs.value("window/state")
         if isinstance(state, QByteArray):
             self.restoreState(state)
+        else:
+            self._dock_sizes_pending = True   # applied once the window is shown (see showEvent)
+        self.set_view_layout("tabs" if str(self.settings.get("view/layout")) == "tabs" else "side")
         self._update_title()
         self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
         if self.autosave.available():
@@ -148,18 +229,64 @@ class MainWindow(QMainWindow):
         self.surface_view.setObjectName("surfaceView")
         self.preview_view = PreviewView()
         self.preview_view.setObjectName("previewView")
+        # photo | 3D, each with its caption; side by side, or one at a time behind a tab bar (View menu).
+        # The two views are never re-parented between the modes: a VTK render window moved to another
+        # parent loses its GL context.
+        self.photo_box = _captioned(self.photo_view, "Photo", "the colour image; select with box, lasso or brush",
+                                    "photoCaption")
+        self.surface_box = _captioned(self.surface_view, "3D surface", "drag: rotate, wheel: zoom, Shift+drag: pan",
+                                      "surfaceCaption")
         self.view_split = QSplitter(Qt.Horizontal)
-        self.view_split.addWidget(self.surface_view)
-        self.view_split.addWidget(self.photo_view)
+        self.view_split.setObjectName("viewSplit")
+        self.view_split.setChildrenCollapsible(False)
+        self.view_split.addWidget(self.photo_box)
+        self.view_split.addWidget(self.surface_box)
         self.view_split.setSizes([600, 600])
+        self.view_tabs = QTabBar()
+        self.view_tabs.setObjectName("viewTabs")
+        self.view_tabs.addTab("Photo")
+        self.view_tabs.addTab("3D surface")
+        self.view_tabs.setVisible(False)
+        self._view_layout = "side"
+        self.view_tabs.currentChanged.connect(self._on_view_tab)
+        scan_page = QWidget()
+        sl = QVBoxLayout(scan_page)
+        sl.setContentsMargins(0, 0, 0, 0)
+        sl.setSpacing(0)
+        sl.addWidget(self.view_tabs)
+        sl.addWidget(self.view_split, 1)
         self.central_tabs = QTabWidget()
-        self.central_tabs.addTab(self.view_split, "Scan")
+        self.central_tabs.setObjectName("centralTabs")
+        self.central_tabs.addTab(scan_page, "Scan")
         self.central_tabs.addTab(self.preview_view, "Preview")
         self.setCentralWidget(self.central_tabs)
         self.photo_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "photo view"))
         self.surface_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "3D view"))
         self.photo_view.pixelClicked.connect(self._on_pixel_clicked)
         self.surface_view.pointPicked.connect(lambda v, u, xyz: self._on_pick(u, v))
+
+    def set_view_layout(self, mode: str) -> None:
+        """``"side"``: photo | 3D side by side; ``"tabs"``: one at a time, chosen by a tab bar."""
+        tabs = mode == "tabs"
+        self._view_layout = "tabs" if tabs else "side"
+        self.view_tabs.setVisible(tabs)
+        if tabs:
+            self._on_view_tab(self.view_tabs.currentIndex())
+        else:
+            self.photo_box.setVisible(True)
+            self.surface_box.setVisible(True)
+        for name, action in getattr(self, "view_layout_actions", {}).items():
+            action.setChecked(name == mode)
+        self.settings.set("view/layout", mode)
+
+    def view_layout(self) -> str:
+        return self._view_layout
+
+    def _on_view_tab(self, index: int) -> None:
+        if self._view_layout != "tabs":
+            return
+        self.photo_box.setVisible(index == 0)
+        self.surface_box.setVisible(index == 1)
 
     def _build_docks(self, port: str) -> None:
         # session
@@ -168,7 +295,11 @@ class MainWindow(QMainWindow):
         self.tree = QTreeWidget()
         self.tree.setObjectName("sessionTree")
         self.tree.setHeaderLabels(["Session", ""])
-        self.tree.setColumnWidth(0, 210)
+        self.tree.setColumnWidth(0, 150)
+        # whole names, scrolled sideways when the dock is narrow (not elided)
+        self.tree.header().setSectionResizeMode(0, QHeaderView.ResizeToContents)
+        self.tree.header().setSectionResizeMode(1, QHeaderView.ResizeToContents)
+        self.tree.header().setStretchLastSection(False)
         self.tree.itemSelectionChanged.connect(self._on_tree_selection)
         self.tree.itemDoubleClicked.connect(self._on_tree_double_click)
         self.tree.setContextMenuPolicy(Qt.CustomContextMenu)
@@ -188,7 +319,8 @@ class MainWindow(QMainWindow):
         # (and kept only if it identifies as the remembered device) by connect_at_start.
         self.device_panel = DevicePanel(self.device, self.bench, port or (self.bench.address if self.bench else
                                                                           self.settings.get("device/port")))
-        self.device_dock = self._dock("Device", self.device_panel, Qt.LeftDockWidgetArea)
+        self.device_dock = self._dock("Device", _scrolling(self.device_panel, 230, sideways=True),
+                                      Qt.LeftDockWidgetArea)
         self.device.scanned.connect(self._on_scanned)
         self.device.failed.connect(lambda m: self.log(m, level="error"))
         self.device.stateChanged.connect(lambda s, d: self.statusBar().showMessage(f"digitizer: {s} {d}", 4000))
@@ -197,7 +329,15 @@ class MainWindow(QMainWindow):
         # fit
         self.fit_panel = FitPanel()
         self.fit_panel.show_settings(self._default_settings())
-        self.fit_dock = self._dock("Fit", self.fit_panel, Qt.RightDockWidgetArea)
+        # the fit panel scrolls (its settings, results and plots are taller than a 800 px screen) and
+        # collapses (View ▸ Fit panel, Ctrl+Shift+P, or the dock's close button)
+        # The panel's forms wrap a field under its label when the dock is narrow (the panel's own
+        # layout is left as it is; only the wrap policy is set from here).
+        from PySide6.QtWidgets import QFormLayout
+
+        for form in self.fit_panel.findChildren(QFormLayout):
+            form.setRowWrapPolicy(QFormLayout.WrapLongRows)
+        self.fit_dock = self._dock("Fit", _scrolling(self.fit_panel, 340), Qt.RightDockWidgetArea)
         self.fit_panel.settingsEdited.connect(self._on_settings_edited)
         self.fit_panel.fitRequested.connect(self.fit_region)
         self.fit_panel.fitAllRequested.connect(self.fit_all)
@@ -208,9 +348,32 @@ class MainWindow(QMainWindow):
         self.log_view.setObjectName("logView")
         self.log_view.setReadOnly(True)
         self.log_view.setMaximumBlockCount(5000)
-        self.log_dock = self._dock("Log", self.log_view, Qt.BottomDockWidgetArea)
+        # the log shares the left column with the session and the device (the views keep the height);
+        # the status bar shows its latest error and the next step
+        self.log_dock = self._dock("Log", self.log_view, Qt.LeftDockWidgetArea)
         self.tabifyDockWidget(self.session_dock, self.device_dock)
+        self.tabifyDockWidget(self.device_dock, self.log_dock)
         self.session_dock.raise_()
+        self.log_view.setMinimumHeight(40)
+
+    _dock_sizes_pending = False
+
+    def showEvent(self, ev) -> None:  # noqa: N802
+        super().showEvent(ev)
+        if self._dock_sizes_pending:
+            self._dock_sizes_pending = False
+            QTimer.singleShot(0, self, self._default_dock_sizes)
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        self._update_hint()
+
+    def _default_dock_sizes(self) -> None:
+        """The views take most of the window: narrow side docks, a short log."""
+        w = max(self.width(), 1000)
+        fit_min = self.fit_dock.widget().minimumSizeHint().width()
+        self.resizeDocks([self.session_dock, self.fit_dock],
+                         [min(250, int(0.17 * w)), max(fit_min, min(440, int(0.23 * w)))], Qt.Horizontal)
 
     def _dock(self, title: str, widget: QWidget, area) -> QDockWidget:
         dock = QDockWidget(title, self)
@@ -296,6 +459,8 @@ class MainWindow(QMainWindow):
         tb.setObjectName("toolbarTools")
         for name, text, key in TOOLS:
             a = self._action(m, text, lambda checked=False, n=name: self.set_tool(n), key, checkable=True)
+            a.setIconText(TOOL_SHORT.get(name, text))
+            a.setToolTip(f"{text} ({key})")
             group.addAction(a)
             tb.addAction(a)
             self.tool_actions[name] = a
@@ -303,10 +468,27 @@ class MainWindow(QMainWindow):
         m.addSeparator()
         self.act_subtract = self._action(m, "Subtract mode", self._on_subtract_toggled, "X", checkable=True,
                                          tip="drags remove from the region (Ctrl+drag does too)")
+        self.act_subtract.setIconText("Subtract")
         tb.addAction(self.act_subtract)
         tb.addSeparator()
-        tb.addAction(self.act_undo)
-        tb.addAction(self.act_redo)
+        # The toolbar's Undo/Redo keep a short label (the menu's say what they undo); the detail
+        # is in the tooltip, so that the toolbar does not grow with every edit.
+        self.tb_undo = QAction("Undo", self)
+        self.tb_undo.triggered.connect(self.undo_stack.undo)
+        self.tb_redo = QAction("Redo", self)
+        self.tb_redo.triggered.connect(self.undo_stack.redo)
+        self.undo_stack.canUndoChanged.connect(self.tb_undo.setEnabled)
+        self.undo_stack.canRedoChanged.connect(self.tb_redo.setEnabled)
+        self.undo_stack.undoTextChanged.connect(
+            lambda t: self.tb_undo.setToolTip(f"Undo {t} (Ctrl+Z)" if t else "nothing to undo"))
+        self.undo_stack.redoTextChanged.connect(
+            lambda t: self.tb_redo.setToolTip(f"Redo {t} (Ctrl+Shift+Z)" if t else "nothing to redo"))
+        for a, tip in ((self.tb_undo, "nothing to undo"), (self.tb_redo, "nothing to redo")):
+            a.setEnabled(False)
+            a.setToolTip(tip)
+            tb.addAction(a)
+            button = tb.widgetForAction(a)
+            button.setFixedWidth(max(56, button.fontMetrics().horizontalAdvance("Redo") + 24))
 
         m = mb.addMenu("&Device")
         self._action(m, "Connect", self.device_panel._on_connect, "Ctrl+Shift+C")
@@ -329,6 +511,9 @@ class MainWindow(QMainWindow):
                                             tip="from every white-plate scan of the session")
         self._action(m, "Load light file…", self.load_light_dialog)
         self._action(m, "Save light file…", self.save_light_dialog)
+        self.act_wizard.setIconText("Calibrate…")
+        self.act_light_pos.setIconText("Light position")
+        self.act_light_color.setIconText("Light colour")
         tb2.addAction(self.act_wizard)
         tb2.addAction(self.act_light_pos)
         tb2.addAction(self.act_light_color)
@@ -337,12 +522,26 @@ class MainWindow(QMainWindow):
         self.act_fit = self._action(m, "&Fit region", self.fit_region, "Ctrl+F")
         self.act_fit_all = self._action(m, "Fit &all regions", self.fit_all, "Ctrl+Shift+F")
         self.act_preview = self._action(m, "&Preview", self.preview, "Ctrl+R")
+        self.act_fit_all.setIconText("Fit all")
+        self.act_export.setIconText("Export…")
         tb2.addAction(self.act_fit)
+        tb2.addAction(self.act_fit_all)
         tb2.addAction(self.act_preview)
+        tb2.addAction(self.act_export)
 
         m = mb.addMenu("&View")
         for dock in (self.session_dock, self.device_dock, self.fit_dock, self.log_dock):
             m.addAction(dock.toggleViewAction())
+        self.fit_dock.toggleViewAction().setText("Fit panel")
+        self.fit_dock.toggleViewAction().setShortcut(QKeySequence("Ctrl+Shift+P"))
+        m.addSeparator()
+        layout_group = QActionGroup(self)
+        self.view_layout_actions = {}
+        for mode, text in (("side", "Photo and 3D side by side"), ("tabs", "Photo and 3D in tabs")):
+            a = self._action(m, text, lambda checked=False, md=mode: self.set_view_layout(md), checkable=True)
+            layout_group.addAction(a)
+            self.view_layout_actions[mode] = a
+        m.addSeparator()
         self._action(m, "Show scan", lambda: self.central_tabs.setCurrentIndex(0), "Ctrl+1")
         self._action(m, "Show preview", lambda: self.central_tabs.setCurrentIndex(1), "Ctrl+2")
         m.addSeparator()
@@ -788,6 +987,9 @@ class MainWindow(QMainWindow):
             for p in s.previews.values():
                 QTreeWidgetItem(prev, [p.scan_name, f"RMSE {p.metrics.get('rmse_codes', float('nan')):.1f} codes"])
             self.tree.expandAll()
+            for item in self._all_items(self.tree.invisibleRootItem()):
+                for col in (0, 1):
+                    item.setToolTip(col, item.text(col))
             self._select_tree_item(("region", self.active_region) if self.active_region is not None else
                                    (("scan", self.current_scan) if self.current_scan else None))
         finally:
@@ -802,6 +1004,13 @@ class MainWindow(QMainWindow):
             if c.get("name") == region.name and c.get("endpoints_px"):
                 return f"{len(c['endpoints_px'])} endpoints {c.get('endpoints_source') or 'detected'}"
         return "endpoints: detected at solve"
+
+    def _all_items(self, parent) -> list:
+        out = []
+        for i in range(parent.childCount()):
+            out.append(parent.child(i))
+            out += self._all_items(parent.child(i))
+        return out
 
     def _select_tree_item(self, key) -> None:
         if key is None:
@@ -1431,6 +1640,11 @@ class MainWindow(QMainWindow):
         self.fit_panel.show_settings(self._default_settings())
         self.log("preferences reset to their defaults")
 
+    def central_area(self):
+        """The rectangle of the views (the central widget), in window coordinates."""
+        cw = self.centralWidget()
+        return cw.geometry()
+
     # ------------------------------------------------------------------ device at start
     def connect_at_start(self, port: str = "") -> None:
         """Connect as a plain start should: ``port`` if given; else a remembered real digitizer only if it
@@ -1482,12 +1696,13 @@ class MainWindow(QMainWindow):
     def screenshot(self) -> np.ndarray:
         """(H, W, 3) uint8 of the whole window, with the 3D view's GL content painted in."""
         img = self.grab().toImage().convertToFormat(QImage.Format_RGB888)
-        if self.surface_view.isVisible():
+        if self.surface_view.isVisible() and self.surface_view.render_widget().isVisible():
             shot = np.ascontiguousarray(self.surface_view.screenshot()[..., :3])
             h, w = shot.shape[:2]
             q = QImage(shot.data, w, h, 3 * w, QImage.Format_RGB888).copy()
-            pos = self.surface_view.mapTo(self, QPoint(0, 0))
-            size = self.surface_view.size()
+            gl = self.surface_view.render_widget()
+            pos = gl.mapTo(self, QPoint(0, 0))
+            size = gl.size()
             painter = QPainter(img)
             painter.drawImage(pos, q.scaled(size.width(), size.height()))
             painter.end()

@@ -6,7 +6,7 @@ Keys (all optional; missing keys read as their default)::
     device/port        the last real digitizer's port or URL ("" = the virtual one);  device/baud
     device/serial      its serial number (the port is reused only if it still identifies so)
     fit/beta_t_deg, fit/estimator, fit/detection
-    view/brush_radius_px
+    view/brush_radius_px, view/layout ("side": photo | 3D side by side, "tabs": one at a time)
     preview/bounces, preview/samples
     autosave/interval_s   (0 = off)
     window/geometry, window/state
@@ -27,6 +27,7 @@ DEFAULTS = {
     "fit/estimator": "default",
     "fit/detection": True,
     "view/brush_radius_px": 6,
+    "view/layout": "side",
     "preview/bounces": 1,
     "preview/samples": 16,
     "autosave/interval_s": 60,

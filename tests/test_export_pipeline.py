@@ -111,3 +111,25 @@ def test_cli_writes_the_gltf_text_variant_it_is_asked_for(tmp_path, capsys):
     assert materials[0].name == "white cylinder" and mesh is None
     assert main(["export", str(tmp_path / "white.json"), "--format", "usda", "-o", str(tmp_path / "white.usd")]) == 0
     assert parse_usda_material((tmp_path / "white.usd").read_text()).n == pytest.approx(40.0, rel=1e-5)
+
+
+def test_the_usd_and_materialx_libraries_read_a_whole_scan(tmp_path):
+    """The multi-region files as their own libraries read them: each mesh bound to its material."""
+    import MaterialX as mx
+    from pxr import Usd, UsdGeom, UsdShade
+
+    path = write_export("usda", tmp_path / "scene.usda", PARTS).written[0]
+    stage = Usd.Stage.Open(str(path))
+    for prim_name, material in (("white_cylinder", WHITE), ("red_paint", RED)):
+        geom = UsdGeom.Mesh(stage.GetPrimAtPath(f"/ReflectLab/{prim_name}_surface"))
+        bound = UsdShade.MaterialBindingAPI(geom.GetPrim()).ComputeBoundMaterial()[0]
+        assert bound.GetPath() == f"/ReflectLab/Materials/{prim_name}"
+        assert bound.GetPrim().GetCustomData()["n"] == material.n
+    doc = mx.createDocument()
+    mx.readFromXmlFile(doc, str(write_export("mtlx", tmp_path / "scene.mtlx", PARTS).written[0]))
+    lib = mx.createDocument()
+    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), lib)
+    doc.importLibrary(lib)
+    ok, msg = doc.validate()
+    assert ok, msg
+    assert {m.getName() for m in doc.getMaterialNodes()} == {"white_cylinder", "red_paint"}

@@ -38,7 +38,7 @@ from PySide6.QtCore import QPoint, QPointF, QRectF, Qt, Signal
 from PySide6.QtGui import (QBrush, QColor, QFont, QFontMetrics, QImage, QLinearGradient, QPainter, QPainterPath, QPen,
                            QPixmap, QTransform)
 from PySide6.QtWidgets import (QFrame, QGraphicsEllipseItem, QGraphicsPathItem, QGraphicsPixmapItem,
-                               QGraphicsScene, QGraphicsView, QVBoxLayout, QWidget)
+                               QGraphicsScene, QGraphicsView, QHBoxLayout, QVBoxLayout, QWidget)
 
 from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
 
@@ -101,10 +101,24 @@ class HeatLegend(QWidget):
 
     def set_scale(self, label: str, vmax: float) -> None:
         self.label, self.vmax = str(label), float(vmax)
+        fm = QFontMetrics(self._font())
+        # room for the title, and for "0" and the maximum under the bar, at any font size
+        self.setFixedSize(max(180, fm.horizontalAdvance(self.label) + 20,
+                              fm.horizontalAdvance(f"0    {self.vmax:.3g}") + 20), 2 * fm.height() + 26)
+        self.update()
+
+    def _font(self) -> QFont:
         font = QFont(self.font())
         font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
-        self.setFixedSize(max(180, QFontMetrics(font).horizontalAdvance(self.label) + 20), 62)
-        self.update()
+        return font
+
+    def layout_problems(self) -> list:
+        """Texts that do not fit (for the GUI tests' geometry check)."""
+        if not self.isVisible():
+            return []
+        fm = QFontMetrics(self._font())
+        need = max(fm.horizontalAdvance(self.label), fm.horizontalAdvance(f"0  {self.vmax:.3g}")) + 16
+        return [f"colour bar {self.label!r}: needs {need} px, has {self.width()}"] if need > self.width() else []
 
     def text(self) -> str:
         """What the colour bar says (for tests and tooltips)."""
@@ -114,18 +128,19 @@ class HeatLegend(QWidget):
         p = QPainter(self)
         p.fillRect(self.rect(), QColor(20, 20, 24, 215))
         p.setPen(QColor(235, 235, 235))
-        font = QFont(self.font())
-        font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
-        p.setFont(font)
-        w = self.width()
-        p.drawText(8, 16, self.label)
+        p.setFont(self._font())
+        fm = p.fontMetrics()
+        w, line = self.width(), fm.height()
+        p.drawText(8, 4 + fm.ascent(), self.label)
         grad = QLinearGradient(8, 0, w - 8, 0)
         for k, rgb in enumerate(HEAT_ANCHORS):
             grad.setColorAt(k / (len(HEAT_ANCHORS) - 1), QColor(*(int(c) for c in rgb)))
-        p.fillRect(8, 22, w - 16, 14, QBrush(grad))
-        p.drawText(8, 52, "0")
+        bar_top = 6 + line
+        p.fillRect(8, bar_top, w - 16, 12, QBrush(grad))
+        base = bar_top + 14 + fm.ascent()
+        p.drawText(8, base, "0")
         top = f"{self.vmax:.3g}"
-        p.drawText(w - 8 - p.fontMetrics().horizontalAdvance(top), 52, top)
+        p.drawText(w - 8 - fm.horizontalAdvance(top), base, top)
         p.end()
 
 
@@ -205,8 +220,14 @@ class PhotoView(SelectionToolMixin, QWidget):
         self._classes: Optional[np.ndarray] = None
         self._heat: Optional[np.ndarray] = None
         self._heat_vmax = 1.0
+        # the colour bar sits under the image, never over it
         self.heat_legend = HeatLegend(self)
         self.heat_legend.setVisible(False)
+        row = QHBoxLayout()
+        row.setContentsMargins(0, 2, 0, 0)
+        row.addStretch(1)
+        row.addWidget(self.heat_legend)
+        lay.addLayout(row)
         self._tool = "none"
         self._mode = "add"
         self._brush_radius_px = 5.0
@@ -415,8 +436,7 @@ class PhotoView(SelectionToolMixin, QWidget):
         self._overlay_item.setPixmap(QPixmap.fromImage(rgb_to_qimage(rgba)))
 
     def _place_legend(self) -> None:
-        self.heat_legend.move(max(0, self.width() - self.heat_legend.width() - 8), 8)
-        self.heat_legend.raise_()
+        pass   # the colour bar is laid out under the image (it used to float over its top right corner)
 
     def resizeEvent(self, ev):  # noqa: N802
         super().resizeEvent(ev)

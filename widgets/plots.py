@@ -54,7 +54,16 @@ class _FitPlot(pg.PlotWidget):
         super().__init__(parent, background=(25, 25, 30))
         self.max_points = int(max_points)
         self.showGrid(x=True, y=True, alpha=0.25)
-        self.addLegend(offset=(10, 10))
+        # The key sits in its own row under the x axis, never over the data (a legend box inside
+        # a plot this size covered the points); entries run side by side.
+        item = self.getPlotItem()
+        legend = pg.LegendItem(offset=None, colCount=2, labelTextSize="8pt", verSpacing=-6)
+        item.layout.addItem(legend, 4, 1)
+        item.legend = legend
+        # Values are shown as they are: no SI-prefix rescaling ("(x0.001)" with ticks 0-800)
+        for side in ("left", "bottom"):
+            self.getAxis(side).enableAutoSIPrefix(False)
+        self.setMinimumSize(240, 200)
         #: What is drawn: name -> (x, y) arrays.
         self.series: Dict[str, tuple] = {}
 
@@ -81,7 +90,7 @@ class CosinePlot(_FitPlot):
 
     def __init__(self, parent: Optional[QWidget] = None, **kw) -> None:
         super().__init__(parent, **kw)
-        self.setLabel("bottom", "cos(alpha)")
+        self.setLabel("bottom", "cos α")
         self.setLabel("left", "I / L(r)")
         self.setTitle("diffuse-only pixels")
 
@@ -125,8 +134,8 @@ class HighlightPlot(_FitPlot):
 
     def __init__(self, parent: Optional[QWidget] = None, **kw) -> None:
         super().__init__(parent, **kw)
-        self.setLabel("bottom", "beta", units="deg")
-        self.setLabel("left", "I_s / L(r)")
+        self.setLabel("bottom", "β (°)")
+        self.setLabel("left", "I<sub>s</sub> / L(r)")
         self.setTitle("highlight pixels")
 
     def set_data(self, beta_deg, Is_over_L, Rs, n) -> None:  # noqa: N803

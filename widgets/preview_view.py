@@ -20,7 +20,7 @@ from functools import partial
 from typing import Optional
 
 import numpy as np
-from PySide6.QtCore import Qt
+from PySide6.QtCore import Qt, QTimer
 from PySide6.QtWidgets import QGridLayout, QLabel, QWidget
 
 from .overlay_colors import to_display_rgb8
@@ -93,6 +93,27 @@ class PreviewView(QWidget):
         self._metrics: dict = {}
         self._figures: dict = {}
         self._syncing = False
+
+    def resizeEvent(self, ev):  # noqa: N802
+        super().resizeEvent(ev)
+        QTimer.singleShot(0, self, self._resync)
+
+    def showEvent(self, ev):  # noqa: N802
+        super().showEvent(ev)
+        QTimer.singleShot(0, self, self._resync)
+
+    def _resync(self) -> None:
+        """After a resize the photo fits itself to its pane (unless the user zoomed); the render and the
+        difference follow it, so that the three stay at the same zoom and place."""
+        src = self.photo_view
+        if src.image_shape() is None:
+            return
+        if not src._user_zoomed:
+            src.fit_to_window()
+        state = src.view_state()
+        for view in (self.render_view, self.diff_view):
+            if view.image_shape() is not None:
+                view.set_view_state(state)
 
     def views(self):
         """The three panes: photo, render, difference."""

@@ -68,7 +68,7 @@ import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QEvent, QObject, QPointF, Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
-from PySide6.QtWidgets import QVBoxLayout, QWidget
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
 from vtkmodules.vtkRenderingCore import vtkCellPicker
@@ -258,7 +258,15 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self._plotter.clear_events_for_key("q")   # pyvista's "q" would close the plotter
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
-        lay.addWidget(self._plotter)
+        lay.addWidget(self._plotter, 1)
+        # The key of the overlay colours, under the render (VTK's own legend cut its texts off in a
+        # narrow view and sat on the mesh); it wraps when the view is narrow.
+        self.legend_label = QLabel("")
+        self.legend_label.setObjectName("surfaceLegend")
+        self.legend_label.setWordWrap(True)
+        self.legend_label.setTextFormat(Qt.RichText)
+        self.legend_label.setVisible(False)
+        lay.addWidget(self.legend_label)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
 
@@ -441,6 +449,10 @@ class SurfaceView(SelectionToolMixin, QWidget):
     def vertex_colors(self) -> Optional[np.ndarray]:
         """(N, 3) uint8 colours currently drawn (photo colours blended with the overlays)."""
         return None if self._poly is None else np.asarray(self._poly.point_data["rgb"]).copy()
+
+    def render_widget(self) -> QWidget:
+        """The widget VTK renders into (the view minus its legend row)."""
+        return self._plotter
 
     def legend_labels(self) -> List[str]:
         """Texts of the legend entries shown (empty without a legend)."""
@@ -779,8 +791,8 @@ class SurfaceView(SelectionToolMixin, QWidget):
 
     def _remove_legend(self) -> None:
         if self._legend_on:
-            with contextlib.suppress(Exception):
-                self._plotter.remove_legend(render=False)
+            self.legend_label.setVisible(False)
+            self.legend_label.setText("")
             self._legend_on = False
 
     _legend_texts: List[str] = []
@@ -815,8 +827,10 @@ class SurfaceView(SelectionToolMixin, QWidget):
             entries.append((f"{self._heat[2]} 0-{self._heat[1]:.3g}", _rgb01(HEAT_ANCHORS[3])))
         self._remove_legend()
         if entries:
-            self._plotter.add_legend(labels=[list(e) for e in entries], bcolor=(0.08, 0.08, 0.1), border=True,
-                                     size=(0.36, 0.045 * len(entries)), loc="upper right", face="rectangle")
+            self.legend_label.setText("&nbsp;&nbsp; ".join(
+                f"<span style='color:#{int(255 * c[0]):02x}{int(255 * c[1]):02x}{int(255 * c[2]):02x}'>&#9632;</span>"
+                f"&nbsp;{name.replace(' ', '&nbsp;')}" for name, c in entries))
+            self.legend_label.setVisible(True)
             self._legend_on = True
             self._legend_texts = [e[0] for e in entries]
         if render:

@@ -20,8 +20,8 @@ from reflectlab.app.device_panel import VirtualBench, scan_source_for
 from reflectlab.app.main_window import MainWindow
 from reflectlab.core.resources import scene_path
 from reflectlab.core.scene import load_scene
+from screenshots import SHOTS  # noqa: E402  (docs/screenshots only with REFLECTLAB_SCREENSHOTS)
 
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 SCENES = Path(__file__).resolve().parents[1] / "scenes"
 TRUE_P = np.array([-131.8, -41.4, -112.8])
 #: the shipped plate_K scenes' distances from the lamp (mm), placed as plate-at placements

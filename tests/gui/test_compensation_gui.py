@@ -25,9 +25,9 @@ from reflectlab.core.scene import load_scene
 from reflectlab.core.session import Session
 from reflectlab.core.synth import synthesize
 from reflectlab.widgets.photo_view import HEAT_ANCHORS
+from screenshots import SHOTS  # noqa: E402  (docs/screenshots only with REFLECTLAB_SCREENSHOTS)
 
 W, H = 160, 120
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 
 
 @pytest.fixture(scope="module")

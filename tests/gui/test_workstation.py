@@ -16,12 +16,12 @@ from scipy import ndimage
 
 from reflectlab.app.device_panel import VirtualBench, scan_source_for
 from reflectlab.app.main_window import MainWindow
+from screenshots import SHOTS  # noqa: E402  (docs/screenshots only with REFLECTLAB_SCREENSHOTS)
 
 #: the shipped plate_K scenes' distances from the lamp (mm), as plate-at placements
 PLATE_MM = {1: 250, 2: 410, 3: 570, 4: 730, 5: 890}
 W, H = 160, 120
 SOURCE = dict(width_px=W, height_px=H, bounces=1, samples=16)
-SHOTS = Path(__file__).resolve().parents[2] / "docs" / "screenshots"
 
 
 def labels_of(scene: str):

@@ -1,0 +1,207 @@
+"""A measurement day in the workstation (issue 14): connect -> scan -> select -> fit -> preview -> export (every
+format) -> save -> restart -> reopen, with the window's geometry checked for clipped text at 1280x800 and
+1920x1080 and screenshots written (a temporary folder unless REFLECTLAB_SCREENSHOTS is set).
+
+The lab's light comes from a calibration file (the virtual lab's true light, made today with this digitizer),
+loaded at start as a later session would; the virtual digitizer renders 160x120 (one bounce, 16 samples).
+"""
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+import cv2
+import numpy as np
+import pytest
+from PySide6.QtCore import QPoint, Qt
+from PySide6.QtWidgets import QApplication
+from scipy import ndimage
+
+from layout_checks import clipped_texts, overlapping_legends
+from reflectlab.app.device_panel import VirtualBench, scan_source_for
+from reflectlab.app.main_window import MainWindow
+from reflectlab.core.calibration import Calibration
+from reflectlab.core.export.gltf import read_gltf
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.resources import scene_path
+from reflectlab.core.scene import load_scene
+from reflectlab.core.synth import synthesize
+from screenshots import SHOTS
+
+W, H = 160, 120
+SOURCE = dict(width_px=W, height_px=H, bounces=1, samples=16)
+SIZES = ((1280, 800), (1920, 1080))
+
+
+def _truth():
+    res = synthesize(load_scene(scene_path("paper_pair"), overrides={"digitizer": {"width_px": W, "height_px": H},
+                                                                    "render": {"bounces": 1, "samples": 16}}))
+    lt = res.truth["light"]
+    light = Light(np.asarray(lt["position_mm"], float), np.eye(3) * 0.04,
+                  Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc"))), {})
+    return res.labels, light
+
+
+def _outline(mask, erode_px=3, points=60):
+    m = ndimage.binary_erosion(mask, iterations=erode_px).astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    c = max(contours, key=len)[:, 0, :].astype(float)
+    idx = np.linspace(0, len(c) - 1, points).astype(int)
+    return [(float(u), float(v)) for u, v in c[idx]]
+
+
+def _lasso(qtbot, w, uv_points):
+    pv = w.photo_view
+    pts = [pv.image_to_widget(u, v) for u, v in uv_points]
+    qtbot.mousePress(pv.canvas, Qt.LeftButton, Qt.NoModifier, pts[0])
+    for p in pts[1:]:
+        qtbot.mouseMove(pv.canvas, p)
+    qtbot.mouseRelease(pv.canvas, Qt.LeftButton, Qt.NoModifier, pts[-1])
+
+
+def _idle(qtbot, w, timeout=60000):
+    qtbot.waitUntil(lambda: not w.tasks.tasks and not w.device.busy, timeout=timeout)
+
+
+def _window(qtbot, app_settings, tmp_path):
+    bench = VirtualBench(scene="paper_pair", scan_source=scan_source_for(**SOURCE), scan_seconds=0.3)
+    w = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
+    qtbot.addWidget(w)
+    w.resize(*SIZES[0])
+    w.show()
+    qtbot.waitExposed(w)
+    w.activateWindow()
+    qtbot.waitActive(w)
+    return w
+
+
+def _check_layout(qtbot, w, name: str) -> None:
+    """Resize, screenshot, and fail on any clipped label/button/legend or a legend over the data."""
+    for size in SIZES:
+        w.resize(*size)
+        QApplication.processEvents()
+        qtbot.wait(250)
+        assert (w.width(), w.height()) == size
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(SHOTS / f"{name}_{size[0]}x{size[1]}.png"), w.screenshot()[:, :, ::-1])
+        bad = clipped_texts(w)
+        assert not bad, f"clipped at {size}: {bad}"
+        legends = overlapping_legends(w)
+        assert not legends, f"legends over the data at {size}: {legends}"
+        # the views take most of the window
+        views = w.central_area()
+        assert views.width() * views.height() > 0.45 * size[0] * size[1], (views.width(), views.height())
+    print(f"\nscreenshots of {name}: {SHOTS}")
+
+
+def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
+    labels, light = _truth()
+    made = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    cal = Calibration(light, made, {"model": "ReflectLab VD-910 (virtual)", "serial_number": "VD910-0001",
+                                    "firmware": "sim-1.0"}, "lab lamp", {"method": "streak"}, {}, [], (400.0, 800.0))
+    cal.save(tmp_path / "calibration.json")
+    app_settings.set("calibration/path", str(tmp_path / "calibration.json"))
+
+    w = _window(qtbot, app_settings, tmp_path)
+    try:
+        log = w.log_view.toPlainText()
+        assert "calibration loaded" in log and "calibrate the light" not in log, log
+        assert "place the object" in log
+        # connect: the virtual digitizer
+        w.connect_at_start()
+        qtbot.waitUntil(lambda: w.device.connected and w.device.identity is not None, timeout=15000)
+        _idle(qtbot, w)
+        # scan the object
+        qtbot.mouseClick(w.device_panel.scan_button, Qt.LeftButton)
+        qtbot.waitUntil(lambda: len(w.session.scans) == 1, timeout=60000)
+        obj = next(iter(w.session.scans))
+        qtbot.waitUntil(lambda: obj in w._meshes and w._surface_scan == obj, timeout=20000)
+        assert "select a region" in w.hint_label.toolTip()
+        # select: white and red by lasso in the photo
+        qtbot.keyClick(w, Qt.Key_L)
+        _lasso(qtbot, w, _outline(labels == 1))
+        white = w.active_region
+        w.session.rename_region(white, "white")
+        qtbot.keyClick(w, Qt.Key_N, Qt.ControlModifier | Qt.ShiftModifier)
+        red = w.active_region
+        _lasso(qtbot, w, _outline(labels == 2))
+        w.session.rename_region(red, "red")
+        # fit
+        qtbot.keyClick(w, Qt.Key_F, Qt.ControlModifier | Qt.ShiftModifier)
+        _idle(qtbot, w)
+        assert w.session.regions[white].fit is not None and w.session.regions[red].fit is not None, \
+            w.log_view.toPlainText()
+        w._select_region(white)
+        qtbot.wait(300)
+        _check_layout(qtbot, w, "day_fit")
+        # preview
+        qtbot.keyClick(w, Qt.Key_R, Qt.ControlModifier)
+        _idle(qtbot, w, 120000)
+        assert obj in w.session.previews
+        qtbot.wait(300)
+        _check_layout(qtbot, w, "day_preview")
+        # export every format from the dialog (File > Export material(s)...)
+        out = tmp_path / "export"
+        wanted = [("gltf", ".glb", True), ("gltf", ".gltf", False), ("usda", ".usda", True), ("mtlx", ".mtlx", True),
+                  ("mtl", ".obj", True), ("vtk", ".vtp", True), ("light", ".json", True), ("report", "", False)]
+        for fmt, suffix, combine in wanted:
+            w.act_export.trigger()
+            dialog = w._export_dialog
+            qtbot.waitUntil(dialog.isVisible, timeout=5000)
+            dialog.folder_edit.setText(str(out))
+            dialog.set_format(fmt, suffix or None)
+            (dialog.combine_radio if combine else dialog.separate_radio).setChecked(True)
+            assert "Limits" in dialog.info_label.text()
+            if fmt == "gltf" and combine:
+                cv2.imwrite(str(SHOTS / "export_dialog.png"), _grab(dialog))
+                assert not clipped_texts(dialog), clipped_texts(dialog)
+            assert dialog.checked_ids() == [white, red]
+            dialog.accept()
+            _idle(qtbot, w)
+        names = sorted(p.name for p in out.iterdir())
+        scan_file = obj.replace(" ", "_")
+        for expected in (f"{scan_file}.glb", "white.gltf", "red.gltf", f"{scan_file}.usda", f"{scan_file}.mtlx",
+                         f"{scan_file}.obj", f"{scan_file}.mtl", f"{scan_file}.vtp", f"{scan_file}_light.json",
+                         "white_report", "red_report"):
+            assert expected in names, (expected, names, w.log_view.toPlainText()[-2000:])
+        materials, mesh = read_gltf(out / f"{scan_file}.glb")
+        assert [m.name for m in materials] == ["white", "red"] and mesh is not None
+        np.testing.assert_allclose(materials[0].Rd, w.session.regions[white].fit.Rd, rtol=1e-6)
+        from reflectlab.widgets.vtk_scene import load_scene_parts
+
+        back_light, parts = load_scene_parts(out / f"{scan_file}.vtp")
+        assert [m.name for m, _ in parts] == ["white", "red"]
+        np.testing.assert_allclose(back_light.position_mm, light.position_mm)
+        assert json.loads((out / "white_report" / "report.json").read_text())["material"]["name"] == "white"
+        assert "exported 2 region(s)" in w.log_view.toPlainText()
+        # the context menu of the scan offers the same export, for its fitted regions
+        assert w._export_ids_for(("scan", obj)) == [white, red]
+        # save
+        folder = tmp_path / "day.rlsession"
+        assert w.save_session_to(folder)
+    finally:
+        w.close()
+
+    # restart: the calibration is loaded again, the session reopened where the measurement is
+    w = _window(qtbot, app_settings, tmp_path)
+    try:
+        log = w.log_view.toPlainText()
+        assert "calibrate the light" not in log, log
+        assert w.open_session(folder)
+        _idle(qtbot, w)
+        assert w.current_scan == obj and w.active_region in (white, red)
+        assert w.session.regions[w.active_region].purpose == "material"
+        assert w.fit_panel.fit_button.isEnabled()
+        assert "export" in w.hint_label.toolTip().lower()
+        qtbot.wait(300)
+        _check_layout(qtbot, w, "day_reopened")
+    finally:
+        w.close()
+
+
+def _grab(widget) -> np.ndarray:
+    from PySide6.QtGui import QImage
+
+    img = widget.grab().toImage().convertToFormat(QImage.Format_RGB888)
+    arr = np.frombuffer(img.constBits(), np.uint8, img.sizeInBytes()).reshape(img.height(), img.bytesPerLine())
+    return arr[:, :img.width() * 3].reshape(img.height(), img.width(), 3)[:, :, ::-1].copy()
