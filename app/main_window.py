@@ -58,9 +58,9 @@ TOOLS = (("none", "Navigate", "N"), ("box", "Box select", "B"), ("lasso", "Lasso
 TOOL_SHORT = {"box": "Box", "lasso": "Lasso", "pick": "Pick"}
 
 
-def _captioned(view: QWidget, title: str, hint: str, name: str) -> QWidget:
+def _captioned(view: QWidget, title: str, hint: str, name: str, below: Optional[QWidget] = None) -> QWidget:
     """``view`` under a one-line caption: its name in bold and a short hint (elided when narrow, whole in the
-    tooltip)."""
+    tooltip); ``below``: a widget under the view (its key)."""
     box = QWidget()
     lay = QVBoxLayout(box)
     lay.setContentsMargins(2, 2, 2, 0)
@@ -69,6 +69,8 @@ def _captioned(view: QWidget, title: str, hint: str, name: str) -> QWidget:
     caption.setObjectName(name)
     lay.addWidget(caption)
     lay.addWidget(view, 1)
+    if below is not None:
+        lay.addWidget(below)
     return box
 
 
@@ -225,6 +227,7 @@ class MainWindow(QMainWindow):
     def _build_views(self) -> None:
         self.photo_view = PhotoView()
         self.photo_view.setObjectName("photoView")
+        self.photo_view.reserve_colour_bar()   # the interreflection overlay's bar must not move the image
         self.surface_view = SurfaceView()
         self.surface_view.setObjectName("surfaceView")
         self.preview_view = PreviewView()
@@ -235,7 +238,7 @@ class MainWindow(QMainWindow):
         self.photo_box = _captioned(self.photo_view, "Photo", "the colour image; select with box, lasso or brush",
                                     "photoCaption")
         self.surface_box = _captioned(self.surface_view, "3D surface", "drag: rotate, wheel: zoom, Shift+drag: pan",
-                                      "surfaceCaption")
+                                      "surfaceCaption", below=self.surface_view.legend_label)
         self.view_split = QSplitter(Qt.Horizontal)
         self.view_split.setObjectName("viewSplit")
         self.view_split.setChildrenCollapsible(False)

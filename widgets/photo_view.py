@@ -38,7 +38,7 @@ from PySide6.QtCore import QPoint, QPointF, QRectF, Qt, Signal
 from PySide6.QtGui import (QBrush, QColor, QFont, QFontMetrics, QImage, QLinearGradient, QPainter, QPainterPath, QPen,
                            QPixmap, QTransform)
 from PySide6.QtWidgets import (QFrame, QGraphicsEllipseItem, QGraphicsPathItem, QGraphicsPixmapItem,
-                               QGraphicsScene, QGraphicsView, QHBoxLayout, QVBoxLayout, QWidget)
+                               QGraphicsScene, QGraphicsView, QVBoxLayout, QWidget)
 
 from reflectlab.core.selection import box_mask, brush_mask, polygon_mask
 
@@ -96,6 +96,8 @@ class HeatLegend(QWidget):
         super().__init__(parent)
         self.label = ""
         self.vmax = 1.0
+        #: a heat map is shown (else the bar keeps its room empty, see PhotoView.reserve_colour_bar)
+        self.active = False
         self.setAttribute(Qt.WidgetAttribute.WA_TransparentForMouseEvents)
         self.setFixedSize(250, 62)
 
@@ -114,7 +116,7 @@ class HeatLegend(QWidget):
 
     def layout_problems(self) -> list:
         """Texts that do not fit (for the GUI tests' geometry check)."""
-        if not self.isVisible():
+        if not self.isVisible() or not self.active:
             return []
         fm = QFontMetrics(self._font())
         need = max(fm.horizontalAdvance(self.label), fm.horizontalAdvance(f"0  {self.vmax:.3g}")) + 16
@@ -125,6 +127,8 @@ class HeatLegend(QWidget):
         return f"{self.label}: 0 - {self.vmax:.3g}"
 
     def paintEvent(self, ev):  # noqa: N802
+        if not self.active:
+            return
         p = QPainter(self)
         p.fillRect(self.rect(), QColor(20, 20, 24, 215))
         p.setPen(QColor(235, 235, 235))
@@ -223,11 +227,8 @@ class PhotoView(SelectionToolMixin, QWidget):
         # the colour bar sits under the image, never over it
         self.heat_legend = HeatLegend(self)
         self.heat_legend.setVisible(False)
-        row = QHBoxLayout()
-        row.setContentsMargins(0, 2, 0, 0)
-        row.addStretch(1)
-        row.addWidget(self.heat_legend)
-        lay.addLayout(row)
+        self._reserve_bar = False
+        lay.addWidget(self.heat_legend, 0, Qt.AlignmentFlag.AlignRight)   # takes no room while hidden
         self._tool = "none"
         self._mode = "add"
         self._brush_radius_px = 5.0
@@ -256,7 +257,7 @@ class PhotoView(SelectionToolMixin, QWidget):
             self._overlay_item.setPixmap(QPixmap())
             self._shape = None
             self._heat = None
-            self.heat_legend.setVisible(False)
+            self._hide_legend()
             return
         img8 = to_display_rgb8(rgb)
         new_shape = img8.shape[:2]
@@ -270,7 +271,7 @@ class PhotoView(SelectionToolMixin, QWidget):
                 self._classes = None
             if self._heat is not None and self._heat.shape != self._shape:
                 self._heat = None
-                self.heat_legend.setVisible(False)
+                self._hide_legend()
             h, w = self._shape
             # Room to pan well past the edges; the scroll bars are off.
             self._scene.setSceneRect(QRectF(-4.0 * w, -4.0 * h, 9.0 * w, 9.0 * h))
@@ -296,11 +297,13 @@ class PhotoView(SelectionToolMixin, QWidget):
         """
         if values is None:
             self._heat = None
-            self.heat_legend.setVisible(False)
+            self._hide_legend()
         else:
             self._heat = self._checked(values, "heat map").astype(np.float64)
             self._heat_vmax = float(vmax) if vmax is not None else heat_range(self._heat)
             self.heat_legend.set_scale(label, self._heat_vmax)
+            self.heat_legend.active = True
+            self.heat_legend.update()
             self.heat_legend.setVisible(True)
             self._place_legend()
         self._update_overlay()
@@ -434,6 +437,19 @@ class PhotoView(SelectionToolMixin, QWidget):
             on = heat[..., 3] > 0
             rgba[on] = heat[on]
         self._overlay_item.setPixmap(QPixmap.fromImage(rgb_to_qimage(rgba)))
+
+    def reserve_colour_bar(self, on: bool = True) -> None:
+        """Keep the colour bar's room under the image even while no heat map is shown, so that
+        switching the heat map on does not shrink (and re-fit) the image."""
+        self._reserve_bar = bool(on)
+        if on and not self.heat_legend.active:
+            self.heat_legend.set_scale("", 1.0)
+        self.heat_legend.setVisible(on or self.heat_legend.active)
+
+    def _hide_legend(self) -> None:
+        self.heat_legend.active = False
+        self.heat_legend.update()
+        self.heat_legend.setVisible(self._reserve_bar)
 
     def _place_legend(self) -> None:
         pass   # the colour bar is laid out under the image (it used to float over its top right corner)

@@ -259,14 +259,16 @@ class SurfaceView(SelectionToolMixin, QWidget):
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
         lay.addWidget(self._plotter, 1)
-        # The key of the overlay colours, under the render (VTK's own legend cut its texts off in a
-        # narrow view and sat on the mesh); it wraps when the view is narrow.
+        # The key of the overlay colours, a plain label for the application to lay out beside the
+        # view (VTK's own legend cut its texts off in a narrow view and sat on the mesh); it wraps
+        # when narrow. Not in this widget's layout, so that the render keeps the whole widget.
         self.legend_label = QLabel("")
         self.legend_label.setObjectName("surfaceLegend")
         self.legend_label.setWordWrap(True)
         self.legend_label.setTextFormat(Qt.RichText)
-        self.legend_label.setVisible(False)
-        lay.addWidget(self.legend_label)
+        # Its room is kept (two lines) while empty: a key appearing must not resize the render
+        # window (every resize is a software-GL re-render, and the 3D view would jump).
+        self.legend_label.setFixedHeight(2 * self.legend_label.fontMetrics().lineSpacing() + 4)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
 
@@ -451,8 +453,16 @@ class SurfaceView(SelectionToolMixin, QWidget):
         return None if self._poly is None else np.asarray(self._poly.point_data["rgb"]).copy()
 
     def render_widget(self) -> QWidget:
-        """The widget VTK renders into (the view minus its legend row)."""
+        """The widget VTK renders into."""
         return self._plotter
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        if self._legend_on:   # a narrower view may wrap the key onto another line
+            two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
+            need = self.legend_label.heightForWidth(max(self.legend_label.width(), 100))
+            if need + 2 > self.legend_label.height() or (self.legend_label.height() > two and need + 2 <= two):
+                self.legend_label.setFixedHeight(max(two, need + 2))
 
     def legend_labels(self) -> List[str]:
         """Texts of the legend entries shown (empty without a legend)."""
@@ -791,7 +801,6 @@ class SurfaceView(SelectionToolMixin, QWidget):
 
     def _remove_legend(self) -> None:
         if self._legend_on:
-            self.legend_label.setVisible(False)
             self.legend_label.setText("")
             self._legend_on = False
 
@@ -830,7 +839,9 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self.legend_label.setText("&nbsp;&nbsp; ".join(
                 f"<span style='color:#{int(255 * c[0]):02x}{int(255 * c[1]):02x}{int(255 * c[2]):02x}'>&#9632;</span>"
                 f"&nbsp;{name.replace(' ', '&nbsp;')}" for name, c in entries))
-            self.legend_label.setVisible(True)
+            two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
+            need = self.legend_label.heightForWidth(max(self.legend_label.width(), 100))
+            self.legend_label.setFixedHeight(max(two, need + 2))
             self._legend_on = True
             self._legend_texts = [e[0] for e in entries]
         if render:
