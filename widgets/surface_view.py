@@ -458,11 +458,15 @@ class SurfaceView(SelectionToolMixin, QWidget):
 
     def resizeEvent(self, ev) -> None:  # noqa: N802
         super().resizeEvent(ev)
-        if self._legend_on:   # a narrower view may wrap the key onto another line
-            two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
-            need = self.legend_label.heightForWidth(max(self.legend_label.width(), 100))
-            if need + 2 > self.legend_label.height() or (self.legend_label.height() > two and need + 2 <= two):
-                self.legend_label.setFixedHeight(max(two, need + 2))
+        self._size_legend()
+
+    def _size_legend(self) -> None:
+        """The key's height: two lines, or what its text needs at this view's width (it wraps)."""
+        two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
+        need = self.legend_label.heightForWidth(max(self.width(), 100)) + 2 if self._legend_on else 0
+        height = max(two, need)
+        if self.legend_label.height() != height or self.legend_label.maximumHeight() != height:
+            self.legend_label.setFixedHeight(height)
 
     def legend_labels(self) -> List[str]:
         """Texts of the legend entries shown (empty without a legend)."""
@@ -839,10 +843,8 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self.legend_label.setText("&nbsp;&nbsp; ".join(
                 f"<span style='color:#{int(255 * c[0]):02x}{int(255 * c[1]):02x}{int(255 * c[2]):02x}'>&#9632;</span>"
                 f"&nbsp;{name.replace(' ', '&nbsp;')}" for name, c in entries))
-            two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
-            need = self.legend_label.heightForWidth(max(self.legend_label.width(), 100))
-            self.legend_label.setFixedHeight(max(two, need + 2))
             self._legend_on = True
+            self._size_legend()
             self._legend_texts = [e[0] for e in entries]
         if render:
             self._render()

@@ -205,3 +205,79 @@ def _grab(widget) -> np.ndarray:
     img = widget.grab().toImage().convertToFormat(QImage.Format_RGB888)
     arr = np.frombuffer(img.constBits(), np.uint8, img.sizeInBytes()).reshape(img.height(), img.bytesPerLine())
     return arr[:, :img.width() * 3].reshape(img.height(), img.width(), 3)[:, :, ::-1].copy()
+
+
+DPR2_SCRIPT = r"""
+import sys, time
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from PySide6.QtWidgets import QApplication
+app = QApplication([])
+from layout_checks import clipped_texts, overlapping_legends
+from reflectlab.app.main_window import MainWindow
+from reflectlab.app.settings import AppSettings
+from reflectlab.core.light_model import Attenuation, Light
+from reflectlab.core.resources import scene_path
+from reflectlab.core.scene import load_scene
+from reflectlab.core.synth import synthesize
+
+res = synthesize(load_scene(scene_path("paper_pair"), overrides={"digitizer": {"width_px": 160, "height_px": 120},
+                                                                "render": {"bounces": 1, "samples": 16}}))
+lt = res.truth["light"]
+light = Light(np.asarray(lt["position_mm"], float), None,
+              Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc"))), {})
+w = MainWindow(settings=AppSettings(sys.argv[2]), autosave_dir=sys.argv[3], confirm_close=False)
+w.resize(1280, 800)
+w.show()
+
+def pump(seconds):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        app.processEvents()
+        time.sleep(0.01)
+
+w.session.set_light(light)
+scan = w.add_scan(res.scan, "object")
+for label, name in ((1, "white"), (2, "red")):
+    rid = w.new_region()
+    w.session.set_region_mask(rid, res.labels == label)
+    w.session.rename_region(rid, name)
+w.fit_all()
+end = time.monotonic() + 90
+while (w.tasks.tasks or scan not in w._meshes) and time.monotonic() < end:
+    pump(0.1)
+w._select_region(min(w.session.regions))
+pump(1.0)
+print("DPR", w.devicePixelRatioF())
+print("SIZE", w.width(), w.height())
+for p in clipped_texts(w) + ["legend over data: " + x for x in overlapping_legends(w)]:
+    print("PROBLEM", p)
+gl = w.surface_view.render_widget()
+shot = w.surface_view.screenshot()
+print("GL", gl.width(), gl.height(), shot.shape[1], shot.shape[0])
+area = w.central_area()
+print("CENTRAL", area.width() * area.height() / (w.width() * w.height()))
+w.close()
+"""
+
+
+def test_nothing_is_cut_at_device_pixel_ratio_2(tmp_path):
+    """The fitted window at 1280x800 logical pixels with QT_SCALE_FACTOR=2 (a HiDPI screen): no text cut,
+    no legend on the data, the 3D view rendered at the screen's full resolution."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, QT_SCALE_FACTOR="2", QT_API="pyside6")
+    out = subprocess.run([sys.executable, "-c", DPR2_SCRIPT, str(Path(__file__).parent), str(tmp_path / "s.ini"),
+                          str(tmp_path / "autosave")], capture_output=True, text=True, timeout=240, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    lines = out.stdout.splitlines()
+    assert "DPR 2.0" in lines and "SIZE 1280 800" in lines, out.stdout
+    problems = [ln for ln in lines if ln.startswith("PROBLEM")]
+    assert not problems, problems
+    gl = next(ln for ln in lines if ln.startswith("GL")).split()[1:]
+    w, h, sw, sh = (int(x) for x in gl)
+    assert (sw, sh) == (2 * w, 2 * h), gl   # VTK renders every device pixel
+    assert float(next(ln for ln in lines if ln.startswith("CENTRAL")).split()[1]) > 0.45
