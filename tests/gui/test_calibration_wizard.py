@@ -353,8 +353,14 @@ def test_the_proposed_plate_distance_is_one_click_away_and_shared_with_the_devic
     eye = panel.plate_eye_spin.value()
     panel.plate_eye_spin.setValue(eye + 100)
     assert page.plate_spin.value() > 450 + 50
-    # the proposed placement scans: its pixels lie around the proposed distance
+    # the proposed placement scans: its pixels lie around the proposed distance; the page's progress
+    # strip shows the scan's progress (the same job as the status bar's), not 0 %
+    shown = []
+    original = page.progress.setValue
+    page.progress.setValue = lambda v: (shown.append(v), original(v))[1]
     _scan_plate(qtbot, wiz, page, None)
+    page.progress.setValue = original
+    assert max(shown) > 0, shown
     med = wiz.state.plates[-1].summary()[0]
     assert abs(med - page.plate_spin.value()) < 60, med
     wiz.close()
