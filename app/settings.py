@@ -7,7 +7,7 @@ Keys (all optional; missing keys read as their default)::
     device/serial      its serial number (the port is reused only if it still identifies so)
     fit/beta_t_deg, fit/estimator, fit/detection
     view/brush_radius_px, view/layout ("side": photo | 3D side by side, "tabs": one at a time)
-    preview/bounces, preview/samples
+    preview/bounces, preview/samples (first frame), preview/max_samples (last frame)
     autosave/interval_s   (0 = off)
     window/geometry, window/state
 """
@@ -28,8 +28,9 @@ DEFAULTS = {
     "fit/detection": True,
     "view/brush_radius_px": 6,
     "view/layout": "side",
-    "preview/bounces": 1,
-    "preview/samples": 16,
+    "preview/bounces": 3,
+    "preview/samples": 64,
+    "preview/max_samples": 1024,
     "autosave/interval_s": 60,
     "calibration/path": "",
     "calibration/lamp": "",
