@@ -45,3 +45,14 @@ def test_lab_control_places_the_plate_in_mm():
     assert lab.scene == "plate_at_510mm"
     assert sim.control("plate-at far").startswith("error usage: plate-at D")
     assert "at least that far" in sim.control("plate-at 90")
+
+
+def test_a_plate_at_placement_renders_through_the_scene_catalog():
+    """The scan sources that read scene files resolve plate_at_<D>mm through the lab's catalog."""
+    from reflectlab.core.digitizer.sim import VirtualLab, scan_source_for
+
+    lab = VirtualLab(scan_source=scan_source_for(32, 24, bounces=1, samples=4), background=False)
+    lab.place("plate_at_400mm")
+    job = lab.job()
+    assert job.error is None and job.result is not None
+    assert job.result.scan.shape == (24, 32) and np.isfinite(job.result.scan.points_mm).any()
