@@ -467,7 +467,17 @@ class SurfaceView(SelectionToolMixin, QWidget):
     def _size_legend(self) -> None:
         """The key's height: two lines, or what its text needs at this view's width (it wraps)."""
         two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
-        need = self.legend_label.heightForWidth(max(self.width(), 100)) + 2 if self._legend_on else 0
+        need = 0
+        if self._legend_on:
+            # laid out here (QLabel.heightForWidth answered for a stale width inside the window)
+            from PySide6.QtGui import QTextDocument
+
+            doc = QTextDocument()
+            doc.setDefaultFont(self.legend_label.font())
+            doc.setDocumentMargin(0)
+            doc.setHtml(self.legend_label.text())
+            doc.setTextWidth(max(self.width(), 100) - 4)
+            need = int(np.ceil(doc.size().height())) + 4
         height = max(two, need)
         if self.legend_label.height() != height or self.legend_label.maximumHeight() != height:
             self.legend_label.setFixedHeight(height)
