@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..errors import FormatError, ReflectLabError
+from ..errors import FormatError
 from ..material import load_material
 
 FORMATS = ("mtl", "gltf", "mtlx", "usda", "vtk", "light", "report")

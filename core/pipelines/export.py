@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import FormatError, ReflectLabError
 from ..material import Material
-from ..progress import check as check_cancel, sub_progress  # noqa: F401
+from ..progress import check as check_cancel
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,7 @@ import json
 
 import cv2
 import numpy as np
-import pytest
-from PySide6.QtCore import QPoint, Qt
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 from scipy import ndimage
 
