@@ -3,9 +3,10 @@
 Keys (all optional; missing keys read as their default)::
 
     recent_sessions    list of paths, newest first (at most MAX_RECENT)
-    device/port        last port or URL;  device/baud
+    device/port        the last real digitizer's port or URL ("" = the virtual one);  device/baud
+    device/serial      its serial number (the port is reused only if it still identifies so)
     fit/beta_t_deg, fit/estimator, fit/detection
-    view/brush_radius_px
+    view/brush_radius_px, view/layout ("side": photo | 3D side by side, "tabs": one at a time)
     preview/bounces, preview/samples (first frame), preview/max_samples (last frame)
     autosave/interval_s   (0 = off)
     window/geometry, window/state
@@ -20,11 +21,13 @@ from PySide6.QtCore import QSettings
 MAX_RECENT = 8
 DEFAULTS = {
     "device/port": "",
+    "device/serial": "",
     "device/baud": 921600,
     "fit/beta_t_deg": 20.0,
     "fit/estimator": "default",
     "fit/detection": True,
     "view/brush_radius_px": 6,
+    "view/layout": "side",
     "preview/bounces": 3,
     "preview/samples": 64,
     "preview/max_samples": 1024,
@@ -45,10 +48,25 @@ class AppSettings:
     """
 
     def __init__(self, path: Optional[str] = None) -> None:
+        self.path = Path(path) if path else None
         if path:
             self.qs = QSettings(str(path), QSettings.IniFormat)
         else:
             self.qs = QSettings("ReflectLab", "workstation")
+
+    def data_dir(self) -> Path:
+        """Where the workstation keeps its files (autosaves): beside an ini file given explicitly,
+        else the per-user application-data folder QStandardPaths names for this system
+        (``~/.local/share/ReflectLab/...`` on Linux, ``%LOCALAPPDATA%\\ReflectLab\\...`` on Windows).
+        Never derived from QSettings.fileName(), which on Windows is a registry key."""
+        if self.path is not None:
+            return self.path.resolve().parent
+        from PySide6.QtCore import QStandardPaths
+
+        base = QStandardPaths.writableLocation(QStandardPaths.AppLocalDataLocation)
+        if not base:
+            base = str(Path.home() / ".reflectlab")
+        return Path(base)
 
     def get(self, key: str) -> Any:
         default = DEFAULTS.get(key)
