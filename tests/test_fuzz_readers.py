@@ -11,7 +11,8 @@ plus :data:`MEMORY_CAP_BYTES`), so a reader that allocates by a declared size
 fails with MemoryError (a test failure) instead of exhausting the machine;
 the readers see the cap through :func:`reflectlab.core.limits.memory_budget_bytes`
 and refuse such inputs with a FormatError.  The default keeps this file
-under about a minute on two cores; ``REFLECTLAB_FUZZ_EXAMPLES=10000`` runs the
+under about two minutes on two quiet cores (it took 5.4 minutes beside
+six other busy test runs); ``REFLECTLAB_FUZZ_EXAMPLES=10000`` runs the
 full 1e4 per reader.
 """
 from __future__ import annotations
