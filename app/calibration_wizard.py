@@ -268,16 +268,16 @@ class CalibrationWizard(QWizard):
     # -- helpers the pages use ----------------------------------------------------
     def default_port(self) -> str:
         panel = getattr(self.main, "device_panel", None)
-        return panel.port_combo.currentText() if panel is not None else ""
+        return panel.current_url() if panel is not None else ""
 
     def default_baud(self) -> int:
         panel = getattr(self.main, "device_panel", None)
         return int(panel.baud_spin.value()) if panel is not None else 921600
 
-    def plate_count(self) -> int:
-        from .device_panel import PLATE_COUNT
-
-        return PLATE_COUNT
+    def lab_controls(self):
+        """The virtual lab's shared state (the device tab's :class:`~.device_panel.LabControls`), or None."""
+        panel = getattr(self.main, "device_panel", None)
+        return getattr(panel, "lab", None)
 
     def settings_get(self, key: str):
         return self.main.settings.get(key)
@@ -286,7 +286,7 @@ class CalibrationWizard(QWizard):
         last = str(self.main.settings.get("calibration/path") or "")
         if last:
             return last
-        return str(Path(self.main.settings.qs.fileName()).parent / "reflectlab-calibration.json")
+        return str(self.main.settings.data_dir() / "reflectlab-calibration.json")
 
     def placement(self) -> str:
         return self.bench.placement if self.bench is not None else ""

@@ -294,6 +294,9 @@ def load_calibration(path: PathLike) -> Calibration:
     wr = float_vector(doc["working_range_mm"], 2, "working_range_mm", path)
     if not (0 < wr[0] < wr[1]):
         raise FormatError(f"{path}: working_range_mm must be [lo, hi] with 0 < lo < hi, found {wr.tolist()}")
+    from .light_model import check_attenuation
+
+    check_attenuation(att, wr.tolist(), path)  # L(r) finite and positive where the calibration is used
     scans = doc.get("scans", [])
     if not isinstance(scans, list) or not all(isinstance(s, dict) for s in scans):
         raise FormatError(f"{path}: 'scans' must be a list of objects")
@@ -457,6 +460,8 @@ class PlateCoverage:
     scan_median_distances_mm : per-scan median r.
     complete : no missing bin and at least three distinct distances.
     advice : str, what to scan next (starts with "covered: accept" when complete).
+    target_mm : float or None, the distance from the lamp the advice proposes for the next plate
+        (None when complete).
     """
 
     required_mm: Tuple[float, float]
@@ -469,6 +474,7 @@ class PlateCoverage:
     min_pixels_per_bin: int
     complete: bool
     advice: str
+    target_mm: Optional[float] = None
 
     def to_dict(self) -> dict:
         return {"required_mm": [float(self.required_mm[0]), float(self.required_mm[1])],
@@ -529,6 +535,7 @@ def plate_coverage(distances_per_scan: Sequence[np.ndarray], required_mm, *, bin
     lo, hi = (float(x) for x in required_mm)
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
         raise FormatError(f"the required range of r must be 0 < lo < hi mm, got {lo}-{hi}")
+    target = None
     bin_count = max(int(bin_count), 1)
     edges = np.geomspace(lo, hi, bin_count + 1)
     scans = [np.asarray(d, float).ravel() for d in distances_per_scan]
@@ -568,4 +575,4 @@ def plate_coverage(distances_per_scan: Sequence[np.ndarray], required_mm, *, bin
                   f"(median r about {where} mm); three coefficients need three: place the plate about {target} mm "
                   "from the lamp")
     return PlateCoverage((lo, hi), edges, counts, covered, missing, distinct, medians, int(min_pixels_per_bin),
-                         bool(complete), advice)
+                         bool(complete), advice, None if complete or target is None else float(target))

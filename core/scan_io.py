@@ -17,19 +17,22 @@ Arrays are read with ``allow_pickle=False``.
 from __future__ import annotations
 
 import io
-import math
 import os
 import shutil
-import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Mapping, Optional, Union
 
 import numpy as np
 
-from .errors import FormatError
+from .errors import FormatError, LimitError
+from .limits import MAX_PIXELS, check_memory
 from .imageio import read_image, read_mask, write_mask, write_png, parse_encoding
-from .jsonio import atomic_write_bytes, atomic_write_json, float_vector, read_document, require
+from .jsonio import (atomic_write_bytes, atomic_write_json, float_vector, make_temp_folder, read_document,  # noqa: F401
+                     recover_folder, replace_folder, require)
 from .scan import Scan, ScanMeta, validate_scan_arrays
+from . import validate as _v
 
 PathLike = Union[str, os.PathLike]
 
@@ -45,24 +48,241 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+#: Most elements an array file may declare (a 64 Mpx plane of 4 values).
+MAX_ARRAY_ELEMENTS = 4 * MAX_PIXELS
+
+
+def read_npy_header(fh, source: str, available: int, expected: Optional[tuple] = None) -> tuple[tuple, np.dtype, bool]:
+    """(shape, dtype, fortran_order) of the ``.npy`` stream ``fh`` (positioned at its start), checked before any data is read.
+
+    Refused: no NumPy header, a malformed or oversized header, object (pickled)
+    arrays, more elements than :data:`MAX_ARRAY_ELEMENTS`, more bytes than the
+    ``available`` ones that follow the header, or more than the memory budget.
+    """
+    from numpy.lib import format as npformat
+
+    try:
+        version = npformat.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = npformat.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, fortran, dtype = npformat.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except Exception as exc:  # numpy's header parser raises ValueError, SyntaxError, tokenize errors, ...
+        if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+            raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
+                              "which ReflectLab never loads; save it with numpy.save from a float array") from None
+        raise FormatError(f"{source} is not a readable .npy file ({str(exc)[:120]}); save it with numpy.save") from None
+    if dtype.hasobject:
+        raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
+                          "which ReflectLab never loads; save it with numpy.save from a float array")
+    if not all(isinstance(n, int) and n >= 0 for n in shape):
+        raise FormatError(f"{source}: the .npy header declares the shape {shape}")
+    if expected is not None and (len(expected) != len(shape)
+                                 or any(e is not None and e != n for e, n in zip(expected, shape))):
+        raise FormatError(f"{source} has shape {tuple(shape)}, expected {tuple(expected)}")
+    count = 1
+    for n in shape:
+        count *= n
+    if count > MAX_ARRAY_ELEMENTS:
+        raise LimitError(f"{source} declares an array of shape {shape} ({count} elements), more than the limit "
+                         f"of {MAX_ARRAY_ELEMENTS}: refused before reading")
+    nbytes = count * dtype.itemsize
+    left = available - fh.tell()
+    if nbytes > left:
+        raise FormatError(f"{source} declares an array of shape {shape} ({nbytes} bytes) but holds only "
+                          f"{max(left, 0)} bytes of data: the file is cut off or its header is wrong")
+    check_memory(2 * nbytes, f"the array of shape {shape}", source)
+    return tuple(shape), dtype, bool(fortran)
+
+
 def load_npy(path: PathLike, what: str) -> np.ndarray:
-    """Load a ``.npy`` file with ``allow_pickle=False`` and a clear error."""
+    """Load a ``.npy`` file with ``allow_pickle=False``, its header checked first (:func:`read_npy_header`)."""
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{what} {path} does not exist")
+    source = f"{what} {path}"
     with open(path, "rb") as fh:
-        magic = fh.read(6)
-    if magic != b"\x93NUMPY":
-        raise FormatError(f"{what} {path} is not a readable .npy file (no NumPy header); save it with numpy.save")
+        if fh.read(6) != b"\x93NUMPY":
+            raise FormatError(f"{source} is not a readable .npy file (no NumPy header); save it with numpy.save")
+        fh.seek(0)
+        read_npy_header(fh, source, os.fstat(fh.fileno()).st_size)
     try:
         return np.load(path, allow_pickle=False)
     except ValueError as exc:
         if "pickle" in str(exc).lower():
-            raise FormatError(f"{what} {path} is not a plain numeric .npy array: it holds pickled objects, "
+            raise FormatError(f"{source} is not a plain numeric .npy array: it holds pickled objects, "
                               "which ReflectLab never loads; save it with numpy.save from a float array") from None
-        raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
+        raise FormatError(f"{source} is not a readable .npy file ({exc})") from None
     except (OSError, EOFError) as exc:
-        raise FormatError(f"{what} {path} is not a readable .npy file ({exc})") from None
+        raise FormatError(f"{source} is not a readable .npy file ({exc})") from None
+
+
+def load_npz(path: PathLike, what: str, expected: Mapping[str, Optional[tuple]],
+             max_bytes: Optional[int] = None) -> dict:
+    """Arrays ``expected`` (name -> required shape, ``None`` entries free) of an ``.npz`` archive.
+
+    Each member's header is checked (:func:`read_npy_header`, and the shape
+    against ``expected``) before its data are decompressed, so a small archive
+    declaring a huge array is refused rather than inflated; a missing member
+    is an error naming it; members not asked for are never read.
+    """
+    path = Path(path)
+    source = f"{what} {path}"
+    if not path.is_file():
+        raise FormatError(f"{source} does not exist")
+    out = {}
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            for name, shape in expected.items():
+                member = f"{name}.npy"
+                if member not in names:
+                    raise FormatError(f"{source} lacks the array {name!r}")
+                info = z.getinfo(member)
+                with z.open(info) as fh:
+                    got, dtype, fortran = read_npy_header(fh, f"{source}: array {name!r}", info.file_size, shape)
+                    count = int(np.prod(got)) if got else 1
+                    data = fh.read(count * dtype.itemsize)
+                    if len(data) != count * dtype.itemsize:
+                        raise FormatError(f"{source}: array {name!r} is cut off")
+                    flat = np.frombuffer(data, dtype=dtype)
+                    out[name] = (flat.reshape(got[::-1]).T if fortran else flat.reshape(got)).copy()
+    except zipfile.BadZipFile:
+        raise FormatError(f"{source} is not a readable .npz archive") from None
+    except (OSError, EOFError, zlib.error) as exc:
+        raise FormatError(f"{source} is not a readable .npz archive ({str(exc)[:100]})") from None
+    return out
+
+
+#: Range of a scan's relative exposure (gain x time); the virtual digitizer's is 1/16 .. 16.
+EXPOSURE_RANGE = (1e-6, 1e6)
+#: Farthest viewpoint coordinate accepted (mm).
+MAX_COORDINATE_MM = 1e7
+#: Longest device, serial number, scan id or time text accepted.
+MAX_META_TEXT = 256
+
+
+def validate_scan_metadata(fields: Mapping, max_code: int, source: str) -> ScanMeta:
+    """A :class:`ScanMeta` from raw metadata values, each checked; the rules every scan source applies.
+
+    The scan loader, the importers and the digitizer driver (a device's reply)
+    call this, so a scan is refused where it enters rather than saved and then
+    refused by every later command.
+
+    Parameters
+    ----------
+    fields : mapping
+        Keys of :class:`ScanMeta`: ``device``, ``serial_number``, ``acquired_utc``,
+        ``encoding``, ``saturation_level``, ``exposure``, ``scan_id``, ``extra``;
+        a missing key takes the default (saturation level: ``max_code``).
+    max_code : int
+        255 for an 8-bit image, 65535 for 16 bit.
+    source : str
+        What the values came from, for the messages ("scan manifest X/scan.json").
+
+    Raises
+    ------
+    FormatError
+        Naming the source and the field: exposure not a finite number in
+        ``EXPOSURE_RANGE``, saturation level not a whole code in 1..max_code, an
+        unknown encoding, text fields not text (or too long, or not valid
+        Unicode), ``extra`` not a JSON object of bounded depth.
+    """
+    if max_code not in (255, 65535):
+        raise FormatError(f"{source}: the image must be 8 or 16 bit")
+    if not isinstance(fields, Mapping):
+        raise FormatError(f"{source}: the scan metadata must be an object, found {type(fields).__name__}")
+    base = ScanMeta()
+    texts = {}
+    for key in ("device", "serial_number", "acquired_utc", "scan_id"):
+        value = fields.get(key, getattr(base, key) if key != "scan_id" else "")
+        texts[key] = _v.text("" if value is None else value, key, source, max_len=MAX_META_TEXT)
+    encoding = fields.get("encoding", "linear")
+    if not isinstance(encoding, str):
+        raise FormatError(f"{source}: encoding must be text (linear, srgb or gamma:G), found {encoding!r}")
+    try:
+        encoding = parse_encoding(encoding)
+    except FormatError as exc:
+        raise FormatError(f"{source}: {exc}") from None
+    saturation = _v.number(fields.get("saturation_level", max_code), "saturation_level", source,
+                           lo=1, hi=max_code, integer=True)
+    exposure = _v.number(fields.get("exposure", 1.0), "exposure", source,
+                         lo=EXPOSURE_RANGE[0], hi=EXPOSURE_RANGE[1])
+    extra = fields.get("extra")
+    extra = {} if extra is None else extra
+    if not isinstance(extra, dict):
+        raise FormatError(f"{source}: extra must be an object, found {type(extra).__name__}")
+    _v.json_tree(extra, "extra", source)
+    return ScanMeta(device=texts["device"], serial_number=texts["serial_number"],
+                    acquired_utc=texts["acquired_utc"], encoding=encoding, saturation_level=int(saturation),
+                    exposure=float(exposure), scan_id=texts["scan_id"] or base.scan_id, extra=extra)
+
+
+def validate_scan_meta(meta: ScanMeta, max_code: int, source: str) -> ScanMeta:
+    """:func:`validate_scan_metadata` of a :class:`ScanMeta` (e.g. before it is written)."""
+    return validate_scan_metadata({k: getattr(meta, k) for k in ("device", "serial_number", "acquired_utc",
+                                                                  "encoding", "saturation_level", "exposure",
+                                                                  "scan_id", "extra")}, max_code, source)
+
+
+def points_behind_viewpoint(points_mm: np.ndarray, viewpoint_mm: np.ndarray) -> int:
+    """How many measured points lie behind the viewpoint (a sensor at E cannot see them).
+
+    "In front" is the half-space around the mean viewing direction (E to the
+    points); a digitizer's field of view is well under 180 degrees, so every
+    point it measured lies in front.  A viewpoint given in another frame, or
+    a sign flipped, puts many points behind it.
+    """
+    pts = np.asarray(points_mm).reshape(-1, 3)
+    eye = np.asarray(viewpoint_mm, np.float64)
+    # the mean viewing direction from a subsample (the axis needs no more), then one product over all
+    # points (a NaN row compares False: unmeasured pixels are not counted)
+    sample = pts[::max(1, len(pts) // 4096)].astype(np.float64)
+    sample = sample[np.isfinite(sample).all(axis=1)] - eye
+    if not len(sample):
+        return 0
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(sample, axis=1)
+        ok = norms > 0
+        if not ok.any():
+            return int(np.count_nonzero(~np.isnan(pts).any(axis=1)))
+        axis = (sample[ok] / norms[ok, None]).mean(axis=0)
+        length = float(np.linalg.norm(axis))
+        if not length > 1e-9:
+            return int(np.count_nonzero(~np.isnan(pts).any(axis=1)))
+        axis = axis / length
+        depth = pts @ axis.astype(pts.dtype) if pts.dtype.kind == "f" else pts.astype(np.float64) @ axis
+        return int(np.count_nonzero(depth <= float(eye @ axis)))
+
+
+def validate_scan(scan: Scan, source: str) -> Scan:
+    """Check a whole scan (arrays, metadata, viewpoint in front of the points); return it.
+
+    A scan whose ``extra`` says ``"panoramic": true`` (a terrestrial scanner's
+    360-degree grid, as the E57 importer marks one) has points all around its
+    viewpoint by nature and is exempt from the "behind the viewpoint" test.
+
+    Raises
+    ------
+    FormatError
+        Naming the problem and the source.
+    """
+    validate_scan_arrays(scan.points_mm, scan.image, scan.viewpoint_mm, scan.mask, source=source)
+    if scan.points_mm.dtype != np.float32:
+        raise FormatError(f"{source}: the point grid must be float32 (mm), found {scan.points_mm.dtype}")
+    validate_scan_meta(scan.meta, scan.max_code, source)
+    if np.any(np.abs(scan.viewpoint_mm) > MAX_COORDINATE_MM):
+        raise FormatError(f"{source}: the viewpoint {scan.viewpoint_mm.tolist()} lies more than "
+                          f"{MAX_COORDINATE_MM:g} mm away; not a digitizer's position in mm")
+    behind = 0 if scan.meta.extra.get("panoramic") is True else points_behind_viewpoint(scan.points_mm,
+                                                                                         scan.viewpoint_mm)
+    if behind:
+        raise FormatError(f"{source}: {behind} measured points lie behind the viewpoint "
+                          f"{np.round(scan.viewpoint_mm, 3).tolist()} mm, which a sensor there cannot see: "
+                          "give the digitizer's position in the points' own frame (mm)")
+    return scan
 
 
 def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, bytes]] = None) -> Path:
@@ -78,12 +298,13 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
         the virtual lab's ground truth).
     """
     folder = Path(folder)
+    validate_scan(scan, f"scan to be saved in {folder}")
+    recover_folder(folder)
     if folder.exists() and not folder.is_dir():
         raise FormatError(f"{folder} exists and is not a folder; choose another output path")
     if folder.is_dir() and any(folder.iterdir()) and not (folder / MANIFEST).is_file():
         raise FormatError(f"{folder} is a non-empty folder that is not a scan; refusing to replace it")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    tmp = make_temp_folder(folder)
     try:
         atomic_write_bytes(tmp / "points.npy", npy_bytes(scan.points_mm.astype(np.float32)))
         write_png(tmp / "image.png", scan.image)
@@ -101,22 +322,6 @@ def save_scan(scan: Scan, folder: PathLike, extra_files: Optional[Mapping[str, b
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return folder
-
-
-def replace_folder(new: Path, target: Path) -> None:
-    """Put folder ``new`` in place of ``target`` by renames; the old one is restored on failure."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-        try:
-            os.replace(new, target)
-        except BaseException:
-            os.replace(old, target)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(new, target)
 
 
 def manifest_of(scan: Scan, extra_files: Optional[list] = None) -> dict:
@@ -148,51 +353,6 @@ def manifest_of(scan: Scan, extra_files: Optional[list] = None) -> dict:
     }
 
 
-def validate_scan_metadata(fields: Mapping, max_code: int, source: str) -> ScanMeta:
-    """A :class:`ScanMeta` from raw metadata values, checked by the rules every scan source applies.
-
-    The scan loader and the digitizer driver (a device's scan payload) both
-    call this, so a scan the loader would refuse is refused where it enters,
-    not saved and then refused by every later command.
-
-    Parameters
-    ----------
-    fields : mapping
-        Keys of :class:`ScanMeta`; a missing key takes its default (the
-        saturation level: ``max_code``).
-    max_code : int
-        255 for an 8-bit image, 65535 for 16 bit.
-    source : str
-        What the values came from, for the messages.
-
-    Raises
-    ------
-    FormatError
-        Naming the source and the field: a saturation level that is not a
-        whole code in 1..max_code, an exposure that is not a finite positive
-        number, an unknown encoding, ``extra`` not an object.
-    """
-    saturation = fields.get("saturation_level", max_code)
-    if (isinstance(saturation, bool) or not isinstance(saturation, (int, float)) or not math.isfinite(saturation)
-            or saturation != int(saturation) or not (0 < saturation <= max_code)):
-        raise FormatError(f"{source}: saturation_level must be a code in 1..{max_code}, found {saturation!r}")
-    exposure = fields.get("exposure", 1.0)
-    if (isinstance(exposure, bool) or not isinstance(exposure, (int, float)) or not math.isfinite(exposure)
-            or not exposure > 0):
-        raise FormatError(f"{source}: exposure must be a finite positive number, found {exposure!r}")
-    encoding = fields.get("encoding", "linear")
-    if not isinstance(encoding, str):
-        raise FormatError(f"{source}: encoding must be text (linear, srgb or gamma:G), found {encoding!r}")
-    extra = fields.get("extra") or {}
-    if not isinstance(extra, dict):
-        raise FormatError(f"{source}: extra must be an object, found {type(extra).__name__}")
-    base = ScanMeta()
-    return ScanMeta(device=str(fields.get("device", base.device)), serial_number=str(fields.get("serial_number", "")),
-                    acquired_utc=str(fields.get("acquired_utc", base.acquired_utc)),
-                    encoding=parse_encoding(encoding), saturation_level=int(saturation), exposure=float(exposure),
-                    scan_id=str(fields.get("scan_id", "")) or base.scan_id, extra=extra)
-
-
 def load_scan(folder: PathLike) -> Scan:
     """Read a scan folder written by :func:`save_scan` (or by hand to the format).
 
@@ -202,6 +362,7 @@ def load_scan(folder: PathLike) -> Scan:
         For a missing, malformed or inconsistent file, naming it.
     """
     folder = Path(folder)
+    recover_folder(folder)  # a save that a crash interrupted is finished or undone first
     if not folder.is_dir():
         raise FormatError(f"scan folder {folder} does not exist (expected a folder holding {MANIFEST})")
     path = folder / MANIFEST
@@ -223,8 +384,11 @@ def load_scan(folder: PathLike) -> Scan:
         raise FormatError(f"colour image of {folder} is grey; a scan needs an RGB image")
     bits = image_spec.get("bits")
     actual_bits = 8 if image.dtype == np.uint8 else 16
-    if bits is not None and bits != actual_bits:
-        raise FormatError(f"{path} says the image is {bits} bit but image.png is {actual_bits} bit")
+    if bits is not None:
+        if isinstance(bits, bool) or not isinstance(bits, int) or bits not in (8, 16):
+            raise FormatError(f"{path}: image.bits must be the number 8 or 16, found {bits!r}")
+        if bits != actual_bits:
+            raise FormatError(f"{path} says the image is {bits} bit but image.png is {actual_bits} bit")
     mask = None
     mask_spec = doc.get("mask")
     if mask_spec:
@@ -232,21 +396,24 @@ def load_scan(folder: PathLike) -> Scan:
             raise FormatError(f"{path}: 'mask' must be null or an object naming its file")
         mask = read_mask(folder / _file_name(mask_spec, "mask", path), points.shape[:2], "scan mask")
     validate_scan_arrays(points, image, viewpoint, mask, source=str(folder))
-    if doc.get("width_px", points.shape[1]) != points.shape[1] or doc.get("height_px", points.shape[0]) != points.shape[0]:
-        raise FormatError(f"{path}: width_px/height_px disagree with the point grid {points.shape[1]}x{points.shape[0]}")
+    for key, n in (("width_px", points.shape[1]), ("height_px", points.shape[0])):
+        if key in doc and (isinstance(doc[key], bool) or doc[key] != n):
+            raise FormatError(f"{path}: width_px/height_px disagree with the point grid "
+                              f"{points.shape[1]}x{points.shape[0]}")
     max_code = 255 if image.dtype == np.uint8 else 65535
-    device = doc.get("device") or {}
-    meta = validate_scan_metadata({
-        "device": str(device.get("model", "unknown")) if isinstance(device, dict) else "unknown",
-        "serial_number": str(device.get("serial_number", "")) if isinstance(device, dict) else "",
-        "acquired_utc": str(doc.get("acquired_utc", "")),
-        "encoding": image_spec.get("encoding", "linear"),
-        "saturation_level": image_spec.get("saturation_level", max_code),
-        "exposure": image_spec.get("exposure", 1.0),
-        "scan_id": str(doc.get("scan_id", "")) or folder.name,
-        "extra": doc.get("extra") if isinstance(doc.get("extra"), dict) else {},
-    }, max_code, str(path))
-    return Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    device = doc.get("device")
+    if device is not None and not isinstance(device, dict):
+        raise FormatError(f"{path}: 'device' must be an object with model and serial_number")
+    device = device or {}
+    fields = {"device": device.get("model", "unknown"), "serial_number": device.get("serial_number", ""),
+              "acquired_utc": doc.get("acquired_utc", ""), "scan_id": doc.get("scan_id", "") or folder.name,
+              "extra": doc.get("extra")}
+    for key in ("encoding", "saturation_level", "exposure"):
+        if key in image_spec:
+            fields[key] = image_spec[key]
+    meta = validate_scan_metadata(fields, max_code, str(path))
+    scan = Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    return validate_scan(scan, str(folder))
 
 
 def _file_name(spec: dict, what: str, path: Path) -> str:
@@ -279,8 +446,9 @@ def import_scan(xyz_path: PathLike, image_path: PathLike, viewpoint_mm, mask_pat
         Relative exposure of the image.
     """
     points = load_npy(xyz_path, "point grid")
-    if points.dtype.kind != "f":
-        raise FormatError(f"point grid {xyz_path} has dtype {points.dtype}; expected float32 (mm)")
+    if points.dtype not in (np.float32, np.float64):
+        raise FormatError(f"point grid {xyz_path} has dtype {points.dtype}; expected float32 (mm) "
+                          "(float64 is accepted; float16 is too coarse for mm coordinates)")
     if points.ndim != 3 or points.shape[-1] != 3:
         raise FormatError(f"point grid {xyz_path} has shape {points.shape}; expected H x W x 3")
     image = read_image(image_path, "colour image")
@@ -288,14 +456,16 @@ def import_scan(xyz_path: PathLike, image_path: PathLike, viewpoint_mm, mask_pat
         raise FormatError(f"colour image {image_path} is grey; the scan needs an RGB image")
     mask = read_mask(mask_path, points.shape[:2], "mask") if mask_path is not None else None
     max_code = 255 if image.dtype == np.uint8 else 65535
-    if saturation_level is None:
-        saturation_level = max_code
-    if not (0 < saturation_level <= max_code):
-        raise FormatError(f"saturation level {saturation_level} is outside 1..{max_code} for a "
-                          f"{8 if max_code == 255 else 16}-bit image")
-    if not (exposure > 0):
-        raise FormatError(f"exposure must be positive, found {exposure}")
-    meta = ScanMeta(device=device, encoding=parse_encoding(encoding), saturation_level=int(saturation_level),
-                    exposure=float(exposure))
-    return Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=np.asarray(viewpoint_mm, float),
-                meta=meta, mask=mask)
+    fields = {"device": device, "encoding": encoding, "exposure": exposure}
+    if saturation_level is not None:
+        fields["saturation_level"] = saturation_level
+    try:
+        meta = validate_scan_metadata(fields, max_code, "the imported scan")
+    except FormatError as exc:
+        if saturation_level is not None and "saturation_level" in str(exc):
+            raise FormatError(f"saturation level {saturation_level} is outside 1..{max_code} for a "
+                              f"{8 if max_code == 255 else 16}-bit image") from None
+        raise
+    viewpoint = np.asarray(viewpoint_mm, float).reshape(-1)
+    scan = Scan(points_mm=points.astype(np.float32), image=image, viewpoint_mm=viewpoint, meta=meta, mask=mask)
+    return validate_scan(scan, f"point grid {xyz_path}")

@@ -96,36 +96,55 @@ class HeatLegend(QWidget):
         super().__init__(parent)
         self.label = ""
         self.vmax = 1.0
+        #: a heat map is shown (else the bar keeps its room empty, see PhotoView.reserve_colour_bar)
+        self.active = False
         self.setAttribute(Qt.WidgetAttribute.WA_TransparentForMouseEvents)
         self.setFixedSize(250, 62)
 
     def set_scale(self, label: str, vmax: float) -> None:
         self.label, self.vmax = str(label), float(vmax)
+        fm = QFontMetrics(self._font())
+        # room for the title, and for "0" and the maximum under the bar, at any font size
+        self.setFixedSize(max(180, fm.horizontalAdvance(self.label) + 20,
+                              fm.horizontalAdvance(f"0    {self.vmax:.3g}") + 20), 2 * fm.height() + 26)
+        self.update()
+
+    def _font(self) -> QFont:
         font = QFont(self.font())
         font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
-        self.setFixedSize(max(180, QFontMetrics(font).horizontalAdvance(self.label) + 20), 62)
-        self.update()
+        return font
+
+    def layout_problems(self) -> list:
+        """Texts that do not fit (for the GUI tests' geometry check)."""
+        if not self.isVisible() or not self.active:
+            return []
+        fm = QFontMetrics(self._font())
+        need = max(fm.horizontalAdvance(self.label), fm.horizontalAdvance(f"0  {self.vmax:.3g}")) + 16
+        return [f"colour bar {self.label!r}: needs {need} px, has {self.width()}"] if need > self.width() else []
 
     def text(self) -> str:
         """What the colour bar says (for tests and tooltips)."""
         return f"{self.label}: 0 - {self.vmax:.3g}"
 
     def paintEvent(self, ev):  # noqa: N802
+        if not self.active:
+            return
         p = QPainter(self)
         p.fillRect(self.rect(), QColor(20, 20, 24, 215))
         p.setPen(QColor(235, 235, 235))
-        font = QFont(self.font())
-        font.setPointSizeF(max(7.0, font.pointSizeF() * 0.9))
-        p.setFont(font)
-        w = self.width()
-        p.drawText(8, 16, self.label)
+        p.setFont(self._font())
+        fm = p.fontMetrics()
+        w, line = self.width(), fm.height()
+        p.drawText(8, 4 + fm.ascent(), self.label)
         grad = QLinearGradient(8, 0, w - 8, 0)
         for k, rgb in enumerate(HEAT_ANCHORS):
             grad.setColorAt(k / (len(HEAT_ANCHORS) - 1), QColor(*(int(c) for c in rgb)))
-        p.fillRect(8, 22, w - 16, 14, QBrush(grad))
-        p.drawText(8, 52, "0")
+        bar_top = 6 + line
+        p.fillRect(8, bar_top, w - 16, 12, QBrush(grad))
+        base = bar_top + 14 + fm.ascent()
+        p.drawText(8, base, "0")
         top = f"{self.vmax:.3g}"
-        p.drawText(w - 8 - p.fontMetrics().horizontalAdvance(top), 52, top)
+        p.drawText(w - 8 - fm.horizontalAdvance(top), base, top)
         p.end()
 
 
@@ -205,8 +224,11 @@ class PhotoView(SelectionToolMixin, QWidget):
         self._classes: Optional[np.ndarray] = None
         self._heat: Optional[np.ndarray] = None
         self._heat_vmax = 1.0
+        # the colour bar sits under the image, never over it
         self.heat_legend = HeatLegend(self)
         self.heat_legend.setVisible(False)
+        self._reserve_bar = False
+        lay.addWidget(self.heat_legend, 0, Qt.AlignmentFlag.AlignRight)   # takes no room while hidden
         self._tool = "none"
         self._mode = "add"
         self._brush_radius_px = 5.0
@@ -235,7 +257,7 @@ class PhotoView(SelectionToolMixin, QWidget):
             self._overlay_item.setPixmap(QPixmap())
             self._shape = None
             self._heat = None
-            self.heat_legend.setVisible(False)
+            self._hide_legend()
             return
         img8 = to_display_rgb8(rgb)
         new_shape = img8.shape[:2]
@@ -249,7 +271,7 @@ class PhotoView(SelectionToolMixin, QWidget):
                 self._classes = None
             if self._heat is not None and self._heat.shape != self._shape:
                 self._heat = None
-                self.heat_legend.setVisible(False)
+                self._hide_legend()
             h, w = self._shape
             # Room to pan well past the edges; the scroll bars are off.
             self._scene.setSceneRect(QRectF(-4.0 * w, -4.0 * h, 9.0 * w, 9.0 * h))
@@ -279,11 +301,13 @@ class PhotoView(SelectionToolMixin, QWidget):
         """
         if values is None:
             self._heat = None
-            self.heat_legend.setVisible(False)
+            self._hide_legend()
         else:
             self._heat = self._checked(values, "heat map").astype(np.float64)
             self._heat_vmax = float(vmax) if vmax is not None else heat_range(self._heat)
             self.heat_legend.set_scale(label, self._heat_vmax)
+            self.heat_legend.active = True
+            self.heat_legend.update()
             self.heat_legend.setVisible(True)
             self._place_legend()
         self._update_overlay()
@@ -418,9 +442,21 @@ class PhotoView(SelectionToolMixin, QWidget):
             rgba[on] = heat[on]
         self._overlay_item.setPixmap(QPixmap.fromImage(rgb_to_qimage(rgba)))
 
+    def reserve_colour_bar(self, on: bool = True) -> None:
+        """Keep the colour bar's room under the image even while no heat map is shown, so that
+        switching the heat map on does not shrink (and re-fit) the image."""
+        self._reserve_bar = bool(on)
+        if on and not self.heat_legend.active:
+            self.heat_legend.set_scale("", 1.0)
+        self.heat_legend.setVisible(on or self.heat_legend.active)
+
+    def _hide_legend(self) -> None:
+        self.heat_legend.active = False
+        self.heat_legend.update()
+        self.heat_legend.setVisible(self._reserve_bar)
+
     def _place_legend(self) -> None:
-        self.heat_legend.move(max(0, self.width() - self.heat_legend.width() - 8), 8)
-        self.heat_legend.raise_()
+        pass   # the colour bar is laid out under the image (it used to float over its top right corner)
 
     def resizeEvent(self, ev):  # noqa: N802
         super().resizeEvent(ev)

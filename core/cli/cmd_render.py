@@ -11,6 +11,7 @@ from ..errors import FormatError, GeometryError
 from ..imageio import encode_intensity, read_mask, write_png
 from ..jsonio import atomic_write_bytes
 from ..light_model import load_light
+from ..limits import check_samples
 from ..material import load_material
 from ..preview import PREVIEW_MAX_SAMPLES, PREVIEW_SAMPLES, material_index, preview_frames, preview_metrics
 from ..render import render_points, scan_render_scene
@@ -103,8 +104,7 @@ def run(args: argparse.Namespace) -> int:
         raise FormatError("--preview renders the physical reading: leave out --mode paper (and --k)")
     if args.bounces < 0:
         raise FormatError(f"--bounces must be 0 or more, found {args.bounces}")
-    if args.samples < 1:
-        raise FormatError(f"--samples must be 1 or more, found {args.samples}")
+    check_samples(args.samples, "--samples")
     if args.k is not None and args.mode != "paper":
         raise FormatError("--k is the coefficient of the paper's eq. (7): use it with --mode paper")
     if args.mode == "paper" and args.bounces > 1:
