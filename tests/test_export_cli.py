@@ -55,14 +55,17 @@ def test_export_every_format(files, capsys):
     assert (files / "s.vtp").stat().st_size > 1000
 
 
-def test_export_report_without_scan_has_json_and_csv(files):
+def test_export_report_without_scan_has_page_json_and_csv(files, capsys):
     assert _run(files, "--format", "report", "-o", str(files / "rep")) == 0
+    assert "no fit plots for paint" in capsys.readouterr().out
     doc = json.loads((files / "rep" / "report.json").read_text())
-    assert doc["format"] == "reflectlab.report" and doc["software"]["version"]
-    assert doc["region"]["pixels"] == 6 and doc["provenance"]["scan_ids"]
-    assert doc["files"]["plots"] == [] and "scan" in doc["files"]["plots_omitted"]
+    assert doc["format"] == "reflectlab.report" and doc["provenance"]["software"]["reflectlab"]
+    mat = doc["materials"][0]
+    assert mat["region"]["pixels"] == 6 and mat["scan_id"] and not mat["plots"]
+    assert doc["files"]["figures"] == ["figures/classes.svg"] and (files / "rep" / "report.html").is_file()
     rows = (files / "rep" / "classes.csv").read_text().splitlines()
-    assert rows[0] == "u,v,class_code,class_name" and rows[1] == "3,2,1,diffuse_only" and len(rows) == 7
+    assert rows[0] == "u,v,region,class_code,class_name" and rows[1] == "3,2,paint,1,diffuse_only"
+    assert len(rows) == 7
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -106,11 +109,12 @@ def test_export_report_with_plots_from_an_analytic_scan(tmp_path):
                  "--scan", str(tmp_path / "scan"), "--region", str(tmp_path / "region.png"),
                  "--light", str(tmp_path / "light.json")]) == 0
     doc = json.loads((tmp_path / "rep" / "report.json").read_text())
-    assert sorted(doc["files"]["plots"]) == ["cosine.png", "cosine.svg", "lobe.png", "lobe.svg"]
-    assert doc["provenance"]["scan_ids"] == [scan.meta.scan_id]
-    assert doc["counts"]["highlight_used"] == fit.counts["highlight_used"]
-    assert doc["region"]["pixels"] == int(region.sum())
-    assert doc["material"]["n"] == pytest.approx(60, rel=0.05)
+    assert {"figures/cosine_1.svg", "figures/highlight_1.svg"} <= set(doc["files"]["figures"])
+    assert doc["scan"]["scan_id"] == scan.meta.scan_id
+    mat = doc["materials"][0]
+    assert mat["counts"]["highlight_used"] == fit.counts["highlight_used"]
+    assert mat["region"]["pixels"] == int(region.sum())
+    assert mat["n"] == pytest.approx(60, rel=0.05)
 
 
 def test_import_cli_range_grid_pcd_and_errors(tmp_path, capsys):

@@ -37,6 +37,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Entry point of the ``reflectlab`` console command; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    # the command as typed, for the provenance a report records
+    args.command_line = ["reflectlab", *(sys.argv[1:] if argv is None else argv)]
     if not getattr(args, "func", None):
         parser.print_help()
         return 1

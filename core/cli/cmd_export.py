@@ -21,7 +21,8 @@ def register(sub) -> None:
         "needs --scan and --region); gltf: FILE.glb (KHR_materials_specular + KHR_materials_ior); mtlx: MaterialX "
         "standard_surface; usda: USD Preview Surface; vtk: FILE.vtp scene with the light as three RGB point lights "
         "(needs --light and pyvista); light: FILE.json with position and per-channel attenuation (needs --light); "
-        "report: a folder with report.json, classes.csv and plots (plots need --scan, --region and --light). "
+        "report: a folder with the measurement report (report.html, report.pdf, report.json; the fit plots and "
+        "the render need --scan, --region and --light), as 'reflectlab report'. "
         "How Rd, Rs and n map into each format: docs/formats.md, 'Export and import'.",
     )
     p.add_argument("material", metavar="MATERIAL.json", help="material file written by 'reflectlab fit'")
@@ -120,27 +121,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _report(args, material, out: Path) -> Path:
-    from ..export.report import write_report
-    from ..imageio import read_image
-    from ..reflectance import FitSettings, fit_reflectance
+    """The measurement report of one material: the same code as ``reflectlab report``."""
+    from ..export.provenance import command_line
+    from ..export.report import inputs_from_files, write_report
+    from .cmd_report import print_summary
 
-    class_map = None
-    name = material.document.get("class_map")
-    if name:
-        path = Path(args.material).with_name(str(name))
-        if path.is_file():
-            class_map = read_image(path, "class map")
-    pixels = None
-    scan_ids = []
-    if args.scan or args.region:
-        light = _need_light(args, "report with plots")
-        _, scan, region = _mesh(args)
-        s = material.document.get("settings") or {}
-        settings = FitSettings(**{k: (tuple(v) if k == "scales_px" else v) for k, v in s.items()
-                                  if k in FitSettings.__dataclass_fields__})
-        fit = fit_reflectance(scan, region, light, settings)
-        pixels = fit.pixels
-        class_map = fit.class_map if class_map is None else class_map
-        scan_ids = [scan.meta.scan_id]
-    write_report(out, material, class_map, pixels, scan_ids, str(args.material), args.light)
-    return out / "report.json"
+    if bool(args.scan) != bool(args.region):
+        raise FormatError("--scan and --region go together: the report's plots need the region of the scan")
+    inputs = inputs_from_files([(material.name, args.material, args.region)], scan=args.scan, light=args.light,
+                               invocation=command_line(getattr(args, "command_line", None)))
+    result = write_report(out, inputs)
+    print_summary(result)
+    return result.html_path

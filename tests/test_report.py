@@ -1,0 +1,282 @@
+"""The measurement report: from a small virtual-lab scan to an HTML page a real browser renders, a PDF and JSON.
+
+The lab: the paper's white and red cylinders (160 x 120 px, one bounce of
+interreflection), the light of its truth file, and a calibration whose
+attenuation is fitted from three synthesised white-plate scans (so the L(r)
+samples the page plots are real fit input, not drawn from the truth).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from reflectlab.core.calibration import Calibration
+from reflectlab.core.cli import main
+from reflectlab.core.export import report_figures as rf
+from reflectlab.core.export.provenance import input_record
+from reflectlab.core.export.report import inputs_from_session, write_report
+from reflectlab.core.imageio import write_mask
+from reflectlab.core.light_color import fit_attenuation
+from reflectlab.core.light_model import Light, load_light
+from reflectlab.core.reflectance import FitSettings, PixelTable, fit_reflectance, save_fit
+from reflectlab.core.resources import scene_path
+from reflectlab.core.scan_io import load_scan
+from reflectlab.core.scene import load_scene
+from reflectlab.core.session import Session
+from reflectlab.core.synth import load_truth, object_mask, save_synth, synthesize
+
+SMALL = {"digitizer": {"width_px": 160, "height_px": 120}, "render": {"bounces": 1, "samples": 16}}
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report_lab")
+    save_synth(synthesize(load_scene(scene_path("paper_pair"), overrides=SMALL)), root / "scan")
+    truth = load_truth(root / "scan")
+    (root / "light.json").write_text(json.dumps(truth["light"]))
+    light = load_light(root / "light.json")
+    plates = []
+    for i in (1, 3, 5):
+        save_synth(synthesize(load_scene(scene_path(f"plate_{i}"), overrides=SMALL)), root / f"plate_{i}")
+        plates.append(load_scan(root / f"plate_{i}"))
+    att = fit_attenuation(plates, light.position_mm)
+    att_doc = att.to_dict()
+    att_doc.update(r_bins_mm=att.r_bins_mm.tolist(), L_bins=att.L_bins.tolist())
+    cov = np.diag([0.4, 0.3, 0.5]) ** 2
+    cal_light = Light(light.position_mm, cov, att.attenuation, {})
+    cal = Calibration(cal_light, "2026-11-03T09:12:00Z", {"model": "ReflectLab virtual digitizer",
+                                                         "serial_number": "VL-0001", "firmware": "1.0"},
+                      "halogen 50 W", {"method": "streak", "residual_rms": 0.01, "residual_unit": "rad"},
+                      att_doc, [], (380.0, 900.0))
+    cal.save(root / "calibration.json")
+    scan = load_scan(root / "scan")
+    for name in ("white_cylinder", "red_cylinder"):
+        mask = ndimage.binary_erosion(object_mask(root / "scan", name), iterations=2)
+        write_mask(root / f"{name}.png", mask)
+        save_fit(fit_reflectance(scan, mask, cal_light, FitSettings()), root / f"{name}.material.json", name=name)
+    return root
+
+
+def _report_cli(lab, out, *extra):
+    return main(["report", "--scan", str(lab / "scan"), "--material",
+                 f"{lab / 'white_cylinder.material.json'}:{lab / 'white_cylinder.png'}",
+                 "--material", f"{lab / 'red_cylinder.material.json'}:{lab / 'red_cylinder.png'}",
+                 "--light", str(lab / "calibration.json"), "-o", str(out), *extra])
+
+
+@pytest.fixture(scope="module")
+def written(lab, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report_out") / "rep"
+    assert _report_cli(lab, out) == 0
+    return out
+
+
+def test_report_cli_writes_page_pdf_json_and_figures(lab, written, capsys):
+    doc = json.loads((written / "report.json").read_text())
+    assert doc["format"] == "reflectlab.report" and doc["version"] == 2
+    names = [m["name"] for m in doc["materials"]]
+    assert names == ["white_cylinder", "red_cylinder"]
+    white = doc["materials"][0]
+    truth = json.loads((lab / "white_cylinder.material.json").read_text())
+    assert white["Rd"] == truth["Rd"] and white["uncertainty"] == truth["uncertainty"] and white["plots"]
+    cal = doc["calibration"]
+    assert cal["source"] == "calibration file" and cal["lamp"] == "halogen 50 W"
+    assert cal["digitizer"]["serial_number"] == "VL-0001"
+    # the calibration is dated 2026-11-03, the scan today: its age is counted at the scan
+    assert cal["age_reference"] == "scan" and cal["age_days_at_scan"] > 1
+    comp = doc["comparison"]
+    assert comp["render"] == "rendered for this report" and comp["pixels"] > 3000
+    # the fitted materials re-render the photo: a bounce of interreflection, 16 samples, a few % apart
+    assert 0 < comp["rms_relative_pct"] < 15 and all(abs(x) < 6 for x in comp["mean_relative_pct"])
+    assert sorted(doc["files"]["figures"]) == sorted(
+        f"figures/{n}.svg" for n in ("attenuation", "classes", "cosine_1", "highlight_1", "cosine_2",
+                                     "highlight_2", "comparison"))
+    for fig in doc["files"]["figures"]:
+        data = (written / fig).read_bytes()
+        assert ET.fromstring(data).tag.endswith("svg")
+        assert len(data) < 500_000, (fig, len(data))
+    assert (written / "report.pdf").read_bytes().startswith(b"%PDF")
+    rows = (written / "classes.csv").read_text().splitlines()
+    assert rows[0] == "u,v,region,class_code,class_name"
+    assert len(rows) - 1 == sum(m["region"]["pixels"] for m in doc["materials"])
+
+
+def test_provenance_hashes_every_input_and_records_the_command(lab, written):
+    prov = json.loads((written / "report.json").read_text())["provenance"]
+    by_role = {r["role"]: r for r in prov["inputs"]}
+    assert set(by_role) >= {"scan", "calibration", "material white_cylinder", "region mask red_cylinder"}
+    cal = by_role["calibration"]
+    assert cal["sha256"] == hashlib.sha256((lab / "calibration.json").read_bytes()).hexdigest()
+    scan = by_role["scan"]
+    assert scan["kind"] == "folder" and {f["path"] for f in scan["files"]} >= {"scan.json", "points.npy",
+                                                                                 "image.png"}
+    assert scan["sha256"] == input_record("scan", lab / "scan")["sha256"]
+    assert prov["invocation"].startswith("reflectlab report --scan ")
+    assert f"--light {lab / 'calibration.json'}" in prov["invocation"]
+    pk = prov["software"]["packages"]
+    assert pk["numpy"] == np.__version__ and pk["matplotlib"] != "not installed"
+
+
+def test_html_is_self_contained_and_shows_the_numbers(written):
+    page = (written / "report.html").read_text()
+    assert "src=\"http" not in page and "<script" not in page and "<link" not in page
+    assert page.count("data:image/svg+xml;base64,") == 7
+    doc = json.loads((written / "report.json").read_text())
+    assert rf.format_pm(doc["materials"][0]["n"], doc["materials"][0]["uncertainty"]["n"]) in page
+    assert doc["provenance"]["inputs"][0]["sha256"] in page
+    assert "halogen 50 W" in page and "VL-0001" in page
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (.ci/install-deps installs it)")
+def test_report_renders_in_headless_chromium(written, tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package (test extra)")
+    problems, shot = [], tmp_path / "report.png"
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"])
+        try:
+            page = browser.new_page(viewport={"width": 900, "height": 1200})
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type in ("error", "warning") else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
+            page.goto((written / "report.html").as_uri())
+            page.wait_for_load_state("load")
+            images = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth, "
+                                   "i.naturalHeight, i.getBoundingClientRect().width])")
+            headings = page.evaluate("Array.from(document.querySelectorAll('h2')).map(h => h.textContent)")
+            overflow = page.evaluate("document.documentElement.scrollWidth > window.innerWidth")
+            page.screenshot(path=str(shot), full_page=True)
+        finally:
+            browser.close()
+    assert problems == []
+    assert len(images) == 7
+    for complete, w, h, shown in images:
+        assert complete and w > 300 and h > 100 and shown > 500   # decoded, and drawn at page width
+    assert headings == ["1. Materials", "2. Calibration used", "3. Pixel classes", "4. Fits",
+                        "5. Photo and render", "6. Provenance"]
+    assert not overflow
+    assert shot.stat().st_size > 50_000
+
+
+def test_export_format_report_is_the_same_report(lab, tmp_path, capsys):
+    out = tmp_path / "exp"
+    assert main(["export", str(lab / "white_cylinder.material.json"), "--format", "report", "-o", str(out),
+                 "--scan", str(lab / "scan"), "--region", str(lab / "white_cylinder.png"),
+                 "--light", str(lab / "light.json"), ]) == 0
+    doc = json.loads((out / "report.json").read_text())
+    assert [m["name"] for m in doc["materials"]] == ["white_cylinder"] and doc["materials"][0]["plots"]
+    assert doc["calibration"]["source"] == "light file" and doc["calibration"]["created_utc"] is None
+    assert (out / "report.html").is_file() and (out / "report.pdf").is_file()
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_report_of_a_material_alone_says_what_is_missing(lab, tmp_path, capsys):
+    out = tmp_path / "alone"
+    assert main(["report", "--material", str(lab / "red_cylinder.material.json"), "-o", str(out), "--no-pdf"]) == 0
+    text = capsys.readouterr().out
+    assert "no fit plots for red_cylinder" in text and "no photo vs render" in text
+    doc = json.loads((out / "report.json").read_text())
+    assert doc["files"]["pdf"] is None and not (out / "report.pdf").exists()
+    # the class map beside the material file is still shown
+    assert doc["files"]["figures"] == ["figures/classes.svg"]
+    assert "No fit plots" in (out / "report.html").read_text()
+
+
+def test_report_errors_name_the_remedy(lab, tmp_path, capsys):
+    assert main(["report", "-o", str(tmp_path / "r")]) == 2
+    assert "give --session SESSION, or --material" in capsys.readouterr().err
+    assert main(["report", "--material", f"{lab / 'red_cylinder.material.json'}:{lab / 'red_cylinder.png'}",
+                 "-o", str(tmp_path / "r")]) == 2
+    assert "add --scan SCAN" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert _report_cli(lab, tmp_path / "file") == 2
+    assert "is a file; give a folder" in capsys.readouterr().err
+    assert main(["report", "--session", str(tmp_path / "none"), "-o", str(tmp_path / "r")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_session_report_uses_its_preview_and_records_a_gui_session(lab, tmp_path):
+    scan = load_scan(lab / "scan")
+    light = load_light(lab / "calibration.json")
+    s = Session()
+    name = s.add_scan(scan, "object", "paper_pair")
+    region = s.add_region(name, "material", "white", np.asarray(
+        ndimage.binary_erosion(object_mask(lab / "scan", "white_cylinder"), iterations=2)))
+    s.set_light(light)
+    s.set_fit(region.id, fit_reflectance(scan, region.mask, light, FitSettings()))
+    inputs = inputs_from_session(s, invocation="GUI session", render_samples=4)
+    assert inputs.memory_digests and inputs.inputs == []       # unsaved: the scan's arrays are hashed
+    result = write_report(tmp_path / "gui", inputs, formats=("html",))
+    doc = result.document
+    assert doc["provenance"]["invocation"] == "GUI session" and doc["comparison"]["samples"] == 4
+    assert result.html_path.is_file() and result.pdf_path is None
+    s.save(tmp_path / "sess")
+    assert main(["report", "--session", str(tmp_path / "sess"), "--render-samples", "0", "-o",
+                 str(tmp_path / "cli")]) == 0
+    doc = json.loads((tmp_path / "cli" / "report.json").read_text())
+    assert doc["materials"][0]["name"] == "white" and doc["comparison"]["omitted"].startswith("rendering was turned")
+    assert doc["provenance"]["inputs"][0]["role"] == "session"
+
+
+def test_a_million_pixel_table_gives_a_small_svg():
+    rng = np.random.default_rng(3)
+    n = 1_000_000
+    ca = rng.uniform(0.2, 1, n)
+    cls = np.where(rng.uniform(size=n) < 0.9, 1, 3).astype(np.uint8)
+    i_l = 0.5 * ca[:, None] + rng.normal(0, 0.01, (n, 3))
+    px = PixelTable(np.zeros(n, int), np.zeros(n, int), cls, ca, np.full(n, 40.0), np.full(n, 600.0), i_l,
+                    np.full((n, 3), np.nan))
+    from reflectlab.core.material import Material
+
+    mat = Material([0.5] * 3, [0.1] * 3, 50.0, "m", {"uncertainty": {"Rd": [1e-4] * 3}})
+    data = rf.drawn_figure(lambda f: rf.draw_cosine_fit(f, px, mat, name="m"), 6.8, 2.7)
+    assert len(data) < 500_000
+    text = data.decode("utf-8")
+    assert "<image" in text                      # the used pixels became a density image
+
+
+def test_format_pm_rounds_to_the_uncertainty():
+    assert rf.format_pm(0.819839, 0.00046) == "0.81984 ± 0.00046"
+    assert rf.format_pm(113.204, 0.83) == "113.20 ± 0.83"
+    assert rf.format_pm(0.5, None) == "0.5"
+    assert rf.format_pm(float("nan"), 0.1) == "n/a"
+
+
+def test_classes_csv_is_row_major_per_region():
+    from reflectlab.core.export.report import ReportRegion, classes_csv
+    from reflectlab.core.material import Material
+
+    mat = Material([0.5] * 3, [0.1] * 3, 50.0)
+    cm = np.array([[0, 2], [1, 0]], np.uint8)
+    rows = classes_csv([ReportRegion("a,b", mat, class_map=cm), ReportRegion("c", mat)]).splitlines()
+    assert rows == ["u,v,region,class_code,class_name", '1,0,"a,b",2,highlight', '0,1,"a,b",1,diffuse_only']
+
+
+def test_figures_never_load_a_gui_backend():
+    # MPLBACKEND names a GUI backend, as on a desktop; the report draws on Agg and never imports pyplot
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from reflectlab.core.export import report_figures as rf\n"
+            "from reflectlab.core.light_model import Attenuation\n"
+            "data = rf.drawn_figure(lambda f: rf.draw_attenuation(f, Attenuation([1e-6]*3, [1e-3]*3, [1]*3), "
+            "working_range_mm=(400, 800)), 6, 3)\n"
+            "assert data.lstrip().startswith(b'<?xml'), data[:40]\n"
+            "print(','.join(sorted(n for n in sys.modules if n.split('.')[0] in "
+            "('PySide6', 'PyQt5', 'PyQt6', 'tkinter', 'gi') or n == 'matplotlib.pyplot')))\n")
+    env = dict(os.environ, MPLBACKEND="QtAgg")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == ""
