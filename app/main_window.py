@@ -254,6 +254,8 @@ class MainWindow(QMainWindow):
         self.act_recover = self._action(m, "Recover autosave", self.recover_autosave)
         m.addSeparator()
         self._action(m, "Import scan folder…", self.import_scan_dialog)
+        self._action(m, "Export &report…", self.export_report_dialog,
+                     tip="the measurement report of the shown scan's fitted regions: HTML page, PDF, JSON")
         m.addSeparator()
         self._action(m, "&Quit", self.close, QKeySequence.Quit)
         self._fill_recent()
@@ -1219,6 +1221,34 @@ class MainWindow(QMainWindow):
         self.autosave.clear()
         self.log(f"session saved to {path}")
         return True
+
+    def export_report_dialog(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Export the measurement report into folder")
+        if folder:
+            self.export_report(folder)
+
+    def export_report(self, folder):
+        """Write the measurement report of the shown scan's fitted regions into ``folder`` (in a worker).
+
+        The same report as ``reflectlab report`` (core.export.report.write_report), recorded as a GUI session.
+        """
+        from ..core.export.report import inputs_from_session, write_report
+
+        scan = self.current_scan if self.current_scan and self.session.fitted_regions(self.current_scan) else None
+        cal = self.loaded_calibration if self.loaded_calibration is not None and \
+            self.session.light is self.loaded_calibration.light else None
+        try:
+            inputs = inputs_from_session(self.session, scan, calibration=cal, invocation="GUI session",
+                                         calibration_path=self.settings.get("calibration/path") if cal else None)
+        except ReflectLabError as exc:
+            self.error(str(exc))
+            return None
+
+        def work(ctx):
+            return write_report(folder, inputs, progress=ctx.progress if ctx else None,
+                                cancel=ctx.cancel if ctx else None)
+
+        return self._run("report", work, lambda res: self.log(f"report written: {res.html_path}"))
 
     def autosave_now(self) -> Optional[Path]:
         if not self.session.dirty or self._closed:

@@ -11,7 +11,6 @@ import hashlib
 import json
 import shutil
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -250,6 +249,9 @@ def test_format_pm_rounds_to_the_uncertainty():
     assert rf.format_pm(113.204, 0.83) == "113.20 ± 0.83"
     assert rf.format_pm(0.5, None) == "0.5"
     assert rf.format_pm(float("nan"), 0.1) == "n/a"
+    assert rf.format_pm(3.9853e-7, 4.3e-9) == "(3.985 ± 0.043)e-07"
+    assert rf.format_pm(0.0018003, 4.9e-6) == "(1.8003 ± 0.0049)e-03"
+    assert rf.format_pm(-131.8, 0.4) == "-131.80 ± 0.40"
 
 
 def test_classes_csv_is_row_major_per_region():
@@ -280,3 +282,60 @@ def test_figures_never_load_a_gui_backend():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ""
+
+
+def test_no_text_or_legend_is_clipped_and_no_legend_covers_data(lab):
+    import matplotlib
+
+    from reflectlab.core.export import report as rep
+
+    inputs = rep.inputs_from_files(
+        [("", lab / f"{n}.material.json", lab / f"{n}.png") for n in ("white_cylinder", "red_cylinder")],
+        scan=lab / "scan", light=lab / "calibration.json", render_samples=2)
+    comparison, _ = rep._comparison(inputs, None, None)
+    figs = rep._figures(inputs, rep.calibration_summary(inputs), comparison)
+    assert len(figs.items) == 7
+    for name, _, draw, (w, h) in figs.items:
+        with matplotlib.rc_context(rf.RC):
+            fig = rf.new_figure(w, h)
+            draw(fig)
+            fig.canvas.draw()
+            renderer = fig.canvas.get_renderer()
+            page = fig.bbox.padded(1.0)
+            # what is drawn: each axes with its ticks, labels and title; the figure's own texts and legends
+            boxes = [(f"axes {ax.get_label() or i}", ax.get_tightbbox(renderer)) for i, ax in enumerate(fig.axes)]
+            in_axes = {id(t) for ax in fig.axes for t in ax.findobj(matplotlib.text.Text)}
+            in_legends = {id(t) for lg in fig.legends for t in lg.findobj(matplotlib.text.Text)}
+            boxes += [(t.get_text(), t.get_window_extent(renderer)) for t in fig.findobj(matplotlib.text.Text)
+                      if id(t) not in in_axes | in_legends and t.get_visible() and t.get_text().strip()]
+            boxes += [("legend", lg.get_window_extent(renderer)) for lg in fig.legends]
+            for what, box in boxes:
+                assert page.contains(box.x0, box.y0) and page.contains(box.x1, box.y1), (name, what, box)
+            data = [ax.get_window_extent(renderer) for ax in fig.axes if ax.get_label() != "<colorbar>"]
+            for legend in fig.legends:
+                lb = legend.get_window_extent(renderer)
+                assert all(not lb.overlaps(ax) for ax in data), (name, "legend over the data")
+            assert not any(ax.get_legend() for ax in fig.axes), name
+
+
+def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path):
+    doc = json.loads((lab / "red_cylinder.material.json").read_text())
+    doc["uncertainty_budget"] = {"coverage_factor": 2.0, "parameters": {
+        "Rd": {"unit": "1", "sources": {
+            "statistical": {"sigma": [1e-4, 2e-4, 3e-4], "type": "A", "method": "WLS covariance"},
+            "light position": {"sigma": [0.004, 0.004, 0.005], "type": "B", "method": "P moved by its 1 sigma"}},
+               "combined": [0.004, 0.004, 0.005], "combination": "root-sum-square"},
+        "n": {"unit": "1", "sources": {"statistical": {"sigma": 0.58, "type": "A", "method": "Gauss-Newton"}},
+              "combined": 0.58}}}
+    shutil.copy(lab / "red_cylinder.material.classes.png", tmp_path / "red_cylinder.material.classes.png")
+    (tmp_path / "red_cylinder.material.json").write_text(json.dumps(doc))
+    assert main(["report", "--material", str(tmp_path / "red_cylinder.material.json"), "--no-pdf",
+                 "-o", str(tmp_path / "r")]) == 0
+    page = (tmp_path / "r" / "report.html").read_text()
+    assert "Uncertainty budget" in page and "P moved by its 1 sigma" in page and "0.004, 0.004, 0.005" in page
+    back = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert back["materials"][0]["uncertainty_budget"] == doc["uncertainty_budget"]
+    # without a budget the page has no budget table
+    assert main(["report", "--material", str(lab / "red_cylinder.material.json"), "--no-pdf",
+                 "-o", str(tmp_path / "r2")]) == 0
+    assert "Uncertainty budget" not in (tmp_path / "r2" / "report.html").read_text()

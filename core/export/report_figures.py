@@ -109,9 +109,13 @@ def format_pm(value: float, sigma: Optional[float], digits: int = 4) -> str:
         return f"{value:.{digits}g}"
     sigma = float(sigma)
     decimals = max(0, 1 - int(math.floor(math.log10(sigma))))
-    if decimals > 8:
-        return f"{value:.{digits}g} ± {sigma:.2g}"
-    return f"{value:.{decimals}f} ± {sigma:.{decimals}f}"
+    if decimals <= 6 and abs(value) < 1e6:
+        return f"{value:.{decimals}f} ± {sigma:.{decimals}f}"
+    # tiny or huge: a shared power of ten, "(3.985 ± 0.043)e-07"
+    exp = int(math.floor(math.log10(abs(value) if value != 0 else sigma)))
+    mv, ms = value / 10 ** exp, sigma / 10 ** exp
+    dec = max(0, 1 - int(math.floor(math.log10(ms))))
+    return f"({mv:.{dec}f} ± {ms:.{dec}f})e{exp:+03d}"
 
 
 # ---------------------------------------------------------------------------- scatter helpers
@@ -283,7 +287,7 @@ def draw_attenuation(fig, attenuation, *, r_bins_mm=None, L_bins=None, working_r
     ax.set_xlabel(r"$r$, distance from the lamp (mm)")
     ax.set_ylabel(r"$L(r)$ (linear intensity)")
     ax.grid(alpha=0.25, lw=0.5)
-    _legend_below(fig, handles, ncols=6)
+    _legend_below(fig, handles, ncols=3)
 
 
 # ---------------------------------------------------------------------------- images
