@@ -10,7 +10,9 @@ module          writes
 ``materialx``   MaterialX standard_surface
 ``usd``         USD Preview Surface (.usda text)
 ``light``       light position and per-channel attenuation (JSON)
-``report``      measurement report: JSON with provenance, class CSV, plots (PNG, SVG)
+``report``      measurement report: one HTML page, a PDF, JSON, class CSV (``write_report``)
+``report_*``    its figures (matplotlib, Agg), HTML page and PDF pages
+``provenance``  input SHA-256, software versions, the invocation
 ==============  ==============================================================
 
 The VTK/pyvista scene lives in :mod:`reflectlab.widgets.vtk_scene` (core does not import VTK).
