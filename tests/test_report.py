@@ -339,3 +339,14 @@ def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path
     assert main(["report", "--material", str(lab / "red_cylinder.material.json"), "--no-pdf",
                  "-o", str(tmp_path / "r2")]) == 0
     assert "Uncertainty budget" not in (tmp_path / "r2" / "report.html").read_text()
+
+
+def test_shrunk_averages_blocks_and_ignores_nan():
+    img = np.arange(16, dtype=float).reshape(4, 4)
+    img[0, 0] = np.nan
+    out = rf.shrunk(img, max_px=2)
+    assert out.shape == (2, 2)
+    assert out[0, 0] == pytest.approx((1 + 4 + 5) / 3) and out[1, 1] == pytest.approx((10 + 11 + 14 + 15) / 4)
+    assert rf.shrunk(img, max_px=4).shape == (4, 4)
+    rgb = np.ones((601, 300, 3))
+    assert rf.shrunk(rgb).shape == (200, 100, 3)

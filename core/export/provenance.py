@@ -63,7 +63,7 @@ def input_record(role: str, path: PathLike) -> dict:
     A folder's ``sha256`` is the digest of its sorted ``"relpath  digest"`` lines and
     ``files`` lists each file's own digest.
     """
-    p = Path(path)
+    p = Path(path).resolve()     # where to find it again, whatever folder the command ran in
     if p.is_dir():
         files = [{"path": f.relative_to(p).as_posix(), "sha256": file_sha256(f), "bytes": f.stat().st_size}
                  for f in tree_files(p)]
@@ -134,6 +134,7 @@ def provenance(inputs: Sequence[Tuple[str, PathLike]] = (), *, invocation: str,
         if Path(path).exists():
             records.append(input_record(role, path))
         else:
-            records.append({"role": role, "path": str(path), "kind": "missing", "sha256": None, "missing": True})
+            records.append({"role": role, "path": str(Path(path).resolve()), "kind": "missing", "sha256": None,
+                            "missing": True})
     return {"created_utc": created_utc or utc_now(), "invocation": str(invocation), "inputs": records,
             "memory_digests": dict(memory_digests or {}), "software": software_versions()}

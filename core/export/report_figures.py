@@ -130,14 +130,14 @@ def _points_or_density(ax, x, y, k: int, label: str, max_points: int, extent) ->
     """
     n = int(x.size)
     if n <= max_points:
-        ax.scatter(x, y, s=4, color=CHANNEL_COLOURS[k], alpha=0.55, linewidths=0, zorder=2,
+        ax.scatter(x, y, s=4, color=CHANNEL_COLOURS[k], alpha=0.55, linewidths=0, zorder=3,
                    rasterized=_rasterize(n))
         return Line2D([], [], ls="", marker="o", ms=3.5, color="#555555", label=f"{label} ({n:,})")
     (x0, x1), (y0, y1) = extent
     counts, _, _ = np.histogram2d(y, x, bins=(120, 160), range=((y0, y1), (x0, x1)))
     shown = np.where(counts > 0, np.log1p(counts), np.nan)
     ax.imshow(shown, origin="lower", extent=(x0, x1, y0, y1), aspect="auto", cmap=_channel_cmap(k),
-              vmin=0, interpolation="nearest", zorder=1, rasterized=True)
+              vmin=0, interpolation="nearest", zorder=3, rasterized=True)
     return Patch(color="#777777", label=f"{label}: density of {n:,} pixels (log scale)")
 
 
@@ -188,13 +188,14 @@ def draw_cosine_fit(fig, pixels, material, *, name: str = "", max_points: int = 
         h_flag = h_sat = None
         if flag.any():
             fx, fy, nf = _decimated(ca[flag], pixels.I_over_L[flag, k], max_points)
-            ax.scatter(fx, fy, s=9, marker="x", color=FLAG_COLOUR, linewidths=0.6, alpha=0.8, zorder=3,
+            # under the used pixels: the fit rests on those, and the flagged ones lie apart from them
+            ax.scatter(fx, fy, s=8, marker="x", color=FLAG_COLOUR, linewidths=0.5, alpha=0.6, zorder=2,
                        rasterized=_rasterize(fx.size))
             h_flag = Line2D([], [], ls="", marker="x", ms=4, color=FLAG_COLOUR,
                             label=f"flagged interreflection ({nf:,}{'' if nf == fx.size else f', {fx.size:,} drawn'})")
         if sat.any():
             sx, sy, ns = _decimated(ca[sat], pixels.I_over_L[sat, k], max_points)
-            ax.scatter(sx, sy, s=9, marker="^", color=SAT_COLOUR, linewidths=0, alpha=0.8, zorder=3,
+            ax.scatter(sx, sy, s=9, marker="^", color=SAT_COLOUR, linewidths=0, alpha=0.8, zorder=2,
                        rasterized=_rasterize(sx.size))
             h_sat = Line2D([], [], ls="", marker="^", ms=4, color=SAT_COLOUR, label=f"saturated, lower bound ({ns:,})")
         ax.plot(grid, material.Rd[k] * grid, color="black", lw=1.2, zorder=4)
@@ -312,6 +313,28 @@ def crop_box(masks: Sequence[np.ndarray], shape, margin_frac: float = 0.08):
     return max(0, vv.min() - mv), min(h, vv.max() + mv + 1), max(0, uu.min() - mu), min(w, uu.max() + mu + 1)
 
 
+#: longest side, in pixels, of an image shown in a figure (a panel is about 2 in wide: 300 px is
+#: 150 dpi in print); larger crops are averaged down in blocks so that the figure stays small
+MAX_IMAGE_PX = 300
+
+
+def shrunk(image: np.ndarray, max_px: int = MAX_IMAGE_PX, factor: Optional[int] = None) -> np.ndarray:
+    """``image`` (H, W[, C]) averaged over f x f blocks (NaN ignored) so that its longest side is <= ``max_px``.
+
+    ``factor`` gives f itself; a remainder of fewer than f rows or columns is dropped.
+    """
+    img = np.asarray(image, float)
+    f = int(factor) if factor else int(math.ceil(max(img.shape[:2]) / float(max_px)))
+    if f <= 1:
+        return img
+    h, w = (img.shape[0] // f) * f, (img.shape[1] // f) * f
+    blocks = img[:h, :w].reshape(h // f, f, w // f, f, *img.shape[2:])
+    with np.errstate(invalid="ignore"):
+        count = np.isfinite(blocks).sum(axis=(1, 3))
+        total = np.nansum(blocks, axis=(1, 3))
+        return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+
 def _image_axes(ax, title: str) -> None:
     ax.set_title(title)
     ax.set_xticks([])
@@ -322,26 +345,29 @@ def draw_class_map(fig, class_maps: Sequence[np.ndarray], photo_display: Optiona
                    box) -> None:
     """The regions' pixel classes over the grey photo, cropped to ``box``; legend with each class's share."""
     v0, v1, u0, u1 = box
+    # both layers on one grid of f x f blocks (the crop trimmed to whole blocks): the photo averaged,
+    # the classes sampled (every f-th pixel keeps the map's edges crisp and its colours pure)
+    f = max(1, int(math.ceil(max(v1 - v0, u1 - u0) / float(MAX_IMAGE_PX))))
+    v1, u1 = v0 + max(1, (v1 - v0) // f) * f, u0 + max(1, (u1 - u0) // f) * f
     ax = fig.subplots(1, 1)
     if photo_display is not None:
-        grey = photo_display[v0:v1, u0:u1].mean(axis=2)
-        ax.imshow(grey, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+        ax.imshow(shrunk(photo_display[v0:v1, u0:u1].mean(axis=2), factor=f), cmap="gray", vmin=0, vmax=1,
+                  interpolation="nearest")
     combined = np.zeros(class_maps[0].shape, np.uint8)
     for cm in class_maps:
         combined = np.where((combined == OUTSIDE) & (cm != OUTSIDE), cm, combined)
-    crop = combined[v0:v1, u0:u1]
     codes = sorted(CLASS_STYLE)
     lut = np.zeros((max(codes) + 1, 4))
     for c in codes:
         lut[c] = matplotlib.colors.to_rgba(CLASS_STYLE[c][0], 0.85)
-    ax.imshow(lut[crop], interpolation="nearest")
+    ax.imshow(lut[combined[v0:v1:f, u0:u1:f]], interpolation="nearest")
     _image_axes(ax, "")
     total = int(np.count_nonzero(combined))
     handles = [Patch(color=CLASS_STYLE[c][0], label=f"{CLASS_STYLE[c][1]}: {int((combined == c).sum()):,}"
                      f" ({100.0 * (combined == c).sum() / max(total, 1):.0f} %)")
                for c in codes if (combined == c).any()]
-    fig.legend(handles=handles, loc="outside right center", frameon=False, title=f"{total:,} pixels of " + ", ".join(names),
-               title_fontsize=7.5)
+    fig.legend(handles=handles, loc="outside right center", frameon=False,
+               title=f"{total:,} pixels of " + ", ".join(names), title_fontsize=7.5)
 
 
 def draw_comparison(fig, photo_display: np.ndarray, render_display: np.ndarray, difference: np.ndarray, box,
@@ -349,13 +375,13 @@ def draw_comparison(fig, photo_display: np.ndarray, render_display: np.ndarray, 
     """Photo | render | (render - photo) / photo in %, cropped to ``box``; the difference with its colour bar."""
     v0, v1, u0, u1 = box
     axes = fig.subplots(1, 3)
-    axes[0].imshow(photo_display[v0:v1, u0:u1], interpolation="nearest")
+    axes[0].imshow(shrunk(photo_display[v0:v1, u0:u1]), interpolation="nearest")
     _image_axes(axes[0], "photo")
-    axes[1].imshow(render_display[v0:v1, u0:u1], interpolation="nearest")
+    axes[1].imshow(shrunk(render_display[v0:v1, u0:u1]), interpolation="nearest")
     _image_axes(axes[1], "render" + (f"\n{note}" if note else ""))
     lim = max(float(limit_pct), 0.5)
     cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="#d9d9d9")
-    im = axes[2].imshow(difference[v0:v1, u0:u1], cmap=cmap, norm=TwoSlopeNorm(0.0, -lim, lim),
+    im = axes[2].imshow(shrunk(difference[v0:v1, u0:u1]), cmap=cmap, norm=TwoSlopeNorm(0.0, -lim, lim),
                         interpolation="nearest")
     _image_axes(axes[2], f"(render $-$ photo) / photo\nRMS {rms_pct:.1f} %")
     cb = fig.colorbar(im, ax=axes[2], shrink=0.85, pad=0.02, extend="both")
