@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 import xml.etree.ElementTree as ET
 
@@ -102,7 +103,11 @@ def test_report_cli_writes_page_pdf_json_and_figures(lab, written, capsys):
         data = (written / fig).read_bytes()
         assert ET.fromstring(data).tag.endswith("svg")
         assert len(data) < 500_000, (fig, len(data))
-    assert (written / "report.pdf").read_bytes().startswith(b"%PDF")
+    pdf = (written / "report.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF")
+    # A4 pages packed (summary, calibration and classes; the four fit figures; render and provenance,
+    # whose long temporary paths may spill onto a fourth): not a page per figure
+    assert 3 <= len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf)) <= 4
     rows = (written / "classes.csv").read_text().splitlines()
     assert rows[0] == "u,v,region,class_code,class_name"
     assert len(rows) - 1 == sum(m["region"]["pixels"] for m in doc["materials"])
@@ -350,3 +355,22 @@ def test_shrunk_averages_blocks_and_ignores_nan():
     assert rf.shrunk(img, max_px=4).shape == (4, 4)
     rgb = np.ones((601, 300, 3))
     assert rf.shrunk(rgb).shape == (200, 100, 3)
+
+
+def test_pdf_pages_split_text_and_keep_headings_with_what_follows():
+    from reflectlab.core.export import report_pdf as rp
+
+    def fig_block(h):
+        return rp.Block(h, lambda f: None, min_scale=0.8)
+
+    usable = rp.A4_IN[1] - 2 * rp.MARGIN_IN
+    text = rp._text_block([f"line {i}" for i in range(40)])
+    pages = rp._pages([fig_block(usable - 2.0), text, rp._heading("next"), fig_block(4.0)])
+    lines = [b.lines for p in pages for b in p if b.lines]
+    assert sum(len(x) for x in lines) == 40 and len(lines) == 2     # the text went on over the page break
+    assert all(sum(b.height_in for b in p) <= usable + 1e-9 for p in pages)
+    headed = [p for p in pages if any(b.keep_with_next for b in p)][0]
+    assert not headed[-1].keep_with_next                             # a heading never ends a page
+    # a figure a little too tall for the rest of the page shrinks onto it
+    pages = rp._pages([fig_block(usable - 3.0), fig_block(3.3)])
+    assert len(pages) == 1 and pages[0][1].height_in == pytest.approx(3.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import textwrap
+from dataclasses import dataclass, replace
 from typing import Callable, List, Optional, Sequence, Tuple
 
 import matplotlib
@@ -23,8 +24,38 @@ A4_IN = (8.27, 11.69)
 MARGIN_IN = 0.45
 LINE_IN = 0.145          # a line of 7.5 pt text with its leading
 WRAP = 118               # characters per line of monospaced 7.5 pt text across the page
-#: (height in inches, draw(subfigure), keep with the next block)
-Block = Tuple[float, Callable, bool]
+
+
+@dataclass
+class Block:
+    """A piece of a page: its height, how to draw it into a subfigure, and how it may be fitted onto a page.
+
+    keep_with_next : a heading, never left alone at the foot of a page.
+    lines, size, weight, mono : a text block's wrapped lines and style (it may be split between pages).
+    min_scale : a figure may be drawn down to this share of its height to stay on the page.
+    """
+
+    height_in: float
+    draw: Callable
+    keep_with_next: bool = False
+    lines: Optional[List[str]] = None
+    size: float = 7.5
+    weight: str = "normal"
+    mono: bool = True
+    min_scale: float = 1.0
+
+
+def _line_in(size: float) -> float:
+    return LINE_IN * size / 7.5
+
+
+def _text(lines: List[str], size: float, weight: str, mono: bool) -> Block:
+    def draw(fig):
+        ax = fig.add_axes((0, 0, 1, 1))
+        ax.axis("off")
+        ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", fontsize=size, weight=weight,
+                family="DejaVu Sans Mono" if mono else "DejaVu Sans", linespacing=1.25, transform=ax.transAxes)
+    return Block(_line_in(size) * len(lines) + 0.05, draw, lines=lines, size=size, weight=weight, mono=mono)
 
 
 def _text_block(lines: Sequence[str], *, size: float = 7.5, weight: str = "normal", mono: bool = True) -> Block:
@@ -32,14 +63,16 @@ def _text_block(lines: Sequence[str], *, size: float = 7.5, weight: str = "norma
     for line in lines:
         wrapped += textwrap.wrap(line, WRAP, subsequent_indent="    ", break_long_words=True,
                                  replace_whitespace=False) or [""]
-    height = LINE_IN * (size / 7.5) * len(wrapped) + 0.05
+    return _text(wrapped, size, weight, mono)
 
-    def draw(fig):
-        ax = fig.add_axes((0, 0, 1, 1))
-        ax.axis("off")
-        ax.text(0.0, 1.0, "\n".join(wrapped), va="top", ha="left", fontsize=size, weight=weight,
-                family="DejaVu Sans Mono" if mono else "DejaVu Sans", linespacing=1.25, transform=ax.transAxes)
-    return height, draw, False
+
+def _split_text(block: Block, room_in: float):
+    """(the lines that fit in ``room_in``, the rest) of a text block, or None when fewer than 3 lines fit."""
+    n = int((room_in - 0.05) / _line_in(block.size))
+    if block.lines is None or n < 3 or n >= len(block.lines):
+        return None
+    return (_text(block.lines[:n], block.size, block.weight, block.mono),
+            _text(block.lines[n:], block.size, block.weight, block.mono))
 
 
 def _heading(text: str) -> Block:
@@ -48,7 +81,7 @@ def _heading(text: str) -> Block:
         ax.axis("off")
         ax.text(0.0, 0.25, text, fontsize=10.5, weight="bold", va="bottom", transform=ax.transAxes)
         ax.axhline(0.12, color="#999999", lw=0.6)
-    return 0.32, draw, True
+    return Block(0.32, draw, keep_with_next=True)
 
 
 def _pm(v, s, digits: int = 4) -> str:
@@ -133,7 +166,7 @@ def _provenance_lines(prov: dict) -> List[str]:
 
 def _figure_block(draw: Callable, size: Tuple[float, float]) -> Block:
     w, h = size
-    return h * min(1.0, (A4_IN[0] - 2 * MARGIN_IN) / w), draw, False
+    return Block(h * min(1.0, (A4_IN[0] - 2 * MARGIN_IN) / w), draw, min_scale=0.8)
 
 
 def report_blocks(doc: dict, figures) -> List[Block]:
@@ -176,17 +209,28 @@ def report_blocks(doc: dict, figures) -> List[Block]:
 
 
 def _pages(blocks: Sequence[Block]) -> List[List[Block]]:
+    """The blocks packed onto pages: a text block is split where it meets the foot of a page, a figure
+    may shrink to ``min_scale`` of its height to stay, a heading moves on with the block after it."""
     usable = A4_IN[1] - 2 * MARGIN_IN
     pages: List[List[Block]] = [[]]
-    used = 0.0
-    for b in blocks:
-        # a heading is kept with the block after it
-        if pages[-1] and used + b[0] > usable:
-            carry = [pages[-1].pop()] if pages[-1][-1][2] else []
-            pages.append(carry)
-            used = sum(x[0] for x in carry)
-        pages[-1].append(b)
-        used += b[0]
+    todo = list(blocks)
+    while todo:
+        b = todo.pop(0)
+        room = usable - sum(x.height_in for x in pages[-1])
+        if b.height_in <= room or not pages[-1]:
+            pages[-1].append(b)
+            continue
+        parts = _split_text(b, room)
+        if parts is not None:
+            pages[-1].append(parts[0])
+            todo.insert(0, parts[1])
+        elif b.height_in * b.min_scale <= room:
+            pages[-1].append(replace(b, height_in=room))
+            continue
+        else:
+            todo.insert(0, b)
+        carry = [pages[-1].pop()] if pages[-1] and pages[-1][-1].keep_with_next else []
+        pages.append(carry)
     return [p for p in pages if p]
 
 
@@ -200,13 +244,13 @@ def report_pdf(doc: dict, figures) -> bytes:
                 fig = rf.new_figure(*A4_IN)
                 # the layout's pads are around every axes; the page margin is two empty columns
                 fig.get_layout_engine().set(w_pad=0.02, h_pad=0.02, hspace=0.0, wspace=0.0)
-                heights = [b[0] for b in page]
+                heights = [b.height_in for b in page]
                 rest = max(A4_IN[1] - 2 * MARGIN_IN - sum(heights), 1e-3)
                 grid = fig.subfigures(len(page) + 2, 3, height_ratios=[MARGIN_IN] + heights + [rest + MARGIN_IN],
                                       width_ratios=[MARGIN_IN, A4_IN[0] - 2 * MARGIN_IN, MARGIN_IN])
                 subs = grid[1:-1, 1]
-                for (_, draw, _), sf in zip(page, subs):
-                    draw(sf)
+                for block, sf in zip(page, subs):
+                    block.draw(sf)
                 fig.text(0.5, 0.012, f"{doc['title']} - page {k + 1} of {len(pages)}", ha="center", fontsize=6.5,
                          color="#666666")
                 pdf.savefig(fig, dpi=rf.RASTER_DPI)
