@@ -29,7 +29,7 @@ from reflectlab.core.reflectance import FitSettings, PixelTable, fit_reflectance
 from reflectlab.core.resources import scene_path
 from reflectlab.core.scan_io import load_scan
 from reflectlab.core.scene import load_scene
-from reflectlab.core.session import Session
+from reflectlab.core.session import CompensationRecord, Session
 from reflectlab.core.synth import load_truth, object_mask, save_synth, synthesize
 
 SMALL = {"digitizer": {"width_px": 160, "height_px": 120}, "render": {"bounces": 1, "samples": 16}}
@@ -75,7 +75,7 @@ def _report_cli(lab, out, *extra):
 @pytest.fixture(scope="module")
 def written(lab, tmp_path_factory):
     out = tmp_path_factory.mktemp("report_out") / "rep"
-    assert _report_cli(lab, out) == 0
+    assert _report_cli(lab, out, "--render-samples", "8") == 0
     return out
 
 
@@ -217,15 +217,21 @@ def test_session_report_uses_its_preview_and_records_a_gui_session(lab, tmp_path
     region = s.add_region(name, "material", "white", np.asarray(
         ndimage.binary_erosion(object_mask(lab / "scan", "white_cylinder"), iterations=2)))
     s.set_light(light)
-    s.set_fit(region.id, fit_reflectance(scan, region.mask, light, FitSettings()))
+    fit = fit_reflectance(scan, region.mask, light, FitSettings())
+    summary = {"region_ids": [region.id], "regions": {str(region.id): {
+        "name": "white", "initial": {"Rd": [0.83, 0.86, 0.9]}, "mean_relative": [0.05, 0.04, 0.03]}}}
+    s.set_compensation(CompensationRecord(name, summary), {region.id: fit})
     inputs = inputs_from_session(s, invocation="GUI session", render_samples=4)
     assert inputs.memory_digests and inputs.inputs == []       # unsaved: the scan's arrays are hashed
     result = write_report(tmp_path / "gui", inputs, formats=("html",))
     doc = result.document
     assert doc["provenance"]["invocation"] == "GUI session" and doc["comparison"]["samples"] == 4
     assert result.html_path.is_file() and result.pdf_path is None
+    page = result.html_path.read_text()
+    assert "modelled interreflection 5.0 %, 4.0 %, 3.0 % of the observed intensity" in page
+    assert "Rd without compensation 0.8300, 0.8600, 0.9000" in page
     s.save(tmp_path / "sess")
-    assert main(["report", "--session", str(tmp_path / "sess"), "--render-samples", "0", "-o",
+    assert main(["report", "--session", str(tmp_path / "sess"), "--render-samples", "0", "--no-pdf", "-o",
                  str(tmp_path / "cli")]) == 0
     doc = json.loads((tmp_path / "cli" / "report.json").read_text())
     assert doc["materials"][0]["name"] == "white" and doc["comparison"]["omitted"].startswith("rendering was turned")
@@ -374,3 +380,21 @@ def test_pdf_pages_split_text_and_keep_headings_with_what_follows():
     # a figure a little too tall for the rest of the page shrinks onto it
     pages = rp._pages([fig_block(usable - 3.0), fig_block(3.3)])
     assert len(pages) == 1 and pages[0][1].height_in == pytest.approx(3.0)
+
+
+def test_a_material_reported_with_another_light_is_flagged(lab, tmp_path, capsys):
+    doc = json.loads((lab / "calibration.json").read_text())
+    doc["light"]["kc"] = [1.2 * x for x in doc["light"]["kc"]]     # a lamp 20 % brighter than the fit's
+    (tmp_path / "other.json").write_text(json.dumps(doc))
+    assert main(["report", "--scan", str(lab / "scan"), "--material",
+                 f"{lab / 'red_cylinder.material.json'}:{lab / 'red_cylinder.png'}", "--light",
+                 str(tmp_path / "other.json"), "--no-pdf", "--render-samples", "0", "-o", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out
+    assert "warning: red_cylinder: the fit re-run for the plots gives Rd" in out
+    page = (tmp_path / "r" / "report.html").read_text()
+    assert "not the one it was fitted with" in page
+    # the same light: no warning
+    assert main(["report", "--scan", str(lab / "scan"), "--material",
+                 f"{lab / 'red_cylinder.material.json'}:{lab / 'red_cylinder.png'}", "--light",
+                 str(lab / "calibration.json"), "--no-pdf", "--render-samples", "0", "-o", str(tmp_path / "r2")]) == 0
+    assert json.loads((tmp_path / "r2" / "report.json").read_text())["warnings"] == []

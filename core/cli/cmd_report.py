@@ -127,7 +127,7 @@ def print_summary(result) -> None:
                   "and --light")
     if doc["comparison"].get("omitted"):
         print(f"note: no photo vs render: {doc['comparison']['omitted']}")
-    for w in (doc.get("calibration") or {}).get("warnings") or []:
+    for w in (doc.get("warnings") or []) + ((doc.get("calibration") or {}).get("warnings") or []):
         print(f"warning: {w}")
     names = [result.files[k] for k in ("html", "pdf", "json", "classes_csv") if result.files.get(k)]
     print(f"wrote {result.folder}/: " + ", ".join(names) + f" and {len(result.files['figures'])} figures")

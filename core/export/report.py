@@ -29,6 +29,7 @@ Two ways in, one code path:
 ``report.json`` (version 2)::
 
     {"format": "reflectlab.report", "version": 2, "created_utc": "...", "title": "...",
+     "warnings": ["..."],                     # about the inputs (a material fitted on another scan ...)
      "scan": {"name", "scan_id", "device", "serial_number", "acquired_utc", "shape_px",
               "encoding", "exposure"} | null,
      "materials": [{"name", "Rd", "Rs", "n", "uncertainty", "uncertainty_budget", "estimator",
@@ -115,6 +116,7 @@ class ReportInputs:
     memory_digests : role -> digest of in-memory data without a file (an unsaved GUI session).
     invocation : the command line, or "GUI session".
     title : the page's title (default from the material names).
+    warnings : what a reader must know about the inputs (shown at the top of the page).
     """
 
     regions: List[ReportRegion]
@@ -132,6 +134,7 @@ class ReportInputs:
     memory_digests: dict = field(default_factory=dict)
     invocation: str = ""
     title: str = ""
+    warnings: List[str] = field(default_factory=list)
 
 
 @dataclass
@@ -270,9 +273,14 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
     files: list = [("scan", scan)] if scan else []
     files += [("light" if source == "light file" else "calibration", light)] if light else []
     out = []
+    warnings: List[str] = []
     for name, mat_path, mask_path in regions:
         material = load_material(mat_path)
         name = name or material.name or Path(mat_path).stem.replace(".material", "")
+        fitted_on = material.document.get("scan_id")
+        if scan_obj is not None and fitted_on and fitted_on != scan_obj.meta.scan_id:
+            warnings.append(f"{name} was fitted on scan {fitted_on}, the report's scan is {scan_obj.meta.scan_id}: "
+                            "its plots, class map and render show the report's scan")
         files.append((f"material {name}", mat_path))
         mask = class_map = pixels = None
         cm_name = material.document.get("class_map")
@@ -289,6 +297,7 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
                 light_obj.require_attenuation(str(light))
                 fit = refit_pixels(scan_obj, mask, light_obj, material)
                 pixels, class_map = fit.pixels, fit.class_map
+                warnings += refit_warnings(name, material, fit)
         elif class_map is not None:
             mask = class_map != OUTSIDE
         if class_map is not None and scan_obj is not None and class_map.shape != scan_obj.shape:
@@ -306,7 +315,28 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
                         calibration=cal, calibration_path=light if cal is not None else None, light_source=source,
                         render_linear=render_linear, render_origin=f"given ({Path(render).name})" if render else "",
                         render_bounces=render_bounces, render_samples=render_samples, inputs=files,
-                        invocation=invocation, title=title)
+                        invocation=invocation, title=title, warnings=warnings)
+
+
+def refit_warnings(name: str, material: Material, fit, k_sigma: float = 3.0) -> List[str]:
+    """A warning when the fit re-run for the plots does not give the material file's Rd, Rs and n.
+
+    The file's numbers are what the report states; the plots come from the re-run.  They
+    agree unless the scan, mask, light or ReflectLab differ from the fit's own (more
+    than ``k_sigma`` of the file's uncertainty, or 1e-6 relative where it has none).
+    """
+    unc = (material.document or {}).get("uncertainty") or {}
+    out = []
+    for key, file_v, new_v in (("Rd", material.Rd, fit.Rd), ("Rs", material.Rs, fit.Rs),
+                               ("n", np.array([material.n]), np.array([fit.n]))):
+        sigma = np.atleast_1d(np.asarray(unc.get(key) if unc.get(key) is not None else np.nan, float))
+        tol = np.where(np.isfinite(sigma) & (sigma > 0), k_sigma * sigma, 1e-6 * np.abs(file_v))
+        if np.any(np.abs(np.asarray(new_v, float) - file_v) > tol):
+            out.append(f"{name}: the fit re-run for the plots gives {key} = "
+                       f"{np.array2string(np.asarray(new_v, float), precision=4)} where the material file has "
+                       f"{np.array2string(file_v, precision=4)}: the scan, mask or light is not the one it was "
+                       "fitted with; the numbers shown are the file's, the plots the re-run's")
+    return out
 
 
 # ------------------------------------------------------------------------------------- computations
@@ -434,6 +464,7 @@ def report_document(inputs: ReportInputs, comparison: Optional[dict], comparison
             "name": inputs.scan_name, "scan_id": scan.meta.scan_id, "device": scan.meta.device,
             "serial_number": scan.meta.serial_number, "acquired_utc": scan.meta.acquired_utc,
             "shape_px": list(scan.shape), "encoding": scan.meta.encoding, "exposure": scan.meta.exposure},
+        "warnings": list(inputs.warnings),
         "materials": mats, "calibration": calibration_summary(inputs), "comparison": comp,
         "provenance": prov, "files": files})
 

@@ -125,10 +125,7 @@ def _material_section(m: dict) -> str:
                       "mm from the lamp"))
     comp = m.get("compensation")
     if comp:
-        mr = comp.get("mean_relative") or []
-        facts.append(("compensation", "fitted with interreflection compensation" +
-                      (": R<sub>d</sub> changed by " + ", ".join(_num(100 * float(x), "{:+.1f}") + " %" for x in mr)
-                       if mr else "")))
+        facts.append(("compensation", esc(compensation_text(comp))))
     if m.get("material_file"):
         facts.append(("file", f"<code>{esc(m['material_file'])}</code>"))
     if not m.get("plots"):
@@ -138,6 +135,19 @@ def _material_section(m: dict) -> str:
     if budget:
         out.append(_budget_table(budget))
     return "\n".join(out)
+
+
+def compensation_text(comp: dict) -> str:
+    """One line on a compensated fit: the modelled interreflection's share and the fit without compensation."""
+    parts = ["fitted with interreflection compensation (METHOD §8)"]
+    mr = comp.get("mean_relative")
+    if mr:
+        parts.append("modelled interreflection " + ", ".join(_num(100 * float(x), "{:.1f}") + " %" for x in mr)
+                     + " of the observed intensity (R, G, B)")
+    rd0 = (comp.get("initial") or {}).get("Rd")
+    if rd0:
+        parts.append("Rd without compensation " + ", ".join(_num(x, "{:.4f}") for x in rd0))
+    return "; ".join(parts)
 
 
 def _sigma_text(sigma) -> str:
@@ -259,6 +269,7 @@ def report_html(doc: dict, svgs: Sequence[Tuple[str, str, bytes]]) -> str:
                     f"{scan['shape_px'][1]}&times;{scan['shape_px'][0]} px, acquired {esc(scan['acquired_utc'])} with "
                     f"{esc(scan['device'])}{' serial ' + esc(scan['serial_number']) if scan.get('serial_number') else ''}"
                     f", encoding {esc(scan['encoding'])}, exposure {_num(scan['exposure'], '{:g}')}</p>")
+    head += [f"<p class='warn'>{esc(w)}</p>" for w in doc.get("warnings") or []]
     body: List[str] = ["<section><h2>1. Materials</h2>",
                        "<p class='note'>Eq. (1): I = L(r) (R<sub>d</sub> cos&nbsp;&alpha; + R<sub>s</sub> "
                        "cos<sup><i>n</i></sup>&nbsp;&beta;); linear RGB, the white plate has R<sub>d</sub> = 1.</p>"]

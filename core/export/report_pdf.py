@@ -19,6 +19,7 @@ from matplotlib.backends.backend_pdf import PdfPages
 
 from . import report_figures as rf
 from .report_figures import format_pm
+from .report_html import compensation_text
 
 A4_IN = (8.27, 11.69)
 MARGIN_IN = 0.45
@@ -113,7 +114,7 @@ def _material_lines(m: dict) -> List[str]:
         out.append(f"    r = {m['r_range_mm'][0]:.0f}-{m['r_range_mm'][1]:.0f} mm from the lamp"
                    + (f"; file {m['material_file']}" if m.get("material_file") else ""))
     if m.get("compensation"):
-        out.append("    fitted with interreflection compensation")
+        out.append("    " + compensation_text(m["compensation"]))
     budget = (m.get("uncertainty_budget") or {}).get("parameters") or {}
     for pname, p in budget.items():
         parts = [f"{name} {_sigmas(src.get('sigma'))}" for name, src in (p.get("sources") or {}).items()]
@@ -179,6 +180,8 @@ def report_blocks(doc: dict, figures) -> List[Block]:
         meta.append(f"Scan {scan['name']} (id {scan['scan_id']}), {scan['shape_px'][1]}x{scan['shape_px'][0]} px, "
                     f"acquired {scan['acquired_utc']} with {scan['device']} {scan.get('serial_number') or ''}")
     blocks.append(_text_block(meta, mono=False))
+    if doc.get("warnings"):
+        blocks.append(_text_block([f"WARNING: {w}" for w in doc["warnings"]]))
     blocks.append(_heading("1. Materials"))
     for m in doc["materials"]:
         blocks.append(_text_block(_material_lines(m)))
