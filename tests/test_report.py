@@ -398,3 +398,33 @@ def test_a_material_reported_with_another_light_is_flagged(lab, tmp_path, capsys
                  f"{lab / 'red_cylinder.material.json'}:{lab / 'red_cylinder.png'}", "--light",
                  str(lab / "calibration.json"), "--no-pdf", "--render-samples", "0", "-o", str(tmp_path / "r2")]) == 0
     assert json.loads((tmp_path / "r2" / "report.json").read_text())["warnings"] == []
+
+
+def test_a_materials_json_of_several_regions_is_reported(lab, tmp_path, capsys):
+    assert main(["fit", str(lab / "scan"), "--region", str(lab / "white_cylinder.png"), "--region",
+                 str(lab / "red_cylinder.png"), "--light", str(lab / "calibration.json"),
+                 "-o", str(tmp_path / "materials.json")]) == 0
+    capsys.readouterr()
+    assert main(["report", "--scan", str(lab / "scan"), "--material", str(tmp_path / "materials.json"),
+                 "--light", str(lab / "calibration.json"), "--no-pdf", "--render-samples", "0",
+                 "-o", str(tmp_path / "r")]) == 0
+    doc = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert [m["name"] for m in doc["materials"]] == ["white_cylinder", "red_cylinder"]
+    assert all(m["plots"] for m in doc["materials"]) and doc["warnings"] == []
+    assert [r["role"] for r in doc["provenance"]["inputs"]].count("materials materials.json") == 1
+    # the same file as if compensated: numbers, compensation and class maps, no plots (and why)
+    md = json.loads((tmp_path / "materials.json").read_text())
+    md["compensation"] = {"history": [{"regions": [{"Rd": [0.9, 0.9, 0.9]}, {"Rd": [0.8, 0.4, 0.3]}]}]}
+    for m in md["materials"]:
+        m["interreflection"] = {"mean_relative": [0.05, 0.04, 0.03], "remaining_excess_relative": [0, 0, 0]}
+    (tmp_path / "materials.json").write_text(json.dumps(md))
+    assert main(["report", "--scan", str(lab / "scan"), "--material", str(tmp_path / "materials.json"),
+                 "--light", str(lab / "calibration.json"), "--no-pdf", "--render-samples", "0",
+                 "-o", str(tmp_path / "c")]) == 0
+    assert "no fit plots for white_cylinder: a compensated fit" in capsys.readouterr().out
+    page = (tmp_path / "c" / "report.html").read_text()
+    assert "Rd without compensation 0.9000" in page and "figures/classes.svg" in json.dumps(
+        json.loads((tmp_path / "c" / "report.json").read_text())["files"])
+    assert main(["report", "--scan", str(lab / "scan"), "--material",
+                 f"{tmp_path / 'materials.json'}:{lab / 'red_cylinder.png'}", "-o", str(tmp_path / "x")]) == 2
+    assert "holds several regions: give it without a mask" in capsys.readouterr().err

@@ -27,7 +27,8 @@ def register(sub) -> None:
     files.add_argument("--material", action="append", default=[], metavar="MATERIAL.json[:MASK.png]",
                        help="a material file written by 'reflectlab fit', with the region mask it was fitted on "
                        "(repeatable); with the scan, the mask and --light the fit plots are drawn (the fit is "
-                       "re-run with the settings the file records)")
+                       "re-run with the settings the file records). A materials.json of several regions is given "
+                       "without a mask (its class maps mark the regions)")
     p.add_argument("--light", metavar="LIGHT.json",
                    help="calibration file (shows its age, digitizer, lamp and the L(r) samples) or light file; "
                    "with --session, a calibration file adds those facts to the session's light")
@@ -123,8 +124,8 @@ def print_summary(result) -> None:
     doc = result.document
     for m in doc["materials"]:
         if not m["plots"]:
-            print(f"note: no fit plots for {m['name']}: give the scan, its region mask (MATERIAL.json:MASK.png) "
-                  "and --light")
+            print(f"note: no fit plots for {m['name']}: " + (m.get("plots_note") or "give the scan, its region mask "
+                                                              "(MATERIAL.json:MASK.png) and --light"))
     if doc["comparison"].get("omitted"):
         print(f"note: no photo vs render: {doc['comparison']['omitted']}")
     for w in (doc.get("warnings") or []) + ((doc.get("calibration") or {}).get("warnings") or []):

@@ -35,7 +35,7 @@ Two ways in, one code path:
      "materials": [{"name", "Rd", "Rs", "n", "uncertainty", "uncertainty_budget", "estimator",
                     "settings", "counts", "residuals", "r_range_mm", "material_file",
                     "region": {"pixels", "bbox_px": [u0, v0, u1, v1]} | null,
-                    "compensation": {...} | null, "plots": bool}],
+                    "compensation": {...} | null, "plots": bool, "plots_note"}],
      "calibration": {"source": "calibration file" | "light file" | "session", "position_mm",
                      "position_uncertainty_mm", "position_method", "attenuation": {"kq", "kl", "kc",
                      "uncertainty", "range_mm", "residual_rms_relative"} | null, "working_range_mm",
@@ -85,6 +85,7 @@ class ReportRegion:
     pixels : :class:`~reflectlab.core.reflectance.PixelTable`, optional; without it no fit plots.
     material_file : str, optional, the file the material was read from.
     compensation : dict, optional, the session's compensation entry of the region.
+    plots_note : why there are no fit plots, when ``pixels`` is None (default: what they need).
     """
 
     name: str
@@ -94,6 +95,7 @@ class ReportRegion:
     pixels: object = None
     material_file: Optional[str] = None
     compensation: Optional[dict] = None
+    plots_note: str = ""
 
 
 @dataclass
@@ -255,7 +257,6 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
     from ..imageio import read_image, read_mask
     from ..jsonio import read_json
     from ..light_model import load_light
-    from ..material import load_material
     from ..scan_io import load_npy, load_scan
 
     if not regions:
@@ -274,15 +275,16 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
     files += [("light" if source == "light file" else "calibration", light)] if light else []
     out = []
     warnings: List[str] = []
-    for name, mat_path, mask_path in regions:
-        material = load_material(mat_path)
-        name = name or material.name or Path(mat_path).stem.replace(".material", "")
-        fitted_on = material.document.get("scan_id")
+    for entry in material_entries(regions):
+        name, material, mat_path, mask_path = entry["name"], entry["material"], entry["path"], entry["mask"]
+        fitted_on = material.document.get("scan_id") or entry.get("scan_id")
         if scan_obj is not None and fitted_on and fitted_on != scan_obj.meta.scan_id:
             warnings.append(f"{name} was fitted on scan {fitted_on}, the report's scan is {scan_obj.meta.scan_id}: "
                             "its plots, class map and render show the report's scan")
-        files.append((f"material {name}", mat_path))
+        if all(str(p) != str(mat_path) for _, p in files):
+            files.append((f"materials {Path(mat_path).name}" if entry["several"] else f"material {name}", mat_path))
         mask = class_map = pixels = None
+        note = ""
         cm_name = material.document.get("class_map")
         cm_path = Path(mat_path).with_name(str(cm_name)) if cm_name else None
         if cm_path is not None and cm_path.is_file():
@@ -293,17 +295,20 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
                 raise FormatError(f"the mask {mask_path} of {name} needs the scan it belongs to: add --scan SCAN")
             mask = read_mask(mask_path, scan_obj.shape, "region mask")
             files.append((f"region mask {name}", mask_path))
-            if light_obj is not None:
-                light_obj.require_attenuation(str(light))
-                fit = refit_pixels(scan_obj, mask, light_obj, material)
-                pixels, class_map = fit.pixels, fit.class_map
-                warnings += refit_warnings(name, material, fit)
         elif class_map is not None:
             mask = class_map != OUTSIDE
+        if entry["compensation"] is not None:
+            note = ("a compensated fit: its per-pixel table is not in materials.json (a plain re-run would not "
+                    "reproduce it); report the session it was made in for the fit plots")
+        elif mask is not None and scan_obj is not None and light_obj is not None:
+            light_obj.require_attenuation(str(light))
+            fit = refit_pixels(scan_obj, mask, light_obj, material)
+            pixels, class_map = fit.pixels, fit.class_map
+            warnings += refit_warnings(name, material, fit)
         if class_map is not None and scan_obj is not None and class_map.shape != scan_obj.shape:
             raise FormatError(f"the class map of {name} is {class_map.shape[1]}x{class_map.shape[0]} but the scan is "
                               f"{scan_obj.shape[1]}x{scan_obj.shape[0]}: give the scan the material was fitted on")
-        out.append(ReportRegion(name, material, mask, class_map, pixels, str(mat_path)))
+        out.append(ReportRegion(name, material, mask, class_map, pixels, str(mat_path), entry["compensation"], note))
     render_linear = None
     if render:
         render_linear = load_npy(render, "render")
@@ -316,6 +321,42 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
                         render_linear=render_linear, render_origin=f"given ({Path(render).name})" if render else "",
                         render_bounces=render_bounces, render_samples=render_samples, inputs=files,
                         invocation=invocation, title=title, warnings=warnings)
+
+
+def material_entries(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]]) -> List[dict]:
+    """``{"name", "material", "path", "mask", "several", "compensation", "scan_id"}`` per material.
+
+    A ``reflectlab.materials`` file (``reflectlab fit`` with several regions or ``--compensate``)
+    gives one entry per region; its class maps beside it mark each region's pixels.
+    """
+    from ..compensation import MATERIALS_FORMAT
+    from ..jsonio import read_json
+    from ..material import load_material
+
+    out = []
+    for name, path, mask in regions:
+        doc = read_json(path, "material file")
+        if isinstance(doc, dict) and doc.get("format") == MATERIALS_FORMAT:
+            if mask:
+                raise FormatError(f"{path} holds several regions: give it without a mask (its class maps beside "
+                                  "it mark each region's pixels)")
+            from ..compensation import load_materials
+
+            mats = load_materials(path)
+            history = ((doc.get("compensation") or {}).get("history") or [{}])[0].get("regions") or []
+            for i, (m, md) in enumerate(zip(mats, doc["materials"])):
+                comp = None
+                if doc.get("compensation"):
+                    comp = dict(md.get("interreflection") or {})
+                    if i < len(history):
+                        comp["initial"] = {"Rd": history[i].get("Rd")}
+                out.append({"name": m.name or f"region {i + 1}", "material": m, "path": path, "mask": None,
+                            "several": True, "compensation": comp, "scan_id": doc.get("scan_id")})
+            continue
+        material = load_material(path)
+        out.append({"name": name or material.name or Path(path).stem.replace(".material", ""),
+                    "material": material, "path": path, "mask": mask, "several": False, "compensation": None})
+    return out
 
 
 def refit_warnings(name: str, material: Material, fit, k_sigma: float = 3.0) -> List[str]:
@@ -452,7 +493,8 @@ def report_document(inputs: ReportInputs, comparison: Optional[dict], comparison
                      "estimator": (d.get("settings") or {}).get("estimator"), "settings": d.get("settings"),
                      "counts": d.get("counts"), "residuals": d.get("residuals"), "r_range_mm": d.get("r_range_mm"),
                      "scan_id": d.get("scan_id"), "material_file": r.material_file, "region": _region_summary(r),
-                     "compensation": r.compensation, "plots": r.pixels is not None})
+                     "compensation": r.compensation, "plots": r.pixels is not None,
+                     "plots_note": r.plots_note or None})
     comp = dict(comparison_note)
     if comparison is not None:
         comp.update(pixels=comparison["pixels"], rms_relative_pct=comparison["rms_pct"],

@@ -129,7 +129,8 @@ def _material_section(m: dict) -> str:
     if m.get("material_file"):
         facts.append(("file", f"<code>{esc(m['material_file'])}</code>"))
     if not m.get("plots"):
-        facts.append(("plots", "no fit plots: the per-pixel table needs the scan, the region mask and the light"))
+        facts.append(("plots", "no fit plots: " + esc(m.get("plots_note") or "the per-pixel table needs the scan, "
+                                                     "the region mask and the light")))
     out.append(_kv(facts))
     budget = m.get("uncertainty_budget")
     if budget:
