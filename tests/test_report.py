@@ -139,9 +139,10 @@ def test_html_is_self_contained_and_shows_the_numbers(written):
     assert "halogen 50 W" in page and "VL-0001" in page
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (.ci/install-deps installs it)")
 def test_report_renders_in_headless_chromium(written, tmp_path):
-    sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package (test extra)")
+    # not skipped when missing: .ci/install-deps installs both, and a green run must mean a browser looked
+    assert CHROMIUM, "no chromium on PATH: install Debian's chromium (bash .ci/install-deps does)"
+    from playwright import sync_api
     problems, shot = [], tmp_path / "report.png"
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=[

@@ -463,7 +463,8 @@ def calibration_summary(inputs: ReportInputs) -> Optional[dict]:
            "attenuation": None if att is None else {
                **att.to_dict(), "uncertainty": att_doc.get("uncertainty"), "range_mm": att_doc.get("range_mm"),
                "residual_rms_relative": att_doc.get("residual_rms_relative")},
-           "uncertainty_budget": doc.get("uncertainty_budget"),
+           "uncertainty_budget": doc.get("uncertainty_budget") or (
+               (getattr(cal, "extra", None) or {}).get("uncertainty_budget") if cal is not None else None),
            "working_range_mm": None, "created_utc": None, "age_days_at_scan": None, "digitizer": None,
            "lamp": None, "warnings": []}
     if cal is not None:
