@@ -57,11 +57,14 @@ def lab(tmp_path_factory):
                       "halogen 50 W", {"method": "streak", "residual_rms": 0.01, "residual_unit": "rad"},
                       att_doc, [], (380.0, 900.0))
     cal.save(root / "calibration.json")
+    cal_light.save(root / "light.json")          # the same light as a plain light file
     scan = load_scan(root / "scan")
     for name in ("white_cylinder", "red_cylinder"):
         mask = ndimage.binary_erosion(object_mask(root / "scan", name), iterations=2)
         write_mask(root / f"{name}.png", mask)
-        save_fit(fit_reflectance(scan, mask, cal_light, FitSettings()), root / f"{name}.material.json", name=name)
+        # the white cylinder's file has the fit's uncertainty budget, the red one's (as older files) none
+        fit = fit_reflectance(scan, mask, cal_light, FitSettings(), budget=name == "white_cylinder")
+        save_fit(fit, root / f"{name}.material.json", name=name)
     return root
 
 
@@ -87,6 +90,8 @@ def test_report_cli_writes_page_pdf_json_and_figures(lab, written, capsys):
     white = doc["materials"][0]
     truth = json.loads((lab / "white_cylinder.material.json").read_text())
     assert white["Rd"] == truth["Rd"] and white["uncertainty"] == truth["uncertainty"] and white["plots"]
+    # the plots' re-run reproduces both files (the white one's values carry its budget's corrections)
+    assert doc["warnings"] == []
     cal = doc["calibration"]
     assert cal["source"] == "calibration file" and cal["lamp"] == "halogen 50 W"
     assert cal["digitizer"]["serial_number"] == "VL-0001"
@@ -137,6 +142,14 @@ def test_html_is_self_contained_and_shows_the_numbers(written):
     assert rf.format_pm(doc["materials"][0]["n"], doc["materials"][0]["uncertainty"]["n"]) in page
     assert doc["provenance"]["inputs"][0]["sha256"] in page
     assert "halogen 50 W" in page and "VL-0001" in page
+    # the white cylinder's real budget (core.fit_budget) is tabulated, with the corrections it applied
+    budget = doc["materials"][0]["uncertainty_budget"]
+    assert budget and doc["materials"][1]["uncertainty_budget"] is None
+    assert page.count("Uncertainty budget") == 1
+    for source in budget["parameters"]["Rd"]["sources"]:
+        assert f"<td>{source}</td>" in page
+    for name in (budget.get("corrections") or {}).get("n", {}):
+        assert f"<td>{name}</td>" in page
 
 
 def test_report_renders_in_headless_chromium(written, tmp_path):
@@ -181,6 +194,7 @@ def test_export_format_report_is_the_same_report(lab, tmp_path, capsys):
     doc = json.loads((out / "report.json").read_text())
     assert [m["name"] for m in doc["materials"]] == ["white_cylinder"] and doc["materials"][0]["plots"]
     assert doc["calibration"]["source"] == "light file" and doc["calibration"]["created_utc"] is None
+    assert doc["warnings"] == []
     assert (out / "report.html").is_file() and (out / "report.pdf").is_file()
     assert "wrote" in capsys.readouterr().out
 

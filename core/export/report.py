@@ -167,11 +167,13 @@ def refit_pixels(scan, mask: np.ndarray, light, material: Material):
     """Re-run the fit with the material file's recorded settings for its per-pixel table and class map.
 
     A material file keeps the numbers, not the pixels the plots need; the fit is
-    deterministic, so the same scan, region, light and settings give them back.
+    deterministic, so the same scan, region, light and settings give them back.  The
+    uncertainty budget is not measured again (the file's is shown; it costs several
+    refits), so the values come without the budget's corrections (see :func:`refit_warnings`).
     """
     from ..reflectance import fit_reflectance
 
-    return fit_reflectance(scan, mask, light, fit_settings_of(material))
+    return fit_reflectance(scan, mask, light, fit_settings_of(material), budget=False)
 
 
 def inputs_from_session(session, scan_name: Optional[str] = None, *, calibration=None,
@@ -366,10 +368,15 @@ def refit_warnings(name: str, material: Material, fit, k_sigma: float = 3.0) -> 
     agree unless the scan, mask, light or ReflectLab differ from the fit's own (more
     than ``k_sigma`` of the file's uncertainty, or 1e-6 relative where it has none).
     """
-    unc = (material.document or {}).get("uncertainty") or {}
+    doc = material.document or {}
+    unc = doc.get("uncertainty") or {}
+    corrections = (doc.get("uncertainty_budget") or {}).get("corrections") or {}
     out = []
     for key, file_v, new_v in (("Rd", material.Rd, fit.Rd), ("Rs", material.Rs, fit.Rs),
                                ("n", np.array([material.n]), np.array([fit.n]))):
+        # the file's values carry the budget's corrections (added to the fit's); the re-run has none
+        for amount in (corrections.get(key) or {}).values():
+            file_v = file_v - np.asarray(amount, float)
         sigma = np.atleast_1d(np.asarray(unc.get(key) if unc.get(key) is not None else np.nan, float))
         tol = np.where(np.isfinite(sigma) & (sigma > 0), k_sigma * sigma, 1e-6 * np.abs(file_v))
         if np.any(np.abs(np.asarray(new_v, float) - file_v) > tol):

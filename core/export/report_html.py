@@ -167,11 +167,15 @@ def _budget_table(budget: dict) -> str:
                          f'<td class="num">{_sigma_text(src.get("sigma"))}</td>'])
         rows.append([f"<b>{esc(pname)}</b>", "<b>combined</b>", "", esc(p.get("combination", "root-sum-square")),
                      f'<td class="num"><b>{_sigma_text(p.get("combined"))}</b></td>'])
+    for pname, corr in (budget.get("corrections") or {}).items():
+        for cname, amount in corr.items():
+            rows.append([esc(pname), esc(cname), "", "correction added to the fitted value",
+                         f'<td class="num">{_sigma_text(amount)}</td>'])
     if not rows:
         return ""
     return (f"<p class='note'>Uncertainty budget (1&sigma; per source; R, G, B where per channel; expanded "
             f"interval k = {_num(k, '{:g}')} in report.json):</p>" +
-            _table(["parameter", "source", "type", "how it was obtained", "1&sigma;"], rows))
+            _table(["parameter", "source", "type", "how it was obtained", "1&sigma; (or amount)"], rows))
 
 
 def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
