@@ -5,6 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import FormatError
+from ..preview import PREVIEW_BOUNCES, PREVIEW_SAMPLES
 from .terminal import TerminalProgress
 
 
@@ -35,10 +36,11 @@ def register(sub) -> None:
     p.add_argument("--render", metavar="RENDER.npy",
                    help="a render to compare with the photo: 'reflectlab render ... --linear-out RENDER.npy' "
                    "(default: the session's preview, else a render made for the report)")
-    p.add_argument("--render-samples", type=int, default=16, metavar="S",
-                   help="samples per pixel of the render made for the report (default 16; 0: no render)")
-    p.add_argument("--bounces", type=int, default=1, metavar="N",
-                   help="interreflection bounces of the render made for the report (default 1)")
+    p.add_argument("--render-samples", type=int, default=PREVIEW_SAMPLES, metavar="S",
+                   help="directions per receiver of the render made for the report (the workstation's preview "
+                   f"renderer, one frame; default {PREVIEW_SAMPLES}; 0: no render)")
+    p.add_argument("--bounces", type=int, default=PREVIEW_BOUNCES, metavar="N",
+                   help=f"interreflection bounces of the render made for the report (default {PREVIEW_BOUNCES})")
     p.add_argument("--no-pdf", action="store_true", help="write the HTML page only (no report.pdf)")
     p.add_argument("--title", default="", help="the report's title (default: the material names and the scan)")
     p.add_argument("-o", "--output", required=True, metavar="FOLDER", help="folder to write the report into")

@@ -57,6 +57,7 @@ import numpy as np
 from ..errors import FormatError, ReflectLabError
 from ..jsonio import atomic_write_bytes, atomic_write_json, to_jsonable
 from ..material import Material
+from ..preview import PREVIEW_BOUNCES, PREVIEW_SAMPLES
 from ..progress import CancelToken, ProgressFn, check, report, sub_progress
 from ..separation import CLASS_NAMES, OUTSIDE
 from . import report_figures as rf
@@ -130,8 +131,8 @@ class ReportInputs:
     light_source: str = ""
     render_linear: Optional[np.ndarray] = None
     render_origin: str = ""
-    render_bounces: int = 1
-    render_samples: int = 16
+    render_bounces: int = PREVIEW_BOUNCES
+    render_samples: int = PREVIEW_SAMPLES
     inputs: List[Tuple[str, PathLike]] = field(default_factory=list)
     memory_digests: dict = field(default_factory=dict)
     invocation: str = ""
@@ -236,7 +237,8 @@ def inputs_from_session(session, scan_name: Optional[str] = None, *, calibration
 
 def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]], *, scan: Optional[PathLike] = None,
                       light: Optional[PathLike] = None, render: Optional[PathLike] = None,
-                      render_samples: int = 16, render_bounces: int = 1, invocation: str = "",
+                      render_samples: int = PREVIEW_SAMPLES, render_bounces: int = PREVIEW_BOUNCES,
+                      invocation: str = "",
                       title: str = "") -> ReportInputs:
     """The report inputs of files on disk (the CLI).
 
@@ -388,30 +390,23 @@ def refit_warnings(name: str, material: Material, fit, k_sigma: float = 3.0) -> 
 
 
 # ------------------------------------------------------------------------------------- computations
-def render_regions(scan, regions: Sequence[ReportRegion], light, *, bounces: int = 1, samples: int = 16,
-                   progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> np.ndarray:
-    """A render of the regions' pixels with their fitted materials (H, W, 3 linear; NaN elsewhere).
+def render_regions(scan, regions: Sequence[ReportRegion], light, *, bounces: int = PREVIEW_BOUNCES,
+                   samples: int = PREVIEW_SAMPLES, progress: Optional[ProgressFn] = None,
+                   cancel: Optional[CancelToken] = None) -> np.ndarray:
+    """A render of the regions with their fitted materials (H, W, 3 linear; 0 without material).
 
-    Only the region pixels are shaded (the rest of the scan still casts shadows and
-    nothing else), so the cost is region pixels x samples x bounces rays: cheap next
-    to the fit's own scan.
+    The workstation's preview procedure (:func:`~reflectlab.core.preview.preview_frames`:
+    exact direct light, interreflection gathered on coarse receivers), one frame of
+    ``samples`` directions per receiver, so the report shows what the Preview tab shows.
     """
-    from ..render import render_points, scan_render_scene
+    from ..preview import preview_frames
 
-    att = light.require_attenuation()
-    h, w = scan.shape
-    index = np.full((h, w), -1, np.int64)
-    for i, r in enumerate(regions):
-        index[np.asarray(r.mask, bool) & (index < 0)] = i
-    setup = scan_render_scene(scan, index, [r.material for r in regions], light.position_mm, att)
-    pv = setup.mesh.pixel_of_vertex
-    idx = np.flatnonzero(setup.vertex_material >= 0)
-    res = render_points(setup.scene, setup.mesh.vertices_mm[idx], setup.vertex_normals[idx],
-                        setup.vertex_material[idx], scan.viewpoint_mm, bounces=bounces, samples=samples,
-                        progress=progress, cancel=cancel)
-    total = np.full((h, w, 3), np.nan)
-    total[pv[idx, 0], pv[idx, 1]] = res.total
-    return total
+    frames = preview_frames(scan, [(r.mask, r.material) for r in regions], light, bounces=bounces,
+                            samples=samples, max_samples=samples, progress=progress, cancel=cancel)
+    last = None
+    for last in frames:
+        pass
+    return np.asarray(last.total, float)
 
 
 def comparison_images(scan, render_linear: np.ndarray, union: np.ndarray) -> dict:
@@ -702,8 +697,8 @@ def _comparison(inputs: ReportInputs, progress, cancel):
         render_linear = render_regions(scan, [r for r in inputs.regions if r.mask is not None], inputs.light,
                                        bounces=inputs.render_bounces, samples=inputs.render_samples,
                                        progress=progress, cancel=cancel)
-        inputs.render_origin = (f"rendered for this report: {inputs.render_bounces} bounce(s) x "
-                                f"{inputs.render_samples} samples")
+        inputs.render_origin = (f"rendered for this report (the preview's renderer): {inputs.render_bounces} "
+                                f"bounce(s) x {inputs.render_samples} samples")
         note = {"render": "rendered for this report", "bounces": inputs.render_bounces,
                 "samples": inputs.render_samples}
     return comparison_images(scan, render_linear, union), note
