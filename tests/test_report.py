@@ -149,7 +149,7 @@ def test_html_is_self_contained_and_shows_the_numbers(written):
     for source in budget["parameters"]["Rd"]["sources"]:
         assert f"<td>{source}</td>" in page
     for name in (budget.get("corrections") or {}).get("n", {}):
-        assert f"<td>{name}</td>" in page
+        assert page.count(f"<td>correction {name}</td>") == 1
 
 
 def test_report_renders_in_headless_chromium(written, tmp_path):
@@ -359,6 +359,7 @@ def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path
                  "-o", str(tmp_path / "r")]) == 0
     page = (tmp_path / "r" / "report.html").read_text()
     assert "Uncertainty budget" in page and "P moved by its 1 sigma" in page and "0.004, 0.004, 0.005" in page
+    assert "<td>light position</td><td>B</td>" in page
     back = json.loads((tmp_path / "r" / "report.json").read_text())
     assert back["materials"][0]["uncertainty_budget"] == doc["uncertainty_budget"]
     # without a budget the page has no budget table

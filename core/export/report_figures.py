@@ -261,6 +261,9 @@ def draw_attenuation(fig, attenuation, *, r_bins_mm=None, L_bins=None, working_r
     candidates += spans
     lo = min(c[0] for c in candidates) if candidates else 200.0
     hi = max(c[1] for c in candidates) if candidates else 1000.0
+    if working_range_mm is None and (r_bins_mm is None or not len(r_bins_mm)):
+        # only the regions' distances: widen, so that the curve's fall-off shows around them
+        lo, hi = 0.75 * lo, 1.3 * hi
     pad = 0.05 * (hi - lo)
     r = np.linspace(max(lo - pad, 1.0), hi + pad, 300)
     L = attenuation.L(r)

@@ -157,25 +157,45 @@ def _sigma_text(sigma) -> str:
 
 
 def _budget_table(budget: dict) -> str:
-    """The per-source uncertainty budget (``uncertainty_budget`` of a material or light document)."""
+    """The per-source uncertainty budget (``uncertainty_budget`` of a material or light document).
+
+    A row per source, a column per parameter (1 sigma; R, G, B where per channel), the
+    combined 1 sigma and the corrections added to the values; how each source was
+    obtained follows in small print (once per source), so the table stays one screen high.
+    """
     params = budget.get("parameters") or {}
+    if not params:
+        return ""
     k = budget.get("coverage_factor", 2.0)
-    rows = []
-    for pname, p in params.items():
+    names = list(params)
+    sources: dict = {}
+    for p in params.values():
         for sname, src in (p.get("sources") or {}).items():
-            rows.append([esc(pname), esc(sname), esc(src.get("type", "")), esc(src.get("method", "")),
-                         f'<td class="num">{_sigma_text(src.get("sigma"))}</td>'])
-        rows.append([f"<b>{esc(pname)}</b>", "<b>combined</b>", "", esc(p.get("combination", "root-sum-square")),
-                     f'<td class="num"><b>{_sigma_text(p.get("combined"))}</b></td>'])
+            entry = sources.setdefault(sname, {"type": src.get("type", ""), "methods": []})
+            if src.get("method") and src["method"] not in entry["methods"]:
+                entry["methods"].append(src["method"])
+    rows = []
+    for sname, entry in sources.items():
+        cells = [f'<td class="num">{_sigma_text(((params[n].get("sources") or {}).get(sname) or {}).get("sigma"))}'
+                 "</td>" if sname in (params[n].get("sources") or {}) else "<td></td>" for n in names]
+        rows.append([esc(sname), esc(entry["type"])] + cells)
+    rows.append(["<b>combined</b>", ""] + [f'<td class="num"><b>{_sigma_text(params[n].get("combined"))}</b></td>'
+                                            for n in names])
+    corrections: dict = {}
     for pname, corr in (budget.get("corrections") or {}).items():
         for cname, amount in corr.items():
-            rows.append([esc(pname), esc(cname), "", "correction added to the fitted value",
-                         f'<td class="num">{_sigma_text(amount)}</td>'])
-    if not rows:
-        return ""
-    return (f"<p class='note'>Uncertainty budget (1&sigma; per source; R, G, B where per channel; expanded "
-            f"interval k = {_num(k, '{:g}')} in report.json):</p>" +
-            _table(["parameter", "source", "type", "how it was obtained", "1&sigma; (or amount)"], rows))
+            corrections.setdefault(cname, {})[pname] = amount
+    for cname, by_param in corrections.items():
+        rows.append([f"correction {esc(cname)}", ""] +
+                    [f'<td class="num">{_sigma_text(by_param[n])}</td>' if n in by_param else "<td></td>"
+                     for n in names])
+    methods = "; ".join(f"<b>{esc(n)}</b>: {esc(' / '.join(e['methods']))}" for n, e in sources.items()
+                        if e["methods"])
+    return (f"<p class='note'>Uncertainty budget: 1&sigma; per source (R, G, B where per channel; type A "
+            f"statistical, B by other means); expanded interval k = {_num(k, '{:g}')} in report.json; "
+            "corrections are already added to the values.</p>" +
+            _table(["source", "type"] + [esc(n) for n in names], rows) +
+            (f"<p class='note'>{methods}.</p>" if methods else ""))
 
 
 def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
@@ -212,7 +232,7 @@ def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
             trows.append([f'<td class="{cls}">{label}</td>'] +
                          [f'<td class="num">{esc(format_pm(att[c][k], _pick(unc.get(c), k), 4))}</td>'
                           for c in ("kq", "kl", "kc")] +
-                         [f'<td class="num">{_num(100 * float(res[k]), "{:.2f}") if res[k] is not None else "n/a"} %</td>'])
+                         [f'<td class="num">{_num(100 * float(res[k]), "{:.2f}") + " %" if res[k] is not None else "n/a"}</td>'])
         rng = att.get("range_mm")
         out.append("<p>Attenuation 1/L(r) = k<sub>q</sub> r<sup>2</sup> + k<sub>l</sub> r + k<sub>c</sub>"
                    + (f", fitted over r = {_num(rng[0], '{:.0f}')}-{_num(rng[1], '{:.0f}')} mm" if rng else "")
@@ -233,7 +253,10 @@ def _comparison_section(comp: dict, svgs: dict) -> str:
     if comp.get("omitted"):
         return f"<p>Not shown: {esc(comp['omitted'])}.</p>"
     mr = comp.get("mean_relative_pct") or []
-    text = (f"<p>Render: {esc(comp.get('render', ''))}. Over {comp.get('pixels', 0):,} region pixels the "
+    how = comp.get("render", "")
+    if comp.get("bounces") is not None:
+        how += f" by the preview's renderer, {comp['bounces']} bounce(s) x {comp.get('samples')} samples"
+    text = (f"<p>Render: {esc(how)}. Over {comp.get('pixels', 0):,} region pixels the "
             f"render differs from the photo by {_num(comp.get('rms_relative_pct'), '{:.1f}')} % RMS in luminance; "
             "summed over the regions, render / photo - 1 = " +
             ", ".join(_num(x, "{:+.1f}") + " %" for x in mr) + " (R, G, B).</p>")
