@@ -360,6 +360,11 @@ def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path
     page = (tmp_path / "r" / "report.html").read_text()
     assert "Uncertainty budget" in page and "P moved by its 1 sigma" in page and "0.004, 0.004, 0.005" in page
     assert "<td>light position</td><td>B</td>" in page
+    from reflectlab.core.export.report_pdf import _budget_lines
+
+    rows = _budget_lines(doc["uncertainty_budget"])           # the PDF's table of the same budget
+    assert any(r.split()[:3] == ["light", "position", "B"] and "0.004 0.004 0.005" in r for r in rows)
+    assert len({len(r) for r in rows[1:]}) == 1                # aligned columns
     back = json.loads((tmp_path / "r" / "report.json").read_text())
     assert back["materials"][0]["uncertainty_budget"] == doc["uncertainty_budget"]
     # without a budget the page has no budget table

@@ -115,16 +115,40 @@ def _material_lines(m: dict) -> List[str]:
                    + (f"; file {m['material_file']}" if m.get("material_file") else ""))
     if m.get("compensation"):
         out.append("    " + compensation_text(m["compensation"]))
-    budget = (m.get("uncertainty_budget") or {}).get("parameters") or {}
-    for pname, p in budget.items():
-        parts = [f"{name} {_sigmas(src.get('sigma'))}" for name, src in (p.get("sources") or {}).items()]
-        out.append(f"    budget {pname}: " + "; ".join(parts) + f"; combined {_sigmas(p.get('combined'))}")
+    out += _budget_lines(m.get("uncertainty_budget") or {})
     return out
 
 
 def _sigmas(x) -> str:
     arr = np.atleast_1d(np.asarray(x if x is not None else np.nan, float))
-    return "/".join(f"{v:.2g}" for v in arr)
+    return " ".join(f"{v:.2g}" for v in arr)
+
+
+def _budget_lines(budget: dict) -> List[str]:
+    """The uncertainty budget as a monospaced table: a row per source, a column per parameter."""
+    params = budget.get("parameters") or {}
+    if not params:
+        return []
+    names = list(params)
+    sources: dict = {}
+    for p in params.values():
+        for sname, src in (p.get("sources") or {}).items():
+            sources.setdefault(sname, src.get("type", ""))
+    width = {n: max(8, max(len(_sigmas(((params[n].get("sources") or {}).get(s) or {}).get("sigma")))
+                           for s in sources) if sources else 8, len(_sigmas(params[n].get("combined"))))
+             for n in names}
+    out = ["    uncertainty budget, 1σ per source (R G B where per channel):",
+           f"    {'source':<22} {'':2} " + "   ".join(f"{n:>{width[n]}}" for n in names)]
+    for sname, kind in sources.items():
+        cells = [_sigmas(((params[n].get("sources") or {}).get(sname) or {}).get("sigma"))
+                 if sname in (params[n].get("sources") or {}) else "" for n in names]
+        out.append(f"    {sname:<22} {kind:2} " + "   ".join(f"{c:>{width[n]}}" for c, n in zip(cells, names)))
+    out.append(f"    {'combined':<22} {'':2} " + "   ".join(f"{_sigmas(params[n].get('combined')):>{width[n]}}"
+                                                        for n in names))
+    for pname, corr in (budget.get("corrections") or {}).items():
+        for cname, amount in corr.items():
+            out.append(f"    correction {cname} added to {pname}: {_sigmas(amount)}")
+    return out
 
 
 def _calibration_lines(cal: Optional[dict]) -> List[str]:
