@@ -21,6 +21,8 @@ import os
 
 from typing import Callable, Optional
 
+import numpy as np
+
 from PySide6.QtCore import QObject, Qt, Signal
 from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
                                QPushButton, QSizePolicy, QSpinBox, QVBoxLayout, QWidget)
@@ -32,11 +34,31 @@ from ..core.errors import ReflectLabError
 from .workers import TaskManager
 
 #: Scenes of the demo lab a user can place in front of the virtual digitizer.
-OBJECT_SCENES = ("paper_pair", "paper_pair_alone")
-PLATE_COUNT = 5
+OBJECT_SCENES = ("paper_pair", "paper_pair_alone", "corner", "dark_channel")
+#: Where the white plate can go in the virtual lab (its centre's distance from the lamp, mm).
+PLATE_RANGE_MM = (200.0, 1500.0)
 
 
-from ..core.digitizer.sim import scan_source_for  # noqa: E402  (re-exported for the app and its tests)
+def __getattr__(name: str):
+    # scan_source_for is re-exported for the app and its tests, imported on first use: the
+    # simulator's package is not needed to import the workstation (nor its pty code on Windows).
+    if name == "scan_source_for":
+        from ..core.digitizer.sim import scan_source_for
+
+        return scan_source_for
+    raise AttributeError(name)
+
+
+def pty_available() -> bool:
+    """Whether this system has pseudo-terminals (POSIX); elsewhere the virtual digitizer is served on TCP."""
+    if not hasattr(os, "openpty"):
+        return False
+    try:
+        import termios  # noqa: F401
+        import tty  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _child_setup() -> None:
@@ -52,7 +74,7 @@ def _child_setup() -> None:
 
 
 class ProcessBench:
-    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty.
+    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty (TCP where there is none).
 
     The default bench of the workstation: the virtual lab renders each new
     placement in the child, so its rendering never competes with the GUI for
@@ -81,7 +103,10 @@ class ProcessBench:
         from ..core.digitizer.sim import TOKEN_ENV
 
         self._log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
-        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", "--pty", "--scene", scene,
+        # Windows has no pseudo-terminals: there the child serves the same protocol on a local TCP
+        # port (socket://127.0.0.1:N), which the driver opens like any pyserial URL.
+        where = ["--pty"] if pty_available() else ["--tcp", "127.0.0.1:0"]
+        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", *where, "--scene", scene,
                "--baud", str(int(baud)), "--control", "127.0.0.1:0", "--scan-seconds", str(float(scan_seconds)),
                "--quality", quality]
         if size is not None:
@@ -106,8 +131,9 @@ class ProcessBench:
             time.sleep(0.05)
             self._log.seek(0)
             for line in self._log.read().splitlines():
-                if "serving on PTY " in line:
-                    self._address = line.split("serving on PTY ", 1)[1].split()[0]
+                served = [k for k in ("PTY", "TCP") if f"serving on {k} " in line]
+                if served:
+                    self._address = line.split(f"serving on {served[0]} ", 1)[1].split()[0]
                 elif "lab control (simulator only) on " in line:
                     self._control = line.rsplit(" ", 1)[1]
         if not (self._address and self._control):
@@ -284,6 +310,8 @@ class DeviceController(QObject):
         super().__init__(parent)
         self.tasks = tasks
         self.driver: Optional[DigitizerDriver] = None
+        #: the URL of the last connect
+        self.url = ""
         self.state = LinkState.DISCONNECTED.value
         #: The connected digitizer's identity (model, serial_number, firmware, protocol_version), or None.
         self.identity: Optional[dict] = None
@@ -322,24 +350,55 @@ class DeviceController(QObject):
     def connected(self) -> bool:
         return self.driver is not None and self.driver.is_open
 
-    def connect_to(self, url: str, baudrate: int = 921600) -> bool:
+    def connect_to(self, url: str, baudrate: int = 921600, expect_serial: Optional[str] = None,
+                   on_mismatch: Optional[Callable[[str], None]] = None) -> bool:
+        """Connect to ``url`` in a worker (a connect still under way is cancelled: the new choice wins).
+
+        With ``expect_serial`` the port is used only if it answers IDENTIFY with that serial number;
+        otherwise it is closed again and ``on_mismatch(message)`` is called (on the GUI thread).
+        """
+        if self.busy and self._task is not None and self._task.name == "connect":
+            # The user chose another port while the last one was still being tried (a port that
+            # does not answer takes its retries): drop that attempt and connect to the new choice.
+            old, task = self.driver, self._task
+            task.cancel()
+            if old is not None:
+                old.close()
+            task.done.connect(lambda: self.connect_to(url, baudrate, expect_serial, on_mismatch))
+            return True
         if self.driver is not None:
             self.driver.close() if not self.busy else None
         self.driver = DigitizerDriver(url, baudrate=baudrate, listener=self._listener)
+        self.url = url
         driver = self.driver
 
         def work(ctx):
             info = driver.connect()
+            if expect_serial is not None and info.serial_number != expect_serial:
+                driver.close()
+                return info, None
             return info, driver.get_settings()
 
         def ok(result):
             info, settings = result
+            if settings is None:
+                message = (f"{url} answered as {info.model} serial {info.serial_number}, not the remembered "
+                           f"digitizer (serial {expect_serial}); it was not used")
+                self.identity = None
+                self.identityChanged.emit("")
+                if on_mismatch is not None:
+                    on_mismatch(message)
+                return
             self.identity = _identity(info)
             self.identityChanged.emit(f"{info.model} · serial {info.serial_number} · firmware {info.firmware} · "
                                       f"protocol {info.protocol_version}")
             self.settingsChanged.emit(settings)
 
-        return self._run("connect", work, ok)
+        started = self._run("connect", work, ok)
+        if started and expect_serial is not None and on_mismatch is not None and self._task is not None:
+            self._task.failed.connect(lambda m: on_mismatch(f"{url} did not answer as the remembered digitizer "
+                                                            f"(serial {expect_serial}): {m}"))
+        return started
 
     def disconnect_device(self) -> None:
         if self.busy and self._task is not None:
@@ -427,6 +486,63 @@ class DeviceController(QObject):
                 self.driver.close()
             except ReflectLabError:
                 pass
+
+
+class LabControls(QObject):
+    """The virtual lab's hand-made state, shared by the device tab and the calibration wizard.
+
+    ``plate_distance_mm`` is where the white plate goes next (its centre's distance from the lamp);
+    ``placement`` what stands in front of the digitizer. Every view shows these and edits them
+    through :meth:`set_plate_distance` / :meth:`place`, and follows ``changed``.
+    """
+
+    changed = Signal()
+    failed = Signal(str)
+
+    def __init__(self, bench=None, parent: Optional[QObject] = None) -> None:
+        super().__init__(parent)
+        self.bench = bench
+        self.plate_distance_mm = 570.0
+        self.placement = bench.placement if bench is not None else ""
+
+    def set_plate_distance(self, distance_mm: float) -> None:
+        d = min(PLATE_RANGE_MM[1], max(PLATE_RANGE_MM[0], round(float(distance_mm), 1)))
+        if d != self.plate_distance_mm:
+            self.plate_distance_mm = d
+            self.changed.emit()
+
+    def eye_distance_mm(self, lamp_distance_mm: Optional[float] = None) -> Optional[float]:
+        """The plate centre's distance from the digitizer for a lamp distance (None if impossible)."""
+        from ..core.digitizer.sim.placements import plate_centre_mm, _lab_geometry
+
+        try:
+            c = plate_centre_mm(self.plate_distance_mm if lamp_distance_mm is None else lamp_distance_mm)
+        except ReflectLabError:
+            return None
+        return float(np.linalg.norm(c - _lab_geometry()[1]))
+
+    def lamp_distance_for_eye_mm(self, eye_distance_mm: float) -> float:
+        from ..core.digitizer.sim.placements import plate_lamp_distance_mm
+
+        return plate_lamp_distance_mm(eye_distance_mm)
+
+    def place(self, command: str) -> str:
+        """A lab-control command (``cylinders``, ``plate-at D``, ``object NAME``); returns the reply."""
+        if self.bench is None:
+            return "error no virtual lab: place it by hand"
+        reply = self.bench.control(command)
+        if reply.startswith("ok"):
+            self.placement = self.bench.placement
+            self.changed.emit()
+        else:
+            self.failed.emit(reply[len("error "):] if reply.startswith("error ") else reply)
+        return reply
+
+    def place_plate(self, distance_mm: Optional[float] = None) -> str:
+        """Put the white plate ``distance_mm`` (default: the current choice) from the lamp."""
+        if distance_mm is not None:
+            self.set_plate_distance(distance_mm)
+        return self.place(f"plate-at {self.plate_distance_mm:g}")
 
 
 _SETTING_LABELS = {"laser_power": "Laser power (%)", "focus_distance_mm": "Focus distance (mm)",
@@ -521,18 +637,28 @@ class DevicePanel(QWidget):
         self.error_label.setStyleSheet("color: #b00020;")
         lay.addWidget(self.error_label)
 
+        self.lab = LabControls(bench, self)
         self.lab_box = QGroupBox("Virtual lab (simulator only)")
         ll = QFormLayout(self.lab_box)
         self.place_cylinders_button = QPushButton("Place the three cylinders")
         ll.addRow(self.place_cylinders_button)
-        self.plate_spin = QSpinBox()
-        self.plate_spin.setRange(1, PLATE_COUNT)
+        self.plate_spin = QDoubleSpinBox()
+        self.plate_spin.setObjectName("plateDistanceLamp")
+        self.plate_eye_spin = QDoubleSpinBox()
+        self.plate_eye_spin.setObjectName("plateDistanceDigitizer")
+        for sp in (self.plate_spin, self.plate_eye_spin):
+            sp.setDecimals(0)
+            sp.setSingleStep(10.0)
+            sp.setSuffix(" mm")
+            sp.setKeyboardTracking(False)
+        self.plate_spin.setRange(*PLATE_RANGE_MM)
+        self.plate_eye_spin.setRange(60.0, 2000.0)
+        self.plate_spin.setToolTip("the white plate's centre, measured from the lamp (what the wizard proposes)")
+        self.plate_eye_spin.setToolTip("the same placement measured from the digitizer, along its optical axis")
+        ll.addRow("Plate from the lamp", self.plate_spin)
+        ll.addRow("  from the digitizer", self.plate_eye_spin)
         self.place_plate_button = QPushButton("Place white plate")
-        prow = QHBoxLayout()
-        prow.addWidget(QLabel("distance"))
-        prow.addWidget(self.plate_spin)
-        prow.addWidget(self.place_plate_button, 1)
-        ll.addRow(prow)
+        ll.addRow(self.place_plate_button)
         self.object_combo = QComboBox()
         self.object_combo.addItems(OBJECT_SCENES)
         self.place_object_button = QPushButton("Place object")
@@ -552,6 +678,12 @@ class DevicePanel(QWidget):
             label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.port_combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
         self.port_combo.setMinimumContentsLength(12)
+        # a long entry ("/dev/pts/3 — virtual digitizer (built-in)") is elided in a narrow dock: the
+        # whole of it is in the tooltip and the open list
+        self.port_combo.setProperty("elides", True)
+        self.port_combo.currentIndexChanged.connect(
+            lambda _i: self.port_combo.setToolTip(self.port_combo.currentText()))
+        self.port_combo.view().setMinimumWidth(320)
 
         self.refresh_ports(default_port or (bench.address if bench else ""))
         self.refresh_button.clicked.connect(lambda: self.refresh_ports(self.port_combo.currentText()))
@@ -562,8 +694,15 @@ class DevicePanel(QWidget):
         self.scan_button.clicked.connect(self._on_scan)
         self.cancel_button.clicked.connect(controller.cancel)
         self.place_cylinders_button.clicked.connect(lambda: self.place("cylinders"))
-        self.place_plate_button.clicked.connect(lambda: self.place(f"plate {self.plate_spin.value()}"))
+        self.place_plate_button.clicked.connect(lambda: self.place(f"plate-at {self.lab.plate_distance_mm:g}"))
         self.place_object_button.clicked.connect(lambda: self.place(f"object {self.object_combo.currentText()}"))
+        self.plate_spin.valueChanged.connect(self.lab.set_plate_distance)
+        self.plate_eye_spin.valueChanged.connect(
+            lambda v: self.lab.set_plate_distance(self.lab.lamp_distance_for_eye_mm(v)))
+        self.lab.changed.connect(self._on_lab_changed)
+        self.lab.failed.connect(self._on_error)
+        if bench is not None:
+            self._on_lab_changed()
         controller.stateChanged.connect(self._on_state)
         controller.identityChanged.connect(lambda text: self.identity_label.setText(text or "—"))
         controller.settingsChanged.connect(self._on_settings)
@@ -574,24 +713,47 @@ class DevicePanel(QWidget):
 
     # -- ports ----------------------------------------------------------------
     def refresh_ports(self, keep: str = "") -> None:
+        """Fill the port list: the virtual digitizer (labelled) first, then every port the OS reports,
+        each shown with its description; ``keep`` (a URL) stays selected, added if it is not listed."""
         self.port_combo.clear()
         if self.bench is not None:
-            self.port_combo.addItem(self.bench.address, "virtual digitizer")
-            self.port_combo.setItemData(0, "the built-in virtual digitizer (pseudo-terminal)", Qt.ToolTipRole)
+            self.port_combo.addItem(f"{self.bench.address} — virtual digitizer (built-in)", self.bench.address)
+            self.port_combo.setItemData(0, "the built-in virtual digitizer (ReflectLab's simulator, started with "
+                                           "the workstation)", Qt.ToolTipRole)
         for p in list_candidate_ports():
-            self.port_combo.addItem(p.device)
+            if self.bench is not None and p.device == self.bench.address:
+                continue
+            detail = " ".join(x for x in (p.description if p.description not in ("", "n/a") else "", p.usb_id) if x)
+            self.port_combo.addItem(f"{p.device} — {detail}" if detail else p.device, p.device)
             self.port_combo.setItemData(self.port_combo.count() - 1,
-                                        f"{p.description} {p.usb_id}".strip(), Qt.ToolTipRole)
+                                        "; ".join(x for x in (p.description, p.manufacturer or "", p.usb_id,
+                                                             f"serial {p.serial_number}" if p.serial_number else "")
+                                                  if x), Qt.ToolTipRole)
         if keep:
-            i = self.port_combo.findText(keep)
+            i = self.port_combo.findData(keep)
             if i < 0:
-                self.port_combo.insertItem(0, keep)
+                self.port_combo.insertItem(0, keep, keep)
                 i = 0
             self.port_combo.setCurrentIndex(i)
 
+    def current_url(self) -> str:
+        """The URL to connect to: the chosen list entry's port, or what the user typed."""
+        text = self.port_combo.currentText().strip()
+        i = self.port_combo.currentIndex()
+        if i >= 0 and text == self.port_combo.itemText(i).strip():
+            return str(self.port_combo.itemData(i) or text)
+        return text
+
+    def select_url(self, url: str) -> None:
+        """Select ``url`` in the list (added if it is not there)."""
+        self.refresh_ports(url)
+
+    def is_virtual(self, url: str) -> bool:
+        return self.bench is not None and url == self.bench.address
+
     # -- actions --------------------------------------------------------------
     def _on_connect(self) -> None:
-        url = self.port_combo.currentText().strip()
+        url = self.current_url()
         if not url:
             self._on_error("choose a port (or type a URL such as socket://host:port) first")
             return
@@ -611,15 +773,29 @@ class DevicePanel(QWidget):
 
     def place(self, command: str) -> str:
         """A lab-control action on the virtual bench; returns its reply."""
-        if self.bench is None:
-            return "error no virtual bench"
-        reply = self.bench.control(command)
+        reply = self.lab.place(command)
         if reply.startswith("ok"):
-            self.placement_label.setText(self.bench.placement)
-            self.placementChanged.emit(self.bench.placement)
-        else:
-            self._on_error(reply[len("error "):] if reply.startswith("error ") else reply)
+            self.placementChanged.emit(self.lab.placement)
         return reply
+
+    def _on_lab_changed(self) -> None:
+        """Show the shared lab state (the wizard may have changed it)."""
+        lab = self.lab
+        for sp, value in ((self.plate_spin, lab.plate_distance_mm), (self.plate_eye_spin, lab.eye_distance_mm())):
+            if value is not None and abs(sp.value() - value) > 0.5:
+                sp.blockSignals(True)
+                sp.setValue(value)
+                sp.blockSignals(False)
+        text = lab.placement
+        from ..core.digitizer.sim.placements import plate_distances_mm
+
+        try:
+            dist = plate_distances_mm(text) if text.startswith("plate") else None
+        except ReflectLabError:
+            dist = None
+        if dist is not None:
+            text += f" ({dist[0]:.0f} mm from the lamp, {dist[1]:.0f} mm from the digitizer)"
+        self.placement_label.setText(text)
 
     # -- controller -> view ---------------------------------------------------
     def _on_state(self, state: str, detail: str) -> None:

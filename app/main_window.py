@@ -35,8 +35,9 @@ import numpy as np
 from PySide6.QtCore import QByteArray, QPoint, Qt, QTimer
 from PySide6.QtGui import QAction, QActionGroup, QImage, QKeySequence, QPainter, QUndoStack
 from PySide6.QtWidgets import (QApplication, QDockWidget, QFileDialog, QHBoxLayout, QInputDialog, QLabel,
-                               QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSplitter,
-                               QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
+                               QHeaderView, QMainWindow, QMessageBox, QPlainTextEdit, QPushButton, QSizePolicy,
+                               QSplitter,
+                               QTabBar, QTabWidget, QTreeWidget, QTreeWidgetItem, QVBoxLayout, QWidget)
 
 from ..core.errors import ReflectLabError
 from ..core.light_model import load_light
@@ -53,6 +54,85 @@ from .workers import (TaskManager, compensate_regions, compensation_record, disp
 
 TOOLS = (("none", "Navigate", "N"), ("box", "Box select", "B"), ("lasso", "Lasso select", "L"),
          ("brush", "Brush", "R"), ("pick", "Pick endpoint", "P"))
+#: The toolbar's short labels of the tools (the menu keeps the long ones).
+TOOL_SHORT = {"box": "Box", "lasso": "Lasso", "pick": "Pick"}
+
+
+def _captioned(view: QWidget, title: str, hint: str, name: str, below: Optional[QWidget] = None) -> QWidget:
+    """``view`` under a one-line caption: its name in bold and a short hint (elided when narrow, whole in the
+    tooltip); ``below``: a widget under the view (its key)."""
+    box = QWidget()
+    lay = QVBoxLayout(box)
+    lay.setContentsMargins(2, 2, 2, 0)
+    lay.setSpacing(2)
+    caption = _ElidedLabel(f"<b>{title}</b> — {hint}", f"{title}: {hint}")
+    caption.setObjectName(name)
+    lay.addWidget(caption)
+    lay.addWidget(view, 1)
+    if below is not None:
+        lay.addWidget(below)
+    return box
+
+
+class _ElidedLabel(QLabel):
+    """A one-line label that elides its plain text to its width (the whole text in the tooltip)."""
+
+    def __init__(self, rich: str, plain: str) -> None:
+        super().__init__()
+        self._rich, self._plain = rich, plain
+        self.setToolTip(plain)
+        self.setProperty("elides", True)
+        self.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Fixed)
+        self.setMinimumWidth(40)
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        fits = self.fontMetrics().horizontalAdvance(self._plain) + 8 <= self.width()
+        self.setText(self._rich if fits else self.fontMetrics().elidedText(self._plain, Qt.ElideRight,
+                                                                             self.width() - 4))
+
+
+def _scrolling(widget: QWidget, width_px: int = 0, sideways: bool = False):
+    """``widget`` in a scroll area that fits its width (so a tall panel scrolls instead of setting the
+    window's minimum height); ``width_px``: the width it asks for first (its dock's initial width);
+    ``sideways``: it may also scroll sideways when the dock is narrower than it (else it sets the
+    dock's minimum width)."""
+    from PySide6.QtCore import QSize
+    from PySide6.QtWidgets import QFrame, QScrollArea
+
+    class _Area(QScrollArea):
+        def sizeHint(self) -> QSize:  # noqa: N802
+            hint = super().sizeHint()
+            return QSize(max(width_px, self.minimumSizeHint().width()), hint.height()) if width_px else hint
+
+        def resizeEvent(self, ev) -> None:  # noqa: N802
+            super().resizeEvent(ev)
+            self._fit_widget()
+
+        def _fit_widget(self) -> None:
+            # The widget takes the viewport's width and at least its height (more only down to its
+            # minimum: then it scrolls). Not widgetResizable, which asks the panel's height-for-width
+            # and got the plots' (QGraphicsView) size hints: a 1700 px panel in a 1000 px dock.
+            inner = self.widget()
+            if inner is None or sideways:
+                return
+            vp = self.viewport().size()
+            inner.resize(vp.width(), max(vp.height(), inner.minimumSizeHint().height()))
+
+        def minimumSizeHint(self) -> QSize:  # noqa: N802
+            # the panel's own minimum width plus the vertical scroll bar: never cut on the right
+            inner = self.widget().minimumSizeHint() if self.widget() is not None else QSize(0, 0)
+            if sideways:
+                return QSize(min(width_px or 200, inner.width()), 120)
+            return QSize(inner.width() + self.verticalScrollBar().sizeHint().width() + 2, 120)
+
+    area = _Area()
+    area.setWidget(widget)
+    area.setWidgetResizable(sideways)
+    area.setFrameShape(QFrame.NoFrame)
+    area.setHorizontalScrollBarPolicy(Qt.ScrollBarAsNeeded if sideways else Qt.ScrollBarAlwaysOff)
+    area.setObjectName(f"{widget.objectName() or type(widget).__name__}Scroll")
+    return area
 
 
 class MainWindow(QMainWindow):
@@ -96,8 +176,10 @@ class MainWindow(QMainWindow):
         self.scan_sink = None
         self.wizard = None
         self.loaded_calibration = None
+        self.last_export = None   # the ExportResult of the last export
+        self.port_question = None   # the question asked when a remembered port is another device
         if autosave_dir is None:
-            autosave_dir = Path(self.settings.qs.fileName()).parent / "reflectlab-autosave"
+            autosave_dir = self.settings.data_dir() / "reflectlab-autosave"
         self.autosave = AutosaveStore(autosave_dir)
         self._autosaved_revision = -1
 
@@ -119,12 +201,11 @@ class MainWindow(QMainWindow):
         state = self.settings.qs.value("window/state")
         if isinstance(state, QByteArray):
             self.restoreState(state)
+        else:
+            self._dock_sizes_pending = True   # applied once the window is shown (see showEvent)
+        self.set_view_layout("tabs" if str(self.settings.get("view/layout")) == "tabs" else "side")
         self._update_title()
         self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
-        # A first session starts with the light calibration: say what to do first.
-        self.log("next: calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press "
-                 "Scan (toolbar, or the Device tab) to scan the three calibration cylinders, select each with the "
-                 "lasso (L) and estimate the light position (Ctrl+L); README: 'A measurement in the workstation'")
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
@@ -134,6 +215,8 @@ class MainWindow(QMainWindow):
             # a later session starts from the last saved calibration (warned about when old)
             self.load_calibration(self.settings.get("calibration/path"), quiet_missing=True)
             self.session.mark_clean()   # nothing of the user's yet: closing need not ask
+        # say what to do next, from the state (a loaded calibration or session skips what is done)
+        self.log("next: " + self.next_step())
         self.device.identityChanged.connect(self._check_calibration_device)
         # Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window:
         # move it out of the cyclic collector's reach, so that a full collection triggered by a
@@ -144,22 +227,69 @@ class MainWindow(QMainWindow):
     def _build_views(self) -> None:
         self.photo_view = PhotoView()
         self.photo_view.setObjectName("photoView")
+        self.photo_view.reserve_colour_bar()   # the interreflection overlay's bar must not move the image
         self.surface_view = SurfaceView()
         self.surface_view.setObjectName("surfaceView")
         self.preview_view = PreviewView()
         self.preview_view.setObjectName("previewView")
+        # photo | 3D, each with its caption; side by side, or one at a time behind a tab bar (View menu).
+        # The two views are never re-parented between the modes: a VTK render window moved to another
+        # parent loses its GL context.
+        self.photo_box = _captioned(self.photo_view, "Photo", "the colour image; select with box, lasso or brush",
+                                    "photoCaption")
+        self.surface_box = _captioned(self.surface_view, "3D surface", "drag: rotate, wheel: zoom, Shift+drag: pan",
+                                      "surfaceCaption", below=self.surface_view.legend_label)
         self.view_split = QSplitter(Qt.Horizontal)
-        self.view_split.addWidget(self.surface_view)
-        self.view_split.addWidget(self.photo_view)
+        self.view_split.setObjectName("viewSplit")
+        self.view_split.setChildrenCollapsible(False)
+        self.view_split.addWidget(self.photo_box)
+        self.view_split.addWidget(self.surface_box)
         self.view_split.setSizes([600, 600])
+        self.view_tabs = QTabBar()
+        self.view_tabs.setObjectName("viewTabs")
+        self.view_tabs.addTab("Photo")
+        self.view_tabs.addTab("3D surface")
+        self.view_tabs.setVisible(False)
+        self._view_layout = "side"
+        self.view_tabs.currentChanged.connect(self._on_view_tab)
+        scan_page = QWidget()
+        sl = QVBoxLayout(scan_page)
+        sl.setContentsMargins(0, 0, 0, 0)
+        sl.setSpacing(0)
+        sl.addWidget(self.view_tabs)
+        sl.addWidget(self.view_split, 1)
         self.central_tabs = QTabWidget()
-        self.central_tabs.addTab(self.view_split, "Scan")
+        self.central_tabs.setObjectName("centralTabs")
+        self.central_tabs.addTab(scan_page, "Scan")
         self.central_tabs.addTab(self.preview_view, "Preview")
         self.setCentralWidget(self.central_tabs)
         self.photo_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "photo view"))
         self.surface_view.selectionEdited.connect(lambda d, op: self._on_selection_edited(d, op, "3D view"))
         self.photo_view.pixelClicked.connect(self._on_pixel_clicked)
         self.surface_view.pointPicked.connect(lambda v, u, xyz: self._on_pick(u, v))
+
+    def set_view_layout(self, mode: str) -> None:
+        """``"side"``: photo | 3D side by side; ``"tabs"``: one at a time, chosen by a tab bar."""
+        tabs = mode == "tabs"
+        self._view_layout = "tabs" if tabs else "side"
+        self.view_tabs.setVisible(tabs)
+        if tabs:
+            self._on_view_tab(self.view_tabs.currentIndex())
+        else:
+            self.photo_box.setVisible(True)
+            self.surface_box.setVisible(True)
+        for name, action in getattr(self, "view_layout_actions", {}).items():
+            action.setChecked(name == mode)
+        self.settings.set("view/layout", mode)
+
+    def view_layout(self) -> str:
+        return self._view_layout
+
+    def _on_view_tab(self, index: int) -> None:
+        if self._view_layout != "tabs":
+            return
+        self.photo_box.setVisible(index == 0)
+        self.surface_box.setVisible(index == 1)
 
     def _build_docks(self, port: str) -> None:
         # session
@@ -168,9 +298,15 @@ class MainWindow(QMainWindow):
         self.tree = QTreeWidget()
         self.tree.setObjectName("sessionTree")
         self.tree.setHeaderLabels(["Session", ""])
-        self.tree.setColumnWidth(0, 210)
+        self.tree.setColumnWidth(0, 150)
+        # whole names, scrolled sideways when the dock is narrow (not elided)
+        self.tree.header().setSectionResizeMode(0, QHeaderView.ResizeToContents)
+        self.tree.header().setSectionResizeMode(1, QHeaderView.ResizeToContents)
+        self.tree.header().setStretchLastSection(False)
         self.tree.itemSelectionChanged.connect(self._on_tree_selection)
         self.tree.itemDoubleClicked.connect(self._on_tree_double_click)
+        self.tree.setContextMenuPolicy(Qt.CustomContextMenu)
+        self.tree.customContextMenuRequested.connect(self._on_tree_menu)
         lay.addWidget(self.tree, 1)
         row = QHBoxLayout()
         self.new_region_button = QPushButton("New region")
@@ -182,8 +318,12 @@ class MainWindow(QMainWindow):
         lay.addLayout(row)
         self.session_dock = self._dock("Session", panel, Qt.LeftDockWidgetArea)
         # device
-        self.device_panel = DevicePanel(self.device, self.bench, port or self.settings.get("device/port"))
-        self.device_dock = self._dock("Device", self.device_panel, Qt.LeftDockWidgetArea)
+        # The list starts on --port, else on the virtual digitizer; a remembered real port is tried
+        # (and kept only if it identifies as the remembered device) by connect_at_start.
+        self.device_panel = DevicePanel(self.device, self.bench, port or (self.bench.address if self.bench else
+                                                                          self.settings.get("device/port")))
+        self.device_dock = self._dock("Device", _scrolling(self.device_panel, 230, sideways=True),
+                                      Qt.LeftDockWidgetArea)
         self.device.scanned.connect(self._on_scanned)
         self.device.failed.connect(lambda m: self.log(m, level="error"))
         self.device.stateChanged.connect(lambda s, d: self.statusBar().showMessage(f"digitizer: {s} {d}", 4000))
@@ -192,7 +332,15 @@ class MainWindow(QMainWindow):
         # fit
         self.fit_panel = FitPanel()
         self.fit_panel.show_settings(self._default_settings())
-        self.fit_dock = self._dock("Fit", self.fit_panel, Qt.RightDockWidgetArea)
+        # the fit panel scrolls (its settings, results and plots are taller than a 800 px screen) and
+        # collapses (View ▸ Fit panel, Ctrl+Shift+P, or the dock's close button)
+        # The panel's forms wrap a field under its label when the dock is narrow (the panel's own
+        # layout is left as it is; only the wrap policy is set from here).
+        from PySide6.QtWidgets import QFormLayout
+
+        for form in self.fit_panel.findChildren(QFormLayout):
+            form.setRowWrapPolicy(QFormLayout.WrapLongRows)
+        self.fit_dock = self._dock("Fit", _scrolling(self.fit_panel, 340), Qt.RightDockWidgetArea)
         self.fit_panel.settingsEdited.connect(self._on_settings_edited)
         self.fit_panel.fitRequested.connect(self.fit_region)
         self.fit_panel.fitAllRequested.connect(self.fit_all)
@@ -203,9 +351,32 @@ class MainWindow(QMainWindow):
         self.log_view.setObjectName("logView")
         self.log_view.setReadOnly(True)
         self.log_view.setMaximumBlockCount(5000)
-        self.log_dock = self._dock("Log", self.log_view, Qt.BottomDockWidgetArea)
+        # the log shares the left column with the session and the device (the views keep the height);
+        # the status bar shows its latest error and the next step
+        self.log_dock = self._dock("Log", self.log_view, Qt.LeftDockWidgetArea)
         self.tabifyDockWidget(self.session_dock, self.device_dock)
+        self.tabifyDockWidget(self.device_dock, self.log_dock)
         self.session_dock.raise_()
+        self.log_view.setMinimumHeight(40)
+
+    _dock_sizes_pending = False
+
+    def showEvent(self, ev) -> None:  # noqa: N802
+        super().showEvent(ev)
+        if self._dock_sizes_pending:
+            self._dock_sizes_pending = False
+            QTimer.singleShot(0, self, self._default_dock_sizes)
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        self._update_hint()
+
+    def _default_dock_sizes(self) -> None:
+        """The views take most of the window: narrow side docks, a short log."""
+        w = max(self.width(), 1000)
+        fit_min = self.fit_dock.widget().minimumSizeHint().width()
+        self.resizeDocks([self.session_dock, self.fit_dock],
+                         [min(250, int(0.17 * w)), max(fit_min, min(440, int(0.23 * w)))], Qt.Horizontal)
 
     def _dock(self, title: str, widget: QWidget, area) -> QDockWidget:
         dock = QDockWidget(title, self)
@@ -216,6 +387,11 @@ class MainWindow(QMainWindow):
 
     def _build_status(self) -> None:
         sb = self.statusBar()
+        self.hint_label = QLabel("")
+        self.hint_label.setObjectName("nextStepHint")
+        self.hint_label.setMinimumWidth(200)
+        self.hint_label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
+        sb.addWidget(self.hint_label, 1)
         self.progress_label = QLabel("")
         self.progress_label.setFixedWidth(320)
         self.progress_bar = ProgressStrip()
@@ -254,6 +430,9 @@ class MainWindow(QMainWindow):
         self.act_recover = self._action(m, "Recover autosave", self.recover_autosave)
         m.addSeparator()
         self._action(m, "Import scan folder…", self.import_scan_dialog)
+        self.act_export = self._action(m, "&Export material(s)…", self.export_dialog, "Ctrl+E",
+                                       tip="the fitted materials (with their surfaces, the light) as OBJ/MTL, glTF, "
+                                           "MaterialX, USD, a VTK scene, a light file or a report")
         self._action(m, "Export &report…", self.export_report_dialog,
                      tip="the measurement report of the shown scan's fitted regions: HTML page, PDF, JSON")
         m.addSeparator()
@@ -285,6 +464,8 @@ class MainWindow(QMainWindow):
         tb.setObjectName("toolbarTools")
         for name, text, key in TOOLS:
             a = self._action(m, text, lambda checked=False, n=name: self.set_tool(n), key, checkable=True)
+            a.setIconText(TOOL_SHORT.get(name, text))
+            a.setToolTip(f"{text} ({key})")
             group.addAction(a)
             tb.addAction(a)
             self.tool_actions[name] = a
@@ -292,10 +473,27 @@ class MainWindow(QMainWindow):
         m.addSeparator()
         self.act_subtract = self._action(m, "Subtract mode", self._on_subtract_toggled, "X", checkable=True,
                                          tip="drags remove from the region (Ctrl+drag does too)")
+        self.act_subtract.setIconText("Subtract")
         tb.addAction(self.act_subtract)
         tb.addSeparator()
-        tb.addAction(self.act_undo)
-        tb.addAction(self.act_redo)
+        # The toolbar's Undo/Redo keep a short label (the menu's say what they undo); the detail
+        # is in the tooltip, so that the toolbar does not grow with every edit.
+        self.tb_undo = QAction("Undo", self)
+        self.tb_undo.triggered.connect(self.undo_stack.undo)
+        self.tb_redo = QAction("Redo", self)
+        self.tb_redo.triggered.connect(self.undo_stack.redo)
+        self.undo_stack.canUndoChanged.connect(self.tb_undo.setEnabled)
+        self.undo_stack.canRedoChanged.connect(self.tb_redo.setEnabled)
+        self.undo_stack.undoTextChanged.connect(
+            lambda t: self.tb_undo.setToolTip(f"Undo {t} (Ctrl+Z)" if t else "nothing to undo"))
+        self.undo_stack.redoTextChanged.connect(
+            lambda t: self.tb_redo.setToolTip(f"Redo {t} (Ctrl+Shift+Z)" if t else "nothing to redo"))
+        for a, tip in ((self.tb_undo, "nothing to undo"), (self.tb_redo, "nothing to redo")):
+            a.setEnabled(False)
+            a.setToolTip(tip)
+            tb.addAction(a)
+            button = tb.widgetForAction(a)
+            button.setFixedWidth(max(56, button.fontMetrics().horizontalAdvance("Redo") + 24))
 
         m = mb.addMenu("&Device")
         self._action(m, "Connect", self.device_panel._on_connect, "Ctrl+Shift+C")
@@ -318,6 +516,9 @@ class MainWindow(QMainWindow):
                                             tip="from every white-plate scan of the session")
         self._action(m, "Load light file…", self.load_light_dialog)
         self._action(m, "Save light file…", self.save_light_dialog)
+        self.act_wizard.setIconText("Calibrate…")
+        self.act_light_pos.setIconText("Light position")
+        self.act_light_color.setIconText("Light colour")
         tb2.addAction(self.act_wizard)
         tb2.addAction(self.act_light_pos)
         tb2.addAction(self.act_light_color)
@@ -326,12 +527,26 @@ class MainWindow(QMainWindow):
         self.act_fit = self._action(m, "&Fit region", self.fit_region, "Ctrl+F")
         self.act_fit_all = self._action(m, "Fit &all regions", self.fit_all, "Ctrl+Shift+F")
         self.act_preview = self._action(m, "&Preview", self.preview, "Ctrl+R")
+        self.act_fit_all.setIconText("Fit all")
+        self.act_export.setIconText("Export…")
         tb2.addAction(self.act_fit)
+        tb2.addAction(self.act_fit_all)
         tb2.addAction(self.act_preview)
+        tb2.addAction(self.act_export)
 
         m = mb.addMenu("&View")
         for dock in (self.session_dock, self.device_dock, self.fit_dock, self.log_dock):
             m.addAction(dock.toggleViewAction())
+        self.fit_dock.toggleViewAction().setText("Fit panel")
+        self.fit_dock.toggleViewAction().setShortcut(QKeySequence("Ctrl+Shift+P"))
+        m.addSeparator()
+        layout_group = QActionGroup(self)
+        self.view_layout_actions = {}
+        for mode, text in (("side", "Photo and 3D side by side"), ("tabs", "Photo and 3D in tabs")):
+            a = self._action(m, text, lambda checked=False, md=mode: self.set_view_layout(md), checkable=True)
+            layout_group.addAction(a)
+            self.view_layout_actions[mode] = a
+        m.addSeparator()
         self._action(m, "Show scan", lambda: self.central_tabs.setCurrentIndex(0), "Ctrl+1")
         self._action(m, "Show preview", lambda: self.central_tabs.setCurrentIndex(1), "Ctrl+2")
         m.addSeparator()
@@ -351,6 +566,9 @@ class MainWindow(QMainWindow):
         s.compensation_changed.connect(self._on_compensation_changed)
         s.dirty_changed.connect(lambda d: self._update_title())
         s.path_changed.connect(lambda p: self._update_title())
+        for sig in (s.scans_changed, s.regions_changed, s.region_changed, s.fit_changed, s.light_changed,
+                    s.preview_changed):
+            sig.connect(self._update_hint)
 
     def _disconnect_session(self) -> None:
         for sig in (self.session.scans_changed, self.session.regions_changed, self.session.region_changed,
@@ -376,6 +594,40 @@ class MainWindow(QMainWindow):
     def _update_title(self) -> None:
         name = self.session.path.name if self.session.path else "untitled"
         self.setWindowTitle(f"ReflectLab — {name}{' *' if self.session.dirty else ''}")
+
+    def next_step(self) -> str:
+        """What the user should do next, from the session's state (the hint in the log and status bar)."""
+        s = self.session
+        light = s.light
+        if light is None:
+            return ("calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press Scan "
+                    "(F5) to scan the three calibration cylinders, select each with the lasso (L) and estimate the "
+                    "light position (Ctrl+L); README: 'A measurement in the workstation'")
+        if light.attenuation is None:
+            return ("calibrate the light's colour: place the white plate at three or more distances from the lamp, "
+                    "scan each and press Calibrate ▸ Fit light colour (Ctrl+K)")
+        objects = [rec.name for rec in s.scans.values() if rec.kind == "object"]
+        if not objects:
+            return "the light is calibrated: place the object in front of the digitizer and press Scan (F5)"
+        scan = self.current_scan if self.current_scan in objects else objects[-1]
+        regions = [r for r in s.regions_of(scan, "material") if r.pixel_count]
+        if not regions:
+            return (f"select a region of uniform material on {scan} (lasso L, box B or brush R in the photo or the "
+                    "3D view; Ctrl+Shift+N starts the next region)")
+        if any(r.fit is None or r.fit_stale for r in regions):
+            return "fit the regions: Fit ▸ Fit all regions (Ctrl+Shift+F)"
+        if scan not in s.previews:
+            return ("compare a render with the photo: Fit ▸ Preview (Ctrl+R); or export the materials: File ▸ "
+                    "Export material(s) (Ctrl+E)")
+        return "export the materials: File ▸ Export material(s) (Ctrl+E); save the session: File ▸ Save (Ctrl+S)"
+
+    def _update_hint(self, *_args) -> None:
+        if self._closed or not hasattr(self, "hint_label"):
+            return
+        text = self.next_step()
+        self.hint_label.setToolTip("next: " + text)
+        metrics = self.hint_label.fontMetrics()
+        self.hint_label.setText(metrics.elidedText("next: " + text, Qt.ElideRight, self.hint_label.width() - 4))
 
     def _set_busy(self, busy: bool) -> None:
         self.progress_bar.setVisible(busy)
@@ -457,10 +709,13 @@ class MainWindow(QMainWindow):
             self.preview_view.set_mask(union)
             self.preview_view.set_render(prev.rgb)
             self.preview_view.set_metrics(prev.metrics)
-        regions = self.session.regions_of(name)
+        # a material region first: that is what the fit panel offers to fit
+        regions = sorted(self.session.regions_of(name), key=lambda r: r.purpose != "material")
         self._select_region(regions[0].id if regions else None)
         comp = self._compensation_record(name)
         self.fit_panel.show_convergence(comp.summary if comp is not None else None)
+        if comp is not None:
+            self.fit_panel.show_compensation_used(comp.summary)
         self._update_heatmap()
         if name in self._meshes:
             self._show_mesh(name)
@@ -472,6 +727,7 @@ class MainWindow(QMainWindow):
             self._run("mesh", lambda ctx: mesh_job(scan), lambda result, n=name: self._on_mesh(n, result))
         self._update_scene_extras()
         self._refresh_tree()
+        self._update_hint()
 
     def _on_mesh(self, name: str, result) -> None:
         self._meshes[name] = result
@@ -674,6 +930,9 @@ class MainWindow(QMainWindow):
             self._show_fit_in_panel(region)
 
     def _show_fit_in_panel(self, region) -> None:
+        if region.purpose != "material":
+            self.fit_panel.show_calibration_region(region.name, region.purpose)
+            return
         entry = self.session.compensation_of(region.id)
         rec = self._compensation_record(region.scan_name)
         self.fit_panel.show_fit(region.name, region.fit, region.fit_stale, entry,
@@ -713,7 +972,7 @@ class MainWindow(QMainWindow):
                 it.setData(0, Qt.UserRole, ("scan", rec.name))
                 for r in s.regions_of(rec.name):
                     state = ("fit stale" if r.fit_stale else f"n={r.fit.n:.0f}") if r.fit is not None else \
-                        (f"{len(r.endpoints_px)} endpoints" if r.purpose == "cylinder" else "not fitted")
+                        (self._endpoints_state(r) if r.purpose == "cylinder" else "not fitted")
                     ri = QTreeWidgetItem(it, [f"{r.name} ({r.pixel_count} px)", state])
                     ri.setData(0, Qt.UserRole, ("region", r.id))
             cal = QTreeWidgetItem(self.tree, ["Calibration", ""])
@@ -733,10 +992,30 @@ class MainWindow(QMainWindow):
             for p in s.previews.values():
                 QTreeWidgetItem(prev, [p.scan_name, f"RMSE {p.metrics.get('rmse_codes', float('nan')):.1f} codes"])
             self.tree.expandAll()
+            for item in self._all_items(self.tree.invisibleRootItem()):
+                for col in (0, 1):
+                    item.setToolTip(col, item.text(col))
             self._select_tree_item(("region", self.active_region) if self.active_region is not None else
                                    (("scan", self.current_scan) if self.current_scan else None))
         finally:
             self.tree.blockSignals(False)
+
+    def _endpoints_state(self, region) -> str:
+        """What the tree says of a cylinder region's streak endpoints: picked by the user, detected by the
+        last solve, or to be detected (no picks: the estimator finds them on the streak itself)."""
+        if len(region.endpoints_px) == 2:
+            return "2 endpoints picked"
+        for c in (self.session.light_position or {}).get("cylinders", []):
+            if c.get("name") == region.name and c.get("endpoints_px"):
+                return f"{len(c['endpoints_px'])} endpoints {c.get('endpoints_source') or 'detected'}"
+        return "endpoints: detected at solve"
+
+    def _all_items(self, parent) -> list:
+        out = []
+        for i in range(parent.childCount()):
+            out.append(parent.child(i))
+            out += self._all_items(parent.child(i))
+        return out
 
     def _select_tree_item(self, key) -> None:
         if key is None:
@@ -781,6 +1060,110 @@ class MainWindow(QMainWindow):
         if key and key[0] == "region":
             self.rename_region()
 
+    def _on_tree_menu(self, pos) -> None:
+        from PySide6.QtWidgets import QMenu
+
+        item = self.tree.itemAt(pos)
+        key = item.data(0, Qt.UserRole) if item is not None else None
+        ids = self._export_ids_for(key)
+        menu = QMenu(self)
+        act = menu.addAction("Export material(s)…", lambda: self.export_dialog(ids))
+        act.setEnabled(bool(ids))
+        if key and key[0] == "region":
+            menu.addAction("Rename…", self.rename_region)
+        menu.popup(self.tree.viewport().mapToGlobal(pos))
+        self._tree_menu = menu
+
+    def _export_ids_for(self, key) -> list:
+        """The fitted material regions a tree item stands for (a region, or every one of a scan)."""
+        if not key:
+            return []
+        if key[0] == "region":
+            r = self.session.regions.get(key[1])
+            return [r.id] if r is not None and r.purpose == "material" and r.fit is not None else []
+        if key[0] == "scan":
+            return [r.id for r in self.session.fitted_regions(key[1])]
+        return []
+
+    # ------------------------------------------------------------------ export
+    def export_dialog(self, region_ids=None):
+        """File ▸ Export material(s): choose regions, format and folder, then export in a worker."""
+        from .export_dialog import ExportDialog
+
+        regions = [(r.id, r.name, r.scan_name, r.fit is not None)
+                   for r in self.session.regions.values() if r.purpose == "material"]
+        if not any(fitted for *_, fitted in regions):
+            self.error("nothing to export yet: fit a material region first (Fit ▸ Fit region or Fit all)")
+            return None
+        if not region_ids:
+            region_ids = [r.id for r in self.session.fitted_regions(self.current_scan)] if self.current_scan else []
+        folder = self.settings.get("export/folder") or (str(self.session.path.parent) if self.session.path
+                                                        else str(Path.home()))
+        dialog = ExportDialog(regions, region_ids, folder, self.session.light is not None
+                              and self.session.light.attenuation is not None, self)
+        self._export_dialog = dialog
+
+        def accepted():
+            c = dialog.choice()
+            self.settings.set("export/folder", str(c.folder))
+            self.export_regions(c.region_ids, c.fmt, c.folder, combine=c.combine, suffix=c.suffix or None,
+                                scene_name=c.scene_name)
+
+        dialog.accepted.connect(accepted)
+        dialog.open()
+        return dialog
+
+    def export_regions(self, region_ids, fmt: str, folder, combine: bool = True, suffix=None,
+                       scene_name: Optional[str] = None, overwrite: Optional[bool] = None):
+        """Export fitted regions with :func:`~reflectlab.core.pipelines.export.export_parts` in a worker.
+
+        ``overwrite``: None asks before replacing existing files, True replaces, False refuses.
+        """
+        from ..core.pipelines.export import (FORMATS, ExportPart, export_parts, planned_outputs, region_part,
+                                             session_region_inputs)
+
+        try:
+            inputs = session_region_inputs(self.session, list(region_ids))
+            f = FORMATS[fmt]
+            scans = sorted({self.session.regions[rid].scan_name for rid in region_ids})
+            scene = scene_name or (scans[0] if len(scans) == 1 else "session")
+            targets = planned_outputs(fmt, folder, [ExportPart(n, None) for n, *_ in inputs], combine, scene,
+                                      suffix)
+        except (ReflectLabError, KeyError) as exc:
+            self.error(f"export: {exc}")
+            return None
+        existing = [t for t in targets if t.exists()]
+        if existing and overwrite is not True:
+            if overwrite is False or QMessageBox.question(
+                    self, "Replace files?", "These exist already and would be replaced:\n"
+                    + "\n".join(str(t) for t in existing)) != QMessageBox.Yes:
+                self.log("export cancelled: " + ", ".join(t.name for t in existing) + " exist(s) already",
+                         level="warn")
+                return None
+        light = self.session.light
+        with_mesh = f.mesh != "no"
+        source = str(self.settings.get("calibration/path") or "the session's light") if light is not None else ""
+
+        def work(ctx):
+            from ..core.progress import check, sub_progress
+
+            parts = []
+            for k, (name, fit, scan, mask) in enumerate(inputs):
+                check(ctx.cancel)
+                ctx.progress(0.6 * k / len(inputs), f"surface of {name}")
+                parts.append(region_part(name, fit, scan, mask, with_mesh))
+            return export_parts(fmt, folder, parts, combine=combine, scene_name=scene, suffix=suffix,
+                                light=light, light_source=source, progress=sub_progress(ctx.progress, 0.6, 1.0),
+                                cancel=ctx.cancel)
+
+        def done(result):
+            self.log(f"exported {len(inputs)} region(s) as {f.title}: " + ", ".join(str(p) for p in result.written))
+            for note in result.notes:
+                self.log(f"  approximation: {note}")
+            self.last_export = result
+
+        return self._run("export", work, done)
+
     # ------------------------------------------------------------------ calibration
     def estimate_light_position(self) -> None:
         rec = self.session.scans.get(self.current_scan) if self.current_scan else None
@@ -814,8 +1197,11 @@ class MainWindow(QMainWindow):
             self.session.attenuation_fit = None
             pos = ", ".join(f"{x:.1f}" for x in res.position_mm)
             unc = ", ".join(f"{x:.2f}" for x in res.uncertainty_mm)
+            picked = sum(1 for e in endpoints if e is not None)
+            how = (f"; {picked} cylinder(s) with your endpoint picks, which the streak method takes only as its "
+                   "starting construction (it fits every streak sample)" if picked and res.method == "streak" else "")
             self.log(f"light position [{pos}] mm ± [{unc}] (1σ) by the {res.method} method from "
-                     f"{len(masks)} cylinders, {res.sample_count} streak samples; now scan the white plate and "
+                     f"{len(masks)} cylinders, {res.sample_count} streak samples{how}; now scan the white plate and "
                      "fit the light colour")
 
         self._run("light position", work, done)
@@ -1167,7 +1553,9 @@ class MainWindow(QMainWindow):
         self.current_scan = None
         self.active_region = None
         self._on_light_changed()
-        first = next(iter(session.scans), None)
+        # the measurement, not the calibration: the newest object scan (with its regions) if there is one
+        objects = [rec.name for rec in session.scans.values() if rec.kind == "object"]
+        first = objects[-1] if objects else next(iter(session.scans), None)
         self.show_scan(first)
         self._update_title()
 
@@ -1289,16 +1677,69 @@ class MainWindow(QMainWindow):
         self.fit_panel.show_settings(self._default_settings())
         self.log("preferences reset to their defaults")
 
+    def central_area(self):
+        """The rectangle of the views (the central widget), in window coordinates."""
+        cw = self.centralWidget()
+        return cw.geometry()
+
+    # ------------------------------------------------------------------ device at start
+    def connect_at_start(self, port: str = "") -> None:
+        """Connect as a plain start should: ``port`` if given; else a remembered real digitizer only if it
+        answers IDENTIFY with the remembered serial number (else the user is asked); else the virtual one."""
+        panel = self.device_panel
+        if port:
+            panel.select_url(port)
+            panel._on_connect()
+            return
+        remembered = str(self.settings.get("device/port") or "")
+        serial = str(self.settings.get("device/serial") or "")
+        if remembered and serial and not panel.is_virtual(remembered):
+            self.log(f"trying the remembered digitizer {remembered} (serial {serial})")
+            self.device.connect_to(remembered, panel.baud_spin.value(), expect_serial=serial,
+                                   on_mismatch=self._on_remembered_port_mismatch)
+            return
+        if self.bench is not None:
+            panel.select_url(self.bench.address)
+            panel._on_connect()
+
+    def _on_remembered_port_mismatch(self, message: str) -> None:
+        self.log(message, level="warn")
+        panel = self.device_panel
+        if self.bench is None:
+            panel._on_error(message + ": choose the digitizer's port and press Connect")
+            return
+        panel.select_url(self.bench.address)
+        box = QMessageBox(QMessageBox.Question, "Which digitizer?",
+                          message + ".\n\nConnect to the built-in virtual digitizer instead? (No: choose a port "
+                          "in the Device tab.)", QMessageBox.Yes | QMessageBox.No, self)
+        box.setObjectName("portQuestion")
+        box.finished.connect(lambda r: panel._on_connect() if r == QMessageBox.Yes else
+                             self.device_dock.raise_())
+        self.port_question = box
+        box.open()
+
+    def _remember_device(self) -> None:
+        """Remember a real digitizer's port and serial number (the virtual one is never remembered:
+        its pty changes every start and may belong to another program next time)."""
+        url = self.device.url if self.device.identity else ""
+        if url and not self.device_panel.is_virtual(url):
+            self.settings.set("device/port", url)
+            self.settings.set("device/serial", str(self.device.identity.get("serial_number", "")))
+        elif url:
+            self.settings.set("device/port", "")
+            self.settings.set("device/serial", "")
+
     # ------------------------------------------------------------------ screenshots
     def screenshot(self) -> np.ndarray:
         """(H, W, 3) uint8 of the whole window, with the 3D view's GL content painted in."""
         img = self.grab().toImage().convertToFormat(QImage.Format_RGB888)
-        if self.surface_view.isVisible():
+        if self.surface_view.isVisible() and self.surface_view.render_widget().isVisible():
             shot = np.ascontiguousarray(self.surface_view.screenshot()[..., :3])
             h, w = shot.shape[:2]
             q = QImage(shot.data, w, h, 3 * w, QImage.Format_RGB888).copy()
-            pos = self.surface_view.mapTo(self, QPoint(0, 0))
-            size = self.surface_view.size()
+            gl = self.surface_view.render_widget()
+            pos = gl.mapTo(self, QPoint(0, 0))
+            size = gl.size()
             painter = QPainter(img)
             painter.drawImage(pos, q.scaled(size.width(), size.height()))
             painter.end()
@@ -1320,7 +1761,7 @@ class MainWindow(QMainWindow):
             self.wizard.reject()   # its scans are in the session already; this ends its tasks and 3D view
         self.settings.set("window/geometry", self.saveGeometry())
         self.settings.set("window/state", self.saveState())
-        self.settings.set("device/port", self.device_panel.port_combo.currentText())
+        self._remember_device()
         self.settings.sync()
         self.tasks.shutdown(4.0)
         self.device.close()

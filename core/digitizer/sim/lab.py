@@ -74,6 +74,12 @@ class SceneCatalog:
             raise FormatError(f"{name[:80]!r} is not a scene name (letters, digits, _ . -; no paths): place a "
                               "shipped scene or a scene file of the scene folder by its name")
         stem = name[:-5] if name.endswith(".json") else name
+        from .placements import plate_distance_of
+
+        if plate_distance_of(stem) is not None:
+            # the white plate at a distance (lab-control plate-at): built from the shipped plate scene
+            # by placements.load_placement; this path names it, no such file exists
+            return scenes_dir() / f"{stem}.json"
         shipped = scenes_dir() / f"{stem}.json"
         if shipped.is_file():
             return shipped
@@ -106,8 +112,13 @@ def _render_scene_quietly(path: str, overrides=None, progress=None, cancel=None)
     from ...scene import load_scene
     from ...synth import synthesize
 
+    from .placements import load_placement, plate_distance_of
+
     try:
-        scene = load_scene(Path(path), overrides=overrides) if overrides else load_scene(Path(path))
+        if plate_distance_of(Path(path).stem) is not None:
+            scene = load_placement(Path(path).stem, overrides)
+        else:
+            scene = load_scene(Path(path), overrides=overrides) if overrides else load_scene(Path(path))
         return synthesize(scene, progress=progress, cancel=cancel).scan
     except Cancelled:
         raise

@@ -20,6 +20,7 @@ per line, reply ``ok ...`` or ``error ...``)::
     place SCENE        put a shipped scene, or a scene file of the --scene-dir folder, by name
     cylinders          = place calib_cylinders
     plate K            = place plate_K (the white plate at distance K)
+    plate-at D         the white plate with its centre D mm from the lamp (placements.py)
     object NAME        = place NAME
     clear              take everything away
     scene              the current placement
@@ -42,7 +43,6 @@ import select
 import socket
 import threading
 import time
-import tty
 from collections import deque
 from dataclasses import asdict
 from pathlib import Path
@@ -93,6 +93,8 @@ class PtyTransport:
         self.path: Optional[str] = None
 
     def plug(self) -> None:
+        import tty  # POSIX only: imported here so that the TCP transport serves where there is no pty
+
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no line editing, no CR/LF translation, no signals
         os.set_blocking(master, False)
@@ -390,6 +392,16 @@ class DigitizerSimulator:
                     return "error usage: plate K (K = distance index, e.g. plate 3)"
                 self.lab.place(f"plate_{int(arg)}")
                 return f"ok placed plate_{int(arg)}"
+            if cmd == "plate-at":
+                from .placements import plate_distances_mm, plate_placement
+
+                try:
+                    name = plate_placement(float(arg))
+                except ValueError:
+                    return "error usage: plate-at D (D = the plate centre's distance from the lamp in mm)"
+                lamp, eye = plate_distances_mm(name)
+                self.lab.place(name)
+                return f"ok placed {name} ({lamp:.0f} mm from the lamp, {eye:.0f} mm from the digitizer)"
             if cmd == "clear":
                 self.lab.clear()
                 return "ok cleared"
