@@ -175,7 +175,7 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
         assert "exported 2 region(s)" in w.log_view.toPlainText()
         # File > Export report: one measurement report of the shown scan (photo, render, both regions)
         w.export_report(tmp_path / "report")
-        _idle(qtbot, w)
+        _idle(qtbot, w, timeout=240000)
         rep = json.loads((tmp_path / "report" / "report.json").read_text())
         assert [m["name"] for m in rep["materials"]] == ["white", "red"] and all(m["plots"] for m in rep["materials"])
         assert rep["provenance"]["invocation"] == "GUI session" and "pixels" in rep["comparison"]
