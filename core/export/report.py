@@ -258,7 +258,8 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
         A file that cannot be read (named), or a mask of another size than the scan.
     """
     from ..calibration import CALIBRATION_FORMAT, load_calibration
-    from ..imageio import read_image, read_mask
+    from ..imageio import read_mask
+    from ..reflectance import read_class_map
     from ..jsonio import read_json
     from ..light_model import load_light
     from ..scan_io import load_npy, load_scan
@@ -290,9 +291,10 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
         mask = class_map = pixels = None
         note = ""
         cm_name = material.document.get("class_map")
-        cm_path = Path(mat_path).with_name(str(cm_name)) if cm_name else None
+        cm_path = Path(mat_path).with_name(str(cm_name)) if isinstance(cm_name, str) and cm_name else None
         if cm_path is not None and cm_path.is_file():
-            class_map = read_image(cm_path, "class map")
+            # checked against the SHA-256 the material file records for it
+            class_map = read_class_map(mat_path, material.document)
             files.append((f"class map {name}", cm_path))
         if mask_path:
             if scan_obj is None:
