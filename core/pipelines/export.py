@@ -87,9 +87,11 @@ FORMATS = {f.name: f for f in (
         combines=True, mesh="no", needs_light=True),
     ExportFormat(
         "report", "Measurement report (folder)", ("",),
-        "Per region a folder with report.json (material, 1σ uncertainties, settings, counts, residuals, "
-        "provenance), classes.csv (every pixel's class) and the fit's plots.",
-        "One folder per region; the plots need the fit's per-pixel table (a fit made in this session).",
+        "Per region a folder with the measurement report: report.html (one page), report.pdf, report.json "
+        "(material, 1σ uncertainties and budget, counts, residuals, the light, provenance), classes.csv and "
+        "the figures (class map, fit plots, L(r)).",
+        "One folder per region, without the photo and render (File ▸ Export report writes one report of the "
+        "shown scan with them); the plots need the fit's per-pixel table (a fit made in this session).",
         combines=False, mesh="no", folder=True),
 )}
 
@@ -235,20 +237,24 @@ def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_
             pairs.append((p.material, mesh))
         result.written = [_vtk_scene_module().write_scene_parts(path, light, pairs)]
     else:
-        result.written = _write_reports(path, parts, light_source)
+        result.written = _write_reports(path, parts, light, light_source)
     return result
 
 
-def _write_reports(folder: Path, parts: Sequence[ExportPart], light_source: str) -> List[Path]:
-    from ..export.report import write_report
+def _write_reports(folder: Path, parts: Sequence[ExportPart], light, light_source: str) -> List[Path]:
+    """A measurement report (core.export.report.write_report) per part, in ``folder`` or ``<stem>_report``."""
+    from ..export.report import ReportInputs, ReportRegion, write_report
 
     written = []
     stems = unique_stems([p.name for p in parts])
     for p, stem in zip(parts, stems):
         target = folder if len(parts) == 1 else folder / f"{stem}_report"
-        write_report(target, p.material, p.class_map, p.pixels, list(p.scan_ids),
-                     f"region {p.name}", light_source or None)
-        written.append(target / "report.json")
+        mask = None if p.class_map is None else np.asarray(p.class_map) != 0
+        region = ReportRegion(p.name, p.material, mask, p.class_map, p.pixels)
+        inputs = ReportInputs([region], light=light, light_source=light_source or "session",
+                              invocation="GUI session" if light_source in ("", "session") else "export pipeline",
+                              memory_digests={})
+        written.append(write_report(target, inputs).html_path)
     return written
 
 

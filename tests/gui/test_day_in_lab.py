@@ -171,8 +171,15 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
         back_light, parts = load_scene_parts(out / f"{scan_file}.vtp")
         assert [m.name for m, _ in parts] == ["white", "red"]
         np.testing.assert_allclose(back_light.position_mm, light.position_mm)
-        assert json.loads((out / "white_report" / "report.json").read_text())["material"]["name"] == "white"
+        assert json.loads((out / "white_report" / "report.json").read_text())["materials"][0]["name"] == "white"
         assert "exported 2 region(s)" in w.log_view.toPlainText()
+        # File > Export report: one measurement report of the shown scan (photo, render, both regions)
+        w.export_report(tmp_path / "report")
+        _idle(qtbot, w, timeout=240000)
+        rep = json.loads((tmp_path / "report" / "report.json").read_text())
+        assert [m["name"] for m in rep["materials"]] == ["white", "red"] and all(m["plots"] for m in rep["materials"])
+        assert rep["provenance"]["invocation"] == "GUI session" and "pixels" in rep["comparison"]
+        assert (tmp_path / "report" / "report.html").is_file() and (tmp_path / "report" / "report.pdf").is_file()
         # the context menu of the scan offers the same export, for its fitted regions
         assert w._export_ids_for(("scan", obj)) == [white, red]
         # save
