@@ -83,4 +83,5 @@ def test_cli_states_the_reference_and_warns_when_energy_is_not_conserved(folder,
     assert main(["export", str(out2), "--format", "report", "-o", str(rep)]) == 0
     capsys.readouterr()
     r = json.loads((rep / "report.json").read_text())
-    assert "relative to the white plate" in r["reference"] and r["plausibility"]["warnings"]
+    m = r["materials"][0]
+    assert "relative to the white plate" in m["reference"] and m["plausibility"]["warnings"]
