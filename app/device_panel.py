@@ -39,115 +39,13 @@ PLATE_COUNT = 5
 from ..core.digitizer.sim import scan_source_for  # noqa: E402  (re-exported for the app and its tests)
 
 
-def _child_setup() -> None:
-    """In the simulator child before exec: lower its priority, and end it if the GUI dies."""
-    os.nice(10)
-    try:  # Linux: SIGTERM when the parent exits, so a killed GUI leaves no simulator behind
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
+from .process_bench import ProcessBench, _child_setup  # noqa: E402,F401  (re-exported)
 
 
-class ProcessBench:
-    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty.
-
-    The default bench of the workstation: the virtual lab renders each new
-    placement in the child, so its rendering never competes with the GUI for
-    this process's interpreter lock (in-process, a 320x240 placement stalled the
-    event loop ~140 ms). The GUI talks to it exactly as to a real digitizer
-    (the serial protocol on the pty) plus the simulator-only lab-control channel
-    (TCP on 127.0.0.1).
-
-    Parameters
-    ----------
-    scene : str, the first placement.
-    size : (W, H) or None, render resolution (None: the scenes' own).
-    quality : "full" or "fast" (one bounce, 16 samples).
-    baud : int; scan_seconds : float, busy time of a fine scan.
-    """
-
-    def __init__(self, scene: str = "calib_cylinders", size=None, quality: str = "full", baud: int = 921600,
-                 scan_seconds: float = 2.5, start_timeout_s: float = 60.0) -> None:
-        import subprocess
-        import sys
-        import tempfile
-        import time
-
-        self._log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
-        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", "--pty", "--scene", scene,
-               "--baud", str(int(baud)), "--control", "127.0.0.1:0", "--scan-seconds", str(float(scan_seconds)),
-               "--quality", quality]
-        if size is not None:
-            cmd += ["--size", f"{int(size[0])}x{int(size[1])}"]
-        # stdout to a file, not a pipe: nobody reads it after start-up, and a full pipe would block the child.
-        # The child renders at a lower priority: on a 2-core machine its render threads would
-        # otherwise take the cores from the GUI, which must stay responsive.
-        self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      preexec_fn=_child_setup if hasattr(os, "nice") else None)
-        self.baud = baud
-        self._address = self._control = ""
-        deadline = time.monotonic() + start_timeout_s
-        while time.monotonic() < deadline and not (self._address and self._control):
-            if self._proc.poll() is not None:
-                break
-            time.sleep(0.05)
-            self._log.seek(0)
-            for line in self._log.read().splitlines():
-                if "serving on PTY " in line:
-                    self._address = line.split("serving on PTY ", 1)[1].split()[0]
-                elif "lab control (simulator only) on " in line:
-                    self._control = line.rsplit(" ", 1)[1]
-        if not (self._address and self._control):
-            self._log.seek(0)
-            out = self._log.read()[-800:]
-            self.stop()
-            raise RuntimeError(f"the virtual digitizer did not start (reflectlab digitizer-sim): {out or 'no output'}")
-        self._placement = scene
-
-    @property
-    def address(self) -> str:
-        return self._address
-
-    @property
-    def placement(self) -> str:
-        return self._placement
-
-    def control(self, command: str) -> str:
-        """One lab-control command (``cylinders``, ``plate K``, ``object NAME``, ...); returns the reply."""
-        from ..core.digitizer.sim import lab_control
-
-        try:
-            reply = lab_control(self._control, command, timeout_s=30.0)
-        except OSError as exc:
-            return f"error the virtual digitizer's lab-control channel did not answer ({exc})"
-        if reply.startswith("ok"):
-            scene = lab_control(self._control, "scene", timeout_s=10.0)
-            if scene.startswith("ok "):
-                self._placement = "" if scene[3:].strip() == "-" else scene[3:].strip()
-        return reply
-
-    def wait_rendered(self, timeout_s: float = 600.0) -> str:
-        """Block until the current placement is rendered (``ok rendered SCENE`` or an error)."""
-        from ..core.digitizer.sim import lab_control
-
-        return lab_control(self._control, f"wait-rendered {timeout_s:g}", timeout_s=timeout_s + 30.0)
-
-    def stop(self) -> None:
-        proc = getattr(self, "_proc", None)
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(5.0)
-            except Exception:
-                proc.kill()
-                proc.wait(5.0)
-        log = getattr(self, "_log", None)
-        if log is not None:
-            log.close()
-            self._log = None
+def _bench_ready(bench) -> bool:
+    """A bench without a start-up (the in-process one) is always ready."""
+    ready = getattr(bench, "ready", None)
+    return True if ready is None else bool(ready())
 
 
 class VirtualBench:
@@ -541,7 +439,7 @@ class DevicePanel(QWidget):
         self.port_combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
         self.port_combo.setMinimumContentsLength(12)
 
-        self.refresh_ports(default_port or (bench.address if bench else ""))
+        self.refresh_ports(default_port or (bench.address if bench is not None and _bench_ready(bench) else ""))
         self.refresh_button.clicked.connect(lambda: self.refresh_ports(self.port_combo.currentText()))
         self.connect_button.clicked.connect(self._on_connect)
         self.disconnect_button.clicked.connect(controller.disconnect_device)
@@ -563,7 +461,7 @@ class DevicePanel(QWidget):
     # -- ports ----------------------------------------------------------------
     def refresh_ports(self, keep: str = "") -> None:
         self.port_combo.clear()
-        if self.bench is not None:
+        if self.bench is not None and _bench_ready(self.bench):
             self.port_combo.addItem(self.bench.address, "virtual digitizer")
             self.port_combo.setItemData(0, "the built-in virtual digitizer (pseudo-terminal)", Qt.ToolTipRole)
         for p in list_candidate_ports():
@@ -576,6 +474,30 @@ class DevicePanel(QWidget):
                 self.port_combo.insertItem(0, keep)
                 i = 0
             self.port_combo.setCurrentIndex(i)
+
+    def when_bench_ready(self, then: Optional[Callable[[], None]] = None) -> None:
+        """Once the virtual digitizer's child serves its port: list it, select it, call ``then``.
+
+        The window is up before the child is (it boots while the GUI imports); this polls it
+        from the event loop, never blocking, and says so if it does not start.
+        """
+        from PySide6.QtCore import QTimer
+
+        bench = self.bench
+        if bench is None:
+            return
+        if _bench_ready(bench):
+            self.refresh_ports(bench.address)
+            if then is not None:
+                then()
+            return
+        try:
+            bench.check_alive()
+        except RuntimeError as exc:
+            self._on_error(str(exc))
+            return
+        self.error_label.setText("the virtual digitizer is starting…")
+        QTimer.singleShot(50, lambda: self.when_bench_ready(then))
 
     # -- actions --------------------------------------------------------------
     def _on_connect(self) -> None:

@@ -49,33 +49,50 @@ def parse_size(text: Optional[str]):
     return w, h
 
 
-def create_window(args: argparse.Namespace, confirm_close: bool = True):
-    """The main window for parsed arguments (starting the virtual bench if no port is given)."""
-    from .device_panel import ProcessBench
+def start_bench(args: argparse.Namespace):
+    """The virtual digitizer's child process, started without waiting for it (None with ``--port``).
+
+    Started first, it boots on the other core while this process imports the GUI: the
+    child's start-up is off the window's critical path (issue 15 item 5).
+    """
+    if args.port:
+        return None
+    from .process_bench import ProcessBench
+
+    w, h = parse_size(args.sim_size)
+    return ProcessBench(scene=args.sim_scene, size=(w, h) if w else None, quality=args.sim_quality,
+                        baud=args.baud, wait=False)
+
+
+def create_window(args: argparse.Namespace, confirm_close: bool = True, bench=None):
+    """The main window for parsed arguments (starting the virtual bench if no port is given).
+
+    ``bench``: a virtual digitizer already started by :func:`start_bench`.
+    """
+    if bench is None:
+        bench = start_bench(args)
     from .main_window import MainWindow
     from .settings import AppSettings
 
-    bench = None
-    if not args.port:
-        w, h = parse_size(args.sim_size)
-        bench = ProcessBench(scene=args.sim_scene, size=(w, h) if w else None, quality=args.sim_quality,
-                             baud=args.baud)
     window = MainWindow(bench=bench, port=args.port or "", settings=AppSettings(args.settings),
                         autosave_dir=args.autosave_dir, session_path=args.session, confirm_close=confirm_close)
     window.device_panel.baud_spin.setValue(args.baud)
-    if not args.no_connect and (bench is not None or args.port):
+    if not args.no_connect and bench is not None:
+        window.device_panel.when_bench_ready(window.device_panel._on_connect)
+    elif not args.no_connect and args.port:
         window.device_panel._on_connect()
     return window
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    bench = start_bench(args)
     from PySide6.QtWidgets import QApplication
 
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("ReflectLab")
     app.setOrganizationName("ReflectLab")
-    window = create_window(args)
+    window = create_window(args, bench=bench)
     window.show()
     return app.exec()
 

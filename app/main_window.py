@@ -43,7 +43,7 @@ from ..core.light_model import load_light
 from ..core.session import AutosaveStore, Session
 from ..widgets.photo_view import PhotoView
 from ..widgets.preview_view import PreviewView
-from ..widgets.surface_view import SurfaceView
+from ..widgets.deferred_surface_view import DeferredSurfaceView
 from .device_panel import DeviceController, DevicePanel, ProgressStrip, VirtualBench, kind_of_placement
 from .fit_panel import FitPanel
 from .settings import AppSettings
@@ -120,7 +120,10 @@ class MainWindow(QMainWindow):
         if isinstance(state, QByteArray):
             self.restoreState(state)
         self._update_title()
-        self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
+        if bench is not None and getattr(bench, "ready", lambda: True)():
+            self.log(f"ReflectLab workstation ready; virtual digitizer on {bench.address}")
+        else:
+            self.log("ReflectLab workstation ready" + ("; the virtual digitizer is starting" if bench else ""))
         # A first session starts with the light calibration: say what to do first.
         self.log("next: calibrate the light with Calibrate ▸ Calibration wizard (Ctrl+Shift+W), or by hand: press "
                  "Scan (toolbar, or the Device tab) to scan the three calibration cylinders, select each with the "
@@ -144,8 +147,11 @@ class MainWindow(QMainWindow):
     def _build_views(self) -> None:
         self.photo_view = PhotoView()
         self.photo_view.setObjectName("photoView")
-        self.surface_view = SurfaceView()
+        # The 3D view is built once VTK is imported in the background (after the window is up):
+        # the import is half of the start-up (issue 15 item 5).
+        self.surface_view = DeferredSurfaceView()
         self.surface_view.setObjectName("surfaceView")
+        QTimer.singleShot(0, self.surface_view.start_loading)
         self.preview_view = PreviewView()
         self.preview_view.setObjectName("previewView")
         self.view_split = QSplitter(Qt.Horizontal)

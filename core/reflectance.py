@@ -84,7 +84,6 @@ from pathlib import Path
 from typing import Optional, Union
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
 from .errors import FitError
 from .imageio import write_png
@@ -275,6 +274,8 @@ def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray):
     vals, _ = _profiles(grid, cl, A, B, c0)
     j = int(np.argmin(vals))
     lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, grid.size - 1)]
+    from scipy.optimize import minimize_scalar   # here, not at import: scipy.optimize is 0.5 s of start-up
+
     opt = minimize_scalar(lambda g: float(_profiles([g], cl, A, B, c0)[0][0]), bounds=(lo, hi), method="bounded",
                           options={"xatol": 1e-5})
     logn = float(opt.x) if opt.fun <= vals[j] else float(grid[j])
@@ -333,6 +334,8 @@ def joint_fit(I: np.ndarray, L: np.ndarray, cos_alpha: np.ndarray, cos_beta: np.
     vals = solve(grid)[0]
     j = int(np.argmin(vals))
     lo, hi = grid[max(j - 1, 0)], grid[min(j + 1, grid.size - 1)]
+    from scipy.optimize import minimize_scalar
+
     opt = minimize_scalar(lambda g: float(solve(g)[0][0]), bounds=(lo, hi), method="bounded",
                           options={"xatol": 1e-6})
     logn = float(opt.x) if opt.fun <= vals[j] else float(grid[j])

@@ -1,0 +1,106 @@
+"""DeferredSurfaceView: the 3D view's place in the window, filled once VTK is imported.
+
+Importing pyvista, pyvistaqt and VTK takes about a second on a quiet 2-core
+machine -- half of the workstation's start-up (issue 15 item 5).  The window
+does not wait for it: this widget stands where the
+:class:`~reflectlab.widgets.surface_view.SurfaceView` goes, shows "3D view:
+loading", imports the VTK modules in a background thread (:meth:`start_loading`;
+imports only -- no widget is created off the GUI thread), and builds the real
+view on the GUI thread when they are in.
+
+Everything else is the SurfaceView's: its signals (``pointPicked``,
+``selectionEdited``) are re-emitted here, and any attribute this widget does
+not have is the view's (:meth:`view` builds it at once, waiting for the
+import, if it is needed before the background import is done).
+"""
+from __future__ import annotations
+
+import threading
+from typing import Optional
+
+from PySide6.QtCore import Qt, Signal
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+
+
+def _import_vtk_modules() -> None:
+    import reflectlab.widgets.surface_view  # noqa: F401  (pyvista, pyvistaqt, VTK)
+
+
+class DeferredSurfaceView(QWidget):
+    """A :class:`SurfaceView` built after the window is up (see the module docstring)."""
+
+    pointPicked = Signal(int, int, object)
+    selectionEdited = Signal(object, str)
+    _imported = Signal()
+
+    def __init__(self, parent: Optional[QWidget] = None) -> None:
+        super().__init__(parent)
+        self._real = None
+        self._thread: Optional[threading.Thread] = None
+        self._import_error: Optional[BaseException] = None
+        self._closed = False
+        self._layout = QVBoxLayout(self)
+        self._layout.setContentsMargins(0, 0, 0, 0)
+        self._placeholder = QLabel("3D view: loading")
+        self._placeholder.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        self._layout.addWidget(self._placeholder)
+        # queued: the import thread emits, the GUI thread builds
+        self._imported.connect(self._on_imported, Qt.ConnectionType.QueuedConnection)
+
+    def start_loading(self) -> None:
+        """Import the VTK modules in a background thread; the view is built when they are in."""
+        if self._thread is not None or self._real is not None:
+            return
+
+        def work():
+            try:
+                _import_vtk_modules()
+            except BaseException as exc:  # shown when the view is needed
+                self._import_error = exc
+            self._imported.emit()
+
+        self._thread = threading.Thread(target=work, name="import-vtk", daemon=True)
+        self._thread.start()
+
+    def is_built(self) -> bool:
+        return self._real is not None
+
+    def view(self):
+        """The real :class:`SurfaceView` (built now if it is not yet)."""
+        if self._real is None:
+            if self._thread is not None:
+                self._thread.join()
+            if self._import_error is not None:
+                raise self._import_error
+            from .surface_view import SurfaceView
+
+            real = SurfaceView(self)
+            real.pointPicked.connect(self.pointPicked.emit)
+            real.selectionEdited.connect(self.selectionEdited.emit)
+            self._layout.removeWidget(self._placeholder)
+            self._placeholder.deleteLater()
+            self._layout.addWidget(real)
+            self._real = real
+        return self._real
+
+    def _on_imported(self) -> None:
+        if not self._closed and self._real is None:
+            self.view()
+            # as the window does for what it built at start: keep the VTK wrappers out of the
+            # cyclic collector's reach (a full collection would hold the GIL for tens of ms)
+            import gc
+
+            gc.freeze()
+
+    def __getattr__(self, name: str):
+        # Only for names this widget (and QWidget) does not have: they are the view's.
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.view(), name)
+
+    def close(self) -> bool:
+        """Release the view's VTK context (if it was built) and close."""
+        self._closed = True
+        if self._real is not None:
+            self._real.close()
+        return super().close()
