@@ -60,13 +60,14 @@ class VirtualBench:
     scan_source : optional callable, see :class:`~reflectlab.core.digitizer.sim.VirtualLab`.
     baud : int, line rate the simulator paces its output to.
     scan_seconds : float, busy time of a fine scan.
+    scene_dir : path, optional, a folder of scene files placeable by name.
     """
 
     def __init__(self, scene: str = "calib_cylinders", scan_source: Optional[Callable] = None, baud: int = 921600,
-                 scan_seconds: float = 2.5) -> None:
+                 scan_seconds: float = 2.5, scene_dir=None) -> None:
         from ..core.digitizer.sim import DigitizerSimulator, PtyTransport, VirtualLab
 
-        self.lab = VirtualLab(scan_source=scan_source, scene=scene)
+        self.lab = VirtualLab(scan_source=scan_source, scene=scene, scene_dir=scene_dir)
         self.sim = DigitizerSimulator(PtyTransport(), self.lab, baud=baud, fine_scan_s=scan_seconds,
                                       fast_scan_s=min(0.5, scan_seconds))
         self.sim.start()

@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import os
 
+# The name of the environment variable that hands the child its lab-control token; the same
+# string as core.digitizer.sim.server.TOKEN_ENV (tests/gui/test_process_bench.py checks),
+# written out so that starting the child imports nothing heavy.
+TOKEN_ENV = "REFLECTLAB_LAB_TOKEN"
 
 def _child_setup() -> None:
     """In the simulator child before exec: lower its priority, and end it if the GUI dies."""
@@ -37,10 +41,14 @@ class ProcessBench:
     size : (W, H) or None, render resolution (None: the scenes' own).
     quality : "full" or "fast" (one bounce, 16 samples).
     baud : int; scan_seconds : float, busy time of a fine scan.
+    scene_dir : path, optional, a folder of scene files the lab-control channel may place by name.
+    wait : bool, wait here until the child serves (False: see :meth:`ready`, :meth:`wait_ready`).
     """
 
     def __init__(self, scene: str = "calib_cylinders", size=None, quality: str = "full", baud: int = 921600,
-                 scan_seconds: float = 2.5, start_timeout_s: float = 60.0, wait: bool = True) -> None:
+                 scan_seconds: float = 2.5, start_timeout_s: float = 60.0, scene_dir=None,
+                 wait: bool = True) -> None:
+        import secrets
         import subprocess
         import sys
         import tempfile
@@ -52,11 +60,17 @@ class ProcessBench:
                "--quality", quality]
         if size is not None:
             cmd += ["--size", f"{int(size[0])}x{int(size[1])}"]
+        if scene_dir is not None:
+            cmd += ["--scene-dir", str(scene_dir)]
+        # the lab-control port's per-run token: handed to the child in its environment (not on
+        # its command line, which every local user can read), sent on every control connection
+        self._token = secrets.token_urlsafe(24)
+        env = {**os.environ, TOKEN_ENV: self._token}
         # stdout to a file, not a pipe: nobody reads it after start-up, and a full pipe would block the child.
         # The child renders at a lower priority: on a 2-core machine its render threads would
         # otherwise take the cores from the GUI, which must stay responsive.
         self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                      preexec_fn=_child_setup if hasattr(os, "nice") else None)
+                                      env=env, preexec_fn=_child_setup if hasattr(os, "nice") else None)
         self.baud = baud
         self._address = self._control = ""
         self._deadline = time.monotonic() + start_timeout_s
@@ -115,11 +129,11 @@ class ProcessBench:
 
         self.wait_ready()
         try:
-            reply = lab_control(self._control, command, timeout_s=30.0)
+            reply = lab_control(self._control, command, timeout_s=30.0, token=self._token)
         except OSError as exc:
             return f"error the virtual digitizer's lab-control channel did not answer ({exc})"
         if reply.startswith("ok"):
-            scene = lab_control(self._control, "scene", timeout_s=10.0)
+            scene = lab_control(self._control, "scene", timeout_s=10.0, token=self._token)
             if scene.startswith("ok "):
                 self._placement = "" if scene[3:].strip() == "-" else scene[3:].strip()
         return reply
@@ -129,7 +143,8 @@ class ProcessBench:
         from ..core.digitizer.sim import lab_control
 
         self.wait_ready()
-        return lab_control(self._control, f"wait-rendered {timeout_s:g}", timeout_s=timeout_s + 30.0)
+        return lab_control(self._control, f"wait-rendered {timeout_s:g}", timeout_s=timeout_s + 30.0,
+                           token=self._token)
 
     def stop(self) -> None:
         proc = getattr(self, "_proc", None)

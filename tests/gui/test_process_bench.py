@@ -56,3 +56,27 @@ def test_placing_an_object_does_not_stall_the_gui(qtbot, app_settings, tmp_path)
     proc = bench._proc
     w.close()
     qtbot.waitUntil(lambda: proc.poll() is not None, timeout=10000)
+
+
+def test_the_child_starts_without_waiting_and_the_window_connects_when_it_is_ready(qtbot, app_settings, tmp_path):
+    # reflectlab-gui's start-up (issue 15 item 5): the child is started first, the window is up
+    # before the child serves, and connects once it does.
+    from reflectlab.app import process_bench
+    from reflectlab.app.main import build_parser, create_window, start_bench
+    from reflectlab.core.digitizer.sim import TOKEN_ENV
+
+    assert process_bench.TOKEN_ENV == TOKEN_ENV
+    args = build_parser().parse_args(["--settings", str(tmp_path / "s.ini"), "--sim-size", "64x48",
+                                      "--sim-quality", "fast", "--autosave-dir", str(tmp_path / "a")])
+    bench = start_bench(args)
+    assert isinstance(bench, ProcessBench)
+    w = create_window(args, confirm_close=False, bench=bench)
+    qtbot.addWidget(w)
+    w.show()
+    qtbot.waitUntil(lambda: w.device_panel.controller.identity is not None, timeout=60000)
+    assert w.device_panel.port_combo.currentText() == bench.address
+    # the 3D view is built once VTK is in, and any use builds it at once
+    assert w.surface_view.has_mesh() is False and w.surface_view.is_built()
+    proc = bench._proc
+    w.close()
+    qtbot.waitUntil(lambda: proc.poll() is not None, timeout=10000)
