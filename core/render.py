@@ -56,14 +56,27 @@ Fast views (``render_view(..., receiver_step=s)``, :func:`render_progressive`)
     same smooth surface (normals within ~26 deg, off the tangent plane by at
     most 0.25 x the distance); where a cell's corners disagree by more than
     1 % of the pixel's value and by more than 3 times their noise the pixel
-    moves to a finer level (s/2, ..., its own receiver).  Secondary hits read
+    moves to a finer level (s/2, ..., its own receiver).  So does, whatever
+    its corners say, a pixel next to another surface: one that lost corners of
+    its cell to another surface (across the gap where two objects meet its
+    remaining corners agree with each other, yet G changes fastest there), or
+    one farther from a corner than 0.3 x that corner's harmonic mean distance
+    to what it sees (Ward's irradiance-cache criterion).  Secondary hits read
     the diffuse exitance ``Rd L(r) max(cos a, 0) x vertex visibility`` from a
     per-face table interpolated barycentrically (no shadow ray per hit; the
     caveat of ``secondary_shadows="vertex"``); glossy emitters add their lobe
-    per hit, glossy receivers (Rs > 0) gather their specular part per pixel
-    with lobe sampling.  :func:`render_progressive` yields
+    per hit.  The specular part of a glossy receiver (Rs > 0) is estimated at
+    the receivers (their own lobe, lobe sampling) and gathered per pixel only
+    where it matters: where the estimate exceeds 1 % of the pixel's value or
+    the corners' estimates differ by more than 0.5 % of it (elsewhere the
+    interpolated estimate stands).  :func:`render_progressive` yields
     :class:`ProgressiveFrame` objects (``total, direct, indirect, samples``)
-    with doubling sample counts; it checks ``cancel`` between ray chunks.
+    with doubling sample counts; its first frame keeps the coarse receivers
+    and the glossy estimate (quick), the later ones refine (pixels next to
+    other surfaces one level per frame, all the way in the last); it checks
+    ``cancel`` between ray chunks.  :func:`render_progressive_points` does the
+    same for surface points given per pixel (a scan's own surface,
+    :mod:`reflectlab.core.preview`).
 
 :class:`RenderResult` summary (``to_dict``)::
 

@@ -72,8 +72,11 @@ class DeferredSurfaceView(QWidget):
                 self._thread.join()
             if self._import_error is not None:
                 raise self._import_error
+            from PySide6.QtWidgets import QApplication
+
             from .surface_view import SurfaceView
 
+            before = QApplication.focusWidget()
             real = SurfaceView(self)
             real.pointPicked.connect(self.pointPicked.emit)
             real.selectionEdited.connect(self.selectionEdited.emit)
@@ -81,6 +84,18 @@ class DeferredSurfaceView(QWidget):
             self._placeholder.deleteLater()
             self._layout.addWidget(real)
             self._real = real
+            # The interactor must not take the keyboard from where the user is (its key handling
+            # would swallow the window's single-key tool shortcuts).
+            # (Its native GL window, created now, also takes the window's activation on X11.)
+            win = self.window()
+            if win.isVisible() and QApplication.activeWindow() is not win:
+                win.activateWindow()
+            now = QApplication.focusWidget()
+            if now is not before and (now is None or now is real or real.isAncestorOf(now)):
+                if before is not None:
+                    before.setFocus()
+                elif now is not None:
+                    now.clearFocus()
         return self._real
 
     def _on_imported(self) -> None:
