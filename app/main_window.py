@@ -151,6 +151,8 @@ class MainWindow(QMainWindow):
         # the import is half of the start-up (issue 15 item 5).
         self.surface_view = DeferredSurfaceView()
         self.surface_view.setObjectName("surfaceView")
+        # scipy.optimize too (the lobe fit's): imported there, not by the first fit's worker
+        self.surface_view.extra_modules = ("scipy.optimize",)
         QTimer.singleShot(0, self.surface_view.start_loading)
         self.preview_view = PreviewView()
         self.preview_view.setObjectName("previewView")

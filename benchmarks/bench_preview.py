@@ -160,9 +160,9 @@ def accuracy(max_samples: int) -> None:
                         self.lost[sub] = False
                     render._FastView._assign = no_lost
 
-                def timed(self, samples, pass_index):
+                def timed(self, samples, pass_index, own=True):
                     t0 = time.process_time()
-                    glossy(self, samples, pass_index)
+                    glossy(self, samples, pass_index, own)
                     spent[0] += time.process_time() - t0
 
                 render._FastView._glossy_pass = timed
@@ -188,10 +188,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="skip the baseline and the accuracy part")
     ap.add_argument("--max-samples", type=int, default=1024)
     ap.add_argument("--scenes", default="paper_pair,corner")
+    ap.add_argument("--only", choices=("timing", "accuracy"), help="run one part")
     args = ap.parse_args()
-    for name in args.scenes.split(","):
-        timing(name, args.max_samples, args.quick)
-    if not args.quick:
+    if args.only != "accuracy":
+        for name in args.scenes.split(","):
+            timing(name, args.max_samples, args.quick)
+    if not args.quick and args.only != "timing":
         accuracy(args.max_samples)
 
 

@@ -22,8 +22,13 @@ from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 
 
-def _import_vtk_modules() -> None:
+def _import_vtk_modules(extra=()) -> None:
+    import importlib
+
     import reflectlab.widgets.surface_view  # noqa: F401  (pyvista, pyvistaqt, VTK)
+
+    for name in extra:
+        importlib.import_module(name)
 
 
 class DeferredSurfaceView(QWidget):
@@ -39,6 +44,7 @@ class DeferredSurfaceView(QWidget):
         self._thread: Optional[threading.Thread] = None
         self._import_error: Optional[BaseException] = None
         self._closed = False
+        self.extra_modules: tuple = ()
         self._layout = QVBoxLayout(self)
         self._layout.setContentsMargins(0, 0, 0, 0)
         self._placeholder = QLabel("3D view: loading")
@@ -48,13 +54,17 @@ class DeferredSurfaceView(QWidget):
         self._imported.connect(self._on_imported, Qt.ConnectionType.QueuedConnection)
 
     def start_loading(self) -> None:
-        """Import the VTK modules in a background thread; the view is built when they are in."""
+        """Import the VTK modules in a background thread; the view is built when they are in.
+
+        :attr:`extra_modules` are imported in the same thread afterwards (modules the first
+        fit would otherwise import in its worker, holding the GIL away from the GUI).
+        """
         if self._thread is not None or self._real is not None:
             return
 
         def work():
             try:
-                _import_vtk_modules()
+                _import_vtk_modules(tuple(self.extra_modules))
             except BaseException as exc:  # shown when the view is needed
                 self._import_error = exc
             self._imported.emit()
@@ -84,6 +94,11 @@ class DeferredSurfaceView(QWidget):
             self._placeholder.deleteLater()
             self._layout.addWidget(real)
             self._real = real
+            # as the window does for what it built at start: keep the VTK wrappers out of the
+            # cyclic collector's reach (a full collection would hold the GIL for tens of ms)
+            import gc
+
+            gc.freeze()
             # The interactor must not take the keyboard from where the user is (its key handling
             # would swallow the window's single-key tool shortcuts).
             # (Its native GL window, created now, also takes the window's activation on X11.)
@@ -101,11 +116,6 @@ class DeferredSurfaceView(QWidget):
     def _on_imported(self) -> None:
         if not self._closed and self._real is None:
             self.view()
-            # as the window does for what it built at start: keep the VTK wrappers out of the
-            # cyclic collector's reach (a full collection would hold the GIL for tens of ms)
-            import gc
-
-            gc.freeze()
 
     def __getattr__(self, name: str):
         # Only for names this widget (and QWidget) does not have: they are the view's.
