@@ -25,13 +25,14 @@ import sys
 PROBE = r"""
 import time, sys
 t0 = time.perf_counter()
-from reflectlab.app.main import build_parser, create_window, start_bench
-args = build_parser().parse_args(["--settings", sys.argv[1], "--sim-size", "320x240"])
-bench = start_bench(args)          # as app.main.main: the child first
+import reflectlab.app.main as entry
+args = entry.build_parser().parse_args(["--settings", sys.argv[1], "--sim-size", "320x240"])
+start = getattr(entry, "start_bench", None)   # absent in code from before issue 15
+bench = start(args) if start else None        # as app.main.main: the child first
 from PySide6.QtWidgets import QApplication
 from PySide6.QtCore import QTimer
 app = QApplication.instance() or QApplication(sys.argv[:1])
-w = create_window(args, confirm_close=False, bench=bench)
+w = entry.create_window(args, confirm_close=False, bench=bench) if start else entry.create_window(args, confirm_close=False)
 w.show()
 app.processEvents()
 shown = time.perf_counter() - t0
@@ -61,9 +62,18 @@ print(f"shown {time.perf_counter() - t0:.3f} shown_cpu {time.process_time():.3f}
 """
 
 
-def run(code: str, *args: str) -> dict:
-    """Seconds from the fresh interpreter's first statement, as printed by ``code``."""
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120)
+def run(code: str, *args: str, root: str = "") -> dict:
+    """Seconds from the fresh interpreter's first statement, as printed by ``code``.
+
+    ``root``: a folder holding a ``reflectlab`` package to run instead of the installed one.
+    """
+    import os
+
+    env = dict(os.environ)
+    if root:
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=180,
+                         env=env)
     line = [x for x in out.stdout.splitlines() if x.startswith("shown")]
     if not line:
         raise SystemExit(f"the probe failed:\n{out.stdout}\n{out.stderr[-2000:]}")
@@ -74,19 +84,30 @@ def run(code: str, *args: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--before", metavar="DIR", help="also measure the code in DIR (a folder holding a "
+                    "'reflectlab' package, e.g. a symlink to a checkout of an earlier commit)")
     args = ap.parse_args()
     import tempfile
 
-    rows = {k: [] for k in ("base", "base_cpu", "shown", "usable", "shown_cpu", "usable_cpu")}
+    keys = ("shown", "usable", "shown_cpu", "usable_cpu")
+    rows = {k: [] for k in ("base", "base_cpu") + keys + tuple("old_" + k for k in keys)}
     with tempfile.TemporaryDirectory() as d:
         for _ in range(args.repeats):
             b = run(BASELINE)
             rows["base"].append(b["shown"])
             rows["base_cpu"].append(b["shown_cpu"])
             r = run(PROBE, f"{d}/settings.ini")
-            for k in ("shown", "usable", "shown_cpu", "usable_cpu"):
+            for k in keys:
                 rows[k].append(r[k])
-    m = {k: statistics.median(v) for k, v in rows.items()}
+            if args.before:
+                r = run(PROBE, f"{d}/settings_old.ini", root=args.before)
+                for k in keys:
+                    rows["old_" + k].append(r[k])
+    m = {k: statistics.median(v) if v else float("nan") for k, v in rows.items()}
+    if args.before:
+        print(f"before ({args.before}): window shown wall {m['old_shown']:.2f} s (CPU {m['old_shown_cpu']:.2f} s), "
+              f"usable wall {m['old_usable']:.2f} s (CPU {m['old_usable_cpu']:.2f} s); ratios to the baseline: "
+              f"shown {m['old_shown'] / m['base']:.1f}, usable {m['old_usable'] / m['base']:.1f}")
     print(f"baseline, import PySide6.QtWidgets + an empty window shown: wall {m['base']:.2f} s, "
           f"CPU {m['base_cpu']:.2f} s (median of {args.repeats})")
     print(f"reflectlab-gui: window shown wall {m['shown']:.2f} s (CPU of the GUI process {m['shown_cpu']:.2f} s), "
