@@ -77,10 +77,12 @@ def create_window(args: argparse.Namespace, confirm_close: bool = True, bench=No
     window = MainWindow(bench=bench, port=args.port or "", settings=AppSettings(args.settings),
                         autosave_dir=args.autosave_dir, session_path=args.session, confirm_close=confirm_close)
     window.device_panel.baud_spin.setValue(args.baud)
-    if not args.no_connect and bench is not None:
-        window.device_panel.when_bench_ready(window.device_panel._on_connect)
-    elif not args.no_connect and args.port:
-        window.device_panel._on_connect()
+    if not args.no_connect:
+        if bench is not None:
+            # the window is up before the child serves: connect as a plain start does once it does
+            window.device_panel.when_bench_ready(lambda: window.connect_at_start(args.port or ""))
+        else:
+            window.connect_at_start(args.port or "")
     return window
 
 

@@ -13,6 +13,18 @@ import os
 # written out so that starting the child imports nothing heavy.
 TOKEN_ENV = "REFLECTLAB_LAB_TOKEN"
 
+def pty_available() -> bool:
+    """Whether this system has pseudo-terminals (POSIX); elsewhere the virtual digitizer is served on TCP."""
+    if not hasattr(os, "openpty"):
+        return False
+    try:
+        import termios  # noqa: F401
+        import tty  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def _child_setup() -> None:
     """In the simulator child before exec: lower its priority, and end it if the GUI dies."""
     os.nice(10)
@@ -26,7 +38,7 @@ def _child_setup() -> None:
 
 
 class ProcessBench:
-    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty.
+    """The virtual digitizer as a child process (``reflectlab digitizer-sim``) on a pty (TCP where there is none).
 
     The default bench of the workstation: the virtual lab renders each new
     placement in the child, so its rendering never competes with the GUI for
@@ -55,7 +67,10 @@ class ProcessBench:
         import time
 
         self._log = tempfile.TemporaryFile(mode="w+", encoding="utf-8")
-        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", "--pty", "--scene", scene,
+        # Windows has no pseudo-terminals: there the child serves the same protocol on a local TCP
+        # port (socket://127.0.0.1:N), which the driver opens like any pyserial URL.
+        where = ["--pty"] if pty_available() else ["--tcp", "127.0.0.1:0"]
+        cmd = [sys.executable, "-m", "reflectlab.core.cli", "digitizer-sim", *where, "--scene", scene,
                "--baud", str(int(baud)), "--control", "127.0.0.1:0", "--scan-seconds", str(float(scan_seconds)),
                "--quality", quality]
         if size is not None:
@@ -83,8 +98,9 @@ class ProcessBench:
         if not (self._address and self._control) and self._log is not None:
             self._log.seek(0)
             for line in self._log.read().splitlines():
-                if "serving on PTY " in line:
-                    self._address = line.split("serving on PTY ", 1)[1].split()[0]
+                served = [k for k in ("PTY", "TCP") if f"serving on {k} " in line]
+                if served:
+                    self._address = line.split(f"serving on {served[0]} ", 1)[1].split()[0]
                 elif "lab control (simulator only) on " in line:
                     self._control = line.rsplit(" ", 1)[1]
         return bool(self._address and self._control)

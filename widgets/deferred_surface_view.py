@@ -45,6 +45,13 @@ class DeferredSurfaceView(QWidget):
         self._import_error: Optional[BaseException] = None
         self._closed = False
         self.extra_modules: tuple = ()
+        # The view's key, a label the application lays out beside the view (SurfaceView.legend_label):
+        # here from the start, handed to the view when it is built.
+        self.legend_label = QLabel("")
+        self.legend_label.setObjectName("surfaceLegend")
+        self.legend_label.setWordWrap(True)
+        self.legend_label.setTextFormat(Qt.TextFormat.RichText)
+        self.legend_label.setFixedHeight(2 * self.legend_label.fontMetrics().lineSpacing() + 4)
         self._layout = QVBoxLayout(self)
         self._layout.setContentsMargins(0, 0, 0, 0)
         self._placeholder = QLabel("3D view: loading")
@@ -88,6 +95,8 @@ class DeferredSurfaceView(QWidget):
 
             before = QApplication.focusWidget()
             real = SurfaceView(self)
+            own_label, real.legend_label = real.legend_label, self.legend_label
+            own_label.deleteLater()
             real.pointPicked.connect(self.pointPicked.emit)
             real.selectionEdited.connect(self.selectionEdited.emit)
             self._layout.removeWidget(self._placeholder)

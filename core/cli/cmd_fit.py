@@ -65,6 +65,10 @@ def register(sub) -> None:
                    help="with --compensate, also run the interreflection detection on the compensated scan in the "
                    "first K iterations (default 0: before compensation only); for regions lit by surfaces the "
                    "digitizer did not see, e.g. in the crevice between touching objects")
+    p.add_argument("--full-budget", action="store_true",
+                   help="with --compensate, also measure the normals' bootstrap and the light position and L(r) "
+                   "propagation on the compensated fits (about 20 refits per region; by default their budget holds "
+                   "the statistical, render-noise, surroundings and unmodelled-light terms)")
     p.add_argument("--surroundings", default="fitted", metavar="fitted|none|MATERIAL.json",
                    help="material of the surfaces outside the regions that light them: fitted from their pixels "
                    "(default), none (they reflect nothing), or a material file stating it")
@@ -145,7 +149,8 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
     sts = [replace(settings, highlight=r not in args.matte) for r in args.region]
     cs = CompensationSettings(bounces=args.bounces, samples=args.samples, tolerance=args.tolerance,
                               max_iterations=args.max_iterations, surroundings=surroundings,
-                              detection_iterations=max(args.detection_iterations, 0))
+                              detection_iterations=max(args.detection_iterations, 0),
+                              full_budget=bool(getattr(args, "full_budget", False)))
     with TerminalProgress("fit") as bar:
         res = fit_regions(scan, masks, light, sts, compensate=args.compensate, compensation=cs, names=names,
                           region_masks=[Path(r).name for r in args.region], progress=bar)
@@ -160,15 +165,23 @@ def _run_regions(args: argparse.Namespace, scan, light, settings: FitSettings) -
             print(f"  before compensation Rd [{', '.join(f'{x:.4f}' for x in r.initial.Rd)}]; modelled "
                   f"interreflection {', '.join(f'{100 * x:.2f}%' for x in r.mean_relative)} of the signal, remaining "
                   f"excess {', '.join(f'{100 * x:+.2f}%' for x in r.remaining_excess_relative)}")
+            if r.budget is not None:
+                params = ["Rd", "Rs", "n"] if r.fit.settings.highlight else ["Rd"]
+                print("  uncertainty budget (1 sigma per source; combined; k=2 interval):")
+                for line in r.budget.lines({"Rd": f.Rd, "Rs": f.Rs, "n": f.n}, parameters=params):
+                    print("    " + line)
     if res.compensated:
         sur = res.surroundings
         mats = "; ".join(f"{m['name']} Rd [{', '.join(f'{x:.3f}' for x in m['Rd'])}] ({m['pixels']} px)"
                          for m in sur["materials"])
         print(f"surroundings ({sur['pixels']} px): {sur['source']}{': ' + mats if mats else ''}")
-        print(f"compensation: {res.iterations} iterations, change per iteration "
+        print(f"compensation: {res.status()}; change per iteration "
               f"{', '.join(f'{c:.2g}' for c in res.changes)}, {res.seconds:.1f} s")
         if not res.converged:
-            print(f"note: not converged within {args.max_iterations} iterations (tolerance {args.tolerance:g}); the "
-                  "last materials are written. Raise --max-iterations or --samples")
+            print(f"note: the compensation did not converge ({res.stop_reason}); the last materials are written. "
+                  "Raise --max-iterations or --samples")
+        for r in res.regions:
+            for flag in r.flags:
+                print(f"warning: {flag}")
     print(f"wrote {args.output}")
     return 0

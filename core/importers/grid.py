@@ -6,9 +6,13 @@ from typing import Optional
 
 import numpy as np
 
-from ..errors import FormatError
-from ..imageio import MAX_PIXELS
-from ..scan import Scan, ScanMeta
+from ..errors import FormatError, LimitError
+from ..limits import MAX_PIXELS, check_memory
+from ..scan import Scan
+
+#: Bytes per grid cell the readers take beyond the file's own bytes: float64 xyz
+#: working copy, the float32 grid, colours, masks.
+GRID_WORKING_BYTES = 24 + 12 + 3 + 8
 
 #: Unit names accepted by the grid readers and their size in mm.
 UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
@@ -27,7 +31,8 @@ def check_grid_size(width: int, height: int, source: str) -> None:
     if width < 1 or height < 1:
         raise FormatError(f"{source} declares a {width}x{height} grid; both sides must be at least 1")
     if width * height > MAX_PIXELS:
-        raise FormatError(f"{source} declares a {width}x{height} grid, more than the limit of {MAX_PIXELS} points")
+        raise LimitError(f"{source} declares a {width}x{height} grid, more than the limit of {MAX_PIXELS} points")
+    check_memory(width * height * GRID_WORKING_BYTES, f"the {width}x{height} point grid", source)
 
 
 @dataclass
@@ -67,8 +72,19 @@ class PointGrid:
             img = np.full(self.points_mm.shape[:2] + (3,), 128, np.uint8)
             extra["image"] = "none in the file: mid-grey placeholder, the scan serves geometry only"
         img = np.asarray(img)
+        from ..scan_io import validate_scan, validate_scan_metadata
+
         max_code = 255 if img.dtype == np.uint8 else 65535
-        meta = ScanMeta(device=device, encoding=encoding,
-                        saturation_level=max_code if saturation_level is None else int(saturation_level),
-                        exposure=float(exposure), extra=extra)
-        return Scan(self.points_mm, img, np.asarray(eye, dtype=np.float64), meta)
+        fields = {"device": device, "encoding": encoding, "exposure": exposure, "extra": extra}
+        if saturation_level is not None:
+            fields["saturation_level"] = saturation_level
+        meta = validate_scan_metadata(fields, max_code, self.source or "the imported scan")
+        eye = np.asarray(eye, dtype=np.float64).reshape(-1)
+        if self.extra.get("format") == "e57" and viewpoint_mm is None and eye.shape == (3,):
+            from ..scan_io import points_behind_viewpoint
+
+            # An E57 pose's translation is the scanner's origin: points all around it are a
+            # terrestrial scanner's panorama, not a wrong viewpoint.
+            if points_behind_viewpoint(self.points_mm, eye):
+                meta.extra["panoramic"] = True
+        return validate_scan(Scan(self.points_mm, img, eye, meta), self.source or "the imported scan")
