@@ -48,10 +48,10 @@ def test_preview_publishes_every_frame_and_cancels(qtbot, tmp_path):
     assert "RMSE" in view.metrics_text() and "render (50 %)" in view._titles[1].text()
 
     # Cancel after the first frame: the task ends cancelled, without a result.
-    cancelled = []
+    cancelled, errors = [], []
     task = tasks.run("preview", lambda ctx: render_preview(scan, pairs, light, bounces=2, samples=8,
-                                                           max_samples=1 << 20, ctx=ctx),
+                                                           max_samples=1 << 16, ctx=ctx),
                      on_publish=lambda item: task.cancel(), on_cancel=lambda: cancelled.append(True),
-                     on_success=results.append)
+                     on_success=results.append, on_error=errors.append)
     qtbot.waitUntil(lambda: not tasks.tasks, timeout=60000)
-    assert cancelled == [True] and len(results) == 1
+    assert errors == [] and cancelled == [True] and len(results) == 1

@@ -74,7 +74,7 @@ def test_the_child_starts_without_waiting_and_the_window_connects_when_it_is_rea
     qtbot.addWidget(w)
     w.show()
     qtbot.waitUntil(lambda: w.device_panel.controller.identity is not None, timeout=60000)
-    assert w.device_panel.port_combo.currentText() == bench.address
+    assert w.device_panel.current_url() == bench.address
     # the 3D view is built once VTK is in, and any use builds it at once
     assert w.surface_view.has_mesh() is False and w.surface_view.is_built()
     proc = bench._proc
