@@ -13,7 +13,9 @@ One procedure for the workstation's Preview tab and ``reflectlab render --previe
 """
 from __future__ import annotations
 
+import threading
 import time
+import weakref
 from dataclasses import dataclass
 from typing import Iterator, Optional, Sequence, Tuple
 
@@ -72,6 +74,28 @@ def material_index(regions: Sequence[Tuple[Optional[np.ndarray], Material]], sha
     if rest is not None:
         index[index < 0] = rest
     return index, materials
+
+
+# The surface of the last scan previewed (grid mesh, normals, BVH, light visibility): a preview
+# after a refit swaps the materials only (ScanRenderScene.with_materials) instead of rebuilding
+# what costs 1-2 s of CPU at 640x480.  One scan is kept (the next scan replaces it); a scan that is
+# gone, or another light, builds anew.
+_LAST_SURFACE: dict = {}
+_SURFACE_LOCK = threading.Lock()
+
+
+def _scan_scene(scan, index, materials, light_pos, attenuation):
+    """:func:`scan_render_scene`, reusing the last scan's geometry when only the materials changed."""
+    light_key = (tuple(np.asarray(light_pos, float).ravel()),) + tuple(
+        tuple(np.asarray(getattr(attenuation, k), float).ravel()) for k in ("kq", "kl", "kc"))
+    with _SURFACE_LOCK:
+        last = _LAST_SURFACE.get("entry")
+    if last is not None and last[0]() is scan and last[1] == light_key:
+        return last[2].with_materials(materials, index)
+    setup = scan_render_scene(scan, index, materials, light_pos, attenuation)
+    with _SURFACE_LOCK:
+        _LAST_SURFACE["entry"] = (weakref.ref(scan), light_key, setup)
+    return setup
 
 
 def preview_metrics(scan, total: np.ndarray, codes: np.ndarray, compared: np.ndarray) -> dict:
@@ -152,7 +176,7 @@ def preview_frames(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]
         raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
     index, materials = material_index(regions, scan.shape)
     try:
-        setup = scan_render_scene(scan, index, materials, light.position_mm, att)
+        setup = _scan_scene(scan, index, materials, light.position_mm, att)
     except GeometryError:
         raise FitError("the scan has no surface to render (no neighbouring measured pixels)") from None
     check(cancel)

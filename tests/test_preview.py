@@ -112,3 +112,19 @@ def test_cli_render_preview_prints_every_frame(ball_scan, capsys):
     np.testing.assert_array_equal(img, same.codes)
     assert main(args + ["--mode", "paper"]) == 2
     assert "--preview renders the physical reading" in capsys.readouterr().err
+
+
+def test_a_second_preview_of_the_scan_swaps_the_materials_only(ball_scan):
+    import reflectlab.core.preview as preview
+
+    _, _, scan, regions, light = ball_scan
+    first = next(preview_frames(scan, regions, light, bounces=1, samples=8, max_samples=16))
+    cached = preview._LAST_SURFACE["entry"][2]
+    other = [(m, Material(mat.Rd * 0.5, mat.Rs, mat.n, mat.name)) for m, mat in regions]
+    again = next(preview_frames(scan, other, light, bounces=1, samples=8, max_samples=16))
+    assert preview._LAST_SURFACE["entry"][2] is cached            # the geometry was kept
+    # The same as a preview built from scratch with those materials.
+    preview._LAST_SURFACE.clear()
+    fresh = next(preview_frames(scan, other, light, bounces=1, samples=8, max_samples=16))
+    np.testing.assert_allclose(again.total, fresh.total, rtol=1e-6, atol=1e-9)
+    assert not np.allclose(again.total, first.total)
