@@ -57,6 +57,8 @@ def main(argv=None) -> int:
         for s in range(args.seeds):
             trials.append(analytic_trial(s))
             print(f"  analytic seed {s}: n z {trials[-1].z['n'][0]:+.2f}", flush=True)
+            if (s + 1) % 5 == 0 and s + 1 < args.seeds:
+                print_summary("analytic lab, so far", trials, time.perf_counter() - t0)
         print_summary("analytic lab (tests/analytic_lab.py)", trials, time.perf_counter() - t0)
     if args.lab in ("virtual", "both"):
         t0 = time.perf_counter()
@@ -74,6 +76,9 @@ def main(argv=None) -> int:
                 trials[t].append(lab.trial(100 + s, t, cal))
             print(f"  seed {s}: n z " + "; ".join(f"{t} {', '.join(f'{z:+.2f}' for z in trials[t][-1].z['n'])}"
                                                  for t in targets), flush=True)
+            if (s + 1) % 5 == 0 and s + 1 < args.seeds:
+                for t in targets:
+                    print_summary(f"virtual lab ({t}), so far", trials[t], time.perf_counter() - t1)
         for t in targets:
             print_summary(f"virtual lab ({t}, detection only)", trials[t], time.perf_counter() - t1)
     return 0

@@ -71,6 +71,9 @@ NORMALS_REPLICATES = 16
 #: this fraction of the diffuse-only pixels (its false-flag rate on clean surfaces is a few tenths
 #: of a percent, tests/test_reflectance.py).
 EVIDENCE_FRACTION = 0.02
+#: The normals-model term compares the fit with one whose diffuse-only pixels face the digitizer
+#: at least this much (N.v; the fit itself uses down to ``min_cos_view``, 0.6).
+FRONTAL_COS_VIEW = 0.8
 
 
 def _params(fit) -> np.ndarray:
@@ -207,6 +210,14 @@ def frozen_region(prep: PreparedRegion, fit) -> PreparedRegion:
     return replace(prep, reliable=prep.reliable & ~drop)
 
 
+def complete_windows(scan, prep: PreparedRegion, radius_px: int = 6) -> np.ndarray:
+    """(N,) bool: the pixel's (2r+1)^2 window is fully measured (the Savitzky-Golay path of the normals)."""
+    ok = scan.valid() & np.isfinite(scan.points_mm).all(axis=2)
+    k = 2 * int(radius_px) + 1
+    cnt = cv2.boxFilter(ok.astype(np.float32), -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return cnt[prep.v, prep.u] >= k * k - 0.5
+
+
 def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: int, rng):
     """Normals of the region recomputed from points re-noised along their rays (a generator).
 
@@ -230,9 +241,7 @@ def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: in
     ray /= np.maximum(np.linalg.norm(ray, axis=2, keepdims=True), 1e-12)
     meas = prep.measured & np.isfinite(prep.normals).all(axis=1)
     lv, lu = prep.v - v0, prep.u - u0
-    k = 2 * s + 1
-    full = cv2.boxFilter(ok.astype(np.float32), -1, (k, k), normalize=False,
-                         borderType=cv2.BORDER_CONSTANT)[lv, lu] >= k * k - 0.5
+    full = complete_windows(scan, prep, s)
     sg = meas & full
     other = meas & ~full
     ku, kv = _sg_kernels(s)
@@ -295,6 +304,22 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     base_frozen = _refit(frozen, fixed, fit_fn)
     if base_frozen is None:
         base_frozen = base
+    # -- normals model: the normals are smoothed over a 13x13 window of the point grid; seen
+    # obliquely on a curved surface, the window spans much of the curvature and its fit is biased
+    # (0.2 deg at 50 degrees from the view axis on the virtual lab's 35 mm cylinder at 320x240,
+    # against 0.01 deg facing the digitizer).  Rd from those pixels is biased, and n with it
+    # (s = I/L - Rd cos a is the lobe's baseline).  The change when the diffuse-only pixels are
+    # limited to those facing the digitizer (N.v >= FRONTAL_COS_VIEW) measures it.
+    cls = np.asarray(fit.pixels.cls)
+    frontal = frozen.reliable & ((cls != DIFFUSE) | (prep.cos_view >= FRONTAL_COS_VIEW))
+    if (frozen.reliable & ~frontal).any() and (frontal & (cls == DIFFUSE)).sum() >= settings.min_diffuse:
+        res = _refit(replace(frozen, reliable=frontal), fixed, fit_fn)
+        if res is not None:
+            terms["normals_model"] = (np.abs(res - base_frozen), "B",
+                                      f"change when the {int((frozen.reliable & ~frontal & (cls == DIFFUSE)).sum())} "
+                                      f"diffuse-only pixels seen more obliquely than N.v = {FRONTAL_COS_VIEW:g} (whose "
+                                      "smoothed normals are least certain) are left out, taken as one standard "
+                                      "uncertainty")
     correction = np.zeros_like(base)
     if sigma_r > 0 and replicates >= 3:
         rng = np.random.default_rng([seed, 0xB007])
