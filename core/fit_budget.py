@@ -412,7 +412,8 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
                                         "background linear across the highlight (light from neighbours) as the "
                                         "half-width of a rectangular distribution; "
                                         "interreflection compensation (--compensate) removes it")
-    if np.any(correction != 0):
+    # the paper's estimator stays the paper's formulas: its values are not corrected
+    if np.any(correction != 0) and settings.estimator == "default":
         for name, sl in (("Rd", slice(0, 3)), ("Rs", slice(3, 6)), ("n", slice(6, 7))):
             if name != "Rd" and not highlight:
                 continue
