@@ -102,6 +102,21 @@ def attenuation_budget(fit, plate_scans: Sequence[Scan], light_position_mm, posi
     return b, total, jac
 
 
+def attenuation_document(fit, budget: UncertaintyBudget, total_covariance: np.ndarray, jacobian) -> dict:
+    """``fit.to_dict()`` with the budget's totals: ``covariance`` (statistical + P's part),
+    ``covariance_statistical``, ``uncertainty`` and ``L_relative_uncertainty_max`` of the total, and
+    ``light_position_jacobian`` (when measured)."""
+    doc = fit.to_dict()
+    doc["covariance_statistical"] = doc["covariance"]
+    doc["covariance"] = np.asarray(total_covariance, float).tolist()
+    unc = np.sqrt(np.maximum(np.diagonal(total_covariance, axis1=1, axis2=2), 0.0))
+    doc["uncertainty"] = {k: unc[:, j].tolist() for j, k in enumerate(("kq", "kl", "kc"))}
+    if jacobian is not None:
+        doc["light_position_jacobian"] = np.asarray(jacobian, float).tolist()
+    doc["L_relative_uncertainty_max"] = np.asarray(budget.combined("L_relative"), float).tolist()
+    return doc
+
+
 def _coefficients(fit) -> np.ndarray:
     a = fit.attenuation
     return np.stack([a.kq, a.kl, a.kc], 1)

@@ -22,7 +22,7 @@ from scipy import ndimage
 
 from analytic_lab import Cyl, Lab, Plane, render
 
-from reflectlab.core.light_budget import L_relative_sigma, attenuation_budget
+from reflectlab.core.light_budget import L_relative_sigma, attenuation_budget, attenuation_document
 from reflectlab.core.light_color import fit_attenuation
 from reflectlab.core.light_model import Attenuation, Light
 from reflectlab.core.light_position import estimate_light_position
@@ -47,12 +47,8 @@ def calibrated_light(cyl_scan, cyl_masks, plate_scans, names=None):
     ``light-color`` write them (the attenuation document with covariances and the P Jacobian)."""
     res = estimate_light_position(cyl_scan, cyl_masks, method="streak", names=names)
     fit = fit_attenuation(plate_scans, res.position_mm)
-    _, total, jac = attenuation_budget(fit, plate_scans, res.position_mm, res.covariance_mm2)
-    doc = fit.to_dict()
-    doc["covariance_statistical"] = doc["covariance"]
-    doc["covariance"] = total.tolist()
-    if jac is not None:
-        doc["light_position_jacobian"] = jac.tolist()
+    budget, total, jac = attenuation_budget(fit, plate_scans, res.position_mm, res.covariance_mm2)
+    doc = attenuation_document(fit, budget, total, jac)
     light = Light(res.position_mm, res.covariance_mm2, fit.attenuation, {"attenuation": doc})
     return light, total
 

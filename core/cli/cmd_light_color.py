@@ -8,7 +8,7 @@ import numpy as np
 from ..errors import FormatError
 from ..imageio import read_mask
 from ..light_color import fit_attenuation
-from ..light_budget import attenuation_budget
+from ..light_budget import attenuation_budget, attenuation_document
 from ..light_model import load_light
 from ..uncertainty import budget_from_document
 from ..scan_io import load_scan
@@ -48,16 +48,10 @@ def run(args: argparse.Namespace) -> int:
     with TerminalProgress("light-color") as bar:
         fit = fit_attenuation(scans, light.position_mm, regions, beta_t_deg=args.beta_threshold, progress=bar)
     light.attenuation = fit.attenuation
-    att_doc = fit.to_dict()
     budget, total_cov, jac = attenuation_budget(fit, scans, light.position_mm, light.position_covariance_mm2,
                                                 regions, beta_t_deg=args.beta_threshold)
-    att_doc["covariance_statistical"] = att_doc["covariance"]
-    att_doc["covariance"] = total_cov.tolist()
+    att_doc = attenuation_document(fit, budget, total_cov, jac)
     unc_total = np.sqrt(np.maximum(np.diagonal(total_cov, axis1=1, axis2=2), 0.0))
-    att_doc["uncertainty"] = {k: unc_total[:, j].tolist() for j, k in enumerate(("kq", "kl", "kc"))}
-    if jac is not None:
-        att_doc["light_position_jacobian"] = jac.tolist()
-    att_doc["L_relative_uncertainty_max"] = budget.combined("L_relative").tolist()
     light.document["attenuation"] = att_doc
     whole = budget_from_document(light.document)       # keeps the light position's part
     whole.merge(budget)
@@ -65,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         values={"P": light.position_mm, "kq": fit.attenuation.kq, "kl": fit.attenuation.kl, "kc": fit.attenuation.kc})
     light.save(args.output)
     unc = unc_total
+    L_rel = budget.combined("L_relative")
     print(f"attenuation from {len(scans)} plate scans, {fit.used} pixels, r = {fit.range_mm[0]:.0f}-"
           f"{fit.range_mm[1]:.0f} mm, {fit.bins} bins of {fit.bin_width_mm:g} mm")
     print(f"{'':4} {'kq (1/mm^2)':>22} {'kl (1/mm)':>22} {'kc':>20} {'resid %':>8} {'sigma_L %':>9}")
@@ -72,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         a = fit.attenuation
         print(f"{name:4} {a.kq[k]:11.4e} ±{unc[k, 0]:9.2e} {a.kl[k]:11.4e} ±{unc[k, 1]:9.2e} "
               f"{a.kc[k]:9.5f} ±{unc[k, 2]:8.2e} {100 * fit.residual_rms_relative[k]:8.3f} "
-              f"{100 * fit.L_relative_uncertainty_max[k]:9.3f}")
+              f"{100 * L_rel[k]:9.3f}")
     for i, c in enumerate(fit.per_scan):
         print(f"  scan {i + 1}: {c['used']} used of {c['region']} (highlight {c['highlight']}, saturated "
               f"{c['saturated']}, grazing {c['grazing']}, off plane {c['off_plane']}, outliers {c['outlier']}), "
