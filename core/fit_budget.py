@@ -404,6 +404,13 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
             # half-width |change| about the estimate (the estimate is not moved: the background model
             # is a sensitivity test, it overshoots the interreflection by 1.5-2x on the virtual lab)
             sig = np.abs(change) / np.sqrt(3.0) if change is not None else np.full(base.shape, np.nan)
+            if change is not None:
+                # Rs: the neighbours' light reaches every channel; the per-channel change of one
+                # background fit is a noisy measure of it (one channel can come out near zero), so
+                # each channel takes the RMS relative change of the three
+                rs = np.maximum(np.abs(np.asarray(fit.Rs, float)), 1e-300)
+                rel = np.sqrt(np.mean((change[3:6] / rs) ** 2))
+                sig[3:6] = np.maximum(sig[3:6], rel * rs / np.sqrt(3.0))
             sig[:3] = settings.min_relative_excess * np.abs(np.asarray(fit.Rd, float)) / np.sqrt(3.0)
             terms["interreflection"] = (sig, "B",
                                         "residual interreflection: for Rd, contamination below the detection's "
