@@ -45,11 +45,23 @@ def print_summary(title: str, trials, seconds: float) -> None:
                   f"{s['max_abs_z']:>8.2f}")
 
 
+def _dump(path, trials) -> None:
+    import json
+
+    doc = {t: [{"z": {k: [float(x) for x in v] for k, v in tr.z.items()},
+                "sigma": {k: [float(x) for x in v] for k, v in tr.sigma.items()},
+                "z_stat": {k: [float(x) for x in v] for k, v in tr.z_stat.items()}} for tr in trs]
+           for t, trs in trials.items()}
+    Path(path).write_text(json.dumps(doc))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--lab", choices=("analytic", "virtual", "both"), default="both")
     ap.add_argument("--width", type=int, default=None, help="virtual lab: digitizer width (default the scenes')")
+    ap.add_argument("--first-seed", type=int, default=0, help="first seed (to split a long run over processes)")
+    ap.add_argument("--dump", default=None, metavar="FILE.json", help="write every trial's z and sigma")
     args = ap.parse_args(argv)
     if args.lab in ("analytic", "both"):
         t0 = time.perf_counter()
@@ -70,13 +82,15 @@ def main(argv=None) -> int:
         print(f"  rendered {', '.join(lab.renders)} in {time.perf_counter() - t0:.0f} s", flush=True)
         t1 = time.perf_counter()
         trials = {t: [] for t in targets}
-        for s in range(args.seeds):
+        for s in range(args.first_seed, args.first_seed + args.seeds):
             cal = lab.calibrate(100 + s)
             for t in targets:
                 trials[t].append(lab.trial(100 + s, t, cal))
+            if args.dump:
+                _dump(args.dump, trials)
             print(f"  seed {s}: n z " + "; ".join(f"{t} {', '.join(f'{z:+.2f}' for z in trials[t][-1].z['n'])}"
                                                  for t in targets), flush=True)
-            if (s + 1) % 5 == 0 and s + 1 < args.seeds:
+            if (s + 1 - args.first_seed) % 5 == 0 and s + 1 - args.first_seed < args.seeds:
                 for t in targets:
                     print_summary(f"virtual lab ({t}), so far", trials[t], time.perf_counter() - t1)
         for t in targets:
