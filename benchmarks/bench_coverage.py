@@ -15,6 +15,11 @@ direct light only) and ``virtual`` (the shipped scenes of core/synth.py, rendere
 once with their interreflection, digitized with each seed; targets paper_pair's
 two cylinders and paper_pair_alone's white one).
 
+Measured (20 seeds; the table with all figures is in docs/uncertainty.md): coverage at 2 sigma
+of P, L, Rd, Rs, n: analytic 100/100/100/98/95 %; virtual paper_pair (320x240) 98/97/100/100/100 %,
+paper_pair_alone 98/97/97/88/95 % (Rs: an open bias of about 1 %, see the docs); the
+statistical term alone covered n in 45 % (analytic) and 0 % (paper_pair).
+
 Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]``
 (analytic: about 10 s a seed; virtual: renders 8 scenes once, then about 40 s a seed).
 """
