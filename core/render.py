@@ -86,6 +86,7 @@ from .errors import Cancelled, GeometryError, ReflectLabError
 from .light_model import Attenuation
 from .material import Material
 from .phong import unit
+from .limits import check_samples
 from .progress import CancelToken, ProgressFn, check, report, sub_progress
 from .raycast import CHUNK_RAYS, Hits, RayCaster
 from .surface_models import shade_models
@@ -163,6 +164,41 @@ class RenderScene:
             if not all(m.is_eq1 for m in self.surface_models):
                 rows = [(math.radians(m.oren_nayar_sigma_deg), m.ggx_alpha, m.ggx_f0) for m in self.surface_models]
                 self._models = np.array(rows + [(0.0, 0.0, 0.04)], dtype=np.float64)
+
+    def with_materials(self, materials: Sequence[Material],
+                       face_material: Optional[np.ndarray] = None) -> "RenderScene":
+        """The same geometry with other materials, without rebuilding what depends on geometry only.
+
+        The BVH (:attr:`caster`), the vertex light visibility and the face
+        geometry are shared with this scene (built once per scan); only the
+        material rows, and the face exitance table that depends on Rd, are new.
+        Compensation iterations and previews swap materials this way.
+
+        Parameters
+        ----------
+        materials : the new material list.
+        face_material : (F,) new material index per face (default: this scene's).
+        """
+        new = object.__new__(RenderScene)
+        new.__dict__.update(self.__dict__)
+        new.materials = list(materials)
+        if face_material is not None:
+            fm = np.asarray(face_material, dtype=np.int64).reshape(-1)
+            if fm.shape != self.face_material.shape:
+                raise GeometryError("the render scene needs one material index per face")
+            new.face_material = fm
+        if new.face_material.size and (new.face_material.max() >= len(new.materials)
+                                       or new.face_material.min() < -1):
+            raise GeometryError("a face refers to a material that the render scene does not have")
+        nm = len(new.materials)
+        new._rd = np.vstack([np.array([m.Rd for m in new.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        new._rs = np.vstack([np.array([m.Rs for m in new.materials]).reshape(nm, 3), np.zeros((1, 3))])
+        new._n = np.append(np.array([m.n for m in new.materials], dtype=np.float64), 0.0)
+        new._face_table = None
+        if self._caster is None:
+            # build the BVH once here, so that this scene and every later swap share it
+            self._caster = new._caster = self.caster
+        return new
 
     @property
     def caster(self) -> RayCaster:
@@ -270,6 +306,27 @@ class ScanRenderScene:
     vertex_normals: np.ndarray
     vertex_material: np.ndarray
 
+    def with_materials(self, materials: Sequence[Material],
+                       material_index: Optional[np.ndarray] = None) -> "ScanRenderScene":
+        """The same scan surface with other materials (and optionally another (H, W) material index).
+
+        The geometry -- grid mesh, normals, BVH and light visibility -- is kept
+        (:meth:`RenderScene.with_materials`); only the materials are swapped.
+        """
+        if material_index is None:
+            return ScanRenderScene(self.scene.with_materials(materials), self.mesh, self.vertex_normals,
+                                   self.vertex_material)
+        pv = self.mesh.pixel_of_vertex
+        vmat = np.asarray(material_index)[pv[:, 0], pv[:, 1]].astype(np.int64)
+        vmat[self.vertex_material_blocked] = -1
+        return ScanRenderScene(self.scene.with_materials(materials, vmat[self.mesh.faces[:, 0]]), self.mesh,
+                               self.vertex_normals, vmat)
+
+    @property
+    def vertex_material_blocked(self) -> np.ndarray:
+        """(V,) bool: vertices without a reliable normal, which never take a material."""
+        return np.linalg.norm(np.nan_to_num(self.vertex_normals), axis=1) <= 0.5
+
 
 def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Material], light_pos,
                       attenuation: Attenuation) -> ScanRenderScene:
@@ -290,6 +347,9 @@ def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Mate
     ------
     GeometryError
         The scan has no surface (no neighbouring measured pixels).
+
+    Swap materials later with :meth:`ScanRenderScene.with_materials` (geometry,
+    BVH and light visibility are built once per scan).
     """
     from .grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
 
@@ -488,11 +548,9 @@ def render_points(scene: RenderScene, points_mm: np.ndarray, normals: np.ndarray
     if secondary_shadows not in SECONDARY_SHADOWS:
         raise ReflectLabError(f"unknown secondary_shadows {secondary_shadows!r}: use vertex or exact")
     bounces = int(bounces)
-    samples = int(samples)
+    samples = check_samples(samples)
     if bounces < 0:
         raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
-    if samples < 1:
-        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
     if mode == "paper" and bounces > 1:
         raise ReflectLabError("the paper's eq. (7) is a single bounce: use --bounces 1 with --mode paper, "
                               "or --mode physical for more bounces")
@@ -781,8 +839,7 @@ def render_view(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, 
         if mode != "physical" or secondary_shadows != "vertex":
             raise ReflectLabError("receiver_step needs mode physical with secondary_shadows vertex")
         t0 = time.perf_counter()
-        if int(samples) < 1:
-            raise ReflectLabError(f"samples must be 1 or more, found {samples}")
+        samples = check_samples(samples)
         fv = _FastView(scene, camera, bounces, receiver_step, seed, threads, cancel)
         report(progress, 0.05, "direct light")
         fv.add_pass(int(samples), 0)
@@ -1564,10 +1621,8 @@ def _progressive(view: _FastView, samples: int, max_samples: int,
 
 
 def _check_schedule(samples: int, max_samples: int):
-    samples = int(samples)
-    if samples < 1:
-        raise ReflectLabError(f"samples must be 1 or more, found {samples}")
-    return samples, max(int(max_samples), samples)
+    samples = check_samples(samples)
+    return samples, max(check_samples(max_samples, "max_samples"), samples)
 
 
 def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,

@@ -68,7 +68,7 @@ import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QEvent, QObject, QPointF, Qt, QTimer, Signal
 from PySide6.QtGui import QColor, QPainter, QPainterPath, QPen
-from PySide6.QtWidgets import QVBoxLayout, QWidget
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 from vtkmodules.vtkCommonDataModel import vtkStaticCellLocator
 from vtkmodules.vtkRenderingCore import vtkCellPicker
@@ -258,7 +258,17 @@ class SurfaceView(SelectionToolMixin, QWidget):
             self._plotter.clear_events_for_key("q")   # pyvista's "q" would close the plotter
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
-        lay.addWidget(self._plotter)
+        lay.addWidget(self._plotter, 1)
+        # The key of the overlay colours, a plain label for the application to lay out beside the
+        # view (VTK's own legend cut its texts off in a narrow view and sat on the mesh); it wraps
+        # when narrow. Not in this widget's layout, so that the render keeps the whole widget.
+        self.legend_label = QLabel("")
+        self.legend_label.setObjectName("surfaceLegend")
+        self.legend_label.setWordWrap(True)
+        self.legend_label.setTextFormat(Qt.RichText)
+        # Its room is kept (two lines) while empty: a key appearing must not resize the render
+        # window (every resize is a software-GL re-render, and the 3D view would jump).
+        self.legend_label.setFixedHeight(2 * self.legend_label.fontMetrics().lineSpacing() + 4)
         self._overlay = _StrokeOverlay(self._plotter)
         self._plotter.installEventFilter(self)
 
@@ -445,6 +455,32 @@ class SurfaceView(SelectionToolMixin, QWidget):
     def vertex_colors(self) -> Optional[np.ndarray]:
         """(N, 3) uint8 colours currently drawn (photo colours blended with the overlays)."""
         return None if self._poly is None else np.asarray(self._poly.point_data["rgb"]).copy()
+
+    def render_widget(self) -> QWidget:
+        """The widget VTK renders into."""
+        return self._plotter
+
+    def resizeEvent(self, ev) -> None:  # noqa: N802
+        super().resizeEvent(ev)
+        self._size_legend()
+
+    def _size_legend(self) -> None:
+        """The key's height: two lines, or what its text needs at this view's width (it wraps)."""
+        two = 2 * self.legend_label.fontMetrics().lineSpacing() + 4
+        need = 0
+        if self._legend_on:
+            # laid out here (QLabel.heightForWidth answered for a stale width inside the window)
+            from PySide6.QtGui import QTextDocument
+
+            doc = QTextDocument()
+            doc.setDefaultFont(self.legend_label.font())
+            doc.setDocumentMargin(0)
+            doc.setHtml(self.legend_label.text())
+            doc.setTextWidth(max(self.width(), 100) - 4)
+            need = int(np.ceil(doc.size().height())) + 4
+        height = max(two, need)
+        if self.legend_label.height() != height or self.legend_label.maximumHeight() != height:
+            self.legend_label.setFixedHeight(height)
 
     def legend_labels(self) -> List[str]:
         """Texts of the legend entries shown (empty without a legend)."""
@@ -783,8 +819,7 @@ class SurfaceView(SelectionToolMixin, QWidget):
 
     def _remove_legend(self) -> None:
         if self._legend_on:
-            with contextlib.suppress(Exception):
-                self._plotter.remove_legend(render=False)
+            self.legend_label.setText("")
             self._legend_on = False
 
     _legend_texts: List[str] = []
@@ -819,9 +854,11 @@ class SurfaceView(SelectionToolMixin, QWidget):
             entries.append((f"{self._heat[2]} 0-{self._heat[1]:.3g}", _rgb01(HEAT_ANCHORS[3])))
         self._remove_legend()
         if entries:
-            self._plotter.add_legend(labels=[list(e) for e in entries], bcolor=(0.08, 0.08, 0.1), border=True,
-                                     size=(0.36, 0.045 * len(entries)), loc="upper right", face="rectangle")
+            self.legend_label.setText("&nbsp;&nbsp; ".join(
+                f"<span style='color:#{int(255 * c[0]):02x}{int(255 * c[1]):02x}{int(255 * c[2]):02x}'>&#9632;</span>"
+                f"&nbsp;{name.replace(' ', '&nbsp;')}" for name, c in entries))
             self._legend_on = True
+            self._size_legend()
             self._legend_texts = [e[0] for e in entries]
         if render:
             self._render()
