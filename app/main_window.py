@@ -44,7 +44,7 @@ from ..core.light_model import load_light
 from ..core.session import AutosaveStore, Session
 from ..widgets.photo_view import PhotoView
 from ..widgets.preview_view import PreviewView
-from ..widgets.surface_view import SurfaceView
+from ..widgets.deferred_surface_view import DeferredSurfaceView
 from .device_panel import DeviceController, DevicePanel, ProgressStrip, VirtualBench, kind_of_placement
 from .fit_panel import FitPanel
 from .settings import AppSettings
@@ -205,7 +205,10 @@ class MainWindow(QMainWindow):
             self._dock_sizes_pending = True   # applied once the window is shown (see showEvent)
         self.set_view_layout("tabs" if str(self.settings.get("view/layout")) == "tabs" else "side")
         self._update_title()
-        self.log("ReflectLab workstation ready" + (f"; virtual digitizer on {bench.address}" if bench else ""))
+        if bench is not None and getattr(bench, "ready", lambda: True)():
+            self.log(f"ReflectLab workstation ready; virtual digitizer on {bench.address}")
+        else:
+            self.log("ReflectLab workstation ready" + ("; the virtual digitizer is starting" if bench else ""))
         if self.autosave.available():
             self.log("an autosave from an earlier session that did not close cleanly was found: "
                      "File ▸ Recover autosave restores it", level="warn")
@@ -231,8 +234,13 @@ class MainWindow(QMainWindow):
         self.photo_view = PhotoView()
         self.photo_view.setObjectName("photoView")
         self.photo_view.reserve_colour_bar()   # the interreflection overlay's bar must not move the image
-        self.surface_view = SurfaceView()
+        # The 3D view is built once VTK is imported in the background (after the window is up):
+        # the import is half of the start-up (issue 15 item 5).
+        self.surface_view = DeferredSurfaceView()
         self.surface_view.setObjectName("surfaceView")
+        # scipy.optimize too (the lobe fit's): imported there, not by the first fit's worker
+        self.surface_view.extra_modules = ("scipy.optimize",)
+        QTimer.singleShot(0, self.surface_view.start_loading)
         self.preview_view = PreviewView()
         self.preview_view.setObjectName("previewView")
         # photo | 3D, each with its caption; side by side, or one at a time behind a tab bar (View menu).
