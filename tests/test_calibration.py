@@ -344,13 +344,11 @@ def _plates(root, which=(1, 2, 3, 4, 5)):
 def test_cli_calibrate_end_to_end(lab, capsys):
     root, _ = lab
     out = root / "calibration.json"
-    t0 = time.perf_counter()
+    # (its time is benchmarks/bench_calibration.py's business: a wall-clock bound here fails under load)
     code = main(["calibrate", "--cylinders", str(root / "cylinders"), *_plates(root), "--lamp", "halogen 50 W",
                  "-o", str(out)])
-    elapsed = time.perf_counter() - t0
     text = capsys.readouterr().out
     assert code == 0, text
-    assert elapsed < 30.0
     assert "found 3 cylinders" in text and "P = [" in text and "covered: accept" in text
     assert all(f"{c} " in text for c in "RGB") and "resid %" in text
     assert f"wrote {out}" in text
