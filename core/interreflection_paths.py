@@ -53,7 +53,7 @@ from .errors import Cancelled, GeometryError
 from .phong import unit
 from .progress import CancelToken, check
 from .raycast import CHUNK_RAYS
-from .render import _GOLDEN, RenderScene, _lobe_probability, _local_dirs, _sample_brdf
+from .render import _GOLDEN, RenderScene, _lobe_probability, _local_dirs, _sample_brdf, next_surface_hits
 
 
 @dataclass
@@ -334,18 +334,9 @@ def _trace_chunk(sc: RenderScene, caster, vis, pts, nrm, eye, ln, lobe, idx, bou
         if abort[0]:
             raise Cancelled("cancelled")
         check(cancel)
-        hits = caster.first_hit(origin, wi)
-        sel = np.flatnonzero(hits.hit)
-        f = hits.face[sel]
-        front = np.einsum("ij,ij->i", sc.face_normals[f], wi[sel]) < 0
-        sel, f = sel[front], f[front]
-        has_mat = sc.face_material[f] >= 0
-        sel, f = sel[has_mat], f[has_mat]
+        sel, f, u, v, x, n = next_surface_hits(caster, sc, origin, wi)
         if sel.size == 0:
             break
-        u, v = hits.u[sel], hits.v[sel]
-        x = hits.points[sel]
-        n = sc.shading_normals(f, u, v)
         fv = vis[sc.faces[f]]
         light_vis = (1.0 - u - v) * fv[:, 0] + u * fv[:, 1] + v * fv[:, 2]
         to_l = sc.light_pos - x

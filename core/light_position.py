@@ -319,6 +319,32 @@ def _streak_residuals(P, fits, streaks, eye):
     return np.concatenate(out)
 
 
+def _cylinder_fits_propagated(cov, fits, residuals_of, JTJ_inv, Ji, inliers, cancel=None) -> np.ndarray:
+    """``cov`` plus each cylinder fit's covariance propagated into the solved parameters.
+
+    A least-squares solution moves by ``dx = -(J^T J)^-1 J^T (dr/dc) dc`` when a cylinder's
+    5 fit parameters ``c`` move by ``dc``; ``dr/dc`` by central differences of
+    ``residuals_of(i, fits)`` (all residual rows, with cylinder ``i``'s fit replaced), one
+    step of the parameter's own 1-sigma.  Used by the streak fit and the streak model.
+    """
+    for i, f in enumerate(fits):
+        check(cancel)
+        Jc = None
+        for k in range(5):
+            h = np.zeros(5)
+            step = max(float(np.sqrt(max(f.covariance[k, k], 0.0))), 1e-6)
+            h[k] = step
+            fp, fm = list(fits), list(fits)
+            fp[i], fm[i] = f.perturbed(h), f.perturbed(-h)
+            col = (residuals_of(i, fp) - residuals_of(i, fm)) / (2 * step)
+            if Jc is None:
+                Jc = np.zeros((col.size, 5))
+            Jc[:, k] = col
+        G = -JTJ_inv @ Ji.T @ Jc[inliers]
+        cov = cov + G @ f.covariance @ G.T
+    return cov
+
+
 # -- result ----------------------------------------------------------------------
 @dataclass
 class CylinderReport:
@@ -550,22 +576,13 @@ def light_position_streak(observations: Sequence[CylinderObservation], eye_mm, *
     # Cylinder fits: dP = -(J^T J)^-1 J^T (dr/dc) dc for each cylinder's 5 parameters.
     counts = [st.sample_count for st in streaks]
     offsets = np.concatenate([[0], np.cumsum(counts)])
-    for i, f in enumerate(fits):
-        check(cancel)
-        Jc = np.zeros((r.size, 5))
-        for k in range(5):
-            h = np.zeros(5)
-            step = max(float(np.sqrt(max(f.covariance[k, k], 0.0))), 1e-6)
-            h[k] = step
-            fp = list(fits)
-            fm = list(fits)
-            fp[i] = f.perturbed(h)
-            fm[i] = f.perturbed(-h)
-            sl = slice(offsets[i], offsets[i + 1])
-            Jc[sl, k] = (_streak_residuals(P, [fp[i]], [streaks[i]], eye)
-                         - _streak_residuals(P, [fm[i]], [streaks[i]], eye)) / (2 * step)
-        G = -JTJ_inv @ Ji.T @ Jc[inl]
-        cov = cov + G @ f.covariance @ G.T
+    def residuals_of(i, fits_i):
+        # only cylinder i's rows depend on its fit
+        out = np.zeros(r.size)
+        out[offsets[i]:offsets[i + 1]] = _streak_residuals(P, [fits_i[i]], [streaks[i]], eye)
+        return out
+
+    cov = _cylinder_fits_propagated(cov, fits, residuals_of, JTJ_inv, Ji, inl, cancel)
     planes = [c.plane for c in paper.cylinders]
     dist = np.array([pl.normal @ (P - pl.point_mm) for pl in planes])
     per_cyl_rms = []
@@ -832,18 +849,7 @@ def light_position_streak_model(observations: Sequence[CylinderObservation], eye
     Ji = J[inl]
     cov = JTJ_inv.copy()
     report(progress, 0.8, "streak model: propagating the cylinder fits' uncertainty")
-    for i, f in enumerate(fits):
-        check(cancel)
-        Jc = np.zeros((r.size, 5))
-        for kk in range(5):
-            h = np.zeros(5)
-            step = max(float(np.sqrt(max(f.covariance[kk, kk], 0.0))), 1e-6)
-            h[kk] = step
-            fp, fm = list(fits), list(fits)
-            fp[i], fm[i] = f.perturbed(h), f.perturbed(-h)
-            Jc[:, kk] = (resid(x, fp) - resid(x, fm)) / (2 * step)
-        G = -JTJ_inv @ Ji.T @ Jc[inl]
-        cov = cov + G @ f.covariance @ G.T
+    cov = _cylinder_fits_propagated(cov, fits, lambda i, fits_i: resid(x, fits_i), JTJ_inv, Ji, inl, cancel)
     P = x[:3]
     cov_P = cov[:3, :3]
     t_blk, a_blk, m_blk = _model_blocks(x, fits, data, eye, r_ref)

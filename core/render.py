@@ -476,6 +476,32 @@ def _lobe_probability(rd: np.ndarray, rs: np.ndarray) -> np.ndarray:
     return np.clip(q, 0.0, 0.9)
 
 
+def next_surface_hits(caster, scene, origin: np.ndarray, wi: np.ndarray):
+    """Where rays from ``origin`` along ``wi`` next meet a front face with a material.
+
+    The one bounce step of the path tracers (:class:`~reflectlab.core.render` and
+    :mod:`~reflectlab.core.interreflection_paths`): back faces and faces without a material
+    (bridge faces) end the path.
+
+    Returns
+    -------
+    sel : (K,) int, the rays that go on
+    face : (K,) int
+    u, v : (K,) barycentric coordinates of the hits
+    points : (K, 3) mm
+    normals : (K, 3) shading normals at the hits
+    """
+    hits = caster.first_hit(origin, wi)
+    sel = np.flatnonzero(hits.hit)
+    f = hits.face[sel]
+    front = np.einsum("ij,ij->i", scene.face_normals[f], wi[sel]) < 0
+    sel, f = sel[front], f[front]
+    has_mat = scene.face_material[f] >= 0
+    sel, f = sel[has_mat], f[has_mat]
+    u, v = hits.u[sel], hits.v[sel]
+    return sel, f, u, v, hits.points[sel], scene.shading_normals(f, u, v)
+
+
 def _sample_brdf(n, wo, rd, rs, ne, u1, u2):
     """Sample incoming directions for the Phong BRDF; return (wi, weight).
 
@@ -684,18 +710,9 @@ class _GatherContext:
         out = [np.zeros((M, 3)) for _ in range(self.bounces)]
         for b in range(self.bounces):
             self._check()
-            hits = self.caster.first_hit(origin, wi)
-            sel = np.flatnonzero(hits.hit)
-            f = hits.face[sel]
-            front = np.einsum("ij,ij->i", sc.face_normals[f], wi[sel]) < 0
-            sel, f = sel[front], f[front]
-            has_mat = sc.face_material[f] >= 0
-            sel, f = sel[has_mat], f[has_mat]
+            sel, f, u, v, x, n = next_surface_hits(self.caster, sc, origin, wi)
             if sel.size == 0:
                 break
-            u, v = hits.u[sel], hits.v[sel]
-            x = hits.points[sel]
-            n = sc.shading_normals(f, u, v)
             rd, rs, ne = sc.material_rows(sc.face_material[f])
             light_vis = self._light_visibility(f, u, v, x, n)
             idir = _eq1(x, n, sc.light_pos, prev[sel], rd, rs, ne, sc.attenuation,
