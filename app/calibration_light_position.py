@@ -271,6 +271,9 @@ class CylinderPage(StepPage):
             skipped = [st.segments[i].name for i in st.problems]
             note = f" ({', '.join(skipped)} left out: no streak)" if skipped else ""
             note += self._change_note(res, picks, method)
+            reason = (getattr(res, "extra", None) or {}).get("model_reason")
+            if reason:   # issue 12: an ill-conditioned construction is measured by the full streak model
+                note += f"; measured with the full streak model (P and each cylinder's lobe) because {reason}"
             self._last_solved = (np.asarray(res.position_mm, float).copy(), [None if q is None else list(q)
                                                                                for q in picks])
             self.say(f"light position solved from {len(masks)} cylinders{note}: press Next for the light colour",

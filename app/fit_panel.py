@@ -70,12 +70,13 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
         rows = [("Rd", _vec(fit.Rd), _vec(fit.Rd_sigma, 4)), ("Rs", _vec(fit.Rs), _vec(fit.Rs_sigma, 4)),
                 ("n", f"{fit.n:.1f}", f"{fit.n_sigma:.1f}")]
         head = ""
-    if not getattr(fit.settings, "highlight", True):
+    if getattr(fit, "undetermined", None):
+        # the highlight did not determine the lobe: Rd is measured, Rs and n are not (a compensation
+        # carries such a region through its loop as matte, so this comes before the matte case)
+        rows = rows[:1] + [("Rs, n", f"undetermined: {html.escape(fit.undetermined['reason'])}", "—")]
+    elif not getattr(fit.settings, "highlight", True):
         # a matte region: its highlight was not fitted, so Rs and n are not measurements
         rows = rows[:1] + [("Rs, n", "not fitted: matte region (Rs = 0)", "—")]
-    elif getattr(fit, "undetermined", None):
-        # the highlight did not determine the lobe: Rd is measured, Rs and n are not
-        rows = rows[:1] + [("Rs, n", f"undetermined: {html.escape(fit.undetermined['reason'])}", "—")]
     table = head + "".join(f"<tr><td><b>{k}</b></td><td>{v}</td><td>± {s}</td></tr>" for k, v, s in rows)
     counts = (f"region {c.get('region', 0)} px → diffuse-only {c.get('diffuse_only', 0)} "
               f"(used {c.get('diffuse_used', 0)}), highlight {c.get('highlight', 0)} "

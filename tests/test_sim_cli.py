@@ -23,6 +23,7 @@ from reflectlab.core.scan_io import load_scan
 def make_scan(h=24, w=32, seed=0) -> Scan:
     rng = np.random.default_rng(seed)
     pts = rng.normal(0, 50, (h, w, 3)).astype(np.float32)
+    pts[..., 2] -= 600.0  # in front of the viewpoint (a scan with points behind it is refused on arrival)
     img = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
     return Scan(pts, img, [0, 0, 20.0], ScanMeta(device="virtual", scan_id="c", acquired_utc="2024-01-01T00:00:00Z"))
 

@@ -259,16 +259,23 @@ def _to_cylinders(qtbot, window, scene: str):
     return wiz, page
 
 
-def test_near_parallel_cylinders_are_refused_with_which_to_turn(qtbot, small_lab):
+def test_near_parallel_cylinders_are_measured_by_the_streak_model(qtbot, small_lab):
+    # Issue 12: the three planes of near-parallel cylinders meet in a line, but the streaks'
+    # intensities still determine the light: the full streak model measures it, and says why.
     wiz, page = _to_cylinders(qtbot, small_lab, "calib_parallel.json")
     assert len(wiz.state.segments) == 3 and not wiz.state.problems
     click(qtbot, page.solve_button)
     qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
     msg = page.message.text()
-    assert wiz.state.light_result is None
-    assert "parallel" in msg and "turn cylinder" in msg, msg
-    assert not wiz.button(QWizard.NextButton).isEnabled()
-    save_page(wiz, "wizard_warning_parallel.png")
+    res = wiz.state.light_result
+    assert res is not None, msg
+    assert res.method == "streak-model" and "full streak model" in msg, msg
+    err = np.asarray(res.position_mm) - np.array([-131.8, -41.4, -112.8])
+    # Within 2 mm of the lab's light at this small size.  Its stated 1-sigma does not yet cover x on
+    # this layout (0.45 mm off, 1-sigma 0.13 mm: the angle-only block's covariance; open in issue 12).
+    assert np.linalg.norm(err) < 2.0, (err, res.uncertainty_mm)
+    assert wiz.button(QWizard.NextButton).isEnabled()
+    save_page(wiz, "wizard_parallel_streak_model.png")
     wiz.close()
 
 

@@ -247,8 +247,9 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
     wait_idle(qtbot, w)
     f1 = w.session.regions[ids[1]].fit
     assert f1.undetermined is not None and "no highlight" in f1.undetermined["reason"]
-    assert "Rs, n\tundetermined: the region shows no highlight" in w.fit_panel.results.toPlainText() or \
-        "undetermined: the region shows no highlight" in w.fit_panel.results.toPlainText()
+    # the panel is redrawn in later event-loop turns (main_window._on_fit_changed): wait for it
+    qtbot.waitUntil(lambda: "undetermined: the region shows no highlight" in w.fit_panel.results.toPlainText(),
+                    timeout=15000)
     assert "failed" not in w.log_view.toPlainText().split("cancelled: the previous fits are kept")[-1]
     toggle(qtbot, w.fit_panel.highlight_check)
     click(qtbot, w.fit_panel.fit_button)
