@@ -66,6 +66,9 @@ unseen back of a thin object): it is made unusable and counted as
 from __future__ import annotations
 
 import functools
+import hashlib
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional
 
@@ -321,8 +324,61 @@ def _exact_normals(p, ok, lv, lu, rng, pitch, r, jump_ratio, eye_local):
 
 
 # --------------------------------------------------------------------------- shadows
+#: The last few shadow-test scenes, keyed by the digest of everything their mesh is built from
+#: (the grid's points and mask as cut and strided, the viewpoint): a refit of the same region, or
+#: another region whose box cuts the same grid, skips the mesh and the Embree build -- about 0.15 s
+#: of a 1e5-pixel region, most of it embreex copying the triangles one by one.  Content-keyed, so a
+#: scan changed in place (or a new scan in the same memory) can never be served a stale scene.
+_SHADOW_SCENES: "OrderedDict[bytes, tuple]" = OrderedDict()
+_SHADOW_SCENES_KEPT = 4
+_SHADOW_LOCK = threading.Lock()
+
+
+def _shadow_scene(grid_points: np.ndarray, grid_valid: np.ndarray, viewpoint_mm):
+    """(Embree scene, origin) of the mesh of a strided grid cut, or None when it has no triangle; cached."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    pts = np.ascontiguousarray(grid_points)
+    ok = np.ascontiguousarray(grid_valid, dtype=bool)
+    eye = np.asarray(viewpoint_mm, dtype=np.float64).reshape(3)
+    h = hashlib.blake2b(digest_size=20)
+    for part in (np.array(pts.shape, np.int64), np.array([pts.dtype.num], np.int64), pts, ok, eye):
+        h.update(memoryview(np.ascontiguousarray(part)).cast("B"))
+    key = h.digest()
+    with _SHADOW_LOCK:
+        hit = _SHADOW_SCENES.get(key)
+        if hit is not None:
+            _SHADOW_SCENES.move_to_end(key)
+            return hit
+    mesh = mesh_from_grid(pts, ok, eye)
+    if mesh.faces.shape[0] == 0:
+        entry = None
+    else:
+        origin = mesh.vertices_mm.min(axis=0)
+        scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=scene, vertices=(mesh.vertices_mm - origin).astype(np.float32),
+                     indices=mesh.faces.astype(np.int32))
+        # commit (build the BVH) here, before the scene is shared: a query is read-only after it
+        scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32),
+                  dists=np.array([1e-3], np.float32), query="OCCLUDED")
+        entry = (scene, origin)
+    with _SHADOW_LOCK:
+        _SHADOW_SCENES[key] = entry
+        _SHADOW_SCENES.move_to_end(key)
+        while len(_SHADOW_SCENES) > _SHADOW_SCENES_KEPT:
+            _SHADOW_SCENES.popitem(last=False)
+    return entry
+
+
+def forget_shadow_scenes() -> None:
+    """Drop the kept shadow-test scenes (:func:`shadowed_pixels` builds the next ones again)."""
+    with _SHADOW_LOCK:
+        _SHADOW_SCENES.clear()
+
+
 def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, light_mm, pitch: float,
-                    stride_px: int = 2, cancel=None) -> np.ndarray:
+                    stride_px: int = 2, cancel=None, valid: Optional[np.ndarray] = None) -> np.ndarray:
     """Whether the segment from each point to the light hits the scan's own mesh.
 
     The mesh is the scan's grid mesh, cut to the pixels whose points lie in the
@@ -333,15 +389,15 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
     chord error of a 1 mm grid on a 50 mm radius is 0.003 mm, far below the
     ray offset).  Each ray starts 2 grid pitches at its range (at least
     0.05 mm) off the surface along the normal, so that the point's own
-    triangles and range noise do not shadow it.
+    triangles and range noise do not shadow it.  The built scene is kept for
+    the next call that cuts the same grid (see ``_shadow_scene``).
+
+    ``valid``: ``scan.valid()`` when the caller has it already (it is not recomputed).
 
     Returns
     -------
     (N,) bool
     """
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
     light = np.asarray(light_mm, dtype=np.float64)
     n_pts = points_mm.shape[0]
     out = np.zeros(n_pts, dtype=bool)
@@ -351,7 +407,7 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
     hi = np.maximum(points_mm.max(axis=0), light)
     pad = 0.02 * float(np.max(hi - lo)) + 1.0
     pts = scan.points_mm
-    valid = scan.valid()
+    valid = scan.valid() if valid is None else valid
     with np.errstate(invalid="ignore"):
         inbox = valid & np.all((pts >= lo - pad) & (pts <= hi + pad), axis=2)
     if inbox.sum() < 3:
@@ -364,13 +420,10 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
     sub_valid = cv2.dilate(inbox[r0:r1, c0:c1].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     sub_valid &= valid[r0:r1, c0:c1]
     st = max(int(stride_px), 1)
-    mesh = mesh_from_grid(pts[r0:r1:st, c0:c1:st], sub_valid[::st, ::st], scan.viewpoint_mm)
-    if mesh.faces.shape[0] == 0:
+    built = _shadow_scene(pts[r0:r1:st, c0:c1:st], sub_valid[::st, ::st], scan.viewpoint_mm)
+    if built is None:
         return out
-    origin = mesh.vertices_mm.min(axis=0)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene=scene, vertices=(mesh.vertices_mm - origin).astype(np.float32),
-                 indices=mesh.faces.astype(np.int32))
+    scene, origin = built
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
     rng = np.linalg.norm(points_mm - eye, axis=1)
     eps = np.maximum(2.0 * pitch * rng, 0.05)
@@ -440,7 +493,8 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     shadowed = np.zeros(v.size, dtype=bool)
     if shadows:
         lit_side = measured & reliable & (geo.cos_alpha > 0)
-        shadowed[lit_side] = shadowed_pixels(scan, pts[lit_side], nrm0[lit_side], light, pitch, cancel=cancel)
+        shadowed[lit_side] = shadowed_pixels(scan, pts[lit_side], nrm0[lit_side], light, pitch, cancel=cancel,
+                                             valid=valid)
     report(progress, 0.9, "intensities")
     intensity = scan.intensity()[v, u] if v.size > 0.25 * h * w else _intensity_at(scan, v, u)
     saturated = scan.saturated()[v, u]
