@@ -828,7 +828,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         return out
 
     def materials_of(fits_now) -> List[Material]:
-        return [f.material(names[i]) for i, f in enumerate(fits_now)] + sur.materials()
+        # the renderer reads Rd, Rs and n only: not f.material(), whose document (the plausibility
+        # check's albedo integral among it) cost 0.05 s per region and iteration
+        return [Material(f.Rd, f.Rs, f.n, names[i]) for i, f in enumerate(fits_now)] + sur.materials()
 
     groups = max(1, int(cs.render_noise_groups))
     samples = int(cs.samples)

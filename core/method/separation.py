@@ -553,11 +553,23 @@ def _masked_rd_t(aI: np.ndarray, aa: np.ndarray, keep: Optional[np.ndarray]) -> 
     return (aI @ w) / np.maximum(aa @ w, 1e-300)
 
 
-def _negative_rms(x: np.ndarray) -> float:
+def _negative_rms(x: np.ndarray, keep: Optional[np.ndarray] = None) -> float:
     # Robust sigma of the negative half: median |x| of a half-normal is 0.6745 sigma.  The
     # median, not the RMS, so that a few deep negatives (an unmodelled shadow edge) do not inflate it.
-    neg = x[x < 0]
-    return float(1.4826 * np.median(-neg)) if neg.size >= 5 else float("nan")
+    # ``keep``: only those of x (one gather instead of two).
+    neg = x[x < 0] if keep is None else x[keep & (x < 0)]
+    return float(1.4826 * _median(-neg)) if neg.size >= 5 else float("nan")
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a finite 1-D array (the same value: the middle one, or the mean of the two
+    middle ones), from one partition and without its general-purpose overhead."""
+    n = x.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)
 
 
 def _clean_level(x: np.ndarray):
@@ -577,7 +589,7 @@ def _clean_level(x: np.ndarray):
     q25 = float(part[lo] + (pos - lo) * (part[hi] - part[lo])) if hi != lo else float(part[lo])
     low = part[:hi]
     below = q25 - low[low < q25]
-    sigma = float(np.median(below)) / 0.476 if below.size >= 5 else 0.0
+    sigma = _median(below) / 0.476 if below.size >= 5 else 0.0
     return q25 + 0.674 * sigma, sigma
 
 
@@ -635,7 +647,7 @@ def detect_interreflection(prep: PreparedRegion, candidates: np.ndarray, toleran
             break
         rd = _masked_rd_t(aI, aa, keep)
         e = IT - rd[:, None] * a
-        sigma = np.array([_negative_rms(e[ch][keep]) for ch in range(3)])
+        sigma = np.array([_negative_rms(e[ch], keep) for ch in range(3)])
         sigma = np.where(np.isfinite(sigma), np.maximum(sigma, prep.noise_floor), prep.noise_floor)
         z = e / sigma[:, None]
         new_dark = ((z[0] < -ds) | (z[1] < -ds) | (z[2] < -ds)) & ~dark
