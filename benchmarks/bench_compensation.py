@@ -18,7 +18,8 @@ the figures measure the compensation, not the light calibration):
   once and re-weighted per iteration, coarse receivers refined where the
   interreflection is steep, stopped when a change is far below the sigma.
 
-Printed per scene: both wall times and their ratio, and per parameter the truth,
+Printed per scene: both wall and CPU times (of all this process's threads: on a shared
+machine the CPU time is the figure that carries over) and their ratios, and per parameter the truth,
 both estimates, the new combined 1-sigma, |new - baseline| / sigma and
 (new - truth) / sigma; "the same accuracy" is checked as |new - truth| <= |baseline -
 truth| + 2 sigma for every parameter (the new loop may be closer to the truth).  Regions are the objects' masks (``--erode`` pixels, default
@@ -30,6 +31,7 @@ Run: ``python benchmarks/bench_compensation.py [--size 640x480] [--scenes paper_
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -76,14 +78,16 @@ def run(name: str, size, cache: Path, erode: int) -> bool:
     mats = {o["name"]: o["material"] for o in truth["objects"]}
     out = {}
     for label, cs in (("baseline", CompensationSettings(**BASELINE)), ("new", CompensationSettings())):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = fit_regions(scan, masks, light, st, names=list(objs), compensation=cs)
-        out[label] = (time.perf_counter() - t, res)
-    tb, rb = out["baseline"]
-    tn, rn = out["new"]
-    print(f"\n{name} {size[0]}x{size[1]}: baseline {tb:.1f} s ({rb.iterations} iterations, {rb.traces} traces, "
-          f"render {rb.render_seconds:.1f} s), new {tn:.1f} s ({rn.iterations} iterations, {rn.traces} traces, "
-          f"render {rn.render_seconds:.1f} s); ratio {tb / tn:.1f}x; target <= {TARGET_S:g} s")
+        out[label] = (time.perf_counter() - t, res, time.process_time() - c)
+    tb, rb, cb = out["baseline"]
+    tn, rn, cn = out["new"]
+    print(f"\n{name} {size[0]}x{size[1]} (load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}): "
+          f"baseline {tb:.1f} s wall, {cb:.1f} s CPU ({rb.iterations} iterations, {rb.traces} traces, "
+          f"render {rb.render_seconds:.1f} s), new {tn:.1f} s wall, {cn:.1f} s CPU ({rn.iterations} iterations, "
+          f"{rn.traces} traces, render {rn.render_seconds:.1f} s); ratio {tb / tn:.1f}x wall, {cb / cn:.1f}x CPU; "
+          f"target <= {TARGET_S:g} s wall")
     print(f"  new: {rn.status()}")
     for label, r in (("baseline", rb), ("new", rn)):
         print(f"  {label} phases: " + ", ".join(f"{k} {v:.1f} s" for k, v in r.phase_seconds.items()))

@@ -606,6 +606,62 @@ def _spread(values: np.ndarray, has: np.ndarray, target: np.ndarray, sigma_px: f
 
 
 # --------------------------------------------------------------------------- the fit
+def _check_compensation_settings(cs: CompensationSettings) -> None:
+    """Raise FitError for compensation settings the loop cannot run with (with what is allowed)."""
+    if not (1 <= int(cs.bounces) <= 8):
+        raise FitError(f"bounces must be between 1 and 8 for the compensation, got {cs.bounces}")
+    check_samples(cs.samples, "the compensation's samples")
+    check_samples(cs.surroundings_samples, "surroundings_samples")
+    if int(cs.max_iterations) < 1 or not cs.tolerance > 0:
+        raise FitError("samples and max_iterations must be at least 1 and the tolerance positive")
+    if not isinstance(cs.surroundings, Material) and cs.surroundings not in SURROUNDINGS:
+        raise FitError(f"surroundings must be 'fitted', 'none' or a material, got {cs.surroundings!r}")
+    if cs.trace not in TRACES:
+        raise FitError(f"trace must be one of {', '.join(TRACES)}, got {cs.trace!r}")
+    if int(cs.render_noise_groups) < 1 or not cs.sigma_fraction >= 0:
+        raise FitError("render_noise_groups must be at least 1 and sigma_fraction not negative")
+
+
+def _region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) -> np.ndarray:
+    """(H, W) int64: the index of the region each pixel belongs to, -1 outside; FitError for a wrong size
+    or an overlap (both regions named)."""
+    h, w = shape
+    label = np.full((h, w), -1, dtype=np.int64)
+    for i, m in enumerate(regions):
+        m = np.asarray(m, dtype=bool)
+        if m.shape != (h, w):
+            raise FitError(f"region {names[i]!r} is {m.shape[1] if m.ndim > 1 else '?'}x{m.shape[0]} pixels but "
+                           f"the scan is {w}x{h}: masks must match the scan pixel for pixel")
+        both = m & (label >= 0)
+        if both.any():
+            other = names[int(label[both][0])]
+            raise FitError(f"regions {other!r} and {names[i]!r} overlap in {int(both.sum())} pixels: each pixel "
+                           "can belong to one region of uniform reflectance only; erase the overlap from one mask")
+        label[m] = i
+    return label
+
+
+def _initial_fits(scan: Scan, label: np.ndarray, light: Light, sts: Sequence[FitSettings], names: Sequence[str],
+                  progress, cancel):
+    """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used)."""
+    att = light.require_attenuation()
+    n_reg = len(sts)
+    preps, fits, dets = [], [], []
+    for i in range(n_reg):
+        check(cancel)
+        part = sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)
+        try:
+            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel)
+            fit, det = _fit(prep, sts[i], None, cancel)
+        except FitError as exc:
+            raise FitError(f"region {names[i]!r}: {exc}") from None
+        fit.light_position_mm = np.asarray(light.position_mm, float)
+        preps.append(prep)
+        fits.append(fit)
+        dets.append(det)
+    return preps, fits, dets
+
+
 def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                 settings: Union[FitSettings, Sequence[FitSettings], None] = None, *, compensate: bool = True,
                 compensation: Optional[CompensationSettings] = None, names: Optional[Sequence[str]] = None,
@@ -649,46 +705,12 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         raise FitError(f"region names must be unique, got {names}")
     masks_files = list(region_masks) if region_masks is not None else [None] * n_reg
     if compensate:
-        if not (1 <= int(cs.bounces) <= 8):
-            raise FitError(f"bounces must be between 1 and 8 for the compensation, got {cs.bounces}")
-        check_samples(cs.samples, "the compensation's samples")
-        check_samples(cs.surroundings_samples, "surroundings_samples")
-        if int(cs.max_iterations) < 1 or not cs.tolerance > 0:
-            raise FitError("samples and max_iterations must be at least 1 and the tolerance positive")
-        if not isinstance(cs.surroundings, Material) and cs.surroundings not in SURROUNDINGS:
-            raise FitError(f"surroundings must be 'fitted', 'none' or a material, got {cs.surroundings!r}")
-        if cs.trace not in TRACES:
-            raise FitError(f"trace must be one of {', '.join(TRACES)}, got {cs.trace!r}")
-        if int(cs.render_noise_groups) < 1 or not cs.sigma_fraction >= 0:
-            raise FitError("render_noise_groups must be at least 1 and sigma_fraction not negative")
+        _check_compensation_settings(cs)
     h, w = scan.shape
-    label = np.full((h, w), -1, dtype=np.int64)
-    for i, m in enumerate(regions):
-        m = np.asarray(m, dtype=bool)
-        if m.shape != (h, w):
-            raise FitError(f"region {names[i]!r} is {m.shape[1] if m.ndim > 1 else '?'}x{m.shape[0]} pixels but "
-                           f"the scan is {w}x{h}: masks must match the scan pixel for pixel")
-        both = m & (label >= 0)
-        if both.any():
-            other = names[int(label[both][0])]
-            raise FitError(f"regions {other!r} and {names[i]!r} overlap in {int(both.sum())} pixels: each pixel "
-                           "can belong to one region of uniform reflectance only; erase the overlap from one mask")
-        label[m] = i
+    label = _region_labels(regions, names, (h, w))
 
     # -- iteration 0: the fits without compensation
-    preps, fits, dets = [], [], []
-    for i in range(n_reg):
-        check(cancel)
-        part = sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)
-        try:
-            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel)
-            fit, det = _fit(prep, sts[i], None, cancel)
-        except FitError as exc:
-            raise FitError(f"region {names[i]!r}: {exc}") from None
-        fit.light_position_mm = np.asarray(light.position_mm, float)
-        preps.append(prep)
-        fits.append(fit)
-        dets.append(det)
+    preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel)
     initial = list(fits)
     phases = {"initial fits": time.perf_counter() - t_start}
     history = [_history_entry(0, None, fits, dets, [])]

@@ -779,9 +779,8 @@ def _note_lobe_tail(prep: PreparedRegion, fit: ReflectanceFit) -> None:
             "uncertainty now includes")
 
 
-def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool = True,
-                  lobe_start: Optional[tuple] = None) -> ReflectanceFit:
-    """:func:`fit_prepared`; ``lobe`` False: Rd only, highlight pixels kept out (the lobe undetermined)."""
+def _checked_beta_threshold(st: FitSettings) -> float:
+    """The settings' beta threshold (degrees) after checking the estimator, the saturated treatment and it."""
     if st.estimator not in ESTIMATORS:
         raise FitError(f"unknown estimator {st.estimator!r}: choose one of {', '.join(ESTIMATORS)}")
     if st.saturated not in SATURATED_TREATMENTS:
@@ -795,6 +794,14 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
     if not np.isfinite(beta_t) or not (0.0 < beta_t < 90.0):
         raise FitError(f"the beta threshold must be between 0 and 90 degrees (exclusive), got {beta_t:g}: "
                        "choose it from the size of the highlight (the paper uses 20)")
+    return beta_t
+
+
+def _initial_classes(prep: PreparedRegion, st: FitSettings, beta_t: float):
+    """(class per pixel, highlight side, diffuse-only side, unsaturated diffuse-only candidates) before detection.
+
+    Raises FitError when fewer than ``st.min_diffuse`` candidates are left.
+    """
     cls = base_classes(prep, beta_t, st.min_cos_alpha, st.min_cos_view)
     if not st.highlight:
         cls[cls == HIGHLIGHT] = DIFFUSE      # a matte region: no pixel holds highlight
@@ -806,14 +813,79 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
         high_all = usable & (prep.cos_beta >= np.cos(np.radians(beta_t)))
         diff_all = usable & ~high_all
     cand = cls == DIFFUSE
-    check(cancel)
-    n_region = prep.size
     if cand.sum() < st.min_diffuse:
         raise FitError(
             f"only {int(cand.sum())} unsaturated diffuse-only pixels (beta > {beta_t:g} deg) in the region of "
-            f"{n_region} pixels ({int((cls == UNUSABLE).sum())} unusable, {int(high_all.sum())} highlight, "
+            f"{prep.size} pixels ({int((cls == UNUSABLE).sum())} unusable, {int(high_all.sum())} highlight, "
             f"{int((cls == SATURATED).sum())} saturated); at least {st.min_diffuse} are needed: "
             "enlarge the region beyond the highlight, or lower --beta-threshold")
+    return cls, high_all, diff_all, cand
+
+
+def _paper_lobe(s: np.ndarray, cbh: np.ndarray, s_sigma_row: np.ndarray, y: np.ndarray, y_model: np.ndarray,
+                excess_flagged: np.ndarray):
+    """The paper's lobe (eqs. 3-5, binned) on the highlight pixels, with the spreads that stand for its sigmas.
+
+    ``s``: (K, 3) I_s / L of the highlight pixels, ``cbh`` their cos(beta), ``s_sigma_row`` (K, 3) or (3,)
+    the noise of ``s``; ``y`` and ``y_model``: I / L and Rd cos(alpha) of the kept diffuse-only pixels;
+    ``excess_flagged``: I / L - Rd cos(alpha) of the flagged ones.  Returns (n, Rs, n_sigma, Rs_sigma,
+    RMS per channel of the highlight residual, the estimator's bin information).  Raises
+    LobeUndetermined when fewer than 3 bins stand above the noise.
+    """
+    s_sig = np.broadcast_to(s_sigma_row, s.shape)
+    cos_rms_k = np.sqrt(np.mean((y - y_model) ** 2, axis=0))
+    floor = paper_highlight_floor(excess_flagged, cos_rms_k)
+    n, rs, paper_info = paper_highlight_binned(s, cbh, s_sig, floor=floor)
+    if not np.isfinite(n):
+        raise LobeUndetermined(
+            f"the paper's estimator finds fewer than 3 beta bins whose highlight stands above the noise and "
+            f"above {floor:.3g} (I_s/L summed over channels), the level at which the diffuse part eq. (3) "
+            f"subtracts is uncertain (3x the cosine fit's RMS, or the interreflection detection flagged); "
+            f"{paper_info['pixels_binned']} of {s.shape[0]} highlight pixels binned: n and Rs cannot be "
+            "read from the fall-off; turn interreflection detection on, include more of the highlight, or "
+            "use the default estimator")
+    f = np.clip(cbh, 0, 1) ** n
+    resid = s - rs * f[:, None]
+    # n has no error model in the paper: its split-half spread stands for it; Rs's from the bins' spread
+    bin_of = paper_bins(np.degrees(np.arccos(np.clip(cbh, -1, 1))), s, s_sig, floor)
+    terms = []
+    for k in range(paper_info["bins"]):
+        m = bin_of == k
+        terms.append(s[m].mean(axis=0) / max(float(f[m].mean()), 1e-300))
+    terms = np.array(terms)
+    rs_sigma = terms.std(axis=0, ddof=1) / np.sqrt(terms.shape[0])
+    ns = paper_info.get("n_split_half") or []
+    n_sigma = float(abs(ns[0] - ns[1]) / 2) if len(ns) == 2 and np.all(np.isfinite(ns)) else float("nan")
+    hl_rms = np.sqrt(np.mean(resid ** 2, axis=0))
+    return n, rs, n_sigma, rs_sigma, hl_rms, paper_info
+
+
+def _class_map_and_pixels(prep: PreparedRegion, cls: np.ndarray, hl: np.ndarray, s: np.ndarray):
+    """(class map (H, W) uint8, PixelTable of the plots) of a fit's classes; ``s``: I_s / L of the ``hl`` pixels."""
+    h, w = prep.shape
+    cmap = np.zeros((h, w), dtype=np.uint8)
+    cmap[prep.v, prep.u] = cls
+    is_l = np.full((prep.size, 3), np.nan)
+    is_l[hl] = s
+    with np.errstate(invalid="ignore", divide="ignore"):
+        i_over_l = prep.intensity / prep.L
+    return cmap, PixelTable(prep.v, prep.u, cls, prep.cos_alpha, prep.beta_deg, prep.r_mm, i_over_l, is_l)
+
+
+def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool = True,
+                  lobe_start: Optional[tuple] = None) -> ReflectanceFit:
+    """:func:`fit_prepared`; ``lobe`` False: Rd only, highlight pixels kept out (the lobe undetermined).
+
+    The steps: the settings checked (:func:`_checked_beta_threshold`), the pixels classified
+    (:func:`_initial_classes`), then rounds of interreflection detection, Rd on the kept diffuse-only
+    pixels and the lobe on the highlight (:func:`joint_highlight`, or the paper's estimator,
+    :func:`_paper_lobe`), the lobe's tail subtracted from the diffuse-only side until it settles;
+    the result with its class map and plot arrays (:func:`_class_map_and_pixels`).
+    """
+    beta_t = _checked_beta_threshold(st)
+    cls, high_all, diff_all, cand = _initial_classes(prep, st, beta_t)
+    check(cancel)
+    n_region = prep.size
     cand0 = cand.copy()
     diff0 = diff_all.copy()
     cls0 = cls.copy()
@@ -921,33 +993,9 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
                 "that the highlight is not clipped, or include more of the highlight in the region")
         check(cancel)
         if st.estimator == "paper":
-            s_sig = np.broadcast_to(np.maximum(sigma, prep.noise_floor) / Lh, s.shape)
-            y_k = I / L
-            cos_rms_k = np.sqrt(np.mean((y_k - rd * ca[:, None]) ** 2, axis=0))
             excess = prep.intensity[flagged] / prep.L[flagged] - rd * prep.cos_alpha[flagged][:, None]
-            floor = paper_highlight_floor(excess, cos_rms_k)
-            n, rs, paper_info = paper_highlight_binned(s, cbh, s_sig, floor=floor)
-            if not np.isfinite(n):
-                raise LobeUndetermined(
-                    f"the paper's estimator finds fewer than 3 beta bins whose highlight stands above the noise and "
-                    f"above {floor:.3g} (I_s/L summed over channels), the level at which the diffuse part eq. (3) "
-                    f"subtracts is uncertain (3x the cosine fit's RMS, or the interreflection detection flagged); "
-                    f"{paper_info['pixels_binned']} of {int(hl.sum())} highlight pixels binned: n and Rs cannot be "
-                    "read from the fall-off; turn interreflection detection on, include more of the highlight, or "
-                    "use the default estimator")
-            f = np.clip(cbh, 0, 1) ** n
-            resid = s - rs * f[:, None]
-            # n has no error model in the paper: its split-half spread stands for it; Rs's from the bins' spread
-            bin_of = paper_bins(np.degrees(np.arccos(np.clip(cbh, -1, 1))), s, s_sig, floor)
-            terms = []
-            for k in range(paper_info["bins"]):
-                m = bin_of == k
-                terms.append(s[m].mean(axis=0) / max(float(f[m].mean()), 1e-300))
-            terms = np.array(terms)
-            rs_sigma = terms.std(axis=0, ddof=1) / np.sqrt(terms.shape[0])
-            ns = paper_info.get("n_split_half") or []
-            n_sigma = float(abs(ns[0] - ns[1]) / 2) if len(ns) == 2 and np.all(np.isfinite(ns)) else float("nan")
-            hl_rms = np.sqrt(np.mean(resid ** 2, axis=0))
+            n, rs, n_sigma, rs_sigma, hl_rms, paper_info = _paper_lobe(
+                s, cbh, np.maximum(sigma, prep.noise_floor) / Lh, I / L, rd * ca[:, None], excess)
             break
         # Rd from the diffuse-only pixels (lobe tail removed), then the joint fit of Rs and n on the
         # highlight pixels; alternate until the tail, the flags and n settle.
@@ -992,15 +1040,7 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
         # (``n_at_search_bound`` in the residuals tells when eq. (5) ran to the end of its range).
         _check_lobe(n, n_sigma, rs, rs_sigma, int(hl.sum()), n_high_sat, beta_t)
 
-    # class map and plot arrays
-    h, w = prep.shape
-    cmap = np.zeros((h, w), dtype=np.uint8)
-    cmap[prep.v, prep.u] = cls
-    is_l = np.full((prep.size, 3), np.nan)
-    is_l[hl] = s
-    with np.errstate(invalid="ignore", divide="ignore"):
-        i_over_l = prep.intensity / prep.L
-    pixels = PixelTable(prep.v, prep.u, cls, prep.cos_alpha, prep.beta_deg, prep.r_mm, i_over_l, is_l)
+    cmap, pixels = _class_map_and_pixels(prep, cls, hl, s)
     used = kept | hl
     counts = {
         "region": int(n_region),
