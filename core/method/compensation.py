@@ -1209,26 +1209,39 @@ def _grow_rim(label: np.ndarray, valid: np.ndarray, normals: np.ndarray, points:
     cos_max = np.cos(np.radians(max_angle_deg))
     sin_concave = np.sin(np.radians(max_concave_deg))
     h, w = lab.shape
+    valid = np.asarray(valid, dtype=bool)
+    directions = ((0, 1), (0, -1), (1, 0), (-1, 0))
     for _ in range(steps):
+        # Only the frontier can join: unlabelled valid pixels with a labelled 4-neighbour.  The tests
+        # run on those pixels alone (the same arithmetic per pixel as over the whole grid).
+        labelled = lab >= 0
+        near = np.zeros((h, w), dtype=bool)
+        near[:, 1:] |= labelled[:, :-1]
+        near[:, :-1] |= labelled[:, 1:]
+        near[1:, :] |= labelled[:-1, :]
+        near[:-1, :] |= labelled[1:, :]
+        fv, fu = np.nonzero(near & ~labelled & valid)
+        if fv.size == 0:
+            break                                   # nothing more to reach
         grown, grown_seed = lab.copy(), seed.copy()
-        for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            sv = slice(max(dv, 0), h + min(dv, 0)), slice(max(du, 0), w + min(du, 0))
-            ds = slice(max(-dv, 0), h + min(-dv, 0)), slice(max(-du, 0), w + min(-du, 0))
-            src = np.full_like(lab, -1)
-            src[sv] = lab[ds]                       # label of the neighbour at (v - dv, u - du)
-            ns = np.zeros_like(nrm)
-            ns[sv] = seed[ds]
-            nq = np.zeros_like(nrm)
-            nq[sv] = nrm[ds]                        # the neighbour's own normal
-            ps = np.zeros_like(pts)
-            ps[sv] = pts[ds]
-            step = pts - ps
-            dist = np.linalg.norm(step, axis=2)
-            rise = np.einsum("ijk,ijk->ij", nq, step) / np.maximum(dist, 1e-12)
-            ok = ((grown < 0) & valid & (src >= 0) & (np.einsum("ijk,ijk->ij", nrm, ns) >= cos_max)
-                  & (dist <= jump_ratio * pitch * rng) & (rise <= sin_concave))
-            grown[ok] = src[ok]
-            grown_seed[ok] = ns[ok]
+        open_ = np.ones(fv.size, dtype=bool)        # not joined by an earlier direction of this step
+        p_q, n_q, r_q = pts[fv, fu], nrm[fv, fu], rng[fv, fu]
+        for dv, du in directions:
+            qv, qu = fv - dv, fu - du               # the neighbour at (v - dv, u - du)
+            inside = (qv >= 0) & (qv < h) & (qu >= 0) & (qu < w)
+            qv, qu = np.where(inside, qv, 0), np.where(inside, qu, 0)
+            src = np.where(inside, lab[qv, qu], -1)
+            ns = np.where(inside[:, None], seed[qv, qu], 0.0)
+            nq = np.where(inside[:, None], nrm[qv, qu], 0.0)     # the neighbour's own normal
+            ps = np.where(inside[:, None], pts[qv, qu], 0.0)
+            step = p_q - ps
+            dist = np.linalg.norm(step, axis=1)
+            rise = np.einsum("ij,ij->i", nq, step) / np.maximum(dist, 1e-12)
+            ok = (open_ & (src >= 0) & (np.einsum("ij,ij->i", n_q, ns) >= cos_max)
+                  & (dist <= jump_ratio * pitch * r_q) & (rise <= sin_concave))
+            grown[fv[ok], fu[ok]] = src[ok]
+            grown_seed[fv[ok], fu[ok]] = ns[ok]
+            open_ &= ~ok
         if np.array_equal(grown, lab):
             break                                   # nothing more to reach
         lab, seed = grown, grown_seed
