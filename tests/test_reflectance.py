@@ -349,3 +349,21 @@ def test_cli_fit_without_a_usable_highlight_fits_rd_and_says_rs_n_undetermined(c
     assert doc["Rs"] == [0.0, 0.0, 0.0] and doc["n"] == 1.0          # no lobe rendered
     assert np.all(rel(doc["Rd"], RD) < 0.01)
     assert load_material(out).Rs.sum() == 0
+
+
+def test_kept_shadow_scene_follows_the_scan_content():
+    # the shadow test keeps its scene between calls (by a digest of the grid it cuts): the same
+    # scan again gives the same shadows, and a scan changed in place is never served the old scene
+    lab = Lab(width=160, height=120, fov_y_deg=24.0, exposure=2.5, seed=5, range_noise_mm=0.02,
+              objects=[Plane((0, 0, -650), (0, 0, 1), 150, Rd=(0.7, 0.7, 0.7), Rs=(0.1, 0.1, 0.1), n=50),
+                       Cyl((-40, -150, -560), (0, 1, 0), 8, 300, Rd=(0.5, 0.5, 0.5), Rs=(0, 0, 0))])
+    scan, labels, _, _ = render(lab)
+    region = labels == 1
+    light = Light(np.array(lab.light), None, Attenuation(lab.kq, lab.kl, lab.kc))
+    first = prepare_region(scan, region, light.position_mm, light.attenuation)
+    again = prepare_region(scan, region, light.position_mm, light.attenuation)
+    assert first.shadowed.sum() > 50
+    assert np.array_equal(first.shadowed, again.shadowed)
+    scan.points_mm[labels == 2] = np.nan                     # the blocker removed from the same arrays
+    without = prepare_region(scan, region, light.position_mm, light.attenuation)
+    assert without.shadowed.sum() < 0.1 * first.shadowed.sum()
