@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -57,3 +58,25 @@ def test_no_bare_top_level_packages_installed():
     for bare in ("core", "app", "widgets"):
         spec = importlib.util.find_spec(bare)
         assert spec is None or "site-packages" not in str(spec.origin or ""), f"a bare '{bare}' is installed"
+
+
+# A module loaded by name (importlib.import_module("reflectlab.widgets...")) is an import the linter cannot
+# see: core names no module of the packages above it, in code, strings or comments. What core needs from
+# them (the VTK scene writer) reaches it through the entry-point group reflectlab.exporters.
+_ABOVE_CORE = re.compile(r"\b(?:reflectlab\.)?(?:app|widgets|exporters)[./][A-Za-z_]")
+
+
+def test_core_names_no_module_above_it():
+    offenders = []
+    for path in sorted(CORE.rglob("*.py")):
+        for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if _ABOVE_CORE.search(line):
+                offenders.append(f"{path.relative_to(CORE.parent)}:{lineno}: {line.strip()}")
+    assert not offenders, "core/ names modules of app/, widgets/ or exporters/:\n" + "\n".join(offenders)
+
+
+def test_the_module_scan_catches_a_hidden_import():
+    # the pattern is not vacuous: the line the export pipeline had before the registry matches it
+    assert _ABOVE_CORE.search('importlib.import_module("reflectlab.widgets.vtk_scene")')
+    assert _ABOVE_CORE.search("see app/main_window.py")
+    assert not _ABOVE_CORE.search("its views (models emit, widgets listen)")

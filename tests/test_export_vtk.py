@@ -43,7 +43,7 @@ from reflectlab.core.io.export.obj_mtl import write_obj  # noqa: E402
 from reflectlab.core.model.light_model import Attenuation, Light  # noqa: E402
 from reflectlab.core.model.material import Material  # noqa: E402
 from reflectlab.core.render.render import PinholeCamera, RenderScene, render_view  # noqa: E402
-from reflectlab.widgets import vtk_scene  # noqa: E402
+from reflectlab.exporters import vtk_scene  # noqa: E402
 
 W, H, FOV = 160, 120, 12.0
 CAM = {"eye_mm": [0.0, 0.0, 20.0], "look_at_mm": [0.0, 0.0, -600.0], "up": [0.0, 1.0, 0.0], "fov_y_deg": FOV}

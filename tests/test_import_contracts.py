@@ -17,7 +17,7 @@ def _lint(cwd: Path) -> subprocess.CompletedProcess:
 def test_layers_and_core_purity_contracts_are_kept():
     out = _lint(ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "7 kept, 0 broken" in out.stdout, out.stdout
+    assert "8 kept, 0 broken" in out.stdout, out.stdout
 
 
 def test_contracts_catch_a_core_module_importing_qt(tmp_path, monkeypatch):
@@ -31,7 +31,7 @@ def test_contracts_catch_a_core_module_importing_qt(tmp_path, monkeypatch):
     # import-linter finds the packages through the import system: point reflectlab.* at the copy.
     shim = tmp_path / "shim"
     (shim / "reflectlab").mkdir(parents=True)  # a namespace package found before the editable install
-    for name in ("core", "app", "widgets"):
+    for name in ("core", "app", "widgets", "exporters"):
         (shim / "reflectlab" / name).symlink_to(tree / name, target_is_directory=True)
     monkeypatch.setenv("PYTHONPATH", str(shim))
     out = _lint(tree)

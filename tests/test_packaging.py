@@ -9,7 +9,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MAPPED = {"core": "reflectlab.core", "app": "reflectlab.app", "widgets": "reflectlab.widgets",
-          "resources": "reflectlab.resources"}
+          "exporters": "reflectlab.exporters", "resources": "reflectlab.resources"}
 
 
 def _source_packages() -> set:
@@ -39,3 +39,7 @@ def test_wheel_holds_only_the_namespaced_packages_and_the_scenes(tmp_path):
         assert pkg.replace(".", "/") + "/__init__.py" in names, pkg
     assert "reflectlab/resources/scenes/paper_pair.json" in names
     assert "reflectlab/core/cli/cmd_fit.py" in names
+    # the VTK scene writer reaches core only through this entry point (core/io/export/registry.py)
+    wheel_zip = zipfile.ZipFile(wheel)
+    eps = wheel_zip.read(next(n for n in names if n.endswith(".dist-info/entry_points.txt"))).decode()
+    assert "[reflectlab.exporters]" in eps and "vtk = reflectlab.exporters.vtk_scene:write_scene_parts" in eps, eps

@@ -11,14 +11,13 @@ dialog; the long form is ``docs/formats.md``, "Export and import").
 """
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..errors import FormatError, ReflectLabError
+from ..errors import FormatError
 from ..model.material import Material
 from ..progress import check as check_cancel
 
@@ -39,6 +38,9 @@ class ExportFormat:
     needs_light: bool = False
     #: the output is a folder, not a file
     folder: bool = False
+    #: the optional dependency group whose package supplies the writer through
+    #: :mod:`reflectlab.core.io.export.registry` (core cannot write the format itself); "" for core's own
+    extra: str = ""
 
 
 FORMATS = {f.name: f for f in (
@@ -75,10 +77,10 @@ FORMATS = {f.name: f for f in (
         "vtk", "VTK scene", (".vtp", ".vtk"),
         "The surfaces with DiffuseColor = Rd, SpecularColor = Rs, SpecularPower = n/4 under the calibrated light "
         "as three red, green and blue point lights with each channel's kc, kl, kq: VTK's own shading then shows "
-        "L(r) exactly. Material and light documents in the field data (vtk_scene.load_scene_parts reads them).",
+        "L(r) exactly. Material and light documents in the field data (the writer's load_scene_parts reads them).",
         "Diffuse exact; VTK's Phong lobe (R·V)^(n/4) matches cos^n(β) only near the peak and elongates the "
         "highlight differently off the light-normal-view plane. Needs the calibrated light and pyvista.",
-        mesh="required", needs_light=True),
+        mesh="required", needs_light=True, extra="gui"),
     ExportFormat(
         "light", "Light (JSON)", (".json",),
         "The light position P ± 1σ (mm) and L(r) = 1/(kq r² + kl r + kc) per RGB channel, with the VTK light "
@@ -167,11 +169,12 @@ def approximations(parts: Sequence[ExportPart], fmt: str) -> List[str]:
     return notes
 
 
-def _vtk_scene_module():
-    try:
-        return importlib.import_module("reflectlab.widgets.vtk_scene")
-    except ImportError as exc:
-        raise ReflectLabError(f"--format vtk needs VTK and pyvista: pip install 'reflectlab[gui]' ({exc})") from None
+def format_writer(fmt: str) -> Callable:
+    """The writer of a format core cannot write itself (``extra`` set), from the exporter registry."""
+    from ..io.export.registry import exporter
+
+    f = export_format(fmt)
+    return exporter(fmt, f"pip install 'reflectlab[{f.extra}]'")
 
 
 def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_source: str = "",
@@ -225,6 +228,7 @@ def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_
 
         result.written = [write_light_export(path, light, light_source or "the light")]
     elif fmt == "vtk":
+        writer = format_writer(fmt)  # first: without VTK, say what to install before any work
         pairs = []
         for p in parts:
             mesh = p.mesh
@@ -235,7 +239,7 @@ def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_
                 result.notes.append(f"{p.name}: no surface, so the scene shows the material on a 50 mm preview "
                                     "sphere at [0, 0, -600] mm")
             pairs.append((p.material, mesh))
-        result.written = [_vtk_scene_module().write_scene_parts(path, light, pairs)]
+        result.written = [writer(path, light, pairs)]
     else:
         result.written = _write_reports(path, parts, light, light_source)
     return result

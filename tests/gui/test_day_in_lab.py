@@ -167,7 +167,7 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
         materials, mesh = read_gltf(out / f"{scan_file}.glb")
         assert [m.name for m in materials] == ["white", "red"] and mesh is not None
         np.testing.assert_allclose(materials[0].Rd, w.session.regions[white].fit.Rd, rtol=1e-6)
-        from reflectlab.widgets.vtk_scene import load_scene_parts
+        from reflectlab.exporters.vtk_scene import load_scene_parts
 
         back_light, parts = load_scene_parts(out / f"{scan_file}.vtp")
         assert [m.name for m, _ in parts] == ["white", "red"]

@@ -13,7 +13,10 @@ module          writes
 ``report``      measurement report: one HTML page, a PDF, JSON, class CSV (``write_report``)
 ``report_*``    its figures (matplotlib, Agg), HTML page and PDF pages
 ``provenance``  input SHA-256, software versions, the invocation
+``registry``    the writers of formats core cannot write itself (the VTK scene),
+                found by name through the entry-point group ``reflectlab.exporters``
 ==============  ==============================================================
 
-The VTK/pyvista scene lives in :mod:`reflectlab.widgets.vtk_scene` (core does not import VTK).
+The VTK/pyvista scene's writer is outside core (core does not import VTK); ``registry``
+finds it through the package metadata.
 """

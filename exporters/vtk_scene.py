@@ -1,6 +1,7 @@
 """The calibrated light and a measured material as a VTK/pyvista scene.
 
-Outside ``core`` because it needs VTK; pyvista is imported lazily, so that
+Outside ``core`` because it needs VTK (core finds :func:`write_scene_parts` through the
+entry-point group ``reflectlab.exporters``); pyvista is imported lazily, so that
 importing this module costs nothing until a scene is built.
 
 The light
