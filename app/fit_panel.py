@@ -31,8 +31,8 @@ from ..core.method.compensation import LIMITS, CompensationSettings, status_text
 from ..core.errors import ReflectLabError
 from ..core.model.light_model import Attenuation
 from ..core.model.material import Material, load_material
-from ..core.method.reflectance import ESTIMATORS, FitSettings, ReflectanceFit
-from ..core.method.separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION
+from ..core.model.fit_result import ESTIMATORS, FitSettings, ReflectanceFit
+from ..core.model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION
 from ..widgets.plots import ConvergencePlot, CosinePlot, FalloffPlot, HighlightPlot
 
 #: Choices of the surroundings' material (surfaces outside every region that light the regions).
@@ -122,7 +122,7 @@ def fit_summary_html(name: str, fit: ReflectanceFit, stale: bool = False,
 
 def plausibility_html(fit: ReflectanceFit) -> str:
     """The plate reference of Rd and Rs, the energy check's warnings and the paper's unstable n, as HTML."""
-    from ..core.method.plausibility import REFERENCE_NOTE, plausibility
+    from ..core.model.plausibility import REFERENCE_NOTE, plausibility
 
     pl = plausibility(fit.Rd, fit.Rs, fit.n, fit.lit_incidence_deg(),
                       determined=getattr(fit, "undetermined", None) is None and fit.settings.highlight)

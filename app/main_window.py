@@ -588,7 +588,7 @@ class MainWindow(QMainWindow):
             self.statusBar().showMessage(message.splitlines()[0], 8000)
 
     def _default_settings(self):
-        from ..core.method.reflectance import FitSettings
+        from ..core.model.fit_result import FitSettings
 
         return FitSettings(beta_threshold_deg=float(self.settings.get("fit/beta_t_deg")),
                            estimator=str(self.settings.get("fit/estimator")),
@@ -1269,7 +1269,7 @@ class MainWindow(QMainWindow):
     def load_calibration(self, path, quiet_missing: bool = False) -> list:
         """Use a saved calibration's light in this session; return (and log) its warnings."""
         from ..core.model.calibration import calibration_warnings, load_calibration
-        from ..core.method.camera_calibration import camera_from_document
+        from ..core.model.camera import camera_from_document
 
         if quiet_missing and not Path(path).is_file():
             return []

@@ -24,7 +24,7 @@ import tracemalloc
 
 import numpy as np
 
-from reflectlab.core.model.calibration import plate_samples
+from reflectlab.core.method.light_color import plate_samples
 from reflectlab.core.method.cylinder_segmentation import segment_cylinders
 from reflectlab.core.surface.grid_mesh import normals_from_grid
 from reflectlab.core.method.light_color import fit_attenuation

@@ -32,7 +32,8 @@ from reflectlab.core.method.camera_calibration import fit_camera_and_attenuation
 from reflectlab.core.method.color_chart import delta_e00, linear_srgb_to_lab, load_chart, locate_patches
 from reflectlab.core.method.light_color import fit_attenuation
 from reflectlab.core.model.light_model import Light
-from reflectlab.core.method.reflectance import FitSettings, fit_reflectance
+from reflectlab.core.method.reflectance import fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.lab.scene import load_scene
 from reflectlab.core.lab.synth import synthesize

@@ -38,7 +38,7 @@ from scipy import ndimage
 
 from reflectlab.core.method.compensation import CompensationSettings, fit_regions
 from reflectlab.core.model.light_model import Attenuation, Light
-from reflectlab.core.method.reflectance import FitSettings
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.io.scan_io import load_scan
 from reflectlab.core.lab.scene import load_scene

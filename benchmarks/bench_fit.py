@@ -24,7 +24,8 @@ from analytic_lab import Cyl, Lab, render  # noqa: E402
 from timing import best_cpu_of, load_average  # noqa: E402
 
 from reflectlab.core.model.light_model import Attenuation, Light  # noqa: E402
-from reflectlab.core.method.reflectance import FitSettings, fit_prepared, fit_reflectance  # noqa: E402
+from reflectlab.core.method.reflectance import fit_prepared, fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.method.separation import prepare_region  # noqa: E402
 
 TARGET_S = 0.1

@@ -12,9 +12,10 @@ import pytest
 from analytic_lab import Lab, Plane, render
 from reflectlab.core.model import calibration as C
 from reflectlab.core.model.calibration import (Calibration, calibration_from, calibration_warnings, load_calibration,
-                                         plate_coverage, plate_pixel_distances_mm, working_range_mm)
+    plate_coverage, working_range_mm)
 from reflectlab.core.errors import CalibrationError, FormatError
-from reflectlab.core.method.light_color import AttenuationFit, fit_attenuation
+from reflectlab.core.method.light_color import (AttenuationFit, fit_attenuation, plate_pixel_distances_mm,
+                                                plate_samples)
 from reflectlab.core.model.light_model import Attenuation, Light
 from reflectlab.core.method.light_position import LightPositionResult
 
@@ -205,7 +206,7 @@ def test_plate_pixel_distances_match_geometry():
 def test_plate_samples_are_L_of_r_before_any_fit():
     """Each 5 mm bin of a plate scan's usable pixels gives L(r) (independent analytic render, Rd = 1)."""
     scan = _plate_scan(-500, seed=3)
-    smp = C.plate_samples(scan, P_TRUE)
+    smp = plate_samples(scan, P_TRUE)
     truth = Lab()
     L_true = 1.0 / (np.asarray(truth.kq) * smp.r_bins_mm[:, None] ** 2 + np.asarray(truth.kl) * smp.r_bins_mm[:, None]
                     + np.asarray(truth.kc))
@@ -215,7 +216,7 @@ def test_plate_samples_are_L_of_r_before_any_fit():
     assert np.all(np.diff(smp.r_bins_mm) > 0)
     np.testing.assert_allclose(smp.r_mm, plate_pixel_distances_mm(scan, P_TRUE))
     with pytest.raises(CalibrationError, match="no measured plate pixels"):
-        C.plate_samples(scan, P_TRUE, region=np.zeros(scan.shape, bool))
+        plate_samples(scan, P_TRUE, region=np.zeros(scan.shape, bool))
 
 
 def test_working_range():

@@ -19,8 +19,9 @@ import pytest
 from scipy import ndimage
 
 from reflectlab.core.model.calibration import Calibration, load_calibration
-from reflectlab.core.method.camera_calibration import (CAMERA_FORMAT, camera_from_document, camera_of_light_file,
-                                                fit_camera_and_attenuation, load_camera_calibration)
+from reflectlab.core.method.camera_calibration import fit_camera_and_attenuation
+from reflectlab.core.model.camera import (CAMERA_FORMAT, camera_from_document, camera_of_light_file,
+    load_camera_calibration)
 from reflectlab.core.lab.camera_model import camera_from_dict
 from reflectlab.core.cli import main
 from reflectlab.core.method.color_chart import (delta_e00, linear_srgb_to_lab, load_chart, locate_patches_geometry,
@@ -28,7 +29,8 @@ from reflectlab.core.method.color_chart import (delta_e00, linear_srgb_to_lab, l
 from reflectlab.core.errors import FormatError
 from reflectlab.core.method.light_color import fit_attenuation
 from reflectlab.core.model.light_model import Light
-from reflectlab.core.method.reflectance import FitSettings, fit_reflectance
+from reflectlab.core.method.reflectance import fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.io.scan_io import load_scan, save_scan
 from reflectlab.core.lab.scene import load_scene

@@ -132,7 +132,8 @@ def test_export_several_materials_into_one_file(files, capsys):
 def test_export_report_with_plots_from_an_analytic_scan(tmp_path):
     from analytic_lab import Cyl, Lab, render
 
-    from reflectlab.core.method.reflectance import FitSettings, fit_reflectance, save_fit
+    from reflectlab.core.method.reflectance import fit_reflectance
+    from reflectlab.core.model.fit_result import FitSettings, save_fit
 
     lab = Lab(width=160, height=120, objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, Rd=(0.5, 0.35, 0.2),
                                                   Rs=(0.3, 0.3, 0.3), n=60)])

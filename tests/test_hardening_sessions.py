@@ -302,7 +302,7 @@ def test_stale_temps_of_dead_writers_are_removed_live_ones_kept(tmp_path):
 
 def test_class_map_of_another_fit_is_refused(tmp_path):
     from reflectlab.core.model.material import Material
-    from reflectlab.core.method.reflectance import read_class_map
+    from reflectlab.core.model.fit_result import read_class_map
 
     write_png(tmp_path / "m.classes.png", np.ones((4, 4), np.uint8))
     import hashlib

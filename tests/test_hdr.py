@@ -294,7 +294,8 @@ def sharp():
 
 
 def test_sharp_highlight_hdr_recovers_n_where_a_single_exposure_clips(sharp):
-    from reflectlab.core.method.reflectance import FitSettings, fit_reflectance
+    from reflectlab.core.method.reflectance import fit_reflectance
+    from reflectlab.core.model.fit_result import FitSettings
 
     res, light = sharp
     region = res.labels == 1

@@ -17,7 +17,7 @@ def _lint(cwd: Path) -> subprocess.CompletedProcess:
 def test_layers_and_core_purity_contracts_are_kept():
     out = _lint(ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "8 kept, 0 broken" in out.stdout, out.stdout
+    assert "9 kept, 0 broken" in out.stdout, out.stdout
 
 
 def test_contracts_catch_a_core_module_importing_qt(tmp_path, monkeypatch):

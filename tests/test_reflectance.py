@@ -14,10 +14,11 @@ from reflectlab.core.surface.grid_mesh import normals_from_grid
 from reflectlab.core.io.imageio import read_image, write_mask
 from reflectlab.core.model.light_model import Attenuation, Light
 from reflectlab.core.model.material import load_material
-from reflectlab.core.method.reflectance import FitSettings, class_map_path, fit_prepared, fit_reflectance, save_fit
+from reflectlab.core.method.reflectance import fit_prepared, fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings, class_map_path, save_fit
 from reflectlab.core.io.scan_io import save_scan
-from reflectlab.core.method.separation import (DIFFUSE, HIGHLIGHT, INTERREFLECTION, SATURATED, UNUSABLE, prepare_region,
-                                        region_normals)
+from reflectlab.core.method.separation import prepare_region, region_normals
+from reflectlab.core.model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, SATURATED, UNUSABLE
 
 RD = np.array([0.81, 0.84, 0.88])
 RS = np.array([0.084, 0.192, 0.112])

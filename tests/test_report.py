@@ -26,7 +26,8 @@ from reflectlab.core.io.imageio import write_mask
 from reflectlab.core.method.light_color import fit_attenuation
 from reflectlab.core.model.light_model import Light
 from reflectlab.core.model.light_file import load_light
-from reflectlab.core.method.reflectance import FitSettings, PixelTable, fit_reflectance, save_fit
+from reflectlab.core.method.reflectance import fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings, PixelTable, save_fit
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.io.scan_io import load_scan
 from reflectlab.core.lab.scene import load_scene

@@ -7,7 +7,7 @@ from reflectlab.core.model.session import Session
 
 def _gamma_camera():
     """A camera calibration of a plain 2.2 gamma with a 10 % red gain, 8-bit."""
-    from reflectlab.core.method.camera_calibration import CameraCalibration
+    from reflectlab.core.model.camera import CameraCalibration
 
     codes = np.linspace(0.0, 255.0, 33)
     return CameraCalibration(max_code=255, inverse_code=codes, inverse_signal=(codes / 255.0) ** 2.2,

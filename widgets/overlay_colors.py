@@ -12,7 +12,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 
-from reflectlab.core.method.separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE
+from reflectlab.core.model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE
 
 RGB = Tuple[int, int, int]
 

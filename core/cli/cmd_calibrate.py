@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ..model.calibration import calibration_warnings, load_calibration
 from ..pipelines.calibrate import calibrate, scan_placement
-from ..method.camera_calibration import load_camera_calibration
+from ..model.camera import load_camera_calibration
 from ..io.scan_io import load_scan
 from .cmd_light_position import weak_direction_note
 from .terminal import TerminalProgress

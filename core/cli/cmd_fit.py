@@ -20,12 +20,12 @@ from pathlib import Path
 from ..method.compensation import CompensationSettings
 from ..errors import FitError
 from ..io.imageio import read_mask
-from ..method.camera_calibration import camera_of_light_file, linearise_scan
+from ..model.camera import camera_of_light_file, linearise_scan
 from ..model.light_file import load_light
 from ..model.material import load_material
-from ..method.plausibility import REFERENCE_NOTE
+from ..model.plausibility import REFERENCE_NOTE
 from ..pipelines.measure import RegionInput, measure
-from ..method.reflectance import FitSettings, class_map_path
+from ..model.fit_result import FitSettings, class_map_path
 from ..io.scan_io import load_scan
 from .terminal import TerminalProgress
 

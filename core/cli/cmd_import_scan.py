@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..method.camera_calibration import load_camera_calibration
+from ..model.camera import load_camera_calibration
 from ..io.scan_io import import_scan, save_scan
 from .terminal import parse_vector3
 

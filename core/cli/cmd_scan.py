@@ -14,7 +14,7 @@ from ..digitizer.errors import LinkError
 from ..digitizer.discovery import find_port, parse_usb_id
 from ..errors import Cancelled, FormatError
 from ..pipelines.acquire import acquire_into
-from ..method.camera_calibration import load_camera_calibration
+from ..model.camera import load_camera_calibration
 from .terminal import TerminalProgress
 
 #: The serial backend's options and their defaults (None on the command line: not given).

@@ -250,7 +250,7 @@ def validate_scan_metadata(fields: Mapping, max_code: int, source: str) -> ScanM
         raise FormatError(f"{source}: a camera calibration linearises codes; this float image is linear already "
                           "(drop the camera calibration)")
     if camera is not None:
-        from ..method.camera_calibration import camera_from_document
+        from ..model.camera import camera_from_document
 
         cal = camera_from_document(camera, f"{source}: camera_calibration")
         if cal.max_code != max_code:
@@ -513,7 +513,7 @@ def _float_plane(path: Path, shape_hw: tuple, what: str) -> np.ndarray:
 
 def _camera_of_manifest(spec, path: Path) -> dict:
     """The camera calibration document of a manifest's ``image.camera_calibration``, its hash checked."""
-    from ..method.camera_calibration import camera_from_document
+    from ..model.camera import camera_from_document
 
     if not isinstance(spec, dict) or not isinstance(spec.get("document"), dict):
         raise FormatError(f"{path}: image.camera_calibration must be an object with 'document' and 'sha256'")

@@ -31,7 +31,8 @@ from ..model.light_model import Attenuation, Light
 from ..model.light_file import load_light
 from ..method.light_position import estimate_light_position
 from ..progress import CancelToken, ProgressFn, check, report, sub_progress
-from ..method.reflectance import FitSettings, ReflectanceFit, fit_reflectance, save_fit
+from ..method.reflectance import fit_reflectance
+from ..model.fit_result import FitSettings, ReflectanceFit, save_fit
 from .resources import scene_path
 from ..io.scan_io import load_scan
 from .scene import load_scene

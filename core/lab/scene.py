@@ -76,6 +76,7 @@ from ..io.imageio import parse_encoding
 from ..limits import MAX_PIXELS, MAX_SAMPLES, check_memory
 from ..io.jsonio import read_document
 from ..model.light_model import Attenuation, Light
+from ..method.color_chart import DEFAULT_CHART, load_chart
 from ..model.material import Material, material_from_dict
 from ..render.render import PinholeCamera, RenderScene
 from ..surface.surface_models import SurfaceModel, surface_model_from_dict
@@ -415,9 +416,7 @@ def load_scene(path: PathLike, overrides: Optional[dict] = None) -> Scene:
     budget = [MAX_SCENE_TRIANGLES]
     for i, raw in enumerate(objs_raw):
         if isinstance(raw, dict) and raw.get("type") == "chart":
-            # a colour chart: its board and one box per patch (core/method/color_chart.py)
-            from ..method.color_chart import chart_scene_objects
-
+            # a colour chart: its board and one box per patch
             parts = chart_scene_objects(raw, f"objects[{i}] (chart)", obj_file)
         else:
             parts = [raw]
@@ -656,3 +655,35 @@ def load_mesh_file(path: Path, transform: np.ndarray, what: str):
     mesh.apply_transform(T)
     return (np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
             np.asarray(mesh.vertex_normals, np.float64))
+
+
+# -- a colour chart in a scene (core/method/color_chart.py holds the charts) ---------------------
+def chart_scene_objects(raw: dict, where: str, file) -> list:
+    """The scene objects (raw dicts of boxes) a ``"chart"`` object expands into.
+
+    Keys of ``raw``: ``chart`` (name, default the classic ColorChecker), ``name``
+    (default the chart's), ``center_mm``, ``normal`` (towards the viewer), ``up``
+    (the chart's up: patch 1 is at the top left), ``thickness_mm`` (3),
+    ``relief_mm`` (0.5, how far the patches stand proud of the board), ``gloss``
+    (optional ``{"Rs": s, "n": n}`` of every patch; default matte).
+    """
+    fo = _Fields(raw, where, file)
+    chart = load_chart(fo.string("chart", DEFAULT_CHART))
+    name = fo.string("name", chart.name)
+    centre = fo.vector("center_mm")
+    R = rotation_from_normal(fo.vector("normal", nonzero=True), fo.vector("up", default=[0.0, 1.0, 0.0], nonzero=True))
+    thick = fo.number("thickness_mm", 3.0, lo=0.1, hi=100.0, what="a thickness in 0.1..100 mm")
+    relief = fo.number("relief_mm", 0.5, lo=0.05, hi=10.0, what="a height in 0.05..10 mm")
+    gloss = fo.sub("gloss", {"Rs": 0.0, "n": 1.0})
+    rs, n = gloss.number("Rs", 0.0, lo=0.0, hi=1.0), gloss.number("n", 1.0, lo=0.0, hi=10000.0)
+    cell = fo.number("cell_mm", 10.0, lo=0.5, hi=1000.0, what="a cell size in 0.5..1000 mm")
+    rot = R.tolist()
+    objs = [{"type": "box", "name": f"{name}/board", "center_mm": (centre - R[:, 2] * thick / 2).tolist(),
+             "size_mm": [float(chart.board_size_mm[0]), float(chart.board_size_mm[1]), thick], "rotation": rot,
+             "cell_mm": cell, "material": {"Rd": chart.board_reflectance.tolist(), "Rs": [0.0] * 3, "n": 1.0}}]
+    for k, (xy, pname) in enumerate(zip(chart.patch_centres_mm(), chart.patch_names)):
+        c = centre + R[:, 0] * xy[0] + R[:, 1] * xy[1] + R[:, 2] * relief / 2
+        objs.append({"type": "box", "name": f"{name}/{k + 1:02d} {pname}", "center_mm": c.tolist(),
+                     "size_mm": [chart.patch_size_mm, chart.patch_size_mm, relief], "rotation": rot, "cell_mm": cell,
+                     "material": {"Rd": chart.reflectance[k].tolist(), "Rs": [rs] * 3, "n": n}})
+    return objs

@@ -1,4 +1,4 @@
-"""Colour charts: the reference values, the virtual chart object, and finding the patches in a scan.
+"""Colour charts: the reference values and finding the patches in a scan.
 
 A chart file (``resources/charts/NAME.json``, format ``"reflectlab.color_chart"``
 v1) holds the patches' linear reflectance per RGB channel, where the values come
@@ -9,7 +9,8 @@ In a scene, an object ``{"type": "chart", "chart": "colorchecker_classic",
 "center_mm": [...], "normal": [...], "up": [...]}`` expands into the board (a
 thin dark box) and one thin box per patch standing ``relief_mm`` proud of it,
 each with the patch's reflectance as its matte material, named
-``NAME/board`` and ``NAME/01 dark skin`` ... (see :func:`chart_scene_objects`).
+``NAME/board`` and ``NAME/01 dark skin`` ... (the virtual lab builds it:
+:func:`reflectlab.core.lab.scene.chart_scene_objects`).
 
 :func:`locate_patches` finds the patches in a scan of the chart: first with
 OpenCV's ColorChecker detector (``cv2.mcc``), then -- where that finds no chart
@@ -124,40 +125,6 @@ def load_chart(name_or_path: str = DEFAULT_CHART) -> ColorChart:
         raise FormatError(f"{path}: board_reflectance_linear must be 3 numbers in 0..1")
     return ColorChart(str(doc.get("name", path.stem)), names, refl, rows, cols, board, patch, pitch, board_r,
                       str(doc.get("source", "")))
-
-
-# -- the chart in a scene ----------------------------------------------------------------------
-def chart_scene_objects(raw: dict, where: str, file) -> list:
-    """The scene objects (raw dicts of boxes) a ``"chart"`` object expands into.
-
-    Keys of ``raw``: ``chart`` (name, default the classic ColorChecker), ``name``
-    (default the chart's), ``center_mm``, ``normal`` (towards the viewer), ``up``
-    (the chart's up: patch 1 is at the top left), ``thickness_mm`` (3),
-    ``relief_mm`` (0.5, how far the patches stand proud of the board), ``gloss``
-    (optional ``{"Rs": s, "n": n}`` of every patch; default matte).
-    """
-    from ..lab.scene import _Fields, rotation_from_normal
-
-    fo = _Fields(raw, where, file)
-    chart = load_chart(fo.string("chart", DEFAULT_CHART))
-    name = fo.string("name", chart.name)
-    centre = fo.vector("center_mm")
-    R = rotation_from_normal(fo.vector("normal", nonzero=True), fo.vector("up", default=[0.0, 1.0, 0.0], nonzero=True))
-    thick = fo.number("thickness_mm", 3.0, lo=0.1, hi=100.0, what="a thickness in 0.1..100 mm")
-    relief = fo.number("relief_mm", 0.5, lo=0.05, hi=10.0, what="a height in 0.05..10 mm")
-    gloss = fo.sub("gloss", {"Rs": 0.0, "n": 1.0})
-    rs, n = gloss.number("Rs", 0.0, lo=0.0, hi=1.0), gloss.number("n", 1.0, lo=0.0, hi=10000.0)
-    cell = fo.number("cell_mm", 10.0, lo=0.5, hi=1000.0, what="a cell size in 0.5..1000 mm")
-    rot = R.tolist()
-    objs = [{"type": "box", "name": f"{name}/board", "center_mm": (centre - R[:, 2] * thick / 2).tolist(),
-             "size_mm": [float(chart.board_size_mm[0]), float(chart.board_size_mm[1]), thick], "rotation": rot,
-             "cell_mm": cell, "material": {"Rd": chart.board_reflectance.tolist(), "Rs": [0.0] * 3, "n": 1.0}}]
-    for k, (xy, pname) in enumerate(zip(chart.patch_centres_mm(), chart.patch_names)):
-        c = centre + R[:, 0] * xy[0] + R[:, 1] * xy[1] + R[:, 2] * relief / 2
-        objs.append({"type": "box", "name": f"{name}/{k + 1:02d} {pname}", "center_mm": c.tolist(),
-                     "size_mm": [chart.patch_size_mm, chart.patch_size_mm, relief], "rotation": rot, "cell_mm": cell,
-                     "material": {"Rd": chart.reflectance[k].tolist(), "Rs": [rs] * 3, "n": n}})
-    return objs
 
 
 # -- colour difference ----------------------------------------------------------------------------

@@ -175,12 +175,13 @@ from ..limits import check_samples
 from ..model.material import Material, material_from_dict
 from ..progress import check, report, sub_progress
 from ..render.interreflection_paths import trace_paths
-from .reflectance import FitSettings, ReflectanceFit, fit_prepared, joint_highlight, measure_budget
+from .reflectance import fit_prepared, joint_highlight, measure_budget
+from ..model.fit_result import FitSettings, ReflectanceFit
 from ..render.render import render_scene_from_grid
 from ..model.scan import Scan
 from ..io.scan_io import npy_bytes
-from .separation import (DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE, PreparedRegion, prepare_region,
-                         region_normals, shadowed_pixels, wls_rd)
+from .separation import PreparedRegion, prepare_region, region_normals, shadowed_pixels, wls_rd
+from ..model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE
 from ..model.uncertainty import UncertaintyBudget
 
 PathLike = Union[str, os.PathLike]

@@ -61,7 +61,8 @@ from scipy.optimize import minimize_scalar
 from ..progress import check, report
 import cv2
 
-from .separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE, PreparedRegion, _exact_normals, sg_tangents
+from .separation import PreparedRegion, _exact_normals, sg_tangents
+from ..model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE
 from ..model.uncertainty import UncertaintyBudget
 
 #: Bootstrap replicates of the normals term (the relative error of a standard deviation from B

@@ -530,7 +530,7 @@ def bin_by_distance(r_mm, cos_alpha, intensity, bin_width_mm: float = BIN_WIDTH_
     Each bin gives ``L_b = sum(I cos a) / sum(cos^2 a)`` (the least-squares L of ``I = L cos a`` in the
     bin) at the ``cos^2 a``-weighted mean distance.  The edges do not depend on the pixels (not on the
     smallest r of a set), so the samples of one plate scan shown before any fit (the calibration wizard,
-    :func:`~reflectlab.core.model.calibration.plate_samples`) fall in the same bins as the fit's.
+    :func:`plate_samples`) fall in the same bins as the fit's.
 
     Returns
     -------
@@ -549,6 +549,61 @@ def bin_by_distance(r_mm, cos_alpha, intensity, bin_width_mm: float = BIN_WIDTH_
     r_b = np.bincount(inv, weights=c2 * r, minlength=nb) / s_c2
     L_b = np.stack([np.bincount(inv, weights=intensity[:, k] * ca, minlength=nb) for k in range(3)], 1) / s_c2[:, None]
     return r_b, L_b, s_c2, np.bincount(inv, minlength=nb)
+
+
+# -- the samples of one plate scan, before any fit ----------------------------------------------
+def plate_pixel_distances_mm(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None,
+                             min_cos_alpha: float = 0.2, index: int = 0) -> np.ndarray:
+    """Distances r from P (mm) of the plate pixels of one scan that the attenuation fit can use.
+
+    The same selection as :func:`fit_attenuation` (plate plane, not
+    highlight, not saturated, not grazing).
+
+    Raises
+    ------
+    CalibrationError
+        The scan has no usable plate pixels (the message says why and what to do).
+    """
+    r, _, _, _ = usable_plate_pixels(scan, light_position_mm, region, beta_t_deg, min_cos_alpha, index)
+    return np.asarray(r, dtype=np.float64)
+
+
+@dataclass
+class PlateSamples:
+    """What one plate scan says about L(r) before any fit.
+
+    Attributes
+    ----------
+    r_mm : (N,) distances from P of its usable pixels.
+    r_bins_mm : (B,) mean distance of each bin of r (weighted by cos^2 alpha).
+    L_bins : (B, 3) L per bin and channel, linear intensity: ``sum(I cos a) / sum(cos^2 a)``, the
+        least-squares L of ``I = L cos a`` in the bin, in the bins the fit uses
+        (:func:`bin_by_distance`, the one binning of L(r)), so that the
+        samples of every new scan can be plotted at once and lie where the fit's do.
+    pixel_counts : (B,) usable pixels per bin.
+    pixels : PlatePixels or None, the usable pixels themselves (what
+        :func:`fit_attenuation` takes as ``pixels=`` instead of selecting again).
+    """
+
+    r_mm: np.ndarray
+    r_bins_mm: np.ndarray
+    L_bins: np.ndarray
+    pixel_counts: np.ndarray
+    pixels: Optional[PlatePixels] = None
+
+
+def plate_samples(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None, min_cos_alpha: float = 0.2,
+                  bin_width_mm: float = BIN_WIDTH_MM, index: int = 0) -> PlateSamples:
+    """The L(r) samples of one white-plate scan (its usable pixels binned by r), without a fit.
+
+    Raises
+    ------
+    CalibrationError
+        The scan has no usable plate pixels (the message says why and what to do).
+    """
+    px = plate_pixels(scan, light_position_mm, region, beta_t_deg, min_cos_alpha, index)
+    r_b, L_b, _, n = bin_by_distance(px.r_mm, px.cos_alpha, px.intensity, bin_width_mm)
+    return PlateSamples(px.r_mm, r_b, L_b, n, px)
 
 
 def _bin_fit(r, ca, intensity, sigma_i, bin_width_mm, floor, r_ref):

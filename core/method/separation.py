@@ -77,11 +77,9 @@ from ..surface.grid_mesh import angular_pitch, mesh_from_grid
 from ..model.light_model import Attenuation
 from ..surface.phong import shading_geometry
 from ..progress import check, report
+from ..model.fit_result import DIFFUSE, HIGHLIGHT, SATURATED, UNUSABLE
 from ..model.scan import Scan
 
-OUTSIDE, DIFFUSE, HIGHLIGHT, INTERREFLECTION, SATURATED, UNUSABLE = 0, 1, 2, 3, 4, 5
-CLASS_NAMES = {OUTSIDE: "outside", DIFFUSE: "diffuse_only", HIGHLIGHT: "highlight",
-               INTERREFLECTION: "interreflection", SATURATED: "saturated", UNUSABLE: "unusable"}
 
 
 @dataclass

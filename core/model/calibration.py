@@ -73,7 +73,6 @@ import numpy as np
 
 from ..errors import FormatError
 from ..io.jsonio import atomic_write_json, float_vector, read_document, require
-from ..method.light_color import BIN_WIDTH_MM, PlatePixels, bin_by_distance, plate_pixels, usable_plate_pixels
 from .light_model import Attenuation, Light
 
 CALIBRATION_FORMAT = "reflectlab.calibration"
@@ -212,7 +211,7 @@ class Calibration:
         if self.coverage:
             lines.append(f"  plate coverage: {self.coverage.get('advice', '')}")
         if self.camera is not None:
-            from ..method.camera_calibration import camera_from_document
+            from .camera import camera_from_document
 
             lines += ["  " + x for x in camera_from_document(self.camera).summary_lines()[:2]]
         return lines
@@ -356,7 +355,7 @@ def load_calibration(path: PathLike) -> Calibration:
     extra = {k: v for k, v in doc.items() if k not in known}
     camera = doc.get("camera")
     if camera is not None:
-        from ..method.camera_calibration import camera_from_document
+        from .camera import camera_from_document
 
         camera_from_document(camera, f"{path}: camera")  # refused here, not at the first fit
     L = Light(pos, cov, att, {"light_position": doc["light_position"], "attenuation": doc["attenuation"]})
@@ -411,60 +410,6 @@ def calibration_warnings(cal: Calibration, *, digitizer=None, now=None, max_age_
 
 
 # -- distances ---------------------------------------------------------------------------
-def plate_pixel_distances_mm(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None,
-                             min_cos_alpha: float = 0.2, index: int = 0) -> np.ndarray:
-    """Distances r from P (mm) of the plate pixels of one scan that the attenuation fit can use.
-
-    The same selection as :func:`~reflectlab.core.method.light_color.fit_attenuation` (plate plane, not
-    highlight, not saturated, not grazing).
-
-    Raises
-    ------
-    CalibrationError
-        The scan has no usable plate pixels (the message says why and what to do).
-    """
-    r, _, _, _ = usable_plate_pixels(scan, light_position_mm, region, beta_t_deg, min_cos_alpha, index)
-    return np.asarray(r, dtype=np.float64)
-
-
-@dataclass
-class PlateSamples:
-    """What one plate scan says about L(r) before any fit.
-
-    Attributes
-    ----------
-    r_mm : (N,) distances from P of its usable pixels.
-    r_bins_mm : (B,) mean distance of each bin of r (weighted by cos^2 alpha).
-    L_bins : (B, 3) L per bin and channel, linear intensity: ``sum(I cos a) / sum(cos^2 a)``, the
-        least-squares L of ``I = L cos a`` in the bin, in the bins the fit uses
-        (:func:`~reflectlab.core.method.light_color.bin_by_distance`, the one binning of L(r)), so that the
-        samples of every new scan can be plotted at once and lie where the fit's do.
-    pixel_counts : (B,) usable pixels per bin.
-    pixels : PlatePixels or None, the usable pixels themselves (what
-        :func:`~reflectlab.core.method.light_color.fit_attenuation` takes as ``pixels=`` instead of selecting again).
-    """
-
-    r_mm: np.ndarray
-    r_bins_mm: np.ndarray
-    L_bins: np.ndarray
-    pixel_counts: np.ndarray
-    pixels: Optional[PlatePixels] = None
-
-
-def plate_samples(scan, light_position_mm, region=None, beta_t_deg: Optional[float] = None, min_cos_alpha: float = 0.2,
-                  bin_width_mm: float = BIN_WIDTH_MM, index: int = 0) -> PlateSamples:
-    """The L(r) samples of one white-plate scan (its usable pixels binned by r), without a fit.
-
-    Raises
-    ------
-    CalibrationError
-        The scan has no usable plate pixels (the message says why and what to do).
-    """
-    px = plate_pixels(scan, light_position_mm, region, beta_t_deg, min_cos_alpha, index)
-    r_b, L_b, _, n = bin_by_distance(px.r_mm, px.cos_alpha, px.intensity, bin_width_mm)
-    return PlateSamples(px.r_mm, r_b, L_b, n, px)
-
-
 def working_range_mm(cylinder_scan, light_position_mm, masks=None) -> Tuple[float, float]:
     """The distances from P at which objects sit in this lab (see "The working range" above).
 

@@ -90,12 +90,12 @@ class ScanMeta:
     camera_calibration: Optional[dict] = None
 
     def camera(self):
-        """The :class:`~reflectlab.core.method.camera_calibration.CameraCalibration` of ``camera_calibration``, or None."""
+        """The :class:`~reflectlab.core.model.camera.CameraCalibration` of ``camera_calibration``, or None."""
         if self.camera_calibration is None:
             return None
         cached = self.__dict__.get("_camera")
         if cached is None or cached[0] is not self.camera_calibration:
-            from ..method.camera_calibration import camera_from_document
+            from .camera import camera_from_document
 
             cached = (self.camera_calibration, camera_from_document(self.camera_calibration, "the scan's camera "
                                                                                              "calibration"))

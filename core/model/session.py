@@ -11,7 +11,7 @@ Session folder (format ``"reflectlab.session"``, version 1)::
       scans/<scan>/             one scan folder each (core.io.scan_io format)
       regions/<id>.mask.png     region mask (non-zero = in the region)
       regions/<id>.material.json, <id>.material.classes.png
-                                the region's fit (core.method.reflectance.save_fit)
+                                the region's fit (core.model.fit_result.save_fit)
       regions/<id>.fit.npz      class map and per-pixel table of the fit (plots)
       light.json                the calibrated light (core.model.light_model), if any
       previews/<scan>.npz       rendered preview: linear total (H, W, 3) and codes
@@ -83,7 +83,7 @@ from .light_model import Light
 from .light_file import load_light
 from ..limits import check_memory
 from .material import load_material
-from ..method.reflectance import FitSettings, PixelTable, ReflectanceFit, save_fit
+from .fit_result import FitSettings, PixelTable, ReflectanceFit, save_fit
 from .uncertainty import budget_from_document
 from .scan import Scan
 from ..io.scan_io import load_npy, load_npz, load_scan, npy_bytes, save_scan
@@ -438,7 +438,7 @@ class Session:
         return self._camera
 
     def set_camera(self, camera) -> List[str]:
-        """Set the camera calibration (a :class:`~reflectlab.core.method.camera_calibration.CameraCalibration`, or
+        """Set the camera calibration (a :class:`~reflectlab.core.model.camera.CameraCalibration`, or
         None), the one writer of it; every object scan that carries none of its own is linearised through it.
 
         The calibration is recorded in those scans' metadata (so a saved session keeps what its numbers rest
@@ -900,10 +900,10 @@ def _endpoints(value, field: str, where: str) -> list:
 
 
 def _linearised(scan, camera) -> Optional[str]:
-    """Record ``camera`` in ``scan`` unless it carries one (camera_calibration.linearise_scan); the note."""
+    """Record ``camera`` in ``scan`` unless it carries one (model.camera.linearise_scan); the note."""
     if camera is None:
         return None
-    from ..method.camera_calibration import linearise_scan
+    from .camera import linearise_scan
 
     return linearise_scan(scan, camera, "the loaded calibration")
 

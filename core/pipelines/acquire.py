@@ -166,7 +166,7 @@ def acquire_bracket(digitizer: Digitizer, k: int, settings: Optional[SettingValu
     LinkError, Cancelled
         As for :func:`acquire`.
     """
-    from ..method.camera_calibration import linearise_scan
+    from ..model.camera import linearise_scan
     from ..method.hdr import hdr_scan
 
     if not 2 <= int(k) <= 8:
@@ -292,7 +292,7 @@ def acquire_into(digitizer: Digitizer, output: Union[str, os.PathLike], settings
     LinkError, Cancelled
         As for :func:`acquire`.
     """
-    from ..method.camera_calibration import linearise_scan
+    from ..model.camera import linearise_scan
     from ..io.scan_io import save_scan
 
     output = Path(output)

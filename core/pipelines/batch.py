@@ -256,7 +256,7 @@ def _bool(value, where: str) -> bool:
 
 
 def _settings(d, base: dict, where: str) -> dict:
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
 
     if d is None:
         return dict(base)
@@ -336,7 +336,7 @@ def _region(d, base: Path, where: str, k: int) -> RegionSpec:
 
 def plan_from_dict(doc, manifest: PathLike) -> BatchPlan:
     """A :class:`BatchPlan` from a parsed manifest (see the module docstring and docs/formats.md)."""
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
 
     manifest = Path(manifest)
     base = manifest.resolve().parent
@@ -433,10 +433,10 @@ def run_item(item: BatchItem, progress: Optional[Callable] = None, cancel=None) 
     item is to run (:func:`item_state`).  A :class:`ReflectLabError` becomes a failed result with
     its message; a cancel becomes a cancelled one (nothing of the item is left).
     """
-    from ..method.camera_calibration import camera_of_light_file, linearise_scan
+    from ..model.camera import camera_of_light_file, linearise_scan
     from ..model.light_file import load_light
     from ..progress import check, sub_progress
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
     from ..io.scan_io import load_scan
     from .export import export_format, export_parts, region_part
     from .measure import RegionInput, measure

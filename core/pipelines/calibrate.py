@@ -19,7 +19,7 @@ calibration wizard (page by page) and the workstation's *Calibrate* menu:
    (:meth:`~CalibrationRun.set_working_range`).
 4. **plate samples** -- :meth:`~CalibrationRun.add_plate`: a plate scan's
    usable pixels and its L(r) samples
-   (:func:`~reflectlab.core.model.calibration.plate_samples`, in the fit's bins); a
+   (:func:`~reflectlab.core.method.light_color.plate_samples`, in the fit's bins); a
    scan without usable pixels is kept with the reason.
    With a camera calibration in the run (step 3b) the plate scan is linearised
    through it first: the step measures a copy that carries it, the scan as
@@ -67,9 +67,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..model.calibration import (Calibration, PlateSamples, calibrated_light, calibration_from, plate_coverage,
-                           plate_samples, working_range_mm)
-from ..method.camera_calibration import linearise_scan
+from ..model.calibration import Calibration, calibrated_light, calibration_from, plate_coverage, working_range_mm
+from ..method.light_color import PlateSamples, plate_samples
+from ..model.camera import linearise_scan
 from ..errors import CalibrationError
 from ..progress import check, report, sub_progress
 
@@ -632,7 +632,7 @@ class CalibrationRun:
     def calibration(self, *, digitizer, lamp: str = "", now=None, camera=None) -> Calibration:
         """Step 7: the calibration file's content (:class:`~reflectlab.core.model.calibration.Calibration`).
 
-        ``camera`` (a :class:`~reflectlab.core.method.camera_calibration.CameraCalibration`) is kept in the
+        ``camera`` (a :class:`~reflectlab.core.model.camera.CameraCalibration`) is kept in the
         file; by default the run's (step 3b, its chart scans listed with the others), else the one every
         plate scan carries, when they all carry the same (scans taken with ``--camera``), else none.
         """
@@ -698,7 +698,7 @@ def calibrate(cylinder_scan, plate_scans: Sequence, *, cylinder_name: str = "cyl
     lamp : what the lamp is.
     camera : CameraCalibration, optional
         Every scan that carries no camera calibration of its own is linearised through it
-        (:func:`~reflectlab.core.method.camera_calibration.linearise_scan`; ``camera_source`` names it in
+        (:func:`~reflectlab.core.model.camera.linearise_scan`; ``camera_source`` names it in
         the notes), and the file keeps it.  Default: the one the plate scans carry, if they agree.
 
     Returns

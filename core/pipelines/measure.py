@@ -34,7 +34,8 @@ from ..method.compensation import (TIMING_KEYS, CompensationResult, Compensation
 from ..errors import FitError
 from ..model.light_model import Light
 from ..progress import check, report, sub_progress
-from ..method.reflectance import FitSettings, ReflectanceFit, fit_reflectance, save_fit
+from ..method.reflectance import fit_reflectance
+from ..model.fit_result import FitSettings, ReflectanceFit, save_fit
 from ..model.scan import Scan
 from ..method.separation import prepare_region
 from ..model.session import CompensationRecord
@@ -142,7 +143,7 @@ class Measurement:
         if single:
             if len(self.regions) != 1 or self.compensated:
                 raise FitError("a material.json holds one uncompensated region: write a materials.json")
-            from ..method.reflectance import class_map_path
+            from ..model.fit_result import class_map_path
 
             save_fit(self.regions[0].fit, path, name=self.regions[0].name if name is None else name)
             return [class_map_path(path), path]

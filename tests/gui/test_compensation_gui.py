@@ -307,7 +307,7 @@ def test_session_format_keeps_compensation_and_reads_older_sessions(tmp_path, co
     """The session's optional "compensations" entry round-trips; a session without it still loads."""
     from reflectlab.core.method.compensation import CompensationSettings
     from reflectlab.core.pipelines.measure import RegionInput, measure
-    from reflectlab.core.method.reflectance import FitSettings
+    from reflectlab.core.model.fit_result import FitSettings
 
     res, light, truth = corner
     s = Session()
@@ -352,7 +352,7 @@ def test_results_text_says_stopped_and_shows_the_flags(corner):
     from reflectlab.app.fit_panel import fit_summary_html
     from reflectlab.core.method.compensation import CompensationSettings, fit_regions, status_text
     from reflectlab.core.pipelines.measure import compensation_record
-    from reflectlab.core.method.reflectance import FitSettings
+    from reflectlab.core.model.fit_result import FitSettings
 
     res, light, truth = corner
     masks = [ndimage.binary_erosion(res.labels == i + 1, iterations=2) for i in range(len(res.object_names))]

@@ -9,7 +9,8 @@ from scipy import ndimage
 
 from reflectlab.app.main_window import MainWindow
 from reflectlab.core.model.light_model import Attenuation, Light
-from reflectlab.core.method.reflectance import FitSettings, fit_reflectance
+from reflectlab.core.method.reflectance import fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.lab.scene import load_scene
 from reflectlab.core.lab.synth import synthesize

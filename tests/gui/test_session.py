@@ -8,7 +8,8 @@ import pytest
 
 from reflectlab.core.errors import FormatError
 from reflectlab.core.model.light_model import Attenuation, Light
-from reflectlab.core.method.reflectance import FitSettings, fit_reflectance
+from reflectlab.core.method.reflectance import fit_reflectance
+from reflectlab.core.model.fit_result import FitSettings
 from reflectlab.core.model.session import AutosaveStore, Preview, Session, Signal
 
 

@@ -59,10 +59,10 @@ import numpy as np
 from ...errors import FormatError, ReflectLabError
 from ..jsonio import atomic_write_bytes, atomic_write_json, to_jsonable
 from ...model.material import Material
-from ...method.plausibility import REFERENCE_NOTE
+from ...model.plausibility import REFERENCE_NOTE
 from ...render.preview import PREVIEW_BOUNCES, PREVIEW_SAMPLES
 from ...progress import CancelToken, ProgressFn, check, report, sub_progress
-from ...method.separation import CLASS_NAMES, OUTSIDE
+from ...model.fit_result import CLASS_NAMES, OUTSIDE
 from . import report_figures as rf
 from .provenance import array_digest, provenance, utc_now
 
@@ -86,7 +86,7 @@ class ReportRegion:
     material : Material, with the fit's ``document`` (uncertainty, counts, settings, budget).
     mask : (H, W) bool, optional; the region's pixels (class map, render, difference).
     class_map : (H, W) uint8 class codes, optional (``*.classes.png``, or the fit's).
-    pixels : :class:`~reflectlab.core.method.reflectance.PixelTable`, optional; without it no fit plots.
+    pixels : :class:`~reflectlab.core.model.fit_result.PixelTable`, optional; without it no fit plots.
     material_file : str, optional, the file the material was read from.
     compensation : dict, optional, the session's compensation entry of the region.
     plots_note : why there are no fit plots, when ``pixels`` is None (default: what they need).
@@ -162,7 +162,7 @@ class ReportResult:
 
 def fit_settings_of(material: Material):
     """The FitSettings recorded in a material document (defaults for missing keys)."""
-    from ...method.reflectance import FitSettings
+    from ...model.fit_result import FitSettings
 
     return FitSettings.from_dict((material.document or {}).get("settings") or {}, "the material's settings")
 
@@ -262,7 +262,7 @@ def inputs_from_files(regions: Sequence[Tuple[str, PathLike, Optional[PathLike]]
     """
     from ...model.calibration import CALIBRATION_FORMAT, load_calibration
     from ..imageio import read_mask
-    from ...method.reflectance import read_class_map
+    from ...model.fit_result import read_class_map
     from ..jsonio import read_json
     from ...model.light_file import load_light
     from ..scan_io import load_npy, load_scan

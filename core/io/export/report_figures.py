@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from ...method.separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE
+from ...model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, OUTSIDE, SATURATED, UNUSABLE
 
 CHANNELS = ("red", "green", "blue")
 CHANNEL_COLOURS = ("#c0392b", "#228b45", "#2a62b8")
