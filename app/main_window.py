@@ -1645,7 +1645,8 @@ class MainWindow(QMainWindow):
 
         The same report as ``reflectlab report`` (core.io.export.report.write_report), recorded as a GUI session.
         """
-        from ..core.io.export.report import inputs_from_session, write_report
+        from ..core.io.export.report import inputs_from_session
+        from ..core.pipelines.report import write_report
 
         scan = self.current_scan if self.current_scan and self.session.fitted_regions(self.current_scan) else None
         cal = self.loaded_calibration if self.loaded_calibration is not None and \

@@ -223,7 +223,7 @@ def display_rgb(image):
 
 def render_preview(scan, region_materials, light, *, bounces: int = 3, samples: int = 64,
                    max_samples: int = 1024, ctx: Optional[TaskContext] = None):
-    """Render ``scan``'s surface with the fitted materials, progressively (core.render.preview.preview_frames).
+    """Render ``scan``'s surface with the fitted materials, progressively (core.pipelines.preview.preview_frames).
 
     Parameters
     ----------
@@ -241,7 +241,7 @@ def render_preview(scan, region_materials, light, *, bounces: int = 3, samples: 
     -------
     reflectlab.core.model.session.Preview
     """
-    from ..core.render.preview import preview_frames
+    from ..core.pipelines.preview import preview_frames
     from ..core.model.session import Preview
 
     last = None

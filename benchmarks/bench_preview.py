@@ -1,7 +1,7 @@
 """Benchmark (issue 15 item 2): the workstation's preview through the fast progressive renderer.
 
 Timing, on 640x480 virtual-lab scans (paper_pair, corner; synthesised once and
-cached in benchmarks/.cache/), of core.render.preview.preview_frames -- the procedure
+cached in benchmarks/.cache/), of core.pipelines.preview.preview_frames -- the procedure
 the Preview tab and ``reflectlab render --preview`` run -- with glossy
 materials (the truth) and 3 bounces: the CPU time (all threads, as
 ``time.process_time``) and the wall time of the scene set-up (grid mesh,
@@ -35,7 +35,7 @@ from scipy import ndimage
 import reflectlab.core.render.render as render
 from reflectlab.core.model.light_model import Attenuation, Light
 from reflectlab.core.model.material import Material
-from reflectlab.core.render.preview import material_index, preview_frames
+from reflectlab.core.pipelines.preview import material_index, preview_frames
 from reflectlab.core.render.render import render_points, render_progressive, render_view, scan_render_scene
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.io.scan_io import load_scan

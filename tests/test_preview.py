@@ -1,4 +1,4 @@
-"""core.render.preview: one material-index rule and one preview procedure for the workstation and the CLI."""
+"""core.pipelines.preview: one material-index rule and one preview procedure for the workstation and the CLI."""
 import numpy as np
 import pytest
 
@@ -7,7 +7,7 @@ from reflectlab.core.errors import Cancelled, FitError, ReflectLabError
 from reflectlab.core.io.imageio import read_image, write_mask
 from reflectlab.core.model.light_model import Attenuation, Light
 from reflectlab.core.model.material import Material
-from reflectlab.core.render.preview import material_index, preview_frames
+from reflectlab.core.pipelines.preview import material_index, preview_frames
 from reflectlab.core.progress import CancelToken
 from reflectlab.core.render.render import render_points, scan_render_scene
 from reflectlab.core.lab.scene import load_scene
@@ -115,7 +115,7 @@ def test_cli_render_preview_prints_every_frame(ball_scan, capsys):
 
 
 def test_a_second_preview_of_the_scan_swaps_the_materials_only(ball_scan):
-    import reflectlab.core.render.preview as preview
+    import reflectlab.core.pipelines.preview as preview
 
     _, _, scan, regions, light = ball_scan
     first = next(preview_frames(scan, regions, light, bounces=1, samples=8, max_samples=16))
@@ -128,3 +128,34 @@ def test_a_second_preview_of_the_scan_swaps_the_materials_only(ball_scan):
     fresh = next(preview_frames(scan, other, light, bounces=1, samples=8, max_samples=16))
     np.testing.assert_allclose(again.total, fresh.total, rtol=1e-6, atol=1e-9)
     assert not np.allclose(again.total, first.total)
+
+
+def test_render_regions_is_the_previews_frame_of_that_many_samples(ball_scan):
+    from reflectlab.core.pipelines.preview import render_regions
+
+    _, _, scan, regions, light = ball_scan
+    once = render_regions(scan, regions, light, bounces=1, samples=8)
+    frames = list(preview_frames(scan, regions, light, bounces=1, samples=8, max_samples=8))
+    assert len(frames) == 1 and once.dtype == np.float64
+    np.testing.assert_array_equal(once, frames[0].total)
+
+
+def test_the_report_renders_through_the_preview_pipeline_and_the_writer_alone_does_not(ball_scan, tmp_path):
+    # The report's files are written by io (core.io.export.report); the render is a procedure, which
+    # core.pipelines.report hands it: without that renderer the writer leaves the figure out and says why.
+    from reflectlab.core.io.export import report as files
+    from reflectlab.core.pipelines import report as procedure
+    from reflectlab.core.pipelines.preview import render_regions
+
+    _, _, scan, regions, light = ball_scan
+    inputs = lambda: files.ReportInputs([files.ReportRegion(m.name, m, mask) for mask, m in regions], scan=scan,
+                                        light=light, render_samples=8, render_bounces=1)
+    alone = files.write_report(tmp_path / "alone", inputs(), formats=("html",)).document["comparison"]
+    assert alone == {"omitted": "no render given and no renderer to make one"}
+    doc = procedure.write_report(tmp_path / "with", inputs(), formats=("html",)).document["comparison"]
+    assert doc["render"] == "rendered for this report" and doc["samples"] == 8 and doc["pixels"] > 1000
+    # the same figures as the writer given that render
+    given = inputs()
+    given.render_linear = render_regions(scan, regions, light, bounces=1, samples=8)
+    same = files.write_report(tmp_path / "given", given, formats=("html",)).document["comparison"]
+    assert same["rms_relative_pct"] == pytest.approx(doc["rms_relative_pct"], rel=1e-9)

@@ -21,7 +21,8 @@ from reflectlab.core.model.calibration import Calibration
 from reflectlab.core.cli import main
 from reflectlab.core.io.export import report_figures as rf
 from reflectlab.core.io.export.provenance import input_record
-from reflectlab.core.io.export.report import inputs_from_session, write_report
+from reflectlab.core.io.export.report import inputs_from_session
+from reflectlab.core.pipelines.report import write_report
 from reflectlab.core.io.imageio import write_mask
 from reflectlab.core.method.light_color import fit_attenuation
 from reflectlab.core.model.light_model import Light
@@ -316,11 +317,12 @@ def test_no_text_or_legend_is_clipped_and_no_legend_covers_data(lab):
     import matplotlib
 
     from reflectlab.core.io.export import report as rep
+    from reflectlab.core.pipelines.preview import render_regions
 
     inputs = rep.inputs_from_files(
         [("", lab / f"{n}.material.json", lab / f"{n}.png") for n in ("white_cylinder", "red_cylinder")],
         scan=lab / "scan", light=lab / "calibration.json", render_samples=2)
-    comparison, _ = rep._comparison(inputs, None, None)
+    comparison, _ = rep._comparison(inputs, render_regions, None, None)
     figs = rep._figures(inputs, rep.calibration_summary(inputs), comparison)
     assert len(figs.items) == 7
     for name, _, draw, (w, h) in figs.items:

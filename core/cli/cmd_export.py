@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
 def _report(args, materials, out: Path) -> Path:
     """The measurement report of the materials: the same code as ``reflectlab report``."""
     from ..io.export.provenance import command_line
-    from ..io.export.report import inputs_from_files, write_report
+    from ..io.export.report import inputs_from_files
+    from ..pipelines.report import write_report
     from .cmd_report import print_summary
 
     regions = list(args.region or [])

@@ -13,7 +13,8 @@ from ..io.jsonio import atomic_write_bytes
 from ..model.light_file import load_light
 from ..limits import check_samples
 from ..model.material import load_material
-from ..render.preview import PREVIEW_MAX_SAMPLES, PREVIEW_SAMPLES, material_index, preview_frames, preview_metrics
+from ..render.preview_settings import PREVIEW_MAX_SAMPLES, PREVIEW_SAMPLES
+from ..pipelines.preview import material_index, preview_frames, preview_metrics
 from ..render.render import render_points, scan_render_scene
 from ..io.scan_io import load_scan, npy_bytes
 from .terminal import TerminalProgress
@@ -90,7 +91,7 @@ def material_regions(specs, shape):
 
 
 def pixel_materials(specs, shape):
-    """Materials and the (H, W) index map they cover, from ``--material`` specs (core.render.preview's rule)."""
+    """Materials and the (H, W) index map they cover, from ``--material`` specs (core.pipelines.preview's rule)."""
     index, materials = material_index(material_regions(specs, shape), shape)
     return materials, index
 
@@ -171,7 +172,7 @@ def _figures(m: dict) -> str:
 
 
 def _run_preview(args: argparse.Namespace, scan, light) -> int:
-    """``--preview``: core.render.preview.preview_frames, the workstation's procedure, frame by frame."""
+    """``--preview``: core.pipelines.preview.preview_frames, the workstation's procedure, frame by frame."""
     regions = material_regions(args.material, scan.shape)
     samples = min(PREVIEW_SAMPLES, int(args.samples))
     last = None

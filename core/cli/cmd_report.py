@@ -5,7 +5,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import FormatError
-from ..render.preview import PREVIEW_BOUNCES, PREVIEW_SAMPLES
+from ..render.preview_settings import PREVIEW_BOUNCES, PREVIEW_SAMPLES
 from .terminal import TerminalProgress
 
 
@@ -111,7 +111,7 @@ def _session_inputs(args, invocation: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..io.export.report import write_report
+    from ..pipelines.report import write_report
 
     inputs = inputs_from_args(args)
     with TerminalProgress("report") as bar:

@@ -247,7 +247,8 @@ def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_
 
 def _write_reports(folder: Path, parts: Sequence[ExportPart], light, light_source: str) -> List[Path]:
     """A measurement report (core.io.export.report.write_report) per part, in ``folder`` or ``<stem>_report``."""
-    from ..io.export.report import ReportInputs, ReportRegion, write_report
+    from ..io.export.report import ReportInputs, ReportRegion
+    from .report import write_report
 
     written = []
     stems = unique_stems([p.name for p in parts])

@@ -26,6 +26,9 @@ Two ways in, one code path:
   ``invocation="GUI session"``, then :func:`write_report` in a worker (it takes
   ``progress`` and ``cancel``).
 
+Both call it through :func:`reflectlab.core.pipelines.report.write_report`, which
+gives it the preview procedure as its ``renderer`` (a format writer runs no procedure).
+
 ``report.json`` (version 2)::
 
     {"format": "reflectlab.report", "version": 2, "created_utc": "...", "title": "...",
@@ -60,7 +63,7 @@ from ...errors import FormatError, ReflectLabError
 from ..jsonio import atomic_write_bytes, atomic_write_json, to_jsonable
 from ...model.material import Material
 from ...model.plausibility import REFERENCE_NOTE
-from ...render.preview import PREVIEW_BOUNCES, PREVIEW_SAMPLES
+from ...render.preview_settings import PREVIEW_BOUNCES, PREVIEW_SAMPLES
 from ...progress import CancelToken, ProgressFn, check, report, sub_progress
 from ...model.fit_result import CLASS_NAMES, OUTSIDE
 from . import report_figures as rf
@@ -395,25 +398,6 @@ def refit_warnings(name: str, material: Material, fit, k_sigma: float = 3.0) -> 
 
 
 # ------------------------------------------------------------------------------------- computations
-def render_regions(scan, regions: Sequence[ReportRegion], light, *, bounces: int = PREVIEW_BOUNCES,
-                   samples: int = PREVIEW_SAMPLES, progress: Optional[ProgressFn] = None,
-                   cancel: Optional[CancelToken] = None) -> np.ndarray:
-    """A render of the regions with their fitted materials (H, W, 3 linear; 0 without material).
-
-    The workstation's preview procedure (:func:`~reflectlab.core.render.preview.preview_frames`:
-    exact direct light, interreflection gathered on coarse receivers), one frame of
-    ``samples`` directions per receiver, so the report shows what the Preview tab shows.
-    """
-    from ...render.preview import preview_frames
-
-    frames = preview_frames(scan, [(r.mask, r.material) for r in regions], light, bounces=bounces,
-                            samples=samples, max_samples=samples, progress=progress, cancel=cancel)
-    last = None
-    for last in frames:
-        pass
-    return np.asarray(last.total, float)
-
-
 def comparison_images(scan, render_linear: np.ndarray, union: np.ndarray) -> dict:
     """Photo and render for display, and the per-pixel relative difference (render - photo) / photo in %.
 
@@ -610,7 +594,8 @@ def _figure_svgs(figs: _Figures, cancel) -> List[Tuple[str, str, bytes]]:
 
 # --------------------------------------------------------------------------------------------- write
 def write_report(folder: PathLike, inputs: ReportInputs, *, formats: Sequence[str] = FORMATS,
-                 progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> ReportResult:
+                 renderer: Optional[Callable] = None, progress: Optional[ProgressFn] = None,
+                 cancel: Optional[CancelToken] = None) -> ReportResult:
     """Write the measurement report (HTML page, PDF, JSON, class CSV, figures) into ``folder``.
 
     This is the one function behind ``reflectlab report``, ``reflectlab export
@@ -625,6 +610,11 @@ def write_report(folder: PathLike, inputs: ReportInputs, *, formats: Sequence[st
     folder : the output folder (created; files in it of the same names are replaced).
     inputs : ReportInputs.
     formats : which of "html", "pdf" to write (JSON, CSV and figures are always written).
+    renderer : ``renderer(scan, [(mask, Material)], light, bounces=, samples=, progress=, cancel=)``
+        -> (H, W, 3) linear render, for the photo-vs-render figure when ``inputs`` has no render;
+        :func:`reflectlab.core.pipelines.report.write_report` passes the preview procedure's
+        (a format writer does not run procedures).  None: without a given render the figure is
+        left out, and the report says so.
     progress, cancel : see :mod:`reflectlab.core.progress`.
 
     Returns
@@ -652,7 +642,7 @@ def write_report(folder: PathLike, inputs: ReportInputs, *, formats: Sequence[st
     prov = provenance(inputs.inputs, invocation=inputs.invocation or "(not recorded)",
                       memory_digests=inputs.memory_digests, created_utc=utc_now())
     check(cancel)
-    comparison, note = _comparison(inputs, sub_progress(progress, 0.05, 0.5), cancel)
+    comparison, note = _comparison(inputs, renderer, sub_progress(progress, 0.05, 0.5), cancel)
     cal = calibration_summary(inputs)
     report(progress, 0.5, "figures")
     svgs = _figure_svgs(_figures(inputs, cal, comparison), cancel)
@@ -683,7 +673,7 @@ def write_report(folder: PathLike, inputs: ReportInputs, *, formats: Sequence[st
     return ReportResult(folder, files, doc)
 
 
-def _comparison(inputs: ReportInputs, progress, cancel):
+def _comparison(inputs: ReportInputs, renderer, progress, cancel):
     """(comparison images or None, the JSON note saying what was compared or why nothing was)."""
     scan = inputs.scan
     masks = [r.mask for r in inputs.regions if r.mask is not None]
@@ -695,15 +685,16 @@ def _comparison(inputs: ReportInputs, progress, cancel):
     render_linear = inputs.render_linear
     note = {"render": inputs.render_origin or "given"}
     if render_linear is None:
-        if inputs.light is None or inputs.light.attenuation is None or inputs.render_samples <= 0:
+        if inputs.light is None or inputs.light.attenuation is None or inputs.render_samples <= 0 or renderer is None:
             why = ("rendering was turned off (render samples 0)" if inputs.render_samples <= 0
-                   else "no light with attenuation to render with")
+                   else "no light with attenuation to render with" if renderer is not None
+                   else "no render given and no renderer to make one")
             return None, {"omitted": why}
         report(progress, 0.0, f"rendering the regions ({inputs.render_bounces} bounce(s) x "
                               f"{inputs.render_samples} samples)")
-        render_linear = render_regions(scan, [r for r in inputs.regions if r.mask is not None], inputs.light,
-                                       bounces=inputs.render_bounces, samples=inputs.render_samples,
-                                       progress=progress, cancel=cancel)
+        render_linear = renderer(scan, [(r.mask, r.material) for r in inputs.regions if r.mask is not None],
+                                 inputs.light, bounces=inputs.render_bounces, samples=inputs.render_samples,
+                                 progress=progress, cancel=cancel)
         inputs.render_origin = (f"rendered for this report (the preview's renderer): {inputs.render_bounces} "
                                 f"bounce(s) x {inputs.render_samples} samples")
         note = {"render": "rendered for this report", "bounces": inputs.render_bounces,

@@ -1,6 +1,8 @@
-"""The preview of a scan: its own surface rendered with fitted materials, compared with its photo.
+"""The preview procedure: a scan's own surface rendered with its fitted materials, compared with its photo.
 
-One procedure for the workstation's Preview tab and ``reflectlab render --preview``:
+One procedure for the workstation's Preview tab (its preview worker), ``reflectlab
+render --preview`` and the measurement report's render (:func:`render_regions`); the renderer
+itself is :mod:`reflectlab.core.render.render`, the settings :mod:`reflectlab.core.render.preview_settings`:
 
 1. :func:`material_index` gives every pixel its material by one rule: a pixel takes the
    first masked region that holds it; a region without a mask (at most one) takes every
@@ -9,7 +11,9 @@ One procedure for the workstation's Preview tab and ``reflectlab render --previe
 2. :func:`preview_frames` renders the scan's surface (:func:`~reflectlab.core.render.render.scan_render_scene`)
    with the fast progressive renderer (:func:`~reflectlab.core.render.render.render_progressive_points`):
    exact direct light, interreflection on coarse receivers refined frame by frame.  Every
-   frame comes with the photo-vs-render figures of :func:`preview_metrics`.
+   frame comes with the photo-vs-render figures of :func:`preview_metrics`; progress and
+   cancel as everywhere (:mod:`reflectlab.core.progress`).
+3. :func:`render_regions` is the preview's frame of ``samples`` directions alone (the report's render).
 """
 from __future__ import annotations
 
@@ -24,13 +28,8 @@ import numpy as np
 from ..errors import FitError, GeometryError, ReflectLabError
 from ..model.material import Material
 from ..progress import CancelToken, ProgressFn, check
-from .render import SurfaceGrid, render_progressive_points, scan_render_scene
-
-#: Defaults of the workstation's preview (and ``reflectlab render --preview``).
-PREVIEW_BOUNCES = 3
-PREVIEW_SAMPLES = 64
-PREVIEW_MAX_SAMPLES = 1024
-PREVIEW_STEP = 8
+from ..render.preview_settings import PREVIEW_BOUNCES, PREVIEW_MAX_SAMPLES, PREVIEW_SAMPLES, PREVIEW_STEP
+from ..render.render import SurfaceGrid, render_progressive_points, scan_render_scene
 
 
 def material_index(regions: Sequence[Tuple[Optional[np.ndarray], Material]], shape) -> Tuple[np.ndarray, list]:
@@ -200,3 +199,23 @@ def preview_frames(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]
                         "seconds": time.perf_counter() - t0, "final": bool(f.final)})
         yield PreviewFrame(f.total.astype(np.float32), f.direct.astype(np.float32), f.indirect.astype(np.float32),
                            codes, metrics, rendered, bool(f.final))
+
+
+def render_regions(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]], light, *,
+                   bounces: int = PREVIEW_BOUNCES, samples: int = PREVIEW_SAMPLES,
+                   progress: Optional[ProgressFn] = None, cancel: Optional[CancelToken] = None) -> np.ndarray:
+    """A render of the regions with their materials (H, W, 3 linear; 0 without material).
+
+    The preview procedure (:func:`preview_frames`: exact direct light, interreflection
+    gathered on coarse receivers), one frame of ``samples`` directions per receiver, so
+    the measurement report shows what the Preview tab shows.
+
+    Parameters
+    ----------
+    regions : (mask or None, Material) pairs, see :func:`material_index`.
+    """
+    last = None
+    for last in preview_frames(scan, list(regions), light, bounces=bounces, samples=samples, max_samples=samples,
+                               progress=progress, cancel=cancel):
+        pass
+    return np.asarray(last.total, float)
