@@ -47,11 +47,11 @@ import abc
 import contextlib
 import re
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import TYPE_CHECKING, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple, Type, Union
 
 from .errors import LinkError, NoDeviceError
 from .messages import SettingSpec
+from ..plugins import entry_points
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..progress import CancelToken, ProgressFn
@@ -275,10 +275,7 @@ def _builtin() -> Dict[str, Type[Digitizer]]:
 
 
 def _entry_points() -> list:
-    eps = metadata.entry_points()
-    if hasattr(eps, "select"):
-        return list(eps.select(group=ENTRY_POINT_GROUP))
-    return list(eps.get(ENTRY_POINT_GROUP, ()))  # Python 3.8/3.9's dict form
+    return entry_points(ENTRY_POINT_GROUP)
 
 
 def _load_all() -> Tuple[Dict[str, Type[Digitizer]], Dict[str, str]]:

@@ -23,6 +23,7 @@ from typing import Any, Optional, Union
 import numpy as np
 
 from ..errors import FormatError, LimitError
+from .textio import read_bounded_bytes
 
 PathLike = Union[str, os.PathLike]
 #: Largest JSON document read (bytes); manifests and results are far smaller.
@@ -303,17 +304,7 @@ def atomic_write_json(path: PathLike, document: dict) -> None:
 
 def read_json(path: PathLike, what: str = "JSON file") -> Any:
     """Read a JSON file with a clear error for a missing or malformed one."""
-    path = Path(path)
-    try:
-        if path.stat().st_size > MAX_JSON_BYTES:
-            raise LimitError(f"{what} {path} is larger than {MAX_JSON_BYTES} bytes; not a ReflectLab document")
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise FormatError(f"{what} {path} does not exist") from None
-    except IsADirectoryError:
-        raise FormatError(f"{what} {path} is a folder, expected a file") from None
-    except OSError as exc:
-        raise FormatError(f"cannot read {what} {path}: {exc.strerror}") from None
+    raw = read_bounded_bytes(path, what, MAX_JSON_BYTES, "; not a ReflectLab document")
     return parse_json(raw, f"{what} {path}")
 
 

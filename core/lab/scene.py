@@ -75,6 +75,7 @@ from .camera_model import CameraModel, camera_from_dict
 from ..io.imageio import parse_encoding
 from ..limits import MAX_PIXELS, MAX_SAMPLES, check_memory
 from ..io.jsonio import read_document
+from ..io.textio import read_bounded_bytes
 from ..model.light_model import Attenuation, Light
 from ..method.color_chart import DEFAULT_CHART, load_chart
 from ..model.material import Material, material_from_dict
@@ -630,16 +631,12 @@ def load_mesh_file(path: Path, transform: np.ndarray, what: str):
     import trimesh
 
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{what}: mesh file {path} does not exist")
     from ..io.importers.meshes import MAX_MESH_BYTES, MESH_TYPES, _precheck
 
     kind = path.suffix.lower().lstrip(".")
-    if kind not in MESH_TYPES:
+    if kind not in MESH_TYPES and path.is_file():
         raise FormatError(f"{what}: mesh file {path} is not a {', '.join(MESH_TYPES)} file")
-    if path.stat().st_size > MAX_MESH_BYTES:
-        raise LimitError(f"{what}: mesh file {path} is larger than {MAX_MESH_BYTES} bytes")
-    data = path.read_bytes()
+    data = read_bounded_bytes(path, f"{what}: mesh file", MAX_MESH_BYTES)
     _precheck(data, kind, f"{what}: mesh file {path}")  # declared counts against the file's size
     try:
         import io

@@ -44,6 +44,7 @@ import numpy as np
 
 from ..errors import Cancelled, FormatError, ReflectLabError
 from ..io.jsonio import atomic_write_json, make_temp_folder, parse_json, recover_folder, replace_folder
+from ..io.textio import read_bounded_bytes
 
 PathLike = Union[str, os.PathLike]
 BATCH_FORMAT = "reflectlab.batch"
@@ -190,14 +191,8 @@ def read_manifest(path: PathLike) -> BatchPlan:
     anything runs.
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError:
-        raise FormatError(f"batch manifest {path} does not exist") from None
-    if size > MAX_MANIFEST_BYTES:
-        raise FormatError(f"batch manifest {path} is {size} bytes; at most {MAX_MANIFEST_BYTES} are read "
-                          "(split it into several manifests)")
-    raw = path.read_bytes()
+    raw = read_bounded_bytes(path, "batch manifest", MAX_MANIFEST_BYTES,
+                             ", at most that many are read: split it into several manifests")
     where = str(path)
     if path.suffix.lower() == ".toml":
         try:

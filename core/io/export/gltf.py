@@ -38,6 +38,7 @@ import numpy as np
 from ... import __version__
 from ...errors import FormatError
 from ..jsonio import atomic_write_bytes
+from ..textio import read_bounded_bytes, read_bounded_text
 from ...model.material import Material
 from .mesh import ExportMesh
 from .pbr import f0_from_ior, material_from_pbr, pbr_from_material
@@ -268,12 +269,7 @@ def _accessor(doc: dict, binary: bytes, index, source: str) -> np.ndarray:
 
 def read_glb(path: PathLike) -> tuple[list, Optional[ExportMesh]]:
     """Read a .glb: its materials as :class:`Material` and its first mesh (in mm), if any."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"glb file {path} does not exist")
-    if path.stat().st_size > MAX_GLB_BYTES:
-        raise FormatError(f"glb file {path} is larger than {MAX_GLB_BYTES} bytes")
-    return glb_contents(path.read_bytes(), f"glb file {path}")
+    return glb_contents(read_bounded_bytes(path, "glb file", MAX_GLB_BYTES), f"glb file {path}")
 
 
 def read_gltf(path: PathLike) -> tuple[list, Optional[ExportMesh]]:
@@ -281,14 +277,11 @@ def read_gltf(path: PathLike) -> tuple[list, Optional[ExportMesh]]:
     path = Path(path)
     if path.suffix.lower() != ".gltf":
         return read_glb(path)
-    if not path.is_file():
-        raise FormatError(f"glTF file {path} does not exist")
-    if path.stat().st_size > MAX_GLB_BYTES:
-        raise FormatError(f"glTF file {path} is larger than {MAX_GLB_BYTES} bytes")
     source = f"glTF file {path}"
+    text = read_bounded_text(path, "glTF file", MAX_GLB_BYTES)
     try:
-        doc = json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        doc = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
         raise FormatError(f"{source} is not valid UTF-8 JSON") from None
     if not isinstance(doc, dict):
         raise FormatError(f"{source}: the document is not an object")

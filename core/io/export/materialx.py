@@ -36,6 +36,7 @@ import numpy as np
 
 from ...errors import FormatError
 from ..jsonio import atomic_write_bytes
+from ..textio import finite_repr, read_bounded_text
 from ...model.material import Material
 from .pbr import f0_from_ior, material_from_pbr, pbr_from_material
 from .usd import unique_prim_names
@@ -47,10 +48,7 @@ MAX_MTLX_BYTES = 8 * 1024 * 1024
 
 
 def _f(x: float) -> str:
-    x = float(x)
-    if not math.isfinite(x):
-        raise FormatError(f"cannot write the non-finite number {x!r} to a MaterialX file")
-    return repr(x)
+    return finite_repr(x, "a MaterialX file")
 
 
 def _surface_lines(material: Material, name: str) -> list:
@@ -149,13 +147,5 @@ def parse_mtlx(text: str, source: str = "MaterialX file") -> Material:
 
 def read_mtlx(path: PathLike) -> Material:
     """Read a .mtlx file (see :func:`parse_mtlx`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"MaterialX file {path} does not exist")
-    if path.stat().st_size > MAX_MTLX_BYTES:
-        raise FormatError(f"MaterialX file {path} is larger than {MAX_MTLX_BYTES} bytes")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError:
-        raise FormatError(f"MaterialX file {path} is not UTF-8 text") from None
+    text = read_bounded_text(path, "MaterialX file", MAX_MTLX_BYTES)
     return parse_mtlx(text, f"MaterialX file {path}")

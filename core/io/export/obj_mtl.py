@@ -31,6 +31,7 @@ import numpy as np
 
 from ...errors import FormatError
 from ..jsonio import atomic_write_bytes
+from ..textio import finite_repr, read_bounded_text
 from ...model.material import Material
 from .mesh import ExportMesh
 
@@ -41,10 +42,7 @@ MAX_MTL_BYTES = 16 * 1024 * 1024
 
 
 def _num(x: float) -> str:
-    x = float(x)
-    if not math.isfinite(x):
-        raise FormatError(f"cannot write the non-finite number {x!r} to an OBJ/MTL file")
-    return repr(x)
+    return finite_repr(x, "an OBJ/MTL file")
 
 
 def material_label(material: Material, index: int = 0) -> str:
@@ -180,13 +178,5 @@ def parse_mtl(text: str, source: str = "MTL file") -> dict:
 
 def read_mtl(path: PathLike) -> dict:
     """Read an MTL file: ``{name: Material}`` (see :func:`parse_mtl`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"MTL file {path} does not exist")
-    if path.stat().st_size > MAX_MTL_BYTES:
-        raise FormatError(f"MTL file {path} is larger than {MAX_MTL_BYTES} bytes; it is not a material library")
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError:
-        raise FormatError(f"MTL file {path} is not UTF-8 text") from None
+    text = read_bounded_text(path, "MTL file", MAX_MTL_BYTES, "; it is not a material library")
     return parse_mtl(text, f"MTL file {path}")

@@ -29,10 +29,10 @@ hidden in a string.
 from __future__ import annotations
 
 import re
-from importlib import metadata
 from typing import Callable, Dict, List
 
 from ...errors import ReflectLabError
+from ...plugins import entry_points
 
 #: the entry-point group through which packages supply export writers
 ENTRY_POINT_GROUP = "reflectlab.exporters"
@@ -57,10 +57,7 @@ def register_exporter(fmt: str, writer: Callable) -> None:
 
 
 def _entry_points() -> list:
-    eps = metadata.entry_points()
-    if hasattr(eps, "select"):
-        return list(eps.select(group=ENTRY_POINT_GROUP))
-    return list(eps.get(ENTRY_POINT_GROUP, ()))  # Python 3.8/3.9's dict form
+    return entry_points(ENTRY_POINT_GROUP)
 
 
 def exporter_entry_points(fmt: str) -> List[str]:

@@ -27,7 +27,6 @@ full precision in the Material prim's ``customData``.
 """
 from __future__ import annotations
 
-import math
 import os
 import re
 from pathlib import Path
@@ -38,6 +37,7 @@ import numpy as np
 from ...errors import FormatError
 from ..jsonio import atomic_write_bytes
 from ...model.material import Material
+from ..textio import finite_repr
 from .mesh import ExportMesh
 from .pbr import pbr_from_material
 
@@ -55,10 +55,7 @@ def prim_name(name: str, fallback: str = "reflectlab_material") -> str:
 
 
 def _f(x: float) -> str:
-    x = float(x)
-    if not math.isfinite(x):
-        raise FormatError(f"cannot write the non-finite number {x!r} to a USD file")
-    return repr(x)
+    return finite_repr(x, "a USD file")
 
 
 def _tuple(v) -> str:

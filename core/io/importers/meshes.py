@@ -20,6 +20,7 @@ import numpy as np
 
 from ...errors import FormatError
 from ..imageio import MAX_PIXELS
+from ..textio import read_bounded_bytes
 from .ply_header import parse_ply_header
 
 PathLike = Union[str, os.PathLike]
@@ -85,8 +86,5 @@ def mesh_from_bytes(data: bytes, file_type: str, source: str = "mesh file") -> I
 def read_mesh(path: PathLike, file_type: Optional[str] = None) -> ImportedMesh:
     """Read a PLY, OBJ or STL mesh (type from the suffix unless given)."""
     path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"mesh file {path} does not exist")
-    if path.stat().st_size > MAX_MESH_BYTES:
-        raise FormatError(f"mesh file {path} is larger than {MAX_MESH_BYTES} bytes")
-    return mesh_from_bytes(path.read_bytes(), file_type or path.suffix, f"mesh file {path}")
+    return mesh_from_bytes(read_bounded_bytes(path, "mesh file", MAX_MESH_BYTES), file_type or path.suffix,
+                           f"mesh file {path}")

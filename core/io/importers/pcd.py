@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import os
 import struct
-from pathlib import Path
 from typing import Union
 
 import numpy as np
 
 from ...errors import FormatError, LimitError
 from ...limits import check_memory
+from ..textio import read_bounded_bytes
 from .grid import GRID_WORKING_BYTES, PointGrid, check_grid_size, unit_scale
 
 PathLike = Union[str, os.PathLike]
@@ -203,9 +203,4 @@ def pcd_from_bytes(data: bytes, source: str = "PCD file", units: str = "m") -> P
 
 def read_pcd(path: PathLike, units: str = "m") -> PointGrid:
     """Read an organised PCD file (see :func:`pcd_from_bytes`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"PCD file {path} does not exist")
-    if path.stat().st_size > MAX_PCD_BYTES:
-        raise FormatError(f"PCD file {path} is larger than {MAX_PCD_BYTES} bytes")
-    return pcd_from_bytes(path.read_bytes(), f"PCD file {path}", units)
+    return pcd_from_bytes(read_bounded_bytes(path, "PCD file", MAX_PCD_BYTES), f"PCD file {path}", units)

@@ -22,13 +22,13 @@ are NaN.  Colours (``red``, ``green``, ``blue``) become the image; else an
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Union
 
 import numpy as np
 
 from ...errors import FormatError
 from ..imageio import MAX_PIXELS
+from ..textio import read_bounded_bytes
 from .grid import PointGrid, check_grid_size, unit_scale
 from .ply_header import PLY_TYPES, PlyHeader, parse_ply_header
 
@@ -208,9 +208,5 @@ def range_grid_from_bytes(data: bytes, source: str = "range grid", units: str = 
 
 def read_range_grid(path: PathLike, units: str = "mm", bottom_up: bool = True) -> PointGrid:
     """Read a Stanford range-grid PLY file (see :func:`range_grid_from_bytes`)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"range grid {path} does not exist")
-    if path.stat().st_size > MAX_RANGE_PLY_BYTES:
-        raise FormatError(f"range grid {path} is larger than {MAX_RANGE_PLY_BYTES} bytes")
-    return range_grid_from_bytes(path.read_bytes(), f"range grid {path}", units, bottom_up)
+    return range_grid_from_bytes(read_bounded_bytes(path, "range grid", MAX_RANGE_PLY_BYTES), f"range grid {path}",
+                                 units, bottom_up)
