@@ -44,6 +44,7 @@ import numpy as np
 
 from ..errors import Cancelled, FormatError, ReflectLabError
 from ..io.jsonio import atomic_write_json, make_temp_folder, parse_json, recover_folder, replace_folder
+from ..io.textio import read_bounded_bytes
 
 PathLike = Union[str, os.PathLike]
 BATCH_FORMAT = "reflectlab.batch"
@@ -190,14 +191,8 @@ def read_manifest(path: PathLike) -> BatchPlan:
     anything runs.
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except OSError:
-        raise FormatError(f"batch manifest {path} does not exist") from None
-    if size > MAX_MANIFEST_BYTES:
-        raise FormatError(f"batch manifest {path} is {size} bytes; at most {MAX_MANIFEST_BYTES} are read "
-                          "(split it into several manifests)")
-    raw = path.read_bytes()
+    raw = read_bounded_bytes(path, "batch manifest", MAX_MANIFEST_BYTES,
+                             ", at most that many are read: split it into several manifests")
     where = str(path)
     if path.suffix.lower() == ".toml":
         try:
@@ -256,7 +251,7 @@ def _bool(value, where: str) -> bool:
 
 
 def _settings(d, base: dict, where: str) -> dict:
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
 
     if d is None:
         return dict(base)
@@ -336,7 +331,7 @@ def _region(d, base: Path, where: str, k: int) -> RegionSpec:
 
 def plan_from_dict(doc, manifest: PathLike) -> BatchPlan:
     """A :class:`BatchPlan` from a parsed manifest (see the module docstring and docs/formats.md)."""
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
 
     manifest = Path(manifest)
     base = manifest.resolve().parent
@@ -433,10 +428,10 @@ def run_item(item: BatchItem, progress: Optional[Callable] = None, cancel=None) 
     item is to run (:func:`item_state`).  A :class:`ReflectLabError` becomes a failed result with
     its message; a cancel becomes a cancelled one (nothing of the item is left).
     """
-    from ..method.camera_calibration import camera_of_light_file, linearise_scan
+    from ..model.camera import camera_of_light_file, linearise_scan
     from ..model.light_file import load_light
     from ..progress import check, sub_progress
-    from ..method.reflectance import FitSettings
+    from ..model.fit_result import FitSettings
     from ..io.scan_io import load_scan
     from .export import export_format, export_parts, region_part
     from .measure import RegionInput, measure
