@@ -6,7 +6,7 @@ where the extra light is too weak to flag but not to ignore (a dark channel
 beside a bright neighbour).  The paper's remedy, built here, is a loop:
 
 1. fit every region (:func:`~reflectlab.core.method.reflectance.fit_prepared`, with
-   the region's :class:`~reflectlab.core.method.reflectance.FitSettings`: the
+   the region's :class:`~reflectlab.core.model.fit_result.FitSettings`: the
    estimator is explicit, and so is the interreflection detection: it runs on
    the uncompensated scan, to start the loop from materials that
    interreflection has not biased, and by default not after: the pixels it

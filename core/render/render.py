@@ -76,7 +76,7 @@ Fast views (``render_view(..., receiver_step=s)``, :func:`render_progressive`)
     other surfaces one level per frame, all the way in the last); it checks
     ``cancel`` between ray chunks.  :func:`render_progressive_points` does the
     same for surface points given per pixel (a scan's own surface,
-    :mod:`reflectlab.core.render.preview`).
+    :mod:`reflectlab.core.pipelines.preview`).
 
 :class:`RenderResult` summary (``to_dict``)::
 
