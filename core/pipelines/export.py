@@ -246,7 +246,7 @@ def write_export(fmt: str, path, parts: Sequence[ExportPart], light=None, light_
 
 
 def _write_reports(folder: Path, parts: Sequence[ExportPart], light, light_source: str) -> List[Path]:
-    """A measurement report (core.io.export.report.write_report) per part, in ``folder`` or ``<stem>_report``."""
+    """A measurement report (core.pipelines.report.write_report) per part, in ``folder`` or ``<stem>_report``."""
     from ..io.export.report import ReportInputs, ReportRegion
     from .report import write_report
 
