@@ -6,11 +6,14 @@ this module; each test checks one acceptance figure.
 """
 from __future__ import annotations
 
+import contextlib
+import io
+
 import numpy as np
 import pytest
 
-from reflectlab.core.cli import main
-from reflectlab.core.lab.demo import run_demo
+from reflectlab.core.cli import cmd_demo, main
+from reflectlab.core.lab import demo as demo_module
 
 # The demo renders the whole virtual lab at its full 640x480 (140 s of the module fixture on a quiet
 # machine); the suite's 300 s hang guard is too tight for that on a loaded 2-core machine (it timed
@@ -19,9 +22,32 @@ pytestmark = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
+def demo_run(tmp_path_factory):
+    """One ``reflectlab demo -o DIR`` through the CLI: (the report its run_demo returned, its stdout).
+
+    The command is run as a user runs it; the report object is the one the command printed (caught on
+    its way from run_demo to the table), so the figures the tests check are the figures the user saw.
+    """
     out = tmp_path_factory.mktemp("demo")
-    return run_demo(out)
+    reports = []
+
+    def run_demo_kept(*args, **kwargs):
+        rep = demo_module.run_demo(*args, **kwargs)
+        reports.append(rep)
+        return rep
+
+    stdout = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(stdout):
+        mp.setattr(cmd_demo, "run_demo", run_demo_kept)
+        code = main(["demo", "-o", str(out)])
+    assert code == 0 and len(reports) == 1
+    assert reports[0].out_dir == out
+    return reports[0], stdout.getvalue()
+
+
+@pytest.fixture(scope="module")
+def demo(demo_run):
+    return demo_run[0]
 
 
 def test_light_position_within_1mm_and_paper_within_3mm(demo):
@@ -73,13 +99,27 @@ def test_without_interreflection_detection_flags_under_2_percent(demo):
     assert np.all(np.abs(demo.alone.Rd / rd - 1) < 0.01)
 
 
-def test_demo_command_prints_the_table(demo, capsys):
-    # Second run on the same folder reuses the synthesised scans.
-    assert main(["demo", "-o", str(demo.out_dir)]) == 0
-    out = capsys.readouterr().out
+def test_demo_command_prints_the_table(demo_run):
+    demo, out = demo_run
     for text in ("Light position", "streak least squares", "paper, three planes", "kq", "paper, no detection",
                  "default, detection", "measured alone", "truth", "Without interreflection"):
         assert text in out
+    assert demo_module.format_report(demo) in out
     assert (demo.out_dir / "light.json").is_file()
     assert (demo.out_dir / "white_cylinder.material.json").is_file()
     assert (demo.out_dir / "demo_report.json").is_file()
+
+
+def test_second_demo_run_reuses_the_synthesised_scans(demo, monkeypatch):
+    # A second run on the same folder only re-estimates: every scene's scan is found by its key.
+    def no_synthesis(*args, **kwargs):
+        raise AssertionError("a cached scene was synthesised again")
+
+    monkeypatch.setattr(demo_module, "synthesize", no_synthesis)
+    scenes = [("calib_cylinders", None), *[(p, None) for p in demo_module.PLATES], ("paper_pair", None),
+              ("paper_pair", 0), ("paper_pair_alone", None)]
+    made = sorted(p.name for p in (demo.out_dir / "scans").iterdir())
+    assert made == sorted(n if b is None else f"{n}-b{b}" for n, b in scenes)
+    for name, bounces in scenes:
+        folder = demo_module.synthesized_scan(name, demo.out_dir, bounces=bounces)
+        assert folder.name in made and folder.parent == demo.out_dir / "scans"
