@@ -344,3 +344,21 @@ def test_coinciding_planes_of_non_parallel_axes_say_to_move_not_to_turn():
     assert "move cylinder 3 sideways or in depth" in str(exc.value)
     with pytest.raises(GeometryError, match="turn cylinder 3 so that its axis is not parallel"):
         check_layout(n, ["cylinder 1", "cylinder 2", "cylinder 3"], [axes[0], axes[1], axes[1]])
+
+
+def test_the_lobe_fits_closed_form_jacobian_matches_central_differences():
+    # The streak centre fit runs on the closed-form derivative; a wrong term would move every light position.
+    from reflectlab.core.method.highlight_streak import _lobe_model, _lobe_model_jacobian
+
+    rng = np.random.default_rng(3)
+    x = np.linspace(-0.25, 0.25, 80)
+    lin = np.column_stack([np.ones_like(x), x, x * x])
+    for _ in range(6):
+        p = np.concatenate([[rng.normal(0, 0.03), np.log(rng.uniform(4, 5000))], rng.uniform(0.05, 1.0, 3),
+                            rng.normal(0, 0.3, 9)])
+        J = _lobe_model_jacobian(p, x, lin).reshape(-1, p.size)
+        h = 1e-6 * np.maximum(1.0, np.abs(p))
+        J_num = np.stack([(_lobe_model(p + h[k] * e, x, lin) - _lobe_model(p - h[k] * e, x, lin)).ravel() / (2 * h[k])
+                          for k, e in enumerate(np.eye(p.size))], axis=1)
+        assert J.shape == J_num.shape
+        assert np.abs(J - J_num).max() < 1e-5 * max(1.0, np.abs(J_num).max())

@@ -307,6 +307,45 @@ def _robust_curve(s: np.ndarray, theta: np.ndarray, weights: Optional[np.ndarray
 
 
 # -- refined centre: censored Phong-lobe fit --------------------------------------
+def _lobe_model(p: np.ndarray, x: np.ndarray, lin: np.ndarray) -> np.ndarray:
+    """(N, C) intensity of the lobe model of :func:`_lobe_fit` at parameters ``p``.
+
+    ``p`` is ``[delta, ln m, a_1..a_C, b_1 (3), .., b_C (3)]``, ``lin`` the (N, 3) columns 1, x, x^2.
+    """
+    nch = (p.size - 2) // 4
+    a = p[2:2 + nch]
+    b = p[2 + nch:].reshape(nch, 3)
+    cosx = np.clip(np.cos(x - p[0]), 1e-12, 1.0)
+    lobe = np.exp(np.exp(p[1]) * np.log(cosx))
+    return lin @ b.T + lobe[:, None] * a[None, :]
+
+
+def _lobe_model_jacobian(p: np.ndarray, x: np.ndarray, lin: np.ndarray) -> np.ndarray:
+    """(N, C, P) derivative of :func:`_lobe_model` with respect to ``p``, in closed form.
+
+    The fit ran on forward differences before (P + 1 model evaluations per step, most of a light
+    position's time); the closed form is one evaluation and exact.  Where ``cos(x - delta)`` is clipped
+    at 1e-12 the model does not move with delta.
+    """
+    nch = (p.size - 2) // 4
+    m = np.exp(p[1])
+    a = p[2:2 + nch]
+    cos_raw = np.cos(x - p[0])
+    cosx = np.clip(cos_raw, 1e-12, 1.0)
+    log_cos = np.log(cosx)
+    lobe = np.exp(m * log_cos)
+    # d lobe / d delta = m cos^(m-1) sin(x - delta) (zero where the clip holds cos); d lobe / d ln m = m ln(cos) lobe
+    d_delta = np.where(cos_raw > 1e-12, m * lobe * np.sin(x - p[0]) / cosx, 0.0)
+    d_logm = m * log_cos * lobe
+    J = np.zeros((x.size, nch, p.size))
+    J[:, :, 0] = d_delta[:, None] * a[None, :]
+    J[:, :, 1] = d_logm[:, None] * a[None, :]
+    for c in range(nch):
+        J[:, c, 2 + c] = lobe
+        J[:, c, 2 + nch + 3 * c:2 + nch + 3 * c + 3] = lin
+    return J
+
+
 def _lobe_fit(x: np.ndarray, obs: np.ndarray, sat: np.ndarray, sat_lin: np.ndarray, half: float):
     """Fit per channel b0 + b1 x + b2 x^2 + a cos(x - delta)^m.
 
@@ -333,26 +372,24 @@ def _lobe_fit(x: np.ndarray, obs: np.ndarray, sat: np.ndarray, sat_lin: np.ndarr
     p0 = np.concatenate([[0.0, np.log(m0)], np.array(a_init), np.concatenate(b_init)])
     sat_f = sat.astype(bool)
 
-    def model(p):
-        delta, logm = p[0], p[1]
-        a = p[2:2 + nch]
-        b = p[2 + nch:].reshape(nch, 3)
-        cosx = np.clip(np.cos(x - delta), 1e-12, 1.0)
-        lobe = np.exp(np.exp(logm) * np.log(cosx))
-        return lin @ b.T + lobe[:, None] * a[None, :]
-
     def resid(p):
-        mdl = model(p)
+        mdl = _lobe_model(p, x, lin)
         r = mdl - obs
         # Censored: a saturated reading only says "at least the saturation level".
         r = np.where(sat_f, np.minimum(mdl - sat_lin[None, :], 0.0), r)
         return r.ravel()
 
+    def jac(p):
+        # The censored residual is flat where a saturated reading is above the saturation level.
+        mdl = _lobe_model(p, x, lin)
+        live = ~sat_f | (mdl < sat_lin[None, :])
+        return (_lobe_model_jacobian(p, x, lin) * live[:, :, None]).reshape(-1, p.size)
+
     lo = np.concatenate([[-3 * half - 0.05, np.log(2.0)], np.zeros(nch), np.full(3 * nch, -np.inf)])
     hi = np.concatenate([[3 * half + 0.05, np.log(1e5)], np.full(nch, np.inf), np.full(3 * nch, np.inf)])
     p0 = np.clip(p0, lo + 1e-9, hi - 1e-9)
     try:
-        sol = least_squares(resid, p0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200)
+        sol = least_squares(resid, p0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=200)
     except (ValueError, np.linalg.LinAlgError):
         return 0.0, np.inf, m0, False, {}
     r = sol.fun
