@@ -179,38 +179,43 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     p = np.where(valid[..., None], np.asarray(points_mm)[box].astype(np.float64), 0.0)
     h, w = valid.shape
     rng = np.linalg.norm(p - eye, axis=2)
+    # The sums are kept per component as contiguous (h, w) planes: the same additions in the same order
+    # as on (h, w, 3) and (h, w, 3, 3) arrays, but each a contiguous pass (the strided updates of the
+    # interleaved layout were most of a 640x480 scan's normals time).
     n = np.zeros((h, w))
-    s1 = np.zeros((h, w, 3))
-    s2 = np.zeros((h, w, 3, 3))
-    side = np.zeros((h, w, 4), dtype=np.int32)  # neighbours left, right, up, down
+    s1 = [np.zeros((h, w)) for _ in range(3)]
+    s2 = {ab: np.zeros((h, w)) for ab in _UPPER}
+    side = [np.zeros((h, w), dtype=np.int32) for _ in range(4)]  # neighbours left, right, up, down
     r = int(radius_px)
     pad = r
-    pp = np.pad(p, ((pad, pad), (pad, pad), (0, 0)))
+    pc = [np.ascontiguousarray(p[..., c]) for c in range(3)]
+    ppc = [np.pad(c, ((pad, pad), (pad, pad))) for c in pc]
     vp = np.pad(valid, ((pad, pad), (pad, pad)))
     for dv in range(-r, r + 1):
         for du in range(-r, r + 1):
-            q = pp[pad + dv:pad + dv + h, pad + du:pad + du + w]
             qv = vp[pad + dv:pad + dv + h, pad + du:pad + du + w] & valid
-            d = q - p
+            d = [ppc[c][pad + dv:pad + dv + h, pad + du:pad + du + w] - pc[c] for c in range(3)]
             limit = jump_ratio * pitch * rng * max(abs(dv), abs(du), 1)
-            use = qv & (np.linalg.norm(d, axis=2) <= limit)
-            du_ = np.where(use[..., None], d, 0.0)
+            # |d| as np.linalg.norm computes it (the same rounding)
+            use = qv & (np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) <= limit)
+            du_ = [np.where(use, dc, 0.0) for dc in d]
             n += use
-            s1 += du_
+            for c in range(3):
+                s1[c] += du_[c]
             # The upper triangle of the outer product (the matrix is symmetric).
             for a, b in _UPPER:
-                s2[..., a, b] += du_[..., a] * du_[..., b]
+                s2[a, b] += du_[a] * du_[b]
             if du < 0:
-                side[..., 0] += use
+                side[0] += use
             if du > 0:
-                side[..., 1] += use
+                side[1] += use
             if dv < 0:
-                side[..., 2] += use
+                side[2] += use
             if dv > 0:
-                side[..., 3] += use
-    for a, b in _UPPER:
-        if a != b:
-            s2[..., b, a] = s2[..., a, b]
+                side[3] += use
+    s1 = np.stack(s1, axis=-1)
+    s2 = np.stack([np.stack([s2[min(a, b), max(a, b)] for b in range(3)], axis=-1) for a in range(3)], axis=-2)
+    side = np.stack(side, axis=-1)
     normals = np.full((h, w, 3), np.nan)
     rms = np.full((h, w), np.nan)
     ok = valid & (n >= 3)
