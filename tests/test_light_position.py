@@ -362,3 +362,20 @@ def test_the_lobe_fits_closed_form_jacobian_matches_central_differences():
                           for k, e in enumerate(np.eye(p.size))], axis=1)
         assert J.shape == J_num.shape
         assert np.abs(J - J_num).max() < 1e-5 * max(1.0, np.abs(J_num).max())
+
+
+def test_the_streaks_running_median_is_the_median_of_each_window():
+    # The diffuse level under the streak: each sample's window median, NaN readings left out, ties and
+    # windows of even count included (the mean of the two middle values).
+    from reflectlab.core.method.highlight_streak import _running_median
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 9, 40, 301):
+        theta = np.sort(np.round(rng.uniform(-0.4, 0.4, n), 2))
+        g = np.round(rng.normal(1.0, 0.3, n), 1)
+        if n > 2:
+            g[rng.integers(0, n, 2)] = np.nan
+        got = _running_median(theta, g, 0.1)
+        for i in range(n):
+            win = g[(np.abs(theta - theta[i]) <= 0.1) & ~np.isnan(g)]
+            assert (np.isnan(got[i]) and win.size == 0) or got[i] == np.median(win), (n, i)

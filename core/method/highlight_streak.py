@@ -226,9 +226,16 @@ class HighlightStreak:
 
 # -- rough detection --------------------------------------------------------------
 def _running_median(theta: np.ndarray, g: np.ndarray, window: float) -> np.ndarray:
-    near = np.abs(theta[:, None] - theta[None, :]) <= window
-    vals = np.where(near, g[None, :], np.nan)
-    return np.nanmedian(vals, axis=1)
+    """(N,) median of ``g`` over the samples within ``window`` of each ``theta`` (NaN values left out)."""
+    near = (np.abs(theta[:, None] - theta[None, :]) <= window) & ~np.isnan(g)[None, :]
+    count = near.sum(axis=1)
+    # Each row sorted with the samples outside its window at +inf: the median is the mean of the row's
+    # two middle values (the same figure as nanmedian of the NaN-padded rows, a fraction of its time).
+    vals = np.where(near, g[None, :], np.inf)
+    vals.sort(axis=1)
+    i = np.arange(len(g))
+    mid = (vals[i, np.maximum(count - 1, 0) // 2] + vals[i, count // 2 - (count == 0)]) / 2
+    return np.where(count > 0, mid, np.nan)
 
 
 def _longest_run(flags: np.ndarray, max_gap: int = 2) -> Optional[tuple[int, int]]:
