@@ -28,8 +28,8 @@ from typing import Callable, Optional
 import numpy as np
 
 from PySide6.QtCore import QObject, Qt, Signal
-from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGroupBox, QHBoxLayout, QLabel,
-                               QPushButton, QSizePolicy, QSpinBox, QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (QComboBox, QDoubleSpinBox, QFormLayout, QGridLayout, QGroupBox, QHBoxLayout, QLabel,
+                               QPushButton, QSizePolicy, QSpinBox, QStyle, QToolButton, QVBoxLayout, QWidget)
 
 from ..core.digitizer.backend import DeviceIdentity, Digitizer, available_backends, list_devices, open_digitizer
 from ..core.digitizer.messages import SETTINGS
@@ -466,6 +466,7 @@ class DevicePanel(QWidget):
         self.controller = controller
         self.bench = bench
         lay = QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
 
         link = QGroupBox("Link")
         form = QFormLayout(link)
@@ -479,7 +480,11 @@ class DevicePanel(QWidget):
         self.port_combo = QComboBox()
         self.port_combo.setEditable(True)
         self.port_combo.setObjectName("portCombo")
-        self.refresh_button = QPushButton("Refresh")
+        # an icon button: the port list and its refresh share a row of a narrow dock
+        self.refresh_button = QToolButton()
+        self.refresh_button.setIcon(self.style().standardIcon(QStyle.SP_BrowserReload))
+        self.refresh_button.setToolTip("Refresh the list of ports")
+        self.refresh_button.setAccessibleName("Refresh")
         row = QHBoxLayout()
         row.addWidget(self.port_combo, 1)
         row.addWidget(self.refresh_button)
@@ -488,13 +493,13 @@ class DevicePanel(QWidget):
         self.baud_spin.setRange(9600, 12_000_000)
         self.baud_spin.setValue(int(getattr(bench, 'baud', 921600)) if bench is not None else 921600)
         form.addRow("Baud", self.baud_spin)
-        buttons = QHBoxLayout()
+        buttons = QGridLayout()
         self.connect_button = QPushButton("Connect")
         self.connect_button.setObjectName("connectButton")
         self.disconnect_button = QPushButton("Disconnect")
         self.reconnect_button = QPushButton("Reconnect")
-        for b in (self.connect_button, self.disconnect_button, self.reconnect_button):
-            buttons.addWidget(b)
+        for k, b in enumerate((self.connect_button, self.disconnect_button, self.reconnect_button)):
+            buttons.addWidget(b, k // 2, k % 2)
         form.addRow(buttons)
         self.identity_label = QLabel("—")
         self.identity_label.setWordWrap(True)
@@ -526,10 +531,9 @@ class DevicePanel(QWidget):
         self.bracket_combo.setToolTip(
             "an exposure bracket: up to K scans at exposures stepped from the first (down while highlights clip, "
             "else up for the dark parts), merged into one linear float image with per-pixel noise")
-        brow = QHBoxLayout()
-        brow.addWidget(QLabel("Bracket"))
-        brow.addWidget(self.bracket_combo, 1)
-        sl.addLayout(brow)
+        # the label over the choice: "5 exposures (HDR)" takes the narrow dock's whole width
+        sl.addWidget(QLabel("Bracket"))
+        sl.addWidget(self.bracket_combo)
         self.scan_progress = ProgressStrip()
         self.scan_progress.setRange(0, 1000)
         self.scan_status = QLabel("")
@@ -578,27 +582,31 @@ class DevicePanel(QWidget):
         self.place_chart_button.setToolTip("the ColorChecker (24 patches) facing between the lamp and the digitizer, "
                                            "for the camera calibration")
         ll.addRow(self.place_chart_button)
-        orow = QHBoxLayout()
-        orow.addWidget(self.object_combo, 1)
-        orow.addWidget(self.place_object_button)
-        ll.addRow(orow)
+        ll.addRow("Object", self.object_combo)
+        ll.addRow(self.place_object_button)
         self.placement_label = QLabel(bench.placement if bench else "")
         self.placement_label.setObjectName("placementLabel")
         ll.addRow("In front", self.placement_label)
         lay.addWidget(self.lab_box)
         self.lab_box.setVisible(bench is not None)
         lay.addStretch(1)
+        # The panel fits the dock's width (a narrow side dock beside the views): a field that does not fit
+        # beside its label goes under it, instead of the panel scrolling sideways.
+        for f in (form, sform, ll):
+            f.setRowWrapPolicy(QFormLayout.WrapLongRows)
+        for combo in (self.backend_combo, self.bracket_combo, self.object_combo):
+            combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
+            combo.setMinimumContentsLength(8)
         # Text that changes while a scan streams in must not change the dock's width: a wider
         # dock resizes the 3D view, and every resize is a (software-GL) re-render.
         for label in (self.identity_label, self.state_label, self.scan_status, self.error_label, self.placement_label):
             label.setSizePolicy(QSizePolicy.Ignored, QSizePolicy.Preferred)
         self.port_combo.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
-        self.port_combo.setMinimumContentsLength(12)
+        self.port_combo.setMinimumContentsLength(8)
         # a long entry ("/dev/pts/3 — virtual digitizer (built-in)") is elided in a narrow dock: the
         # whole of it is in the tooltip and the open list
         self.port_combo.setProperty("elides", True)
-        self.port_combo.currentIndexChanged.connect(
-            lambda _i: self.port_combo.setToolTip(self.port_combo.currentText()))
+        self.port_combo.currentIndexChanged.connect(self._on_port_shown)
         self.port_combo.view().setMinimumWidth(320)
 
         self.refresh_ports(default_port or (bench.address if bench is not None and _bench_ready(bench) else ""))
@@ -631,6 +639,12 @@ class DevicePanel(QWidget):
         self._on_busy(False)
 
     # -- ports ----------------------------------------------------------------
+    def _on_port_shown(self, _index: int = -1) -> None:
+        # the whole entry in the tooltip; the field shows its start (the address), not its end
+        self.port_combo.setToolTip(self.port_combo.currentText())
+        if self.port_combo.lineEdit() is not None:
+            self.port_combo.lineEdit().setCursorPosition(0)
+
     def current_backend(self) -> str:
         """The chosen backend's name."""
         return str(self.backend_combo.currentData() or "serial")

@@ -246,11 +246,12 @@ class FitPanel(QWidget):
         form.addRow(self.highlight_check)
         lay.addWidget(box)
         # interreflection compensation (all regions of the scan at once)
-        cbox = QGroupBox("Interreflection compensation (all regions of the scan)")
-        cbox.setToolTip("Fit every region of the scan together: render the interreflected light from the "
+        cbox = QGroupBox("Interreflection compensation")
+        cbox.setToolTip("All regions of the scan at once. Fit every region of the scan together: render the interreflected light from the "
                         "current materials on the scan's mesh, subtract it, refit, until the parameters settle "
                         f"(METHOD §8).\nLimits: {LIMITS}.")
         cform = QFormLayout(cbox)
+        cform.setRowWrapPolicy(QFormLayout.WrapLongRows)   # a narrow dock: the field under its label
         self.compensate_check = QCheckBox("compensate interreflection")
         self.compensate_check.setObjectName("compensateCheck")
         self.compensate_check.setToolTip("on: Fit region and Fit all fit all regions of this scan together, "
@@ -274,9 +275,10 @@ class FitPanel(QWidget):
         srow.addWidget(self.stated_button)
         srow.addWidget(self.stated_label, 1)
         cform.addRow("Surroundings", srow)
-        self.overlay_check = QCheckBox("show the interreflection estimate (overlay)")
+        self.overlay_check = QCheckBox("overlay the estimate")
         self.overlay_check.setObjectName("overlayCheck")
-        self.overlay_check.setToolTip("the modelled interreflection per pixel as a share of the observed "
+        self.overlay_check.setToolTip("show the interreflection estimate: "
+                                      "the modelled interreflection per pixel as a share of the observed "
                                       "intensity, in the photo and 3D views (View ▸ Interreflection overlay)")
         cform.addRow(self.overlay_check)
         lay.addWidget(cbox)

@@ -91,12 +91,23 @@ class _ElidedLabel(QLabel):
                                                                              self.width() - 4))
 
 
-def _scrolling(widget: QWidget, width_px: int = 0, sideways: bool = False):
+def _short_endpoints_state(long: str) -> str:
+    """The session tree's cell for a cylinder region's endpoints (its tooltip has ``long``,
+    :meth:`MainWindow._endpoints_state`): "picked", "detected" (or the solve's word), "at solve"."""
+    if long.endswith("picked"):
+        return "picked"
+    if long.startswith("endpoints:"):
+        return "at solve"
+    return long.split("endpoints", 1)[-1].strip() or long
+
+
+def _scrolling(widget: QWidget, width_px: int = 0, wrapped_height: bool = False):
     """``widget`` in a scroll area that fits its width (so a tall panel scrolls instead of setting the
-    window's minimum height); ``width_px``: the width it asks for first (its dock's initial width);
-    ``sideways``: it may also scroll sideways when the dock is narrower than it (else it sets the
-    dock's minimum width)."""
-    from PySide6.QtCore import QSize
+    window's minimum height, and nothing is off to the side: the panel's minimum width is the dock's);
+    ``width_px``: the width it asks for first (its dock's initial width); ``wrapped_height``: the panel is
+    at least as tall as its word-wrapped labels need at that width (a form of wrapping labels; the fit
+    panel, whose plots fill the rest, keeps its plain minimum height)."""
+    from PySide6.QtCore import QEvent, QSize
     from PySide6.QtWidgets import QFrame, QScrollArea
 
     class _Area(QScrollArea):
@@ -108,29 +119,41 @@ def _scrolling(widget: QWidget, width_px: int = 0, sideways: bool = False):
             super().resizeEvent(ev)
             self._fit_widget()
 
+        def eventFilter(self, obj, ev) -> bool:  # noqa: N802
+            # a label that wraps onto more lines (a device's identity arriving) makes the panel taller
+            if obj is self.widget() and ev.type() == QEvent.LayoutRequest:
+                self._fit_widget()
+            return super().eventFilter(obj, ev)
+
         def _fit_widget(self) -> None:
             # The widget takes the viewport's width and at least its height (more only down to its
-            # minimum: then it scrolls). Not widgetResizable, which asks the panel's height-for-width
-            # and got the plots' (QGraphicsView) size hints: a 1700 px panel in a 1000 px dock.
+            # minimum, wrapped text included: then it scrolls). Not widgetResizable, which asks the panel's
+            # preferred height-for-width and got the plots' (QGraphicsView) size hints: a 1700 px panel in a
+            # 1000 px dock.
             inner = self.widget()
-            if inner is None or sideways:
+            if inner is None:
                 return
             vp = self.viewport().size()
-            inner.resize(vp.width(), max(vp.height(), inner.minimumSizeHint().height()))
+            need = inner.minimumSizeHint().height()
+            lay = inner.layout()
+            if wrapped_height and lay is not None and lay.hasHeightForWidth():
+                need = max(need, lay.minimumHeightForWidth(vp.width()))
+            size = QSize(vp.width(), max(vp.height(), need))
+            if inner.size() != size:
+                inner.resize(size)
 
         def minimumSizeHint(self) -> QSize:  # noqa: N802
             # the panel's own minimum width plus the vertical scroll bar: never cut on the right
             inner = self.widget().minimumSizeHint() if self.widget() is not None else QSize(0, 0)
-            if sideways:
-                return QSize(min(width_px or 200, inner.width()), 120)
             return QSize(inner.width() + self.verticalScrollBar().sizeHint().width() + 2, 120)
 
     area = _Area()
     area.setWidget(widget)
-    area.setWidgetResizable(sideways)
+    area.setWidgetResizable(False)
     area.setFrameShape(QFrame.NoFrame)
-    area.setHorizontalScrollBarPolicy(Qt.ScrollBarAsNeeded if sideways else Qt.ScrollBarAlwaysOff)
+    area.setHorizontalScrollBarPolicy(Qt.ScrollBarAlwaysOff)
     area.setObjectName(f"{widget.objectName() or type(widget).__name__}Scroll")
+    widget.installEventFilter(area)
     return area
 
 
@@ -300,11 +323,11 @@ class MainWindow(QMainWindow):
         self.tree = QTreeWidget()
         self.tree.setObjectName("sessionTree")
         self.tree.setHeaderLabels(["Session", ""])
-        self.tree.setColumnWidth(0, 150)
-        # whole names, scrolled sideways when the dock is narrow (not elided)
+        # whole names, the values in the rest of the width (short cells: see _refresh_tree)
+        self.tree.setIndentation(14)
         self.tree.header().setSectionResizeMode(0, QHeaderView.ResizeToContents)
-        self.tree.header().setSectionResizeMode(1, QHeaderView.ResizeToContents)
-        self.tree.header().setStretchLastSection(False)
+        self.tree.header().setSectionResizeMode(1, QHeaderView.Stretch)
+        self.tree.header().setStretchLastSection(True)
         self.tree.itemSelectionChanged.connect(self._on_tree_selection)
         self.tree.itemDoubleClicked.connect(self._on_tree_double_click)
         self.tree.setContextMenuPolicy(Qt.CustomContextMenu)
@@ -319,12 +342,13 @@ class MainWindow(QMainWindow):
         row.addWidget(self.remove_region_button)
         lay.addLayout(row)
         self.session_dock = self._dock("Session", panel, Qt.LeftDockWidgetArea)
+        self.session_dock.visibilityChanged.connect(lambda shown: shown and self._fit_session_dock())
         # device
         # The list starts on --port, else on the virtual digitizer; a remembered real port is tried
         # (and kept only if it identifies as the remembered device) by connect_at_start.
         self.device_panel = DevicePanel(self.device, self.bench, port or (self.bench.address if self.bench else
                                                                           self.settings.get("device/port")))
-        self.device_dock = self._dock("Device", _scrolling(self.device_panel, 230, sideways=True),
+        self.device_dock = self._dock("Device", _scrolling(self.device_panel, 230, wrapped_height=True),
                                       Qt.LeftDockWidgetArea)
         self.device.scanned.connect(self._on_scanned)
         self.device.failed.connect(lambda m: self.log(m, level="error"))
@@ -373,13 +397,16 @@ class MainWindow(QMainWindow):
     def resizeEvent(self, ev) -> None:  # noqa: N802
         super().resizeEvent(ev)
         self._update_hint()
+        if hasattr(self, "tree"):
+            self._fit_session_dock()
 
     def _default_dock_sizes(self) -> None:
         """The views take most of the window: narrow side docks, a short log."""
         w = max(self.width(), 1000)
         fit_min = self.fit_dock.widget().minimumSizeHint().width()
         self.resizeDocks([self.session_dock, self.fit_dock],
-                         [min(250, int(0.17 * w)), max(fit_min, min(440, int(0.23 * w)))], Qt.Horizontal)
+                         [min(250, int(0.17 * w)), max(fit_min, min(440, int(0.26 * w)))], Qt.Horizontal)
+        self._fit_session_dock()
 
     def _dock(self, title: str, widget: QWidget, area) -> QDockWidget:
         dock = QDockWidget(title, self)
@@ -973,39 +1000,70 @@ class MainWindow(QMainWindow):
         try:
             self.tree.clear()
             s = self.session
-            scans = QTreeWidgetItem(self.tree, ["Scans", str(len(s.scans))])
+            # Short cells (the side dock is narrow: nothing scrolled off to the side); the whole story of a row
+            # is in its tooltip.
+            def row(parent, name: str, value: str, tip: str = "") -> QTreeWidgetItem:
+                item = QTreeWidgetItem(parent, [name, value])
+                for col in (0, 1):
+                    item.setToolTip(col, tip or (f"{name}: {value}" if value else name))
+                return item
+
+            scans = row(self.tree, "Scans", str(len(s.scans)))
             for rec in s.scans.values():
-                it = QTreeWidgetItem(scans, [rec.name, rec.kind])
+                it = row(scans, rec.name, rec.kind)
                 it.setData(0, Qt.UserRole, ("scan", rec.name))
                 for r in s.regions_of(rec.name):
-                    state = ("fit stale" if r.fit_stale else f"n={r.fit.n:.0f}") if r.fit is not None else \
-                        (self._endpoints_state(r) if r.purpose == "cylinder" else "not fitted")
-                    ri = QTreeWidgetItem(it, [f"{r.name} ({r.pixel_count} px)", state])
-                    ri.setData(0, Qt.UserRole, ("region", r.id))
-            cal = QTreeWidgetItem(self.tree, ["Calibration", ""])
+                    if r.fit is not None:
+                        state, long = ("fit stale", "fit stale: the region or its settings changed since") \
+                            if r.fit_stale else (f"n={r.fit.n:.0f}", f"fitted, n = {r.fit.n:.1f}")
+                    elif r.purpose == "cylinder":
+                        long = self._endpoints_state(r)
+                        state = _short_endpoints_state(long)
+                    else:
+                        state, long = "not fitted", "not fitted yet"
+                    row(it, r.name, state, f"{r.name}: {r.pixel_count} px, {long}").setData(0, Qt.UserRole,
+                                                                                          ("region", r.id))
+            cal = row(self.tree, "Calibration", "")
             lp = s.light_position
             if s.light is not None:
-                pos = ", ".join(f"{x:.1f}" for x in s.light.position_mm)
+                pos = row(cal, "Light position", "mm")
                 unc = s.light.position_uncertainty_mm
-                QTreeWidgetItem(cal, ["Light position (mm)", f"[{pos}]" + (
-                    f" ± [{', '.join(f'{x:.1f}' for x in unc)}]" if unc is not None else "")])
-                QTreeWidgetItem(cal, ["Light colour", "calibrated" if s.light.attenuation is not None else
-                                      "not yet: scan the white plate"])
+                for k, axis in enumerate("xyz"):
+                    row(pos, axis, f"{s.light.position_mm[k]:.1f}" + (f" ± {unc[k]:.1f}" if unc is not None else ""),
+                        f"light position {axis} (mm, ± 1 sigma)")
+                if s.light.attenuation is not None:
+                    row(cal, "Light colour", "calibrated")
+                else:
+                    row(cal, "Light colour", "not yet", "light colour: not yet calibrated: scan the white plate")
             else:
-                QTreeWidgetItem(cal, ["Light", "not calibrated"])
+                row(cal, "Light", "not calibrated")
             if lp:
-                QTreeWidgetItem(cal, ["  method / samples", f"{lp.get('method')} / {lp.get('sample_count')}"])
-            prev = QTreeWidgetItem(self.tree, ["Previews", str(len(s.previews))])
+                row(cal, "Method", f"{lp.get('method')} ({lp.get('sample_count')})",
+                    f"light position: {lp.get('method')} method, {lp.get('sample_count')} samples")
+            prev = row(self.tree, "Previews", str(len(s.previews)))
             for p in s.previews.values():
-                QTreeWidgetItem(prev, [p.scan_name, f"RMSE {p.metrics.get('rmse_codes', float('nan')):.1f} codes"])
+                rmse = p.metrics.get('rmse_codes', float('nan'))
+                row(prev, p.scan_name, f"{rmse:.1f} codes", f"preview of {p.scan_name}: RMSE {rmse:.1f} codes, "
+                                                            "photo vs render")
             self.tree.expandAll()
-            for item in self._all_items(self.tree.invisibleRootItem()):
-                for col in (0, 1):
-                    item.setToolTip(col, item.text(col))
+            self._fit_session_dock()
             self._select_tree_item(("region", self.active_region) if self.active_region is not None else
                                    (("scan", self.current_scan) if self.current_scan else None))
         finally:
             self.tree.blockSignals(False)
+
+    def _fit_session_dock(self) -> None:
+        """Widen the left docks so that the session tree's two columns fit (never narrower, at most a quarter of
+        the window): its cells are short, but a scan's name is its name."""
+        header = self.tree.header()
+        need = (sum(max(self.tree.sizeHintForColumn(c), header.sectionSizeHint(c)) for c in (0, 1))
+                + 2 * self.tree.frameWidth() + self.tree.verticalScrollBar().sizeHint().width() + 16)
+        have = self.tree.viewport().width() + self.tree.verticalScrollBar().sizeHint().width()
+        if need > have and self.tree.isVisible():
+            extra = self.session_dock.width() - have
+            target = min(need + extra, self.width() // 4)
+            if target > self.session_dock.width():
+                self.resizeDocks([self.session_dock], [target], Qt.Horizontal)
 
     def _endpoints_state(self, region) -> str:
         """What the tree says of a cylinder region's streak endpoints: picked by the user, detected by the

@@ -111,9 +111,10 @@ def test_report_cli_writes_page_pdf_json_and_figures(lab, written, capsys):
         assert len(data) < 500_000, (fig, len(data))
     pdf = (written / "report.pdf").read_bytes()
     assert pdf.startswith(b"%PDF")
-    # A4 pages packed (summary, calibration and classes; the four fit figures; render and provenance,
-    # whose long temporary paths may spill onto a fourth): not a page per figure
-    assert 3 <= len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf)) <= 4
+    # one A4 page a person files in a lab notebook: two materials, their budget, the calibration, the class
+    # map, photo vs render, the four fit figures and the provenance (the page objects: /Type /Page, not /Pages)
+    assert len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf)) == 1
+    assert re.search(rb"/MediaBox\s*\[\s*0\s+0\s+595\.44\s+841\.68\s*\]", pdf), "A4 portrait"
     rows = (written / "classes.csv").read_text().splitlines()
     assert rows[0] == "u,v,region,class_code,class_name"
     assert len(rows) - 1 == sum(m["region"]["pixels"] for m in doc["materials"])
@@ -361,11 +362,15 @@ def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path
     page = (tmp_path / "r" / "report.html").read_text()
     assert "Uncertainty budget" in page and "P moved by its 1 sigma" in page and "0.004, 0.004, 0.005" in page
     assert "<td>light position</td><td>B</td>" in page
-    from reflectlab.core.io.export.report_pdf import _budget_lines
+    from reflectlab.core.io.export.report_pdf import compact_budget_lines
 
-    rows = _budget_lines(doc["uncertainty_budget"])           # the PDF's table of the same budget
-    assert any(r.split()[:3] == ["light", "position", "B"] and "0.004 0.004 0.005" in r for r in rows)
-    assert len({len(r) for r in rows[1:]}) == 1                # aligned columns
+    rows = compact_budget_lines([{**doc, "name": "red"}])    # the PDF's compact table of the same budget
+    # the light position's share: its largest 1 sigma over R, G, B in % of the value
+    share = max(100 * s / v for s, v in zip([0.004, 0.004, 0.005], doc["Rd"]))
+    expected = f"{share:.2f}" if share < 0.995 else f"{share:.1f}"
+    row = next(r for r in rows if r.startswith("light position"))
+    assert row.split()[2:4] == ["B", expected], row
+    assert len({len(r) for r in rows[1:-1]}) == 1              # aligned columns
     back = json.loads((tmp_path / "r" / "report.json").read_text())
     assert back["materials"][0]["uncertainty_budget"] == doc["uncertainty_budget"]
     # without a budget the page has no budget table

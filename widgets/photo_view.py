@@ -201,6 +201,7 @@ class PhotoView(SelectionToolMixin, QWidget):
         super().__init__(parent)
         self._scene = QGraphicsScene(self)
         self._view = _Canvas(self)
+        self._view.setProperty("pans", True)   # a zoomed image scrolls sideways on purpose
         self._view.setScene(self._scene)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)

@@ -125,7 +125,8 @@ class CosinePlot(_FitPlot):
             self._curve(f"fit_{CHANNEL_NAMES[c]}", xs, rd[c] * xs, CHANNEL_COLORS[c],
                         legend=f"Rd {CHANNEL_NAMES[c]} = {rd[c]:.3f}")
         thinned = " (drawn: %d)" % keep.size if keep.size < n else ""
-        self.setTitle(f"diffuse-only pixels: {n}, flagged {int(fl.sum())}{thinned}")
+        # short: the fit dock is narrow at 1280x800 (the axis label says what is plotted)
+        self.setTitle(f"diffuse-only: {n}, flagged {int(fl.sum())}{thinned}")
         self.setXRange(0.0, 1.0, padding=0.02)
 
 

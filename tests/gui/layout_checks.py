@@ -4,7 +4,8 @@
 tool bar, table or tree cell and plot text (title, axis labels, legend, colour bar) under ``root`` whose
 text needs more room than the widget (the cell's column) has.  A widget that elides on purpose (its full text in the tooltip) carries the
 dynamic property ``elides`` and is skipped.  ``overlapping_legends(root)`` lists plot legends drawn
-over their plot's data area.
+over their plot's data area.  ``sideways_scrolled(root)`` lists panels whose content is wider than their
+viewport (a tree's second column, a form, out of sight to the side).
 """
 from __future__ import annotations
 
@@ -183,4 +184,21 @@ def overlapping_legends(root: QWidget) -> List[str]:
             continue
         if legend.sceneBoundingRect().intersects(item.getViewBox().sceneBoundingRect()):
             out.append(f"{type(plot).__name__} {item.titleLabel.text[:40]!r}")
+    return out
+
+
+def sideways_scrolled(root: QWidget) -> List[str]:
+    """Visible panels under ``root`` (scroll areas, trees, tables, lists, text views) whose content is wider than
+    their viewport, so that part of it is off to the side: their horizontal scroll bar has a range.  Views that
+    pan on purpose (an image zoomed in) carry the dynamic property ``pans`` and are skipped."""
+    from PySide6.QtWidgets import QAbstractScrollArea
+
+    out = []
+    for w in [root] + root.findChildren(QAbstractScrollArea):
+        if not isinstance(w, QAbstractScrollArea) or not _visible(w) or w.property("pans"):
+            continue
+        bar = w.horizontalScrollBar()
+        if bar is not None and bar.maximum() > bar.minimum() + SLACK_PX:
+            out.append(f"{_name(w)} scrolls sideways: {bar.maximum() - bar.minimum()} px of its content are off "
+                       f"to the side of its {w.viewport().width()} px")
     return out

@@ -1,251 +1,20 @@
 """The calibration wizard walked as a user would, against the virtual digitizer (pytest-qt, real X window).
 
-The whole walk uses 640x480 scans (one bounce, 16 samples; the cylinders do not
-light each other) on a 12 Mbaud pty, so a scan's transfer takes about 4 s.
-The warning paths use 160x120 scans and scene files of deliberately bad
-set-ups (tests/scenes/).
+The whole wizard (640x480 scans: the light within 1 mm, L(r) within 1 %) is walked once in the suite, as the
+first step of tests/gui/test_day_in_lab.py's day in the lab (the helpers are tests/gui/wizard_walk.py). Here:
+the warning paths, the redo and resume paths and the CLI's numbers, on 160x120 scans (one bounce, 16 samples)
+on a 12 Mbaud pty, and scene files of deliberately bad set-ups (tests/scenes/).
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
-from PySide6.QtCore import QPoint, Qt
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QWizard
 
-from reflectlab.app.calibration_wizard import PAGE_CAMERA, PAGE_CYLINDERS, PAGE_PLATE, PAGE_SUMMARY
-from reflectlab.app.device_panel import VirtualBench, scan_source_for
-from reflectlab.app.main_window import MainWindow
-from reflectlab.core.lab.resources import scene_path
-from reflectlab.core.lab.scene import load_scene
-from screenshots import SHOTS  # noqa: E402  (docs/screenshots only with REFLECTLAB_SCREENSHOTS)
-
-SCENES = Path(__file__).resolve().parents[1] / "scenes"
-TRUE_P = np.array([-131.8, -41.4, -112.8])
-#: the shipped plate_K scenes' distances from the lamp (mm), placed as plate-at placements
-PLATE_MM = {1: 250, 2: 410, 3: 570, 4: 730, 5: 890}
-FAST_BAUD = 12_000_000
-
-
-def make_window(qtbot, app_settings, tmp_path, size, scene="calib_cylinders"):
-    bench = VirtualBench(scene=scene, scan_source=scan_source_for(width_px=size[0], height_px=size[1], bounces=1,
-                                                                  samples=16),
-                         baud=FAST_BAUD, scan_seconds=0.3, scene_dir=SCENES)
-    window = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
-    qtbot.addWidget(window)
-    window.resize(1300, 900)
-    window.show()
-    qtbot.waitExposed(window)
-    return window
-
-
-def open_wizard(qtbot, window):
-    window.act_wizard.trigger()   # Calibrate > Calibration wizard
-    wiz = window.wizard
-    assert wiz is not None
-    qtbot.waitExposed(wiz)
-    return wiz
-
-
-def click(qtbot, button):
-    assert button.isVisible() and button.isEnabled(), button.text()
-    qtbot.mouseClick(button, Qt.LeftButton)
-
-
-def next_page(qtbot, wiz):
-    click(qtbot, wiz.button(QWizard.NextButton))
-
-
-def idle(wiz):
-    page = wiz.currentPage()
-    return getattr(page, "task", None) is None and not wiz.device.busy
-
-
-def connect(qtbot, wiz):
-    click(qtbot, wiz.pages[0].connect_button)
-    qtbot.waitUntil(lambda: wiz.pages[0].isComplete(), timeout=20000)
-
-
-def scan_cylinders(qtbot, wiz, timeout_ms=120000):
-    page = wiz.currentPage()
-    n = len(wiz.session.scans)
-    click(qtbot, page.scan_button)
-    qtbot.waitUntil(lambda: len(wiz.session.scans) == n + 1, timeout=timeout_ms)
-    qtbot.waitUntil(lambda: idle(wiz) and bool(wiz.state.segments), timeout=timeout_ms)
-
-
-def page_image(wiz) -> np.ndarray:
-    from PySide6.QtGui import QImage
-
-    img = wiz.grab().toImage().convertToFormat(QImage.Format_RGB888)
-    w, h = img.width(), img.height()
-    buf = np.frombuffer(img.constBits(), np.uint8, count=img.bytesPerLine() * h).reshape(h, img.bytesPerLine())
-    return buf[:, : 3 * w].reshape(h, w, 3).copy()
-
-
-def save_page(wiz, name) -> np.ndarray:
-    SHOTS.mkdir(parents=True, exist_ok=True)
-    arr = page_image(wiz)
-    import cv2
-
-    cv2.imwrite(str(SHOTS / name), arr[:, :, ::-1])
-    return arr
-
-
-@pytest.fixture
-def lab(qtbot, app_settings, tmp_path):
-    window = make_window(qtbot, app_settings, tmp_path, (640, 480))
-    yield window
-    window.close()
-
-
-def test_whole_wizard_gets_the_light_within_1_mm_and_L_within_1_percent(qtbot, lab, tmp_path):
-    w = lab
-    wiz = open_wizard(qtbot, w)
-    # 1. connect
-    assert wiz.pages[0].port_edit.text() == w.bench.address   # the virtual digitizer's port is filled in
-    connect(qtbot, wiz)
-    assert "VD-910" in wiz.pages[0].identity_label.text()
-    img = save_page(wiz, "wizard_1_connect.png")
-    assert img.std() > 5
-    next_page(qtbot, wiz)
-    assert wiz.currentId() == PAGE_CYLINDERS
-    assert not wiz.button(QWizard.NextButton).isEnabled()   # nothing solved yet
-
-    # 2. light position
-    page = wiz.currentPage()
-    click(qtbot, page.place_button)
-    scan_cylinders(qtbot, wiz)
-    st = wiz.state
-    assert len(st.segments) == 3 and not st.problems, st.problems
-    assert page.table.rowCount() == 3
-    for row in range(3):
-        assert float(page.table.item(row, 2).text()) < 0.2       # fit RMS, mm
-        assert page.table.item(row, 6).text() == "ok"
-    assert w.session.scans[st.cylinder_scan_name].kind == "cylinders"
-    assert len(w.session.regions_of(st.cylinder_scan_name, "cylinder")) == 3
-    # re-pick cylinder 1's endpoints in the 3D view: clicks at the detected ends
-    view = page.view
-    qtbot.waitUntil(lambda: view.has_mesh(), timeout=10000)
-    page.table.selectRow(0)
-    click(qtbot, page.repick_button)
-    ends = np.asarray(st.observations[0].endpoints.points_mm, float)
-    # a little inside the streak, so that the click lands on the cylinder
-    mid = ends.mean(axis=0)
-    targets = ends + 0.1 * (mid - ends)
-    for x, y in view.world_to_widget(targets):
-        qtbot.mouseClick(view.canvas, Qt.LeftButton, pos=QPoint(int(round(x)), int(round(y))))
-    assert 0 in st.picks and len(st.picks[0]) == 2, page.message.text()
-    assert page.table.item(0, 5).text() == "picked by you"
-    rid = st.region_ids[0]
-    assert len(w.session.regions[rid].endpoints_px) == 2
-    click(qtbot, page.solve_button)
-    qtbot.waitUntil(lambda: idle(wiz) and st.light_result is not None, timeout=60000)
-    err_mm = np.linalg.norm(st.light_result.position_mm - TRUE_P)
-    print(f"\nwizard light position {st.light_result.position_mm} mm, {err_mm:.2f} mm from the truth, "
-          f"1 sigma {st.light_result.uncertainty_mm} mm")
-    assert err_mm < 1.0
-    assert "P = [" in page.result_label.text() and "±" in page.result_label.text()
-    assert w.session.light is not None
-    qtbot.wait(300)
-    s3d = view.screenshot()
-    # the light (yellow sphere, planes, rays) is drawn in the 3D view
-    yellow = (s3d[..., 0] > 180) & (s3d[..., 1] > 150) & (s3d[..., 2] < 120)
-    assert yellow.sum() > 50
-    save_page(wiz, "wizard_2_light_position.png")
-    assert wiz.button(QWizard.NextButton).isEnabled()
-    next_page(qtbot, wiz)
-    # the camera page is optional: this lab's images are linear, Next with no chart scan skips it
-    assert wiz.currentId() == PAGE_CAMERA
-    assert "Optional" in wiz.currentPage().subTitle() and wiz.button(QWizard.NextButton).isEnabled()
-    next_page(qtbot, wiz)
-    assert wiz.currentId() == PAGE_PLATE
-
-    # 3. light colour: the plate at successive distances until the range is covered
-    page = wiz.currentPage()
-    lo, hi = st.working_range_mm
-    assert 300 < lo < hi < 900, st.working_range_mm
-    advice_before = page.advice.text()
-    assert "not covered" in advice_before or "missing" in advice_before.lower()
-    scanned = []
-    for k in (2, 3, 4, 1, 5):
-        if wiz.button(QWizard.NextButton).isEnabled():
-            break
-        page.plate_spin.setValue(PLATE_MM[k])
-        click(qtbot, page.place_button)
-        n = len(st.plates)
-        click(qtbot, page.scan_button)
-        qtbot.waitUntil(lambda: len(st.plates) == n + 1 and idle(wiz), timeout=120000)
-        qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
-        scanned.append(k)
-        if len(scanned) == 1:
-            save_page(wiz, "wizard_3a_one_plate.png")
-            # one distance: no fit yet, but its L(r) samples are plotted at once
-            assert st.attenuation is None and "three" in page.fit_label.text()
-            assert "samples_G" in page.plot.series and "fit_G" not in page.plot.series
-    assert wiz.button(QWizard.NextButton).isEnabled(), page.advice.text() + page.fit_label.text()
-    assert st.coverage.complete and st.attenuation is not None
-    # the fitted L(r) against the virtual lab's truth over the working range
-    truth = load_scene(scene_path("lab")).light.attenuation
-    r = np.linspace(lo, hi, 50)
-    rel = np.abs(st.attenuation.attenuation.L(r) / truth.L(r) - 1.0)
-    print(f"plates {scanned}: L(r) within {100 * rel.max():.3f} % of the truth over r = {lo:.0f}-{hi:.0f} mm")
-    assert rel.max() < 0.01
-    assert "kq" in page.fit_label.text()
-    assert len(page.plot.series) > 0
-    save_page(wiz, "wizard_3b_light_colour.png")
-    assert len(w.session.scans_of("plate")) == len(scanned)
-
-    # going back keeps what was done
-    click(qtbot, wiz.button(QWizard.BackButton))
-    assert wiz.currentId() == PAGE_CAMERA
-    click(qtbot, wiz.button(QWizard.BackButton))
-    assert wiz.currentId() == PAGE_CYLINDERS and st.light_result is not None
-    assert page.table.rowCount() == len(scanned)
-    next_page(qtbot, wiz)
-    next_page(qtbot, wiz)
-    assert wiz.currentId() == PAGE_PLATE and st.attenuation is not None and len(st.plates) == len(scanned)
-    next_page(qtbot, wiz)
-
-    # 4. summary: save and finish
-    assert wiz.currentId() == PAGE_SUMMARY
-    page = wiz.currentPage()
-    page.lamp_edit.setText("virtual halogen, bench 1")
-    path = tmp_path / "calibration.json"
-    page.path_edit.setText(str(path))
-    text = page.text.toPlainText()
-    assert "P = [" in text and "kq" in text and "VD-910" in text and "virtual halogen" in text
-    save_page(wiz, "wizard_4_summary.png")
-    click(qtbot, wiz.button(QWizard.FinishButton))
-    qtbot.waitUntil(lambda: not wiz.isVisible(), timeout=5000)
-    doc = json.loads(path.read_text())
-    assert doc["format"] == "reflectlab.calibration"
-    assert len(doc["attenuation"]["r_bins_mm"]) == len(doc["attenuation"]["L_bins"]) > 50
-    # the workstation's log has what the wizard did, and its views show the last scan it made
-    log = w.log_view.toPlainText()
-    assert f"calibration wizard: scan {st.cylinder_scan_name} received" in log
-    assert "calibration wizard: light position [" in log and "calibration wizard: fall-off fitted" in log
-    assert w.current_scan == st.plates[-1].name
-    assert w.settings.get("calibration/path") == str(path)
-    assert w.session.light.attenuation is not None
-
-    # a later session loads it and is told when it is old or the digitizer differs
-    from reflectlab.core.model.calibration import load_calibration
-
-    cal = load_calibration(path)
-    np.testing.assert_allclose(cal.light.position_mm, st.light_result.position_mm)
-    assert cal.lamp == "virtual halogen, bench 1"
-    doc["created_utc"] = "2026-01-02T03:04:05Z"
-    doc["digitizer"]["serial_number"] = "OTHER-7"
-    old = tmp_path / "old_calibration.json"
-    old.write_text(json.dumps(doc))
-    warnings = w.load_calibration(old)
-    assert any("days" in x for x in warnings) and any("OTHER-7" in x for x in warnings), warnings
-    assert "OTHER-7" in w.log_view.toPlainText()
-    # the loaded calibration's L(r) samples and fitted curves are in the fit panel's plot
-    assert "samples_G" in w.fit_panel.falloff_plot.series and "fit_G" in w.fit_panel.falloff_plot.series
+from reflectlab.app.calibration_wizard import PAGE_CYLINDERS, PAGE_PLATE
+from wizard_walk import (LONG_MS, PLATE_MM, TRUE_P, click, connect, idle, make_window, next_page, open_wizard,
+                         save_page, scan_cylinders, scan_plate, to_plates)
 
 
 @pytest.fixture
@@ -272,7 +41,7 @@ def test_near_parallel_cylinders_are_measured_by_the_streak_model(qtbot, small_l
     wiz, page = _to_cylinders(qtbot, small_lab, "calib_parallel.json")
     assert len(wiz.state.segments) == 3 and not wiz.state.problems
     click(qtbot, page.solve_button)
-    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
     msg = page.message.text()
     res = wiz.state.light_result
     assert res is not None, msg
@@ -298,39 +67,10 @@ def test_a_cylinder_without_highlight_is_named(qtbot, small_lab):
     wiz.close()
 
 
-def _to_plates(qtbot, window):
-    wiz = open_wizard(qtbot, window)
-    connect(qtbot, wiz)
-    next_page(qtbot, wiz)
-    page = wiz.currentPage()
-    click(qtbot, page.place_button)
-    scan_cylinders(qtbot, wiz)
-    click(qtbot, page.solve_button)
-    qtbot.waitUntil(lambda: idle(wiz) and wiz.state.light_result is not None, timeout=60000)
-    next_page(qtbot, wiz)
-    assert wiz.currentId() == PAGE_CAMERA
-    click(qtbot, wiz.currentPage().skip_button)   # a linear camera: no camera calibration
-    assert wiz.currentId() == PAGE_PLATE
-    return wiz, wiz.currentPage()
-
-
-def _scan_plate(qtbot, wiz, page, k):
-    n = len(wiz.state.plates)
-    if k is not None:
-        page.plate_spin.setValue(PLATE_MM[k])
-    click(qtbot, page.place_button)
-    click(qtbot, page.scan_button)
-    try:
-        qtbot.waitUntil(lambda: len(wiz.state.plates) == n + 1 and idle(wiz), timeout=60000)
-    except Exception:
-        raise AssertionError(f"no plate scan arrived: {page.message.text()!r}; log: "
-                             f"{wiz.main.log_view.toPlainText()[-1500:]}") from None
-
-
 def test_too_few_plate_distances_say_which_is_missing(qtbot, small_lab):
-    wiz, page = _to_plates(qtbot, small_lab)
-    _scan_plate(qtbot, wiz, page, 3)
-    _scan_plate(qtbot, wiz, page, 4)
+    wiz, page = to_plates(qtbot, small_lab)
+    scan_plate(qtbot, wiz, page, 3)
+    scan_plate(qtbot, wiz, page, 4)
     st = wiz.state
     assert st.attenuation is None and not st.coverage.complete
     advice = page.advice.text()
@@ -341,13 +81,13 @@ def test_too_few_plate_distances_say_which_is_missing(qtbot, small_lab):
     assert not clipped_texts(page.table), clipped_texts(page.table)  # "plate_at_410mm", not "plate_at_410m..."
     save_page(wiz, "wizard_warning_plates.png")
     # the missing distance completes it
-    _scan_plate(qtbot, wiz, page, 2)
-    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    scan_plate(qtbot, wiz, page, 2)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
     assert len(st.coverage.distinct_distances_mm) >= 3 and st.attenuation is not None
     # redo: a scan taken out again (it stays in the session) brings the refusal back
     page.table.selectRow(1)
     click(qtbot, page.remove_button)
-    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
     assert len(st.plates) == 2 and st.attenuation is None
     assert len(small_lab.session.scans_of("plate")) == 3
     assert not wiz.button(QWizard.NextButton).isEnabled()
@@ -355,7 +95,7 @@ def test_too_few_plate_distances_say_which_is_missing(qtbot, small_lab):
 
 
 def test_the_proposed_plate_distance_is_one_click_away_and_shared_with_the_device_tab(qtbot, small_lab):
-    wiz, page = _to_plates(qtbot, small_lab)
+    wiz, page = to_plates(qtbot, small_lab)
     panel = small_lab.device_panel
     target = wiz.state.coverage.target_mm
     assert target is not None and page.proposed_button.isVisible()
@@ -379,7 +119,7 @@ def test_the_proposed_plate_distance_is_one_click_away_and_shared_with_the_devic
     shown = []
     original = page.progress.setValue
     page.progress.setValue = lambda v: (shown.append((v, page.progress.text())), original(v))[1]
-    _scan_plate(qtbot, wiz, page, None)
+    scan_plate(qtbot, wiz, page, None)
     page.progress.setValue = original
     assert max(v for v, _ in shown) > 0, shown
     assert any(t.endswith(" %") and t != "0 %" for _, t in shown[1:]), shown
@@ -391,8 +131,8 @@ def test_the_proposed_plate_distance_is_one_click_away_and_shared_with_the_devic
 
 def test_device_lost_mid_scan_keeps_the_scans_and_reconnects(qtbot, small_lab):
     w = small_lab
-    wiz, page = _to_plates(qtbot, w)
-    _scan_plate(qtbot, wiz, page, 2)
+    wiz, page = to_plates(qtbot, w)
+    scan_plate(qtbot, wiz, page, 2)
     assert len(wiz.state.plates) == 1
     page.plate_spin.setValue(PLATE_MM[3])
     click(qtbot, page.place_button)
@@ -409,15 +149,15 @@ def test_device_lost_mid_scan_keeps_the_scans_and_reconnects(qtbot, small_lab):
     click(qtbot, page.reconnect_button)
     qtbot.waitUntil(lambda: w.device.connected and not w.device.busy, timeout=30000)
     qtbot.waitUntil(lambda: not page.reconnect_button.isVisible(), timeout=5000)
-    _scan_plate(qtbot, wiz, page, 3)
+    scan_plate(qtbot, wiz, page, 3)
     assert len(wiz.state.plates) == 2
     wiz.close()
 
 
 def test_cancelling_the_wizard_keeps_the_scans_and_resumes(qtbot, small_lab):
     w = small_lab
-    wiz, page = _to_plates(qtbot, w)
-    _scan_plate(qtbot, wiz, page, 2)
+    wiz, page = to_plates(qtbot, w)
+    scan_plate(qtbot, wiz, page, 2)
     click(qtbot, wiz.button(QWizard.CancelButton))
     qtbot.waitUntil(lambda: w.wizard is None, timeout=5000)
     assert len(w.session.scans_of("cylinders")) == 1 and len(w.session.scans_of("plate")) == 1
@@ -482,8 +222,8 @@ def test_closing_the_workstation_with_the_wizard_open_leaves_nothing_behind(qtbo
 
 def test_scanning_the_cylinders_again_redoes_the_step_and_the_plates_follow(qtbot, small_lab):
     w = small_lab
-    wiz, page = _to_plates(qtbot, w)
-    _scan_plate(qtbot, wiz, page, 3)
+    wiz, page = to_plates(qtbot, w)
+    scan_plate(qtbot, wiz, page, 3)
     st = wiz.state
     first_P = st.light_position_mm.copy()
     first_scan = st.cylinder_scan_name
@@ -500,12 +240,12 @@ def test_scanning_the_cylinders_again_redoes_the_step_and_the_plates_follow(qtbo
     assert not wiz.button(QWizard.NextButton).isEnabled()
     cyl_page.method_combo.setCurrentText("paper")      # a solve that moves P a little
     click(qtbot, cyl_page.solve_button)
-    qtbot.waitUntil(lambda: idle(wiz) and st.light_result is not None, timeout=60000)
+    qtbot.waitUntil(lambda: idle(wiz) and st.light_result is not None, timeout=LONG_MS)
     assert st.light_result.method == "paper" and not np.allclose(st.light_position_mm, first_P)
     next_page(qtbot, wiz)
     next_page(qtbot, wiz)
     assert wiz.currentId() == PAGE_PLATE
-    qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+    qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
     # the plate scan is kept and measured again from the new light position
     assert len(st.plates) == 1 and np.allclose(st.plates_light_mm, st.light_position_mm)
     assert st.working_range_mm is not None and st.coverage is not None
@@ -522,12 +262,12 @@ def test_the_wizard_and_reflectlab_calibrate_give_the_same_numbers(qtbot, small_
     from reflectlab.core.io.scan_io import save_scan
 
     w = small_lab
-    wiz, page = _to_plates(qtbot, w)
+    wiz, page = to_plates(qtbot, w)
     for k in (2, 3, 4, 1, 5):
         if wiz.button(QWizard.NextButton).isEnabled():
             break
-        _scan_plate(qtbot, wiz, page, k)
-        qtbot.waitUntil(lambda: idle(wiz), timeout=60000)
+        scan_plate(qtbot, wiz, page, k)
+        qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
     assert wiz.button(QWizard.NextButton).isEnabled(), page.advice.text() + page.fit_label.text()
     next_page(qtbot, wiz)
     summary = wiz.currentPage()

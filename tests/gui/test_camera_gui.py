@@ -20,8 +20,8 @@ from reflectlab.app.device_panel import VirtualBench, scan_source_for
 from reflectlab.app.main_window import MainWindow
 from layout_checks import clipped_texts
 from screenshots import SHOTS
-from test_calibration_wizard import (FAST_BAUD, PLATE_MM, SCENES, click, connect, idle, next_page, open_wizard,
-                                     save_page, scan_cylinders)
+from wizard_walk import (FAST_BAUD, PLATE_MM, SCENES, click, connect, idle, next_page, open_wizard,
+                         save_page, scan_cylinders)
 
 CAMERA = {"response": {"model": "s_curve", "gamma": 2.2, "contrast": 4.0, "pivot": 0.45},
           "white_balance": [1.15, 1.0, 0.85],

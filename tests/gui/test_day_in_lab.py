@@ -1,14 +1,17 @@
-"""A measurement day in the workstation (issue 14): connect -> scan -> select -> fit -> preview -> export (every
-format) -> save -> restart -> reopen, with the window's geometry checked for clipped text at 1280x800 and
-1920x1080 and screenshots written (a temporary folder unless REFLECTLAB_SCREENSHOTS is set).
+"""A measurement day in the workstation (issue 14): connect -> calibrate (the whole calibration wizard) -> scan ->
+select -> fit -> preview -> export (every format) -> report -> save -> restart -> reopen, with the window's geometry
+checked for clipped text at 1280x800 and 1920x1080 and screenshots written (a temporary folder unless
+REFLECTLAB_SCREENSHOTS is set).
 
-The lab's light comes from a calibration file (the virtual lab's true light, made today with this digitizer),
-loaded at start as a later session would; the virtual digitizer renders 160x120 (one bounce, 16 samples).
+The calibration is the wizard's, walked as a user would (tests/gui/wizard_walk.py, with its accuracy checks:
+this is the suite's one whole-wizard walk): the cylinders and the white plate are scanned at 640x480, the object
+at 160x120 (one bounce, 16 samples), on a 12 Mbaud pty.
 """
 from __future__ import annotations
 
-import datetime as dt
 import json
+import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,29 +19,42 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QApplication
 from scipy import ndimage
 
-from layout_checks import clipped_texts, overlapping_legends
+from layout_checks import clipped_texts, overlapping_legends, sideways_scrolled
 from reflectlab.app.device_panel import VirtualBench, scan_source_for
 from reflectlab.app.main_window import MainWindow
-from reflectlab.core.model.calibration import Calibration
 from reflectlab.core.io.export.gltf import read_gltf
-from reflectlab.core.model.light_model import Attenuation, Light
 from reflectlab.core.lab.resources import scene_path
 from reflectlab.core.lab.scene import load_scene
 from reflectlab.core.lab.synth import synthesize
 from screenshots import SHOTS
+from wizard_walk import (FAST_BAUD, LONG_MS, TRUE_P, check_an_old_calibration_from_another_digitizer_is_warned_about,
+                         walk_whole_wizard)
 
 W, H = 160, 120
 SOURCE = dict(width_px=W, height_px=H, bounces=1, samples=16)
+#: the calibration's scans: the size at which the wizard's light is within 1 mm and L(r) within 1 %
+CALIBRATION_SOURCE = dict(width_px=640, height_px=480, bounces=1, samples=16)
 SIZES = ((1280, 800), (1920, 1080))
 
 
-def _truth():
+def _labels():
+    """The object's true labels (1 white, 2 red) at the object scans' size: where the user's lasso goes."""
     res = synthesize(load_scene(scene_path("paper_pair"), overrides={"digitizer": {"width_px": W, "height_px": H},
                                                                     "render": {"bounces": 1, "samples": 16}}))
-    lt = res.truth["light"]
-    light = Light(np.asarray(lt["position_mm"], float), np.eye(3) * 0.04,
-                  Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc"))), {})
-    return res.labels, light
+    return res.labels
+
+
+def _bench_source():
+    """The virtual lab's scans: the calibration targets at 640x480, anything else (the object) at 160x120."""
+    calibration, obj = scan_source_for(**CALIBRATION_SOURCE), scan_source_for(**SOURCE)
+
+    def source(scene: str, progress=None, cancel=None):
+        stem = Path(scene).stem
+        chosen = calibration if stem.startswith(("calib_", "plate_")) else obj
+        return chosen(scene, progress=progress, cancel=cancel)
+
+    source.takes_scene_paths = True
+    return source
 
 
 def _outline(mask, erode_px=3, points=60):
@@ -58,13 +74,13 @@ def _lasso(qtbot, w, uv_points):
     qtbot.mouseRelease(pv.canvas, Qt.LeftButton, Qt.NoModifier, pts[-1])
 
 
-def _idle(qtbot, w, timeout=240000):
+def _idle(qtbot, w, timeout=LONG_MS):
     # generous: the bound only catches a hang; a loaded 2-core CI machine runs a step several times slower
     qtbot.waitUntil(lambda: not w.tasks.tasks and not w.device.busy, timeout=timeout)
 
 
 def _window(qtbot, app_settings, tmp_path):
-    bench = VirtualBench(scene="paper_pair", scan_source=scan_source_for(**SOURCE), scan_seconds=0.3)
+    bench = VirtualBench(scene="calib_cylinders", scan_source=_bench_source(), baud=FAST_BAUD, scan_seconds=0.3)
     w = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
     qtbot.addWidget(w)
     w.resize(*SIZES[0])
@@ -76,16 +92,29 @@ def _window(qtbot, app_settings, tmp_path):
 
 
 def _check_layout(qtbot, w, name: str) -> None:
-    """Resize, screenshot, and fail on any clipped label/button/legend or a legend over the data."""
+    """Resize, screenshot, and fail on any clipped label/button/legend, a legend over the data, or a panel that
+    scrolls sideways; the left docks (Session, Device, Log share the area as tabs) are each brought up."""
+    docks = (w.session_dock, w.device_dock, w.log_dock)
     for size in SIZES:
         w.resize(*size)
         QApplication.processEvents()
-        qtbot.wait(250)
-        assert (w.width(), w.height()) == size
+        qtbot.waitUntil(lambda: (w.width(), w.height()) == size, timeout=30000)
+        for dock in docks:
+            dock.raise_()
+            QApplication.processEvents()
+            qtbot.waitUntil(lambda: dock.widget().isVisible(), timeout=30000)
+            if dock is w.device_dock:
+                SHOTS.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(SHOTS / f"{name}_device_{size[0]}x{size[1]}.png"), w.screenshot()[:, :, ::-1])
+            bad = clipped_texts(w) + sideways_scrolled(w)
+            if bad:
+                cv2.imwrite(str(SHOTS / f"{name}_{dock.windowTitle()}_{size[0]}x{size[1]}_FAILED.png"),
+                            w.screenshot()[:, :, ::-1])
+            assert not bad, f"clipped at {size} with the {dock.windowTitle()} dock up: {bad}"
+        w.session_dock.raise_()
+        QApplication.processEvents()
         SHOTS.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(SHOTS / f"{name}_{size[0]}x{size[1]}.png"), w.screenshot()[:, :, ::-1])
-        bad = clipped_texts(w)
-        assert not bad, f"clipped at {size}: {bad}"
         legends = overlapping_legends(w)
         assert not legends, f"legends over the data at {size}: {legends}"
         # the views take most of the window
@@ -95,28 +124,33 @@ def _check_layout(qtbot, w, name: str) -> None:
 
 
 def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
-    labels, light = _truth()
-    made = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
-    cal = Calibration(light, made, {"model": "ReflectLab VD-910 (virtual)", "serial_number": "VD910-0001",
-                                    "firmware": "sim-1.0"}, "lab lamp", {"method": "streak"}, {}, [], (400.0, 800.0))
-    cal.save(tmp_path / "calibration.json")
-    app_settings.set("calibration/path", str(tmp_path / "calibration.json"))
-
+    labels = _labels()
     w = _window(qtbot, app_settings, tmp_path)
     try:
-        log = w.log_view.toPlainText()
-        assert "calibration loaded" in log and "calibrate the light" not in log, log
-        assert "place the object" in log
-        # connect: the virtual digitizer
+        assert "calibrate the light" in w.log_view.toPlainText()   # a first start: nothing calibrated yet
+        # connect: the virtual digitizer, as a plain start does
         w.connect_at_start()
         qtbot.waitUntil(lambda: w.device.connected and w.device.identity is not None, timeout=60000)
         _idle(qtbot, w)
-        # scan the object
-        qtbot.mouseClick(w.device_panel.scan_button, Qt.LeftButton)
-        qtbot.waitUntil(lambda: len(w.session.scans) == 1, timeout=240000)
-        obj = next(iter(w.session.scans))
-        qtbot.waitUntil(lambda: obj in w._meshes and w._surface_scan == obj, timeout=120000)
+        # calibrate: the whole wizard (cylinders, light position, camera skipped, plates, summary, Finish)
+        calibration = tmp_path / "calibration.json"
+        st = walk_whole_wizard(qtbot, w, calibration)
+        light = w.session.light
+        assert np.linalg.norm(light.position_mm - TRUE_P) < 1.0 and light.attenuation is not None
+        # place the object in the virtual lab from the Device tab, and scan it
+        w.device_dock.raise_()
+        panel = w.device_panel
+        panel.object_combo.setCurrentText("paper_pair")
+        qtbot.mouseClick(panel.place_object_button, Qt.LeftButton)
+        qtbot.waitUntil(lambda: w.bench.placement.startswith("paper_pair"), timeout=30000)
+        n_scans = len(w.session.scans)
+        qtbot.mouseClick(panel.scan_button, Qt.LeftButton)
+        qtbot.waitUntil(lambda: len(w.session.scans) == n_scans + 1, timeout=LONG_MS)
+        obj = list(w.session.scans)[-1]
+        assert w.session.scans[obj].kind == "object" and w.session.scans[obj].scan.shape == (H, W), obj
+        qtbot.waitUntil(lambda: obj in w._meshes and w._surface_scan == obj, timeout=LONG_MS)
         assert "select a region" in w.hint_label.toolTip()
+        w.session_dock.raise_()
         # select: white and red by lasso in the photo
         qtbot.keyClick(w, Qt.Key_L)
         _lasso(qtbot, w, _outline(labels == 1))
@@ -132,13 +166,11 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
         assert w.session.regions[white].fit is not None and w.session.regions[red].fit is not None, \
             w.log_view.toPlainText()
         w._select_region(white)
-        qtbot.wait(300)
         _check_layout(qtbot, w, "day_fit")
         # preview
         qtbot.keyClick(w, Qt.Key_R, Qt.ControlModifier)
-        _idle(qtbot, w, 120000)
+        _idle(qtbot, w)
         assert obj in w.session.previews
-        qtbot.wait(300)
         _check_layout(qtbot, w, "day_preview")
         # export every format from the dialog (File > Export material(s)...)
         out = tmp_path / "export"
@@ -171,16 +203,18 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
 
         back_light, parts = load_scene_parts(out / f"{scan_file}.vtp")
         assert [m.name for m, _ in parts] == ["white", "red"]
-        np.testing.assert_allclose(back_light.position_mm, light.position_mm)
+        np.testing.assert_allclose(back_light.position_mm, st.light_result.position_mm)
         assert json.loads((out / "white_report" / "report.json").read_text())["materials"][0]["name"] == "white"
         assert "exported 2 region(s)" in w.log_view.toPlainText()
         # File > Export report: one measurement report of the shown scan (photo, render, both regions)
         w.export_report(tmp_path / "report")
-        _idle(qtbot, w, timeout=240000)
+        _idle(qtbot, w)
         rep = json.loads((tmp_path / "report" / "report.json").read_text())
         assert [m["name"] for m in rep["materials"]] == ["white", "red"] and all(m["plots"] for m in rep["materials"])
         assert rep["provenance"]["invocation"] == "GUI session" and "pixels" in rep["comparison"]
-        assert (tmp_path / "report" / "report.html").is_file() and (tmp_path / "report" / "report.pdf").is_file()
+        assert (tmp_path / "report" / "report.html").is_file()
+        # the report of the day: one A4 page (page objects are /Type /Page; the tree's root is /Pages)
+        assert len(re.findall(rb"/Type\s*/Page\b(?!s)", (tmp_path / "report" / "report.pdf").read_bytes())) == 1
         # the context menu of the scan offers the same export, for its fitted regions
         assert w._export_ids_for(("scan", obj)) == [white, red]
         # save
@@ -189,19 +223,25 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
     finally:
         w.close()
 
-    # restart: the calibration is loaded again, the session reopened where the measurement is
+    # restart: the wizard's calibration is loaded again, the digitizer connected, the session reopened
     w = _window(qtbot, app_settings, tmp_path)
     try:
         log = w.log_view.toPlainText()
-        assert "calibrate the light" not in log, log
+        assert f"calibration loaded from {calibration}" in log and "calibrate the light" not in log, log
+        np.testing.assert_allclose(w.session.light.position_mm, st.light_result.position_mm)
+        assert "place the object" in log
+        w.connect_at_start()
+        qtbot.waitUntil(lambda: w.device.connected and w.device.identity is not None, timeout=60000)
         assert w.open_session(folder)
         _idle(qtbot, w)
         assert w.current_scan == obj and w.active_region in (white, red)
         assert w.session.regions[w.active_region].purpose == "material"
         assert w.fit_panel.fit_button.isEnabled()
         assert "export" in w.hint_label.toolTip().lower()
-        qtbot.wait(300)
+        qtbot.waitUntil(lambda: obj in w._meshes, timeout=LONG_MS)
         _check_layout(qtbot, w, "day_reopened")
+        # a calibration file dated back and from another digitizer: both are said when it is loaded
+        check_an_old_calibration_from_another_digitizer_is_warned_about(w, calibration, tmp_path)
     finally:
         w.close()
 

@@ -40,15 +40,17 @@ def test_the_tree_never_says_0_endpoints(qtbot, window):
     name = w.add_scan(_scan(), "cylinders")
     rid = w.session.add_region(name, "cylinder", "cylinder 1", np.ones((24, 32), bool)).id
     w._refresh_tree()
-    assert _tree_texts(w)["cylinder 1 (768 px)"] == "endpoints: detected at solve"
+    assert _tree_texts(w)["cylinder 1"] == "at solve"   # a short cell (endpoints); the whole of it in the tooltip
+    item = next(i for i in w._all_items(w.tree.invisibleRootItem()) if i.text(0) == "cylinder 1")
+    assert item.toolTip(1) == "cylinder 1: 768 px, endpoints: detected at solve"
     # the light carries its light-position report; the session reads it from there (one copy)
     w.session.set_light(Light(np.zeros(3), document={"light_position": {"cylinders": [
         {"name": "cylinder 1", "endpoints_px": [[1, 2], [3, 4]], "endpoints_source": "detected",
          "axis_point_mm": [0, 0, -600], "axis_direction": [0, 1, 0], "radius_mm": 20.0}]}}))
     w._refresh_tree()
-    assert _tree_texts(w)["cylinder 1 (768 px)"] == "2 endpoints detected"
+    assert _tree_texts(w)["cylinder 1"] == "detected"
     w.session.set_endpoints(rid, [[5.0, 6.0], [7.0, 8.0]])
-    assert _tree_texts(w)["cylinder 1 (768 px)"] == "2 endpoints picked"
+    assert _tree_texts(w)["cylinder 1"] == "picked"
     # a cylinder region does not offer a material fit
     w._select_region(rid)
     assert "calibration cylinder region" in w.fit_panel.results.toPlainText()

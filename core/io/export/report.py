@@ -578,7 +578,8 @@ def _figures(inputs: ReportInputs, cal: Optional[dict], comparison: Optional[dic
         names = [r.name for r in inputs.regions if r.class_map is not None]
         figs.add("classes", "Every region pixel's class (docs/formats.md, class map): the diffuse-only pixels "
                  "used for Rd, the highlight pixels used for n and Rs, and those left out.",
-                 lambda f: rf.draw_class_map(f, maps, photo, names, box), (6.2, 2.9))
+                 lambda f, below=False: rf.draw_class_map(f, maps, photo, names, box, legend_below=below),
+                 (6.2, 2.9))
     for i, r in enumerate(inputs.regions):
         if r.pixels is None:
             continue

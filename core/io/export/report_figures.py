@@ -54,7 +54,7 @@ _raster_points = contextvars.ContextVar("raster_points", default=RASTER_POINTS)
 RC = {"font.size": 8.0, "axes.titlesize": 8.5, "axes.labelsize": 8.0, "legend.fontsize": 7.5,
       "xtick.labelsize": 7.0, "ytick.labelsize": 7.0, "axes.formatter.useoffset": False,
       "axes.formatter.limits": (-4, 5), "svg.fonttype": "path", "svg.hashsalt": "reflectlab-report",
-      "image.interpolation": "nearest", "lines.linewidth": 1.3}
+      "image.interpolation": "nearest", "lines.linewidth": 1.3, "figure.titlesize": 9.0}
 
 
 @contextlib.contextmanager
@@ -208,7 +208,7 @@ def draw_cosine_fit(fig, pixels, material, *, name: str = "", max_points: int = 
             ax.set_ylabel(r"$I\,/\,L(r)$")
             handles = [h_used, h_flag, h_sat, Line2D([], [], color="black", label=r"fit $R_d\cos\alpha$")]
     if name:
-        fig.suptitle(f"{name}: diffuse-only pixels", fontsize=9)
+        fig.suptitle(f"{name}: diffuse-only pixels")
     _legend_below(fig, handles, ncols=4)
 
 
@@ -245,7 +245,7 @@ def draw_highlight_fit(fig, pixels, material, *, name: str = "", beta_t_deg: Opt
             handles = [h, Line2D([], [], color="black", label=rf"fit $R_s\cos^n\beta$, $n$ = {format_pm(material.n, n_sigma)}"),
                        Line2D([], [], color="#666666", ls="--", lw=0.8, label=r"$\beta_t$") if beta_t_deg else None]
     if name:
-        fig.suptitle(f"{name}: highlight pixels", fontsize=9)
+        fig.suptitle(f"{name}: highlight pixels")
     _legend_below(fig, handles, ncols=3)
 
 
@@ -345,8 +345,9 @@ def _image_axes(ax, title: str) -> None:
 
 
 def draw_class_map(fig, class_maps: Sequence[np.ndarray], photo_display: Optional[np.ndarray], names: Sequence[str],
-                   box) -> None:
-    """The regions' pixel classes over the grey photo, cropped to ``box``; legend with each class's share."""
+                   box, legend_below: bool = False) -> None:
+    """The regions' pixel classes over the grey photo, cropped to ``box``; legend with each class's share
+    (beside the map, or below it: ``legend_below``, in a narrow panel)."""
     v0, v1, u0, u1 = box
     # both layers on one grid of f x f blocks (the crop trimmed to whole blocks): the photo averaged,
     # the classes sampled (every f-th pixel keeps the map's edges crisp and its colours pure)
@@ -369,8 +370,9 @@ def draw_class_map(fig, class_maps: Sequence[np.ndarray], photo_display: Optiona
     handles = [Patch(color=CLASS_STYLE[c][0], label=f"{CLASS_STYLE[c][1]}: {int((combined == c).sum()):,}"
                      f" ({100.0 * (combined == c).sum() / max(total, 1):.0f} %)")
                for c in codes if (combined == c).any()]
-    fig.legend(handles=handles, loc="outside right center", frameon=False,
-               title=f"{total:,} pixels of " + ", ".join(names), title_fontsize=7.5)
+    fig.legend(handles=handles, loc="outside lower center" if legend_below else "outside right center",
+               frameon=False, title=f"{total:,} pixels of " + ", ".join(names),
+               title_fontsize=matplotlib.rcParams["legend.fontsize"])
 
 
 def draw_comparison(fig, photo_display: np.ndarray, render_display: np.ndarray, difference: np.ndarray, box,
