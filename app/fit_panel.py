@@ -304,11 +304,13 @@ class FitPanel(QWidget):
         self.cosine_plot = CosinePlot()
         self.highlight_plot = HighlightPlot()
         self.falloff_plot = FalloffPlot()
-        self.plots.addTab(self.cosine_plot, "I/L vs cos α")
-        self.plots.addTab(self.highlight_plot, "highlight vs β")
-        self.plots.addTab(self.falloff_plot, "L(r)")
         self.convergence_plot = ConvergencePlot()
-        self.plots.addTab(self.convergence_plot, "convergence")
+        # short tab names, so that all four show in the narrow dock (the tooltip says what each plots)
+        for plot, name, tip in ((self.cosine_plot, "diffuse", "I / L(r) against cos α on the diffuse-only pixels"),
+                                (self.highlight_plot, "highlight", "Is / L(r) against β on the highlight pixels"),
+                                (self.falloff_plot, "L(r)", "the light's fall-off L(r): samples and fitted curves"),
+                                (self.convergence_plot, "rounds", "the compensation's convergence, round by round")):
+            self.plots.setTabToolTip(self.plots.addTab(plot, name), tip)
         lay.addWidget(self.plots, 1)
 
         for w in (self.beta_spin, self.tolerance_spin):

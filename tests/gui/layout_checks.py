@@ -79,12 +79,15 @@ def _combo_problem(c: QComboBox):
 
 
 def _tabs_problems(t: QTabBar):
-    """A tab whose text (plus a minimal padding) is wider than the tab is shown elided."""
+    """A tab whose text (plus a minimal padding) is wider than the tab is shown elided; a tab outside the bar
+    is behind its scroll arrows."""
     out = []
     for i in range(t.count()):
         need = t.fontMetrics().horizontalAdvance(t.tabText(i).replace("&", "")) + 4
         if t.isTabVisible(i) and need > t.tabRect(i).width() + SLACK_PX:
             out.append(f"tab {t.tabText(i)!r}: needs {need} px, has {t.tabRect(i).width()}")
+        elif t.isTabVisible(i) and not t.rect().adjusted(-SLACK_PX, 0, SLACK_PX, 0).contains(t.tabRect(i)):
+            out.append(f"tab {t.tabText(i)!r} is scrolled out of sight (the tab bar is narrower than its tabs)")
     return out
 
 

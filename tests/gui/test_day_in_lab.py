@@ -260,7 +260,7 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np
 from PySide6.QtWidgets import QApplication
 app = QApplication([])
-from layout_checks import clipped_texts, overlapping_legends
+from layout_checks import clipped_texts, overlapping_legends, sideways_scrolled
 from reflectlab.app.main_window import MainWindow
 from reflectlab.app.settings import AppSettings
 from reflectlab.core.model.light_model import Attenuation, Light
@@ -297,8 +297,13 @@ w._select_region(min(w.session.regions))
 pump(1.0)
 print("DPR", w.devicePixelRatioF())
 print("SIZE", w.width(), w.height())
-for p in clipped_texts(w) + ["legend over data: " + x for x in overlapping_legends(w)]:
-    print("PROBLEM", p)
+for dock in (w.session_dock, w.device_dock, w.log_dock):
+    dock.raise_()
+    pump(0.5)
+    for p in clipped_texts(w) + sideways_scrolled(w) + ["legend over data: " + x for x in overlapping_legends(w)]:
+        print("PROBLEM", dock.windowTitle(), p)
+w.session_dock.raise_()
+pump(0.5)
 gl = w.surface_view.render_widget()
 shot = w.surface_view.screenshot()
 print("GL", gl.width(), gl.height(), shot.shape[1], shot.shape[0])
@@ -309,8 +314,9 @@ w.close()
 
 
 def test_nothing_is_cut_at_device_pixel_ratio_2(tmp_path):
-    """The fitted window at 1280x800 logical pixels with QT_SCALE_FACTOR=2 (a HiDPI screen): no text cut,
-    no legend on the data, the 3D view rendered at the screen's full resolution."""
+    """The fitted window at 1280x800 logical pixels with QT_SCALE_FACTOR=2 (a HiDPI screen), with each left dock
+    up: no text cut, no panel scrolled sideways, no legend on the data, the 3D view rendered at the screen's
+    full resolution."""
     import os
     import subprocess
     import sys

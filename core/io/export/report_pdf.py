@@ -19,6 +19,7 @@ headless lab PC or a CI run has its PDF too.
 from __future__ import annotations
 
 import io
+import re
 import textwrap
 from dataclasses import dataclass, replace
 from typing import Callable, List, Optional, Sequence, Tuple
@@ -241,20 +242,36 @@ def _calibration_lines(cal: Optional[dict]) -> List[str]:
 
 
 def _provenance_lines(prov: dict) -> List[str]:
+    """Provenance for the page: the inputs' folder is written once as $D (report.json has every path in full)."""
+    import os
+
     sw = prov.get("software") or {}
+    inputs = prov.get("inputs") or []
+    paths = [str(rec["path"]) for rec in inputs if rec.get("path")]
+    try:
+        common = os.path.commonpath(paths) if paths else ""
+    except ValueError:       # paths on different drives
+        common = ""
+    if common in paths and len(paths) > 1 or common == os.sep:
+        common = os.path.dirname(common) if common != os.sep else ""
+    # the folder itself, not a longer name that starts with it
+    pattern = re.compile(re.escape(common) + r"(?=[/\\\s:;]|$)")
+    short = (lambda t: pattern.sub("$D", t)) if len(common) > 12 else (lambda t: t)
     out = [f"created {prov.get('created_utc')}; ReflectLab {sw.get('reflectlab')}, {sw.get('implementation')} "
            f"{sw.get('python')} on {sw.get('platform')}",
-           "packages: " + ", ".join(f"{k} {v}" for k, v in (sw.get("packages") or {}).items()),
-           f"invocation: {prov.get('invocation')}"]
-    for rec in prov.get("inputs") or []:
-        out.append(f"{rec['role']}: sha256 {rec.get('sha256') or 'missing'}  {rec['path']}")
+           "packages: " + ", ".join(f"{k} {v}" for k, v in (sw.get("packages") or {}).items())]
+    if len(common) > 12:
+        out.append(f"$D = {common}")
+    out.append(f"invocation: {short(str(prov.get('invocation')))}")
+    for rec in inputs:
+        out.append(f"{rec['role']}: sha256 {rec.get('sha256') or 'missing'}  {short(str(rec['path']))}")
     for role, digest in (prov.get("memory_digests") or {}).items():
         out.append(f"{role}: sha256 {digest}")
     return out
 
 
 #: the page's figure heights (in): L(r), class map and comparison, one material's two fit figures
-ROW_IN = {"attenuation": 1.6, "images": 1.55, "fits": 1.3}
+ROW_IN = {"attenuation": 1.55, "images": 1.5, "fits": 1.27}
 
 
 def report_blocks(doc: dict, figures) -> List[Block]:
