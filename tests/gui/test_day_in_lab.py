@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QApplication
+from PySide6.QtWidgets import QApplication, QMessageBox
 from scipy import ndimage
 
 from layout_checks import clipped_texts, overlapping_legends, sideways_scrolled
@@ -123,8 +123,11 @@ def _check_layout(qtbot, w, name: str) -> None:
     print(f"\nscreenshots of {name}: {SHOTS}")
 
 
-def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
+def test_a_day_in_the_lab(qtbot, app_settings, tmp_path, monkeypatch):
     labels = _labels()
+    # nothing in the day asks a question: one that did would block the walk in its modal loop
+    asked = []
+    monkeypatch.setattr(QMessageBox, "question", lambda *a, **k: asked.append(a[1:3]) or QMessageBox.No)
     w = _window(qtbot, app_settings, tmp_path)
     try:
         assert "calibrate the light" in w.log_view.toPlainText()   # a first start: nothing calibrated yet
@@ -190,6 +193,7 @@ def test_a_day_in_the_lab(qtbot, app_settings, tmp_path):
             assert dialog.checked_ids() == [white, red]
             dialog.accept()
             _idle(qtbot, w)
+            assert not asked, (fmt, suffix, asked)
         names = sorted(p.name for p in out.iterdir())
         scan_file = obj.replace(" ", "_")
         for expected in (f"{scan_file}.glb", "white.gltf", "red.gltf", f"{scan_file}.usda", f"{scan_file}.mtlx",
