@@ -404,9 +404,9 @@ class MainWindow(QMainWindow):
         """The views take most of the window: narrow side docks, a short log."""
         w = max(self.width(), 1000)
         fit_min = self.fit_dock.widget().minimumSizeHint().width()
+        left = max(min(250, int(0.17 * w)), min(self._session_dock_need(), self.width() // 4))
         self.resizeDocks([self.session_dock, self.fit_dock],
-                         [min(250, int(0.17 * w)), max(fit_min, min(440, int(0.26 * w)))], Qt.Horizontal)
-        self._fit_session_dock()
+                         [left, max(fit_min, min(440, int(0.26 * w)))], Qt.Horizontal)
 
     def _dock(self, title: str, widget: QWidget, area) -> QDockWidget:
         dock = QDockWidget(title, self)
@@ -1052,18 +1052,23 @@ class MainWindow(QMainWindow):
         finally:
             self.tree.blockSignals(False)
 
+    def _session_dock_need(self) -> int:
+        """The left docks' width at which the session tree's two columns fit without scrolling sideways."""
+        header = self.tree.header()
+        tree = (sum(max(self.tree.sizeHintForColumn(c), header.sectionSizeHint(c)) for c in (0, 1))
+                + 2 * self.tree.frameWidth() + self.tree.verticalScrollBar().sizeHint().width() + 28)
+        # the dock around the tree: its frame, the panel's margins
+        around = self.session_dock.width() - self.tree.width() if self.session_dock.width() > self.tree.width() else 24
+        return tree + around
+
     def _fit_session_dock(self) -> None:
         """Widen the left docks so that the session tree's two columns fit (never narrower, at most a quarter of
         the window): its cells are short, but a scan's name is its name."""
-        header = self.tree.header()
-        need = (sum(max(self.tree.sizeHintForColumn(c), header.sectionSizeHint(c)) for c in (0, 1))
-                + 2 * self.tree.frameWidth() + self.tree.verticalScrollBar().sizeHint().width() + 16)
-        have = self.tree.viewport().width() + self.tree.verticalScrollBar().sizeHint().width()
-        if need > have and self.tree.isVisible():
-            extra = self.session_dock.width() - have
-            target = min(need + extra, self.width() // 4)
-            if target > self.session_dock.width():
-                self.resizeDocks([self.session_dock], [target], Qt.Horizontal)
+        if not self.tree.isVisible():
+            return
+        target = min(self._session_dock_need(), self.width() // 4)
+        if target > self.session_dock.width():
+            self.resizeDocks([self.session_dock], [target], Qt.Horizontal)
 
     def _endpoints_state(self, region) -> str:
         """What the tree says of a cylinder region's streak endpoints: picked by the user, detected by the
