@@ -246,11 +246,12 @@ class FitPanel(QWidget):
         form.addRow(self.highlight_check)
         lay.addWidget(box)
         # interreflection compensation (all regions of the scan at once)
-        cbox = QGroupBox("Interreflection compensation (all regions of the scan)")
-        cbox.setToolTip("Fit every region of the scan together: render the interreflected light from the "
+        cbox = QGroupBox("Interreflection compensation")
+        cbox.setToolTip("All regions of the scan at once. Fit every region of the scan together: render the interreflected light from the "
                         "current materials on the scan's mesh, subtract it, refit, until the parameters settle "
                         f"(METHOD §8).\nLimits: {LIMITS}.")
         cform = QFormLayout(cbox)
+        cform.setRowWrapPolicy(QFormLayout.WrapLongRows)   # a narrow dock: the field under its label
         self.compensate_check = QCheckBox("compensate interreflection")
         self.compensate_check.setObjectName("compensateCheck")
         self.compensate_check.setToolTip("on: Fit region and Fit all fit all regions of this scan together, "
@@ -274,9 +275,10 @@ class FitPanel(QWidget):
         srow.addWidget(self.stated_button)
         srow.addWidget(self.stated_label, 1)
         cform.addRow("Surroundings", srow)
-        self.overlay_check = QCheckBox("show the interreflection estimate (overlay)")
+        self.overlay_check = QCheckBox("overlay the estimate")
         self.overlay_check.setObjectName("overlayCheck")
-        self.overlay_check.setToolTip("the modelled interreflection per pixel as a share of the observed "
+        self.overlay_check.setToolTip("show the interreflection estimate: "
+                                      "the modelled interreflection per pixel as a share of the observed "
                                       "intensity, in the photo and 3D views (View ▸ Interreflection overlay)")
         cform.addRow(self.overlay_check)
         lay.addWidget(cbox)
@@ -302,11 +304,13 @@ class FitPanel(QWidget):
         self.cosine_plot = CosinePlot()
         self.highlight_plot = HighlightPlot()
         self.falloff_plot = FalloffPlot()
-        self.plots.addTab(self.cosine_plot, "I/L vs cos α")
-        self.plots.addTab(self.highlight_plot, "highlight vs β")
-        self.plots.addTab(self.falloff_plot, "L(r)")
         self.convergence_plot = ConvergencePlot()
-        self.plots.addTab(self.convergence_plot, "convergence")
+        # short tab names, so that all four show in the narrow dock (the tooltip says what each plots)
+        for plot, name, tip in ((self.cosine_plot, "diffuse", "I / L(r) against cos α on the diffuse-only pixels"),
+                                (self.highlight_plot, "highlight", "Is / L(r) against β on the highlight pixels"),
+                                (self.falloff_plot, "L(r)", "the light's fall-off L(r): samples and fitted curves"),
+                                (self.convergence_plot, "rounds", "the compensation's convergence, round by round")):
+            self.plots.setTabToolTip(self.plots.addTab(plot, name), tip)
         lay.addWidget(self.plots, 1)
 
         for w in (self.beta_spin, self.tolerance_spin):

@@ -4,7 +4,8 @@
 tool bar, table or tree cell and plot text (title, axis labels, legend, colour bar) under ``root`` whose
 text needs more room than the widget (the cell's column) has.  A widget that elides on purpose (its full text in the tooltip) carries the
 dynamic property ``elides`` and is skipped.  ``overlapping_legends(root)`` lists plot legends drawn
-over their plot's data area.
+over their plot's data area.  ``sideways_scrolled(root)`` lists panels whose content is wider than their
+viewport (a tree's second column, a form, out of sight to the side).
 """
 from __future__ import annotations
 
@@ -78,12 +79,15 @@ def _combo_problem(c: QComboBox):
 
 
 def _tabs_problems(t: QTabBar):
-    """A tab whose text (plus a minimal padding) is wider than the tab is shown elided."""
+    """A tab whose text (plus a minimal padding) is wider than the tab is shown elided; a tab outside the bar
+    is behind its scroll arrows."""
     out = []
     for i in range(t.count()):
         need = t.fontMetrics().horizontalAdvance(t.tabText(i).replace("&", "")) + 4
         if t.isTabVisible(i) and need > t.tabRect(i).width() + SLACK_PX:
             out.append(f"tab {t.tabText(i)!r}: needs {need} px, has {t.tabRect(i).width()}")
+        elif t.isTabVisible(i) and not t.rect().adjusted(-SLACK_PX, 0, SLACK_PX, 0).contains(t.tabRect(i)):
+            out.append(f"tab {t.tabText(i)!r} is scrolled out of sight (the tab bar is narrower than its tabs)")
     return out
 
 
@@ -183,4 +187,21 @@ def overlapping_legends(root: QWidget) -> List[str]:
             continue
         if legend.sceneBoundingRect().intersects(item.getViewBox().sceneBoundingRect()):
             out.append(f"{type(plot).__name__} {item.titleLabel.text[:40]!r}")
+    return out
+
+
+def sideways_scrolled(root: QWidget) -> List[str]:
+    """Visible panels under ``root`` (scroll areas, trees, tables, lists, text views) whose content is wider than
+    their viewport, so that part of it is off to the side: their horizontal scroll bar has a range.  Views that
+    pan on purpose (an image zoomed in) carry the dynamic property ``pans`` and are skipped."""
+    from PySide6.QtWidgets import QAbstractScrollArea
+
+    out = []
+    for w in [root] + root.findChildren(QAbstractScrollArea):
+        if not isinstance(w, QAbstractScrollArea) or not _visible(w) or w.property("pans"):
+            continue
+        bar = w.horizontalScrollBar()
+        if bar is not None and bar.maximum() > bar.minimum() + SLACK_PX:
+            out.append(f"{_name(w)} scrolls sideways: {bar.maximum() - bar.minimum()} px of its content are off "
+                       f"to the side of its {w.viewport().width()} px")
     return out
