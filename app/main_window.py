@@ -1706,7 +1706,7 @@ class MainWindow(QMainWindow):
     def export_report(self, folder):
         """Write the measurement report of the shown scan's fitted regions into ``folder`` (in a worker).
 
-        The same report as ``reflectlab report`` (core.io.export.report.write_report), recorded as a GUI session.
+        The same report as ``reflectlab report`` (core.pipelines.report.write_report), recorded as a GUI session.
         """
         from ..core.io.export.report import inputs_from_session
         from ..core.pipelines.report import write_report
