@@ -15,12 +15,15 @@ direct light only) and ``virtual`` (the shipped scenes of core/lab/synth.py, ren
 once with their interreflection, digitized with each seed; targets paper_pair's
 two cylinders and paper_pair_alone's white one).
 
-Measured (20 seeds; the table with all figures is in docs/uncertainty.md): coverage at 2 sigma
-of P, L, Rd, Rs, n: analytic 100/100/100/98/95 %; virtual paper_pair (320x240) 98/97/100/100/100 %,
-paper_pair_alone 98/97/97/88/95 % (Rs: an open bias of about 1 %, see the docs); the
-statistical term alone covered n in 45 % (analytic) and 0 % (paper_pair).
+Measured (20 seeds; the table with all figures is in docs/uncertainty.md), with the normals'
+smoothing correction (core/method/fit_budget.py): coverage at 2 sigma of P, L, Rd, Rs, n:
+analytic 100/100/100/98/90 %; virtual paper_pair (320x240) 98/97/100/100/100 %, paper_pair_alone
+98/97/98/85/90 % (Rs: unbiased now, median z +0.2, but the normals' bootstrap states its spread
+about 1.3 times low there; see the docs); the statistical term alone covered n in 45 % (analytic)
+and 0 % (paper_pair).
 
-Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]``
+Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]
+[--target paper_pair|paper_pair_alone|both]``
 (analytic: about 10 s a seed; virtual: renders 8 scenes once, then about 40 s a seed).
 """
 from __future__ import annotations
@@ -66,6 +69,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lab", choices=("analytic", "virtual", "both"), default="both")
     ap.add_argument("--width", type=int, default=None, help="virtual lab: digitizer width (default the scenes')")
     ap.add_argument("--first-seed", type=int, default=0, help="first seed (to split a long run over processes)")
+    ap.add_argument("--target", choices=("paper_pair", "paper_pair_alone", "both"), default="both",
+                    help="virtual lab: the target scene(s) (default both)")
     ap.add_argument("--dump", default=None, metavar="FILE.json", help="write every trial's z and sigma")
     args = ap.parse_args(argv)
     if args.lab in ("analytic", "both"):
@@ -82,7 +87,7 @@ def main(argv=None) -> int:
         ov = None
         if args.width:
             ov = {"digitizer": {"width_px": args.width, "height_px": args.width * 3 // 4}}
-        targets = ("paper_pair", "paper_pair_alone")
+        targets = ("paper_pair", "paper_pair_alone") if args.target == "both" else (args.target,)
         lab = VirtualLab(targets, overrides=ov)
         print(f"  rendered {', '.join(lab.renders)} in {time.perf_counter() - t0:.0f} s", flush=True)
         t1 = time.perf_counter()

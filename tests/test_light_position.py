@@ -344,3 +344,24 @@ def test_coinciding_planes_of_non_parallel_axes_say_to_move_not_to_turn():
     assert "move cylinder 3 sideways or in depth" in str(exc.value)
     with pytest.raises(GeometryError, match="turn cylinder 3 so that its axis is not parallel"):
         check_layout(n, ["cylinder 1", "cylinder 2", "cylinder 3"], [axes[0], axes[1], axes[1]])
+
+
+def test_near_parallel_streak_model_states_a_sigma_that_covers_its_error():
+    # Issue 12: on near-parallel cylinders the angles alone leave P loose and the streak model's angle
+    # block decides x and z; the lobe's fitted centre lies where L(r) cos^n(beta) peaks, a tenth of a
+    # milliradian from where cos(beta) does (light_position._centre_shift).  Without that shift z was
+    # 0.86 mm off at a stated 1-sigma of 0.27 mm on this scan (|z| 3.2).
+    from scipy import ndimage
+    from reflectlab.core.lab.scene import load_scene
+    from reflectlab.core.lab.synth import synthesize
+
+    scene = load_scene(Path(__file__).resolve().parent / "scenes" / "calib_parallel.json",
+                       {"digitizer": {"width_px": 160, "height_px": 120}})
+    res = synthesize(scene, bounces=0)
+    P = np.asarray(res.truth["light"]["position_mm"], float)
+    masks = [ndimage.binary_erosion(res.labels == i + 1) for i in range(len(res.object_names))]
+    out = estimate_light_position(res.scan, masks)
+    assert out.method == "streak-model"
+    err = out.position_mm - P
+    assert np.all(np.abs(err) <= 2.0 * out.uncertainty_mm), (err, out.uncertainty_mm)
+    assert np.all(out.uncertainty_mm[[0, 2]] < 0.6), out.uncertainty_mm     # still useful across the line

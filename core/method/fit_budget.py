@@ -20,6 +20,18 @@ Each source is measured on the data, not assumed (``docs/uncertainty.md``):
     mean shift from the fit is the errors-in-variables bias (noise in beta widens
     the apparent lobe: n low); it is removed from the values
     (``budget.corrections``) and its own noise added to the term.
+``normals_smoothing`` (type B) and the smoothing correction
+    The fit's normals are smoothed over 13x13 windows, which biases them on curved
+    surfaces seen obliquely (deterministically: the bootstrap cannot see it), and Rd
+    with them, and the lobe through its baseline.  The diffuse-only pixels' normals
+    are re-estimated over a 9x9 window (:func:`diffuse_normals`; their Rd hardly
+    feels the normals' noise) and the refit's change is removed from the values
+    (added to ``normals_bias``); the change from 9x9 to 7x7 is the term.  The
+    bootstrap, the light's and the attenuation's terms are measured on those
+    corrected normals.
+``normals_model`` (type B)
+    The change when the diffuse-only pixels seen more obliquely than N.v = 0.8 are
+    left out (on the corrected normals).
 ``light_position`` (type A, propagated)
     P moved by sqrt(lambda_i) along each principal axis of its covariance (and
     the attenuation with it by d(kq, kl, kc)/dP when ``light-color`` recorded
@@ -61,7 +73,8 @@ from scipy.optimize import minimize_scalar
 from ..progress import check, report
 import cv2
 
-from .separation import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE, PreparedRegion, _exact_normals, sg_tangents
+from .separation import (DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE, PreparedRegion, _exact_normals,
+                         region_normals, sg_tangents)
 from ..model.uncertainty import UncertaintyBudget
 
 #: Bootstrap replicates of the normals term (the relative error of a standard deviation from B
@@ -71,6 +84,9 @@ NORMALS_REPLICATES = 16
 #: this fraction of the diffuse-only pixels (its false-flag rate on clean surfaces is a few tenths
 #: of a percent, tests/test_reflectance.py).
 EVIDENCE_FRACTION = 0.02
+#: The diffuse-only pixels' normals are re-estimated over a (2r+1)^2 window of this radius (9x9; the
+#: fit's are 13x13) for the normals' smoothing correction (:func:`reflectance_budget`).
+DIFFUSE_NORMALS_RADIUS_PX = 4
 #: The normals-model term compares the fit with one whose diffuse-only pixels face the digitizer
 #: at least this much (N.v; the fit itself uses down to ``min_cos_view``, 0.6).
 FRONTAL_COS_VIEW = 0.8
@@ -218,13 +234,19 @@ def complete_windows(scan, prep: PreparedRegion, radius_px: int = 6) -> np.ndarr
     return cnt[prep.v, prep.u] >= k * k - 0.5
 
 
-def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: int, rng):
+def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: int, rng, normals=None,
+                      small=None, small_radius_px: int = None):
     """Normals of the region recomputed from points re-noised along their rays (a generator).
 
-    Where a pixel's 13x13 window is fully measured (the Savitzky-Golay path of
+    Where a pixel's Savitzky-Golay window is fully measured (the smooth path of
     :func:`~reflectlab.core.method.separation.region_normals`) the re-noised normal is the
-    fit's normal turned by the change of the filtered tangents (two image filters
-    per replicate); elsewhere (rims, holes) the normal is recomputed exactly.
+    given normal turned by the change of the filtered tangents (two image filters
+    per replicate and window size); elsewhere (rims, holes) the normal is recomputed exactly.
+
+    ``normals`` (default ``prep.normals``) are the normals the estimate was made with;
+    the pixels of ``small`` ((N,) bool) had theirs from the smaller window of radius
+    ``small_radius_px`` (the diffuse-only pixels, :func:`diffuse_normals`), the others from
+    the 13x13 window of the fit, and each is re-estimated with its own window.
     """
     s = 6
     eye = np.asarray(scan.viewpoint_mm, float)
@@ -239,29 +261,37 @@ def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: in
     p0 = np.where(ok[..., None], box - ref, 0.0)
     ray = np.where(ok[..., None], box - eye, 0.0)
     ray /= np.maximum(np.linalg.norm(ray, axis=2, keepdims=True), 1e-12)
+    base_normals = prep.normals if normals is None else np.asarray(normals, float)
     # only the pixels a refit can use need new normals: an unreliable or shadowed pixel is unusable
     # whatever its normal (its reliability and shadow are the fit's, not recomputed)
-    meas = prep.measured & np.isfinite(prep.normals).all(axis=1) & prep.reliable & ~prep.shadowed
+    meas = prep.measured & np.isfinite(base_normals).all(axis=1) & prep.reliable & ~prep.shadowed
     lv, lu = prep.v - v0, prep.u - u0
-    full = complete_windows(scan, prep, s)
-    sg = meas & full
-    other = meas & ~full
-    sv, su = lv[sg], lu[sg]
-    tu0, tv0 = sg_tangents(p0, s)
-    tu0, tv0 = tu0[sv, su], tv0[sv, su]
-    c0 = np.cross(tu0, tv0)
-    c0n = np.maximum(np.linalg.norm(c0, axis=1), 1e-300)
-    n_sg0 = c0 / c0n[:, None]
+    small = np.zeros(prep.v.size, bool) if small is None or small_radius_px is None else np.asarray(small, bool)
+    groups = []                     # (radius, pixel indices, their tangents and filtered normal without new noise)
+    other = np.zeros(prep.v.size, bool)
+    for radius, members in ((s, ~small), (small_radius_px, small)):
+        if radius is None or not (meas & members).any():
+            continue
+        full = complete_windows(scan, prep, radius)
+        sg = meas & members & full
+        other |= meas & members & ~full
+        idx = np.nonzero(sg)[0]
+        tu0, tv0 = sg_tangents(p0, radius)
+        tu0, tv0 = tu0[lv[idx], lu[idx]], tv0[lv[idx], lu[idx]]
+        c0 = np.cross(tu0, tv0)
+        n0 = c0 / np.maximum(np.linalg.norm(c0, axis=1), 1e-300)[:, None]
+        groups.append((radius, idx, tu0, tv0, n0))
     ov, ou = lv[other], lu[other]
     for _ in range(replicates):
         d = sigma_r * rng.standard_normal(ok.shape)[..., None] * ray
-        nrm = prep.normals.copy()
-        dtu, dtv = sg_tangents(d, s)
-        c = np.cross(tu0 + dtu[sv, su], tv0 + dtv[sv, su])
-        n_sg = c / np.maximum(np.linalg.norm(c, axis=1), 1e-300)[:, None]
-        # the fit's normal turned by the same rotation as the filtered one (first order: the difference)
-        turned = nrm[sg] + (n_sg - n_sg0)
-        nrm[sg] = turned / np.linalg.norm(turned, axis=1, keepdims=True)
+        nrm = base_normals.copy()
+        for radius, idx, tu0, tv0, n0 in groups:
+            dtu, dtv = sg_tangents(d, radius)
+            c = np.cross(tu0 + dtu[lv[idx], lu[idx]], tv0 + dtv[lv[idx], lu[idx]])
+            n_sg = c / np.maximum(np.linalg.norm(c, axis=1), 1e-300)[:, None]
+            # the normal turned by the same rotation as the filtered one (first order: the difference)
+            turned = nrm[idx] + (n_sg - n0)
+            nrm[idx] = turned / np.linalg.norm(turned, axis=1, keepdims=True)
         if ov.size:
             # the exact path of region_normals (a window not fully measured never takes its smooth
             # path), on the box: its margin holds every pixel's plane-fit window
@@ -270,6 +300,21 @@ def normal_replicates(scan, prep: PreparedRegion, sigma_r: float, replicates: in
             nm, _ = _exact_normals(pn, ok, ov, ou, rng_o, pitch, 3, 10.0, eye - ref)
             nrm[other] = np.where(np.isfinite(nm), nm, nrm[other])
         yield nrm
+
+
+def diffuse_normals(scan, prep: PreparedRegion, pixels: np.ndarray, radius_px: int) -> np.ndarray:
+    """``prep.normals`` with those of ``pixels`` ((N,) bool) re-estimated over a (2r+1)^2 window.
+
+    :func:`~reflectlab.core.method.separation.region_normals` with ``smooth_radius_px = radius_px``
+    (its exact plane-fit path where that window is not whole); a normal it cannot make keeps the fit's.
+    """
+    nrm = prep.normals.copy()
+    idx = np.nonzero(np.asarray(pixels, bool) & prep.measured)[0]
+    if idx.size:
+        nm, _ = region_normals(scan.points_mm, scan.valid(), scan.viewpoint_mm, prep.v[idx], prep.u[idx],
+                               smooth_radius_px=int(radius_px))
+        nrm[idx] = np.where(np.isfinite(nm), nm, nrm[idx])
+    return nrm
 
 
 def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, light: Light, settings,
@@ -307,42 +352,67 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     base_frozen = _refit(frozen, fixed, fit_fn)
     if base_frozen is None:
         base_frozen = base
-    # -- normals model: the normals are smoothed over a 13x13 window of the point grid; seen
-    # obliquely on a curved surface, the window spans much of the curvature and its fit is biased
-    # (0.2 deg at 50 degrees from the view axis on the virtual lab's 35 mm cylinder at 320x240,
-    # against 0.01 deg facing the digitizer).  Rd from those pixels is biased, and n with it
-    # (s = I/L - Rd cos a is the lobe's baseline).  The change when the diffuse-only pixels are
-    # limited to those facing the digitizer (N.v >= FRONTAL_COS_VIEW) measures it.
+    # -- smoothing of the diffuse-only pixels' normals: the fit's normals are the cubic fit of a 13x13
+    # window of the point grid; on a curved surface seen obliquely the window spans much of the
+    # curvature and the normal is biased (deterministically, not by the noise: the bootstrap below
+    # cannot see it).  Rd from those pixels is biased (0.05 % low on the virtual lab's cylinder at
+    # 320x240, 0.006 % with the true normals' error on a 9x9 window) and the lobe with it: s = I/L -
+    # Rd cos(alpha) is its baseline (n 0.8 low, Rs 0.25 % high there).  The diffuse-only pixels' Rd
+    # hardly feels the normals' noise (a normal's error enters cos(alpha) to second order, averaged
+    # over thousands of pixels), so their normals are re-estimated over the smaller window, where
+    # that bias is a sixth; the refit's change is the bias removed (a correction), and the change
+    # from the smaller window to one smaller still bounds what is left of it (type B).
     cls = np.asarray(fit.pixels.cls)
-    frontal = frozen.reliable & ((cls != DIFFUSE) | (prep.cos_view >= FRONTAL_COS_VIEW))
-    if (frozen.reliable & ~frontal).any() and (frontal & (cls == DIFFUSE)).sum() >= settings.min_diffuse:
-        res = _refit(replace(frozen, reliable=frontal), fixed, fit_fn)
+    dif = (cls == DIFFUSE) & frozen.reliable
+    nrm_c = prep.normals
+    base_c = base_frozen
+    smoothing = np.zeros_like(base)
+    if dif.sum() >= settings.min_diffuse:
+        nrm4 = diffuse_normals(scan, prep, dif, DIFFUSE_NORMALS_RADIUS_PX)
+        res = _refit(with_geometry(frozen, pts, nrm4, light.position_mm, att, eye), fixed, fit_fn)
         if res is not None:
-            terms["normals_model"] = (np.abs(res - base_frozen), "B",
-                                      f"change when the {int((frozen.reliable & ~frontal & (cls == DIFFUSE)).sum())} "
+            nrm_c, base_c, smoothing = nrm4, res, res - base_frozen
+            nrm3 = diffuse_normals(scan, prep, dif, DIFFUSE_NORMALS_RADIUS_PX - 1)
+            res3 = _refit(with_geometry(frozen, pts, nrm3, light.position_mm, att, eye), fixed, fit_fn)
+            terms["normals_smoothing"] = (np.abs(res3 - base_c) if res3 is not None else np.abs(smoothing), "B",
+                                          f"the diffuse-only pixels' normals taken from a "
+                                          f"{2 * DIFFUSE_NORMALS_RADIUS_PX + 1}x{2 * DIFFUSE_NORMALS_RADIUS_PX + 1} "
+                                          "window instead of the fit's 13x13 (the change is removed from the "
+                                          "values as the normals' smoothing bias); the change with a window "
+                                          "smaller still, taken as one standard uncertainty of what remains")
+    corrected = with_geometry(frozen, pts, nrm_c, light.position_mm, att, eye)
+    # -- normals model: what the smaller window leaves of the obliquity's bias; the change when the
+    # diffuse-only pixels are limited to those facing the digitizer (N.v >= FRONTAL_COS_VIEW)
+    frontal = corrected.reliable & ((cls != DIFFUSE) | (corrected.cos_view >= FRONTAL_COS_VIEW))
+    if (corrected.reliable & ~frontal).any() and (frontal & (cls == DIFFUSE)).sum() >= settings.min_diffuse:
+        res = _refit(replace(corrected, reliable=frontal), fixed, fit_fn)
+        if res is not None:
+            terms["normals_model"] = (np.abs(res - base_c), "B",
+                                      f"change when the {int((corrected.reliable & ~frontal & (cls == DIFFUSE)).sum())} "
                                       f"diffuse-only pixels seen more obliquely than N.v = {FRONTAL_COS_VIEW:g} (whose "
-                                      "smoothed normals are least certain) are left out, taken as one standard "
-                                      "uncertainty")
-    correction = np.zeros_like(base)
+                                      "normals are least certain) are left out, taken as one standard uncertainty")
+    correction = smoothing.copy()
     if sigma_r > 0 and replicates >= 3:
         rng = np.random.default_rng([seed, 0xB007])
         reps = []
-        for i, nrm in enumerate(normal_replicates(scan, prep, sigma_r, replicates, rng)):
+        small = dif if nrm_c is not prep.normals else None
+        for i, nrm in enumerate(normal_replicates(scan, prep, sigma_r, replicates, rng, normals=nrm_c, small=small,
+                                                  small_radius_px=DIFFUSE_NORMALS_RADIUS_PX)):
             check(cancel)
             reps.append(_refit(with_geometry(frozen, pts, nrm, light.position_mm, att, eye), fixed, fit_fn))
             report(progress, 0.6 * (i + 1) / replicates, "uncertainty: normals")
-        spread = _spread(base, reps)
+        spread = _spread(base_c, reps)
         good = [r for r in reps if r is not None]
         if np.all(np.isfinite(spread)):
             # Errors in the normals bias the fit (noise in beta widens the apparent lobe: n low);
             # the bias grows with the normals' noise variance, and the replicates carry twice it, so
             # their mean shift from the fit is the fit's own bias (bootstrap bias correction).
-            correction = -(np.mean(good, axis=0) - base_frozen)
+            correction = smoothing - (np.mean(good, axis=0) - base_c)
             spread = np.sqrt(spread ** 2 * (1.0 + 1.0 / len(good)))    # plus the correction's own noise
         terms["normals"] = (spread, "A",
                             f"bootstrap: points re-noised along their rays at the measured range noise "
-                            f"{sigma_r:.3g} mm, normals recomputed, {len(good)} refits; the replicates' mean shift "
-                            "is removed from the estimate (errors-in-variables bias)")
+                            f"{sigma_r:.3g} mm, normals recomputed (each with its own window), {len(good)} refits; "
+                            "the replicates' mean shift is removed from the estimate (errors-in-variables bias)")
 
     # -- light position: sigma points of P's covariance
     att_doc = (light.document or {}).get("attenuation") or {}
@@ -358,9 +428,9 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
             check(cancel)
             # L(r) moves with P when the calibration recorded how (the plates were measured from P)
             a2 = att if jac is None else _attenuation(coef + jac @ d)
-            steps.append(_refit(with_geometry(frozen, pts, prep.normals, light.position_mm + d, a2, eye),
+            steps.append(_refit(with_geometry(frozen, pts, nrm_c, light.position_mm + d, a2, eye),
                                 fixed, fit_fn))
-        terms["light_position"] = (_propagated(base_frozen, steps), "A",
+        terms["light_position"] = (_propagated(base_c, steps), "A",
                                    "P moved by sqrt(lambda) along each principal axis of its covariance, angles "
                                    "and L(r) recomputed (the attenuation moved with P when the calibration recorded "
                                    "d(kq, kl, kc)/dP), region refitted with the fit's classes")
@@ -382,8 +452,8 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
                 check(cancel)
                 c = coef + np.stack([per_ch[k][i] for k in range(3)])
                 a2 = Attenuation(c[:, 0], c[:, 1], c[:, 2])
-                steps.append(_refit(replace(frozen, L=a2.L(prep.r_mm)), fixed, fit_fn))
-            terms["attenuation"] = (_propagated(base_frozen, steps), "A",
+                steps.append(_refit(replace(corrected, L=a2.L(corrected.r_mm)), fixed, fit_fn))
+            terms["attenuation"] = (_propagated(base_c, steps), "A",
                                     "(kq, kl, kc) moved by sqrt(lambda) along each principal axis of each channel's "
                                     "covariance, L(r) recomputed, region refitted with the fit's classes")
     report(progress, 0.85, "uncertainty: detection")

@@ -651,7 +651,8 @@ def _streak_data(fit: CylinderFit, st: HighlightStreak, eye) -> _StreakData:
 
 
 def _model_geometry(P, fits, data, eye):
-    """Per cylinder, for a light at P: (theta*, ln cos beta at theta*, ln q, ln r) of every streak sample."""
+    """Per cylinder, for a light at P: (theta*, ln cos beta at theta*, ln q, ln r, d ln r / d theta) of every
+    streak sample."""
     out = []
     e = 2e-3
     for f, d in zip(fits, data):
@@ -662,8 +663,19 @@ def _model_geometry(P, fits, data, eye):
         c0c = np.clip(c0, 1e-9, 1.0)
         q = np.clip(-(cp - 2 * c0 + cm) / (e * e) / c0c, 1e-6, None)
         r = np.linalg.norm(P - f.surface_point(d.s, ts), axis=-1)
-        out.append((ts, np.log(c0c), np.log(q), np.log(r)))
+        rp = np.linalg.norm(P - f.surface_point(d.s, ts + e), axis=-1)
+        rm = np.linalg.norm(P - f.surface_point(d.s, ts - e), axis=-1)
+        out.append((ts, np.log(c0c), np.log(q), np.log(r), (np.log(rp) - np.log(rm)) / (2 * e)))
     return out
+
+
+def _centre_shift(kappa, log_n, lq, dlr):
+    """How far the lobe's fitted centre lies from theta* (rad): the intensity across the cylinder is
+    L(r(theta)) cos^n(beta(theta)), and L ~ r^-kappa falls off on one side, so its maximum is where
+    n d ln cos(beta)/d theta = kappa d ln r/d theta: theta* - kappa (d ln r/d theta) / (n q) to first order
+    (n q the curvature of n ln cos(beta) at theta*).  About 0.1 mrad on the virtual lab's upright
+    cylinders at 600 mm, which moved P by 0.1 mm (several of its stated 1-sigma at 320x240)."""
+    return -kappa * dlr / (np.exp(log_n) * np.exp(lq))
 
 
 def _model_blocks(params, fits, data, eye, r_ref, geometry=None):
@@ -686,9 +698,9 @@ def _model_blocks(params, fits, data, eye, r_ref, geometry=None):
     kappa = float(params[3])
     geo = geometry if geometry is not None else _model_geometry(P, fits, data, eye)
     out_t, out_a, out_m = [], [], []
-    for i, (d, (ts, lc, lq, lr)) in enumerate(zip(data, geo)):
+    for i, (d, (ts, lc, lq, lr, dlr)) in enumerate(zip(data, geo)):
         log_A, log_n = params[4 + 2 * i], params[5 + 2 * i]
-        out_t.append((d.theta - ts) / d.theta_sigma)
+        out_t.append((d.theta - ts - _centre_shift(kappa, log_n, lq, dlr)) / d.theta_sigma)
         pred_a = log_A - kappa * (lr - np.log(r_ref)) + np.exp(log_n) * lc
         out_a.append(np.where(np.isfinite(d.log_amplitude), (d.log_amplitude - pred_a) / d.log_amplitude_sigma, 0.0))
         out_m.append(np.where(np.isfinite(d.log_m), (d.log_m - log_n - lq) / d.log_m_sigma, 0.0))
@@ -710,8 +722,13 @@ def _model_jacobian(params, fits, data, eye, r_ref, weights, step_mm: float = 1e
         bm = _model_blocks(params - h, fits, data, eye, r_ref)
         J[:, j] = np.concatenate([(a - b) * w for a, b, w in zip(bp, bm, weights)]) / (2 * step_mm)
     off = 0
-    for i, (d, (ts, lc, lq, lr)) in enumerate(zip(data, geo)):
+    for i, (d, (ts, lc, lq, lr, dlr)) in enumerate(zip(data, geo)):
         m = d.s.size
+        # the angle rows through the lobe's centre shift (linear in kappa, proportional to 1/n)
+        sl_t = slice(off, off + m)
+        shift = _centre_shift(params[3], params[5 + 2 * i], lq, dlr)
+        J[sl_t, 3] = weights[0] * dlr / (np.exp(params[5 + 2 * i]) * np.exp(lq)) / d.theta_sigma
+        J[sl_t, 5 + 2 * i] = weights[0] * shift / d.theta_sigma
         sl_a = slice(n_t + off, n_t + off + m)
         sl_m = slice(2 * n_t + off, 2 * n_t + off + m)
         ok_a = np.isfinite(d.log_amplitude)

@@ -278,9 +278,11 @@ def test_near_parallel_cylinders_are_measured_by_the_streak_model(qtbot, small_l
     assert res is not None, msg
     assert res.method == "streak-model" and "full streak model" in msg, msg
     err = np.asarray(res.position_mm) - np.array([-131.8, -41.4, -112.8])
-    # Within 2 mm of the lab's light at this small size.  Its stated 1-sigma does not yet cover x on
-    # this layout (0.45 mm off, 1-sigma 0.13 mm: the angle-only block's covariance; open in issue 12).
+    # Within 2 mm of the lab's light at this small size, and inside its stated 2-sigma on every axis:
+    # the streak centres lie where L(r) cos^n(beta) peaks, not cos(beta) (the model's centre shift);
+    # without it x was 0.40 mm off at a stated 1-sigma of 0.13 mm (now 0.27 mm).
     assert np.linalg.norm(err) < 2.0, (err, res.uncertainty_mm)
+    assert np.all(np.abs(err) <= 2.0 * np.asarray(res.uncertainty_mm)), (err, res.uncertainty_mm)
     assert wiz.button(QWizard.NextButton).isEnabled()
     save_page(wiz, "wizard_parallel_streak_model.png")
     wiz.close()
