@@ -18,12 +18,17 @@ two cylinders and paper_pair_alone's white one).
 Measured (20 seeds; the table with all figures is in docs/uncertainty.md), with the normals'
 smoothing correction (core/method/fit_budget.py): coverage at 2 sigma of P, L, Rd, Rs, n:
 analytic 100/100/100/98/90 %; virtual paper_pair (320x240) 98/97/100/100/100 %, paper_pair_alone
-98/97/98/85/90 % (Rs: unbiased now, median z +0.2, but the normals' bootstrap states its spread
-about 1.3 times low there; see the docs); the statistical term alone covered n in 45 % (analytic)
-and 0 % (paper_pair).
+98/97/98/85/90 % (Rs: unbiased now, median z +0.2; two unlucky seeds of the points' noise, 14 and
+18: the normals' bootstrap matches the spread of refits with the points digitized again,
+``--normals-check``, and over seeds 0-99 (``--first-seed``) Rs covers 92 % and n 95 %; see the docs); the statistical term
+alone covered n in 45 % (analytic) and 0 % (paper_pair).
+
+``--normals-check FITS`` (virtual lab) measures the normals' term itself: the first seed's
+intensities kept, its points digitized again FITS times and the whole fit redone; the spread of
+Rs and n over those fits against the bootstrap on the first seed's scan with 200 replicates.
 
 Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]
-[--target paper_pair|paper_pair_alone|both]``
+[--target paper_pair|paper_pair_alone|both] [--first-seed S] [--normals-check FITS]``
 (analytic: about 10 s a seed; virtual: renders 8 scenes once, then about 40 s a seed).
 """
 from __future__ import annotations
@@ -35,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from coverage_lab import VirtualLab, analytic_trial, summary  # noqa: E402
+from coverage_lab import VirtualLab, analytic_trial, normals_spread, summary  # noqa: E402
 
 
 def print_summary(title: str, trials, seconds: float) -> None:
@@ -71,6 +76,9 @@ def main(argv=None) -> int:
     ap.add_argument("--first-seed", type=int, default=0, help="first seed (to split a long run over processes)")
     ap.add_argument("--target", choices=("paper_pair", "paper_pair_alone", "both"), default="both",
                     help="virtual lab: the target scene(s) (default both)")
+    ap.add_argument("--normals-check", type=int, default=0, metavar="FITS",
+                    help="virtual lab: instead of the coverage, the normals' bootstrap (200 replicates) on the "
+                         "first seed's scan against the spread of FITS fits with the points digitized again")
     ap.add_argument("--dump", default=None, metavar="FILE.json", help="write every trial's z and sigma")
     args = ap.parse_args(argv)
     if args.lab in ("analytic", "both"):
@@ -90,6 +98,18 @@ def main(argv=None) -> int:
         targets = ("paper_pair", "paper_pair_alone") if args.target == "both" else (args.target,)
         lab = VirtualLab(targets, overrides=ov)
         print(f"  rendered {', '.join(lab.renders)} in {time.perf_counter() - t0:.0f} s", flush=True)
+        if args.normals_check:
+            for t in targets:
+                s0 = 100 + args.first_seed
+                r = normals_spread(lab, t, s0, range(1000, 1000 + args.normals_check))
+                print(f"\n{t}, white cylinder, intensities of seed {args.first_seed}, true light: 1-sigma of Rs "
+                      f"(% per channel) and n from the normals' noise:\n"
+                      f"  real ({r['fits']} fits, points digitized again): Rs "
+                      f"{', '.join(f'{100 * x:.3f}' for x in r['Rs_real'])}; n {r['n_real']:.3f}\n"
+                      f"  bootstrap (200 replicates on seed {args.first_seed}):  Rs "
+                      f"{', '.join(f'{100 * x:.3f}' for x in r['Rs_bootstrap'])}; n {r['n_bootstrap']:.3f}",
+                      flush=True)
+            return 0
         t1 = time.perf_counter()
         trials = {t: [] for t in targets}
         for s in range(args.first_seed, args.first_seed + args.seeds):

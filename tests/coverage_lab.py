@@ -223,3 +223,47 @@ class VirtualLab:
             m = obj["material"]
             add_fit(t, fit, m["Rd"], m["Rs"], m["n"])
         return t
+
+
+def normals_spread(lab: VirtualLab, target: str, seed: int, seeds, replicates: int = 200,
+                   obj: str = "white_cylinder") -> dict:
+    """The normals' bootstrap against the spread the real range noise gives (issue 12).
+
+    With the true light (no light terms) and the intensities of ``seed`` kept, the target's
+    points are digitized again with each of ``seeds`` and the whole fit (normals, classes,
+    detection, the budget's corrections) redone: the standard deviation of Rs and n over
+    those fits is what the normals' noise does to the estimate.  Against it, the budget's
+    normals term on the scan of ``seed`` with ``replicates`` replicates (its own sampling
+    error about 1/sqrt(2 replicates)).
+
+    Returns
+    -------
+    dict: ``Rs_real``, ``Rs_bootstrap`` (3 channels, relative to the truth), ``n_real``,
+    ``n_bootstrap``, ``fits`` (the number of real fits).
+    """
+    from reflectlab.core.method.fit_budget import reflectance_budget
+    from reflectlab.core.method.reflectance import FitSettings, fit_prepared
+    from reflectlab.core.method.separation import prepare_region
+
+    lt = lab.truth(lab.CALIB)["light"]
+    att = Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc")))
+    light = Light(np.asarray(lt["position_mm"], float), None, att, {})
+    m = next(o for o in lab.truth(target)["objects"] if o["name"] == obj)["material"]
+    Rs_true = np.asarray(m["Rs"], float)
+    region = lab.masks(target, 3)[obj]
+    scan = lab.scan(target, seed)
+    st = FitSettings()
+    prep = prepare_region(scan, region, light.position_mm, att)
+    fit = fit_prepared(prep, st)
+    bud = reflectance_budget(fit, scan, region, prep, light, st, fit_prepared, replicates=replicates)
+    # the term holds the bias correction's own noise (1 + 1/B); the spread of one estimate is without it
+    k = np.sqrt(1.0 + 1.0 / replicates)
+    rs_b = np.asarray(bud.sources("Rs")["normals"].sigma, float) / k / Rs_true
+    n_b = float(bud.sources("n")["normals"].sigma) / k
+    rs, n = [], []
+    for s in seeds:
+        f = fit_reflectance(replace(scan, points_mm=lab.scan(target, s).points_mm), region, light)
+        rs.append(np.asarray(f.Rs, float) / Rs_true)
+        n.append(float(f.n))
+    return {"Rs_real": np.std(rs, axis=0, ddof=1), "Rs_bootstrap": rs_b, "n_real": float(np.std(n, ddof=1)),
+            "n_bootstrap": n_b, "fits": len(rs)}
