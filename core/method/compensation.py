@@ -623,7 +623,7 @@ def _check_compensation_settings(cs: CompensationSettings) -> None:
         raise FitError("render_noise_groups must be at least 1 and sigma_fraction not negative")
 
 
-def _region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) -> np.ndarray:
+def region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) -> np.ndarray:
     """(H, W) int64: the index of the region each pixel belongs to, -1 outside; FitError for a wrong size
     or an overlap (both regions named)."""
     h, w = shape
@@ -708,7 +708,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     if compensate:
         _check_compensation_settings(cs)
     h, w = scan.shape
-    label = _region_labels(regions, names, (h, w))
+    label = region_labels(regions, names, (h, w))
 
     # -- iteration 0: the fits without compensation
     preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel)

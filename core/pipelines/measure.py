@@ -30,7 +30,7 @@ from typing import Callable, List, Optional, Sequence, Union
 import numpy as np
 
 from ..method.compensation import (TIMING_KEYS, CompensationResult, CompensationSettings, RegionResult, fit_regions,
-                            save_materials)
+                                   region_labels, save_materials)
 from ..errors import FitError
 from ..model.light_model import Light
 from ..progress import check, report, sub_progress
@@ -198,7 +198,7 @@ def measure(scan: Scan, regions: Sequence[RegionInput], light: Light, *, compens
         raise FitError(f"region names must be unique, got {', '.join(names)}: give each region its own name")
     masks = [_checked_mask(r, scan.shape) for r in regions]
     if disjoint or compensate:
-        _check_disjoint(masks, names)
+        region_labels(masks, names, scan.shape)    # refuses overlapping regions, both named
     settings = [replace(r.settings) if r.settings is not None else FitSettings() for r in regions]
     ids = [int(i) for i in region_ids] if region_ids is not None else list(range(1, len(regions) + 1))
     if len(ids) != len(regions):
@@ -237,17 +237,6 @@ def _checked_mask(region: RegionInput, shape) -> np.ndarray:
         raise FitError(f"region {region.name!r} is {m.shape[1] if m.ndim > 1 else '?'}x{m.shape[0]} pixels but the "
                        f"scan is {shape[1]}x{shape[0]}: masks must match the scan pixel for pixel")
     return m.astype(bool)      # an empty one is refused by the fit, in its words
-
-
-def _check_disjoint(masks: Sequence[np.ndarray], names: Sequence[str]) -> None:
-    seen = np.zeros(masks[0].shape, dtype=np.int64) - 1
-    for i, m in enumerate(masks):
-        both = m & (seen >= 0)
-        if both.any():
-            other = names[int(seen[both][0])]
-            raise FitError(f"regions {other!r} and {names[i]!r} overlap in {int(both.sum())} pixels: each pixel "
-                           "can belong to one region of uniform reflectance only; erase the overlap from one mask")
-        seen[m] = i
 
 
 def compensation_record(scan_name: str, region_ids: Sequence[int], result: CompensationResult) -> CompensationRecord:

@@ -16,31 +16,15 @@ from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QWizard
 
 from reflectlab.app.calibration_wizard import PAGE_CAMERA, PAGE_PLATE, PAGE_SUMMARY
-from reflectlab.app.device_panel import VirtualBench, scan_source_for
-from reflectlab.app.main_window import MainWindow
 from layout_checks import clipped_texts
 from screenshots import SHOTS
-from wizard_walk import (FAST_BAUD, PLATE_MM, SCENES, click, connect, idle, next_page, open_wizard,
+from wizard_walk import (LONG_MS, PLATE_MM, click, connect, idle, make_window, next_page, open_wizard,
                          save_page, scan_cylinders)
 
 CAMERA = {"response": {"model": "s_curve", "gamma": 2.2, "contrast": 4.0, "pivot": 0.45},
           "white_balance": [1.15, 1.0, 0.85],
           "crosstalk": [[0.86, 0.10, 0.04], [0.07, 0.86, 0.07], [0.03, 0.12, 0.85]],
           "dark_level": 0.01}
-#: GUI waits: generous, the tests share two cores with other work (never sleeps: every wait polls a condition)
-LONG_MS = 240000
-
-
-def make_window(qtbot, app_settings, tmp_path, size, scene="calib_cylinders", camera=None):
-    bench = VirtualBench(scene=scene, scan_source=scan_source_for(width_px=size[0], height_px=size[1], bounces=1,
-                                                                  samples=16, camera=camera),
-                         baud=FAST_BAUD, scan_seconds=0.3, scene_dir=SCENES)
-    window = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
-    qtbot.addWidget(window)
-    window.resize(1300, 900)
-    window.show()
-    qtbot.waitExposed(window)
-    return window
 
 
 def _to_camera_page(qtbot, window):

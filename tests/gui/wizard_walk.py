@@ -33,9 +33,10 @@ FAST_BAUD = 12_000_000
 LONG_MS = 240000
 
 
-def make_window(qtbot, app_settings, tmp_path, size, scene="calib_cylinders"):
+def make_window(qtbot, app_settings, tmp_path, size, scene="calib_cylinders", camera=None):
+    """The workstation on the virtual lab's ``scene``, scanned at ``size`` (a camera model if given)."""
     bench = VirtualBench(scene=scene, scan_source=scan_source_for(width_px=size[0], height_px=size[1], bounces=1,
-                                                                  samples=16),
+                                                                  samples=16, camera=camera),
                          baud=FAST_BAUD, scan_seconds=0.3, scene_dir=SCENES)
     window = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
     qtbot.addWidget(window)
