@@ -2,8 +2,11 @@
 
 Each subcommand lives in a module ``cmd_<name>.py`` of this package that
 defines ``register(subparsers)`` (adding its parser and setting
-``func=run``).  Modules are discovered, so adding a command touches no other
-file.  Errors the core raises on purpose (:class:`ReflectLabError`) become a
+``func=run``), and has a line in :data:`COMMANDS` (its name, module and
+one-line help).  The modules import most of the core (scipy, trimesh, embreex,
+OpenCV: seconds), so only the chosen command's module is imported, when the
+command line names it; ``reflectlab --help`` and ``--version`` import none.
+Errors the core raises on purpose (:class:`ReflectLabError`) become a
 one-line ``reflectlab: error: ...`` message and exit status 2 (as does an
 input nested too deeply, RecursionError); a refusal by the system (OSError:
 a full disk, no permission; MemoryError) exit status 3; Ctrl-C exits with
@@ -13,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import pkgutil
 import sys
 from typing import Optional, Sequence
 
@@ -21,17 +23,101 @@ from .. import __version__
 from ..errors import Cancelled, ReflectLabError
 
 
+#: Every command: (name, module of this package, one-line help), in the order ``--help`` lists them.
+#: The help is the one the module's ``register`` gives (tests/test_cli.py checks the two agree).
+COMMANDS = (
+    ("batch", "cmd_batch",
+     "fit (and export) the regions of many scans listed in a manifest; resumable"),
+    ("calibrate", "cmd_calibrate",
+     "calibrate the light (position and attenuation) from a cylinder scan and white-plate scans"),
+    ("calibration-info", "cmd_calibrate",
+     "print a calibration file's summary and warnings (age, another digitizer)"),
+    ("calibrate-camera", "cmd_calibrate_camera",
+     "fit the camera's response curve, white balance and colour matrix from colour-chart scans"),
+    ("demo", "cmd_demo",
+     "run the whole method on the virtual lab and print the paper's table beside the truth"),
+    ("digitizer-sim", "cmd_digitizer_sim",
+     "serve the virtual digitizer on a pseudo-terminal or TCP"),
+    ("export", "cmd_export",
+     "write a material (and light, mesh, report) as OBJ/MTL, glTF, MaterialX, USD or a VTK scene"),
+    ("fit", "cmd_fit",
+     "fit the reflectance (Rd, Rs, n) of a region of uniform reflectance"),
+    ("import", "cmd_import",
+     "make a scan folder from a Stanford range-grid PLY, an organised PCD or an E57 structured scan"),
+    ("import-scan", "cmd_import_scan",
+     "make a scan folder from an .npy point grid and an RGB image"),
+    ("light-color", "cmd_light_color",
+     "fit the light's colour and attenuation kq, kl, kc from white-plate scans"),
+    ("light-position", "cmd_light_position",
+     "locate the lamp from a scan of three or more glossy cylinders (METHOD section 3)"),
+    ("ports", "cmd_ports",
+     "list candidate serial ports for the digitizer (or another backend's devices)"),
+    ("render", "cmd_render",
+     "render a scan's surface with materials, direct light and interreflection"),
+    ("report", "cmd_report",
+     "write the measurement report (one HTML page, a PDF, report.json) of fitted materials"),
+    ("scan", "cmd_scan",
+     "acquire one scan from the digitizer"),
+    ("synth", "cmd_synth",
+     "synthesise a digitizer scan from a virtual-lab scene file"),
+)
+
+
+class _LazySubParsersAction(argparse._SubParsersAction):
+    """Subcommands whose parsers are placeholders until the command line names one.
+
+    Each command starts as an empty parser carrying only its name and one-line
+    help (all ``reflectlab --help`` shows).  When argparse reaches the command
+    name, the command's module is imported and its ``register`` replaces the
+    placeholders of that module's commands with the real parsers, in the same
+    places, before the command's own arguments are parsed.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._modules: dict[str, str] = {}   # command name -> module not imported yet
+
+    def add_placeholder(self, name: str, module: str, help: str) -> None:
+        self.add_parser(name, help=help)
+        self._modules[name] = module
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        module = self._modules.get(values[0])
+        if module is not None:
+            self._load(module)
+        super().__call__(parser, namespace, values, option_string)
+
+    def _load(self, module: str) -> None:
+        names = [n for n, m in self._modules.items() if m == module]
+        places = {a.dest: i for i, a in enumerate(self._choices_actions) if a.dest in names}
+        # defaults set on a placeholder (set_defaults) stay set on the real parser
+        defaults = {n: self._name_parser_map.pop(n)._defaults for n in names}
+        for n in names:
+            del self._modules[n]
+        self._choices_actions = [a for a in self._choices_actions if a.dest not in names]
+        importlib.import_module(f"{__package__}.{module}").register(self)
+        real = {a.dest: a for a in self._choices_actions if a.dest in names}
+        if set(real) != set(names):
+            raise RuntimeError(f"{module}.register added {sorted(real)}, COMMANDS lists {sorted(names)}")
+        rest = [a for a in self._choices_actions if a.dest not in names]
+        for n in sorted(names, key=places.__getitem__):
+            rest.insert(places[n], real[n])
+        self._choices_actions = rest
+        for n, values in defaults.items():
+            self._name_parser_map[n].set_defaults(**values)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every discovered subcommand."""
+    """The argument parser of every command (each command's module imported when the command is parsed)."""
     parser = argparse.ArgumentParser(
         prog="reflectlab",
         description="ReflectLab: reflectance measurement that accounts for interreflection.",
     )
     parser.add_argument("--version", action="version", version=f"reflectlab {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if info.name.startswith("cmd_"):
-            importlib.import_module(f"{__name__}.{info.name}").register(sub)
+    parser.register("action", "lazy_parsers", _LazySubParsersAction)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", action="lazy_parsers")
+    for name, module, help in COMMANDS:
+        sub.add_placeholder(name, module, help)
     return parser
 
 
