@@ -16,7 +16,6 @@ import numpy as np
 from .report_figures import format_pm
 
 CSS = """
-@page { size: A4; margin: 12mm; }
 * { box-sizing: border-box; }
 body { font-family: "DejaVu Sans", "Helvetica Neue", Arial, sans-serif; font-size: 10pt; color: #1a1a1a;
        max-width: 200mm; margin: 0 auto; padding: 6mm 4mm; line-height: 1.35; }
@@ -39,6 +38,48 @@ figcaption { font-size: 8.5pt; color: #444; margin-top: 0.5mm; }
 code, .hash { font-family: "DejaVu Sans Mono", Consolas, monospace; font-size: 8pt; word-break: break-all; }
 section { break-inside: auto; }
 .channel-r { color: #c0392b; } .channel-g { color: #228b45; } .channel-b { color: #2a62b8; }
+""" + """
+@page { size: A4; margin: 10mm; }
+@media print {
+  /* One A4 page, laid out as the PDF (report_pdf.py): materials | budget, calibration | L(r), class map |
+     photo, render, difference, the fits a row per material, provenance small at the foot.  The screen
+     view above keeps its one wide column. */
+  body { max-width: none; margin: 0; padding: 0; font-size: 6.2pt; line-height: 1.1; }
+  h1 { font-size: 10pt; margin: 0 0 0.5mm 0; }
+  h2 { font-size: 7.4pt; margin: 1mm 0 0.4mm 0; padding-bottom: 0.2mm; }
+  h3 { font-size: 7pt; margin: 0.4mm 0 0.2mm 0; }
+  p { margin: 0.3mm 0; }
+  .meta { font-size: 6.2pt; }
+  .note, figcaption { font-size: 5.2pt; }
+  table { font-size: 5.8pt; margin: 0.2mm 0 0.4mm 0; }
+  th, td { padding: 0 0.8mm; }
+  table.kv th { width: 17mm; }
+  .warn { padding: 0.3mm 1mm; margin: 0.3mm 0; }
+  code, .hash { font-size: 5.2pt; }
+  figure { margin: 0; }
+  figcaption { margin-top: 0; line-height: 1.1; }
+  .material, .calibration, .fit-row, .figures { display: grid; gap: 0 3mm; align-items: start; }
+  /* values | facts; with a budget: values over facts | budget */
+  .material { grid-template-columns: auto 1fr; }
+  .material.with-budget { grid-template-columns: 1fr 1fr; grid-template-areas: "values budget" "facts budget"; }
+  .with-budget .values { grid-area: values; } .with-budget .facts { grid-area: facts; }
+  .with-budget .budget { grid-area: budget; }
+  /* how each source was obtained stays on the screen and in report.json: printed, the table alone */
+  .budget .methods { display: none; }
+  .calibration { grid-template-columns: 1fr 1fr; }
+  table.kv th { width: auto; white-space: nowrap; }
+  .material, .calibration, .fit-row, figure, table, .warn { break-inside: avoid;
+                                                                           page-break-inside: avoid; }
+  /* the class map and the photo/render/difference strip share a row in proportion to their widths */
+  .figures { grid-template-columns: 44fr 56fr; }
+  #classes { grid-column: 1; grid-row: 1; } #comparison { grid-column: 2; grid-row: 1; }
+  #fits { grid-column: 1 / -1; grid-row: 2; }
+  .fit-row { grid-template-columns: 1fr 1fr; }
+  figure img { max-height: 23mm; object-fit: contain; }
+  #classes img, #comparison img { max-height: 27mm; }
+  #provenance { font-size: 5.2pt; }
+  #provenance table, #provenance code, #provenance .hash { font-size: 5pt; }
+}
 """
 
 CHANNEL_ROWS = (("red", "channel-r"), ("green", "channel-g"), ("blue", "channel-b"))
@@ -102,10 +143,12 @@ def _material_section(m: dict) -> str:
     counts = m.get("counts") or {}
     res = m.get("residuals") or {}
     settings = m.get("settings") or {}
-    out = [f"<h3>{esc(m['name'])}</h3>",
+    budget = m.get("uncertainty_budget")
+    out = [f"<div class='material{' with-budget' if budget else ''}'><div class='values'>",
+           f"<h3>{esc(m['name'])}</h3>",
            f"<p><i>n</i> = {esc(format_pm(m['n'], unc.get('n')))} &nbsp; (exponent of cos<sup><i>n</i></sup>"
            f"&nbsp;<i>&beta;</i>; uncertainties are 1&sigma;)</p>",
-           _table(["channel", "R<sub>d</sub> (diffuse)", "R<sub>s</sub> (specular)"], rows)]
+           _table(["channel", "R<sub>d</sub> (diffuse)", "R<sub>s</sub> (specular)"], rows), "</div>"]
     facts = []
     if counts:
         facts.append(("pixels", f"{counts.get('region', 'n/a')} in the region: {counts.get('diffuse_used', 'n/a')} "
@@ -137,10 +180,10 @@ def _material_section(m: dict) -> str:
     if not m.get("plots"):
         facts.append(("plots", "no fit plots: " + esc(m.get("plots_note") or "the per-pixel table needs the scan, "
                                                      "the region mask and the light")))
-    out.append(_kv(facts))
-    budget = m.get("uncertainty_budget")
+    out.append(f"<div class='facts'>{_kv(facts)}</div>")
     if budget:
-        out.append(_budget_table(budget))
+        out.append(f"<div class='budget'>{_budget_table(budget)}</div>")
+    out.append("</div>")
     return "\n".join(out)
 
 
@@ -201,7 +244,7 @@ def _budget_table(budget: dict) -> str:
             f"statistical, B by other means); expanded interval k = {_num(k, '{:g}')} in report.json; "
             "corrections are already added to the values.</p>" +
             _table(["source", "type"] + [esc(n) for n in names], rows) +
-            (f"<p class='note'>{methods}.</p>" if methods else ""))
+            (f"<p class='note methods'>{methods}.</p>" if methods else ""))
 
 
 def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
@@ -228,7 +271,7 @@ def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
     if cal.get("working_range_mm"):
         wr = cal["working_range_mm"]
         rows.append(("working range", f"r = {_num(wr[0], '{:.0f}')}-{_num(wr[1], '{:.0f}')} mm"))
-    out = [_kv(rows)]
+    out = ["<div class='calibration'><div>", _kv(rows)]
     att = cal.get("attenuation")
     if att:
         unc = att.get("uncertainty") or {}
@@ -251,7 +294,7 @@ def _calibration_section(cal: Optional[dict], svgs: dict) -> str:
         out.append(f"<p class='warn'>{esc(w)}</p>")
     if cal.get("uncertainty_budget"):
         out.append(_budget_table(cal["uncertainty_budget"]))
-    out.append(_figure(svgs, "attenuation"))
+    out += ["</div>", _figure(svgs, "attenuation"), "</div>"]
     return "\n".join(out)
 
 
@@ -310,16 +353,21 @@ def report_html(doc: dict, svgs: Sequence[Tuple[str, str, bytes]]) -> str:
     body += [_material_section(m) for m in doc["materials"]]
     body.append("</section><section><h2>2. Calibration used</h2>")
     body.append(_calibration_section(doc.get("calibration"), figs))
-    body.append("</section><section><h2>3. Pixel classes</h2>")
+    # sections 3-5 in one grid: printed, the class map and the photo/render strip share a row above the fits
+    body.append("</section><div class='figures'><section id='classes'><h2>3. Pixel classes</h2>")
     body.append(_figure(figs, "classes") or "<p>No class map was given.</p>")
-    body.append("</section><section><h2>4. Fits</h2>")
+    body.append("</section><section id='fits'><h2>4. Fits</h2>")
     fits = [n for n in figs if n.startswith(("cosine_", "highlight_"))]
-    body.append("".join(_figure(figs, n) for n in fits) or
+    # a row per material: its cosine and highlight fits are named with the same number
+    rows = {n.split("_", 1)[1]: [] for n in fits}
+    for n in fits:
+        rows[n.split("_", 1)[1]].append(_figure(figs, n))
+    body.append("".join(f"<div class='fit-row'>{''.join(r)}</div>" for r in rows.values()) or
                 "<p>No fit plots: they need the scan, each region's mask and the light (the fit is re-run with "
                 "the material file's settings).</p>")
-    body.append("</section><section><h2>5. Photo and render</h2>")
+    body.append("</section><section id='comparison'><h2>5. Photo and render</h2>")
     body.append(_comparison_section(doc.get("comparison") or {}, figs))
-    body.append("</section><section><h2>6. Provenance</h2>")
+    body.append("</section></div><section id='provenance'><h2>6. Provenance</h2>")
     body.append(_provenance_section(doc["provenance"]))
     body.append("</section>")
     return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
