@@ -178,9 +178,26 @@ def test_report_renders_in_headless_chromium(written, tmp_path):
             headings = page.evaluate("Array.from(document.querySelectorAll('h2')).map(h => h.textContent)")
             overflow = page.evaluate("document.documentElement.scrollWidth > window.innerWidth")
             page.screenshot(path=str(shot), full_page=True)
+            # printed (the browser's own "Print to PDF"): the @media print layout on one A4 page
+            pdf = page.pdf(format="A4")
+            page.emulate_media(media="print")
+            boxes = page.evaluate("Object.fromEntries(['fig-classes', 'fig-comparison', 'fig-cosine_1', "
+                                  "'fig-highlight_1', 'fig-cosine_2', 'fig-attenuation', 'provenance'].map(i => "
+                                  "[i, document.getElementById(i).getBoundingClientRect().toJSON()]))")
+            page.set_viewport_size({"width": 718, "height": 1047})     # A4 less the 10 mm margins, at 96 dpi
+            page.screenshot(path=str(tmp_path / "report_print.png"), full_page=True)
         finally:
             browser.close()
     assert problems == []
+    # one A4 page a person files: the page objects (/Type /Page, not /Pages), A4 portrait
+    assert len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf)) == 1
+    assert re.search(rb"/MediaBox\s*\[\s*0\s+0\s+59[56](\.\d+)?\s+84[23](\.\d+)?\s*\]", pdf), "A4 portrait"
+    # ... laid out as the PDF: class map beside photo/render, a material's two fits in a row, the next below
+    def beside(left, right):
+        return boxes[right]["left"] >= boxes[left]["right"] and boxes[right]["top"] < boxes[left]["bottom"]
+    assert beside("fig-classes", "fig-comparison") and beside("fig-cosine_1", "fig-highlight_1")
+    assert boxes["fig-cosine_2"]["top"] >= boxes["fig-cosine_1"]["bottom"]
+    assert boxes["fig-attenuation"]["width"] < 0.6 * boxes["provenance"]["width"]   # beside the calibration
     assert len(images) == 7
     for complete, w, h, shown in images:
         assert complete and w > 300 and h > 100 and shown > 500   # decoded, and drawn at page width

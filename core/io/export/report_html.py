@@ -3,7 +3,9 @@
 Built from the ``report.json`` document and the figures' SVG bytes only, so the
 page shows exactly the numbers the JSON holds.  No script, no external file, no
 web font: it opens the same in any browser years later and prints with the
-browser's own "Print to PDF".
+browser's own "Print to PDF": on screen one readable column, printed (``@media
+print``) one A4 page laid out as ``report.pdf`` (a report of two materials; more
+regions go on over a second page).
 """
 from __future__ import annotations
 
@@ -46,7 +48,7 @@ section { break-inside: auto; }
      view above keeps its one wide column. */
   body { max-width: none; margin: 0; padding: 0; font-size: 6.2pt; line-height: 1.1; }
   h1 { font-size: 10pt; margin: 0 0 0.5mm 0; }
-  h2 { font-size: 7.4pt; margin: 1mm 0 0.4mm 0; padding-bottom: 0.2mm; }
+  h2 { font-size: 7.4pt; margin: 0.8mm 0 0.4mm 0; padding-bottom: 0.2mm; }
   h3 { font-size: 7pt; margin: 0.4mm 0 0.2mm 0; }
   p { margin: 0.3mm 0; }
   .meta { font-size: 6.2pt; }
@@ -76,7 +78,10 @@ section { break-inside: auto; }
   #fits { grid-column: 1 / -1; grid-row: 2; }
   .fit-row { grid-template-columns: 1fr 1fr; }
   figure img { max-height: 23mm; object-fit: contain; }
-  #classes img, #comparison img { max-height: 27mm; }
+  #classes img, #comparison img { max-height: 25mm; }
+  #comparison p { font-size: 5.6pt; }
+  /* the L(r) curve may grow to the height of the calibration's tables beside it */
+  .calibration img { max-height: 34mm; }
   #provenance { font-size: 5.2pt; }
   #provenance table, #provenance code, #provenance .hash { font-size: 5pt; }
 }
