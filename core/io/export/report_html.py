@@ -67,7 +67,7 @@ section { break-inside: auto; }
   .with-budget .values { grid-area: values; } .with-budget .facts { grid-area: facts; }
   .with-budget .budget { grid-area: budget; }
   /* how each source was obtained stays on the screen and in report.json: printed, the table alone */
-  .budget .methods { display: none; }
+  .budget .methods, .screen-only { display: none; }
   .calibration { grid-template-columns: 1fr 1fr; }
   table.kv th { width: auto; white-space: nowrap; }
   .material, .calibration, .fit-row, figure, table, .warn { break-inside: avoid;
@@ -83,7 +83,11 @@ section { break-inside: auto; }
   /* the L(r) curve may grow to the height of the calibration's tables beside it */
   .calibration img { max-height: 34mm; }
   #provenance { font-size: 5.2pt; }
-  #provenance table, #provenance code, #provenance .hash { font-size: 5pt; }
+  #provenance table { font-size: 5pt; }
+  #provenance code { font-size: 4.6pt; }
+  /* a digest on one line, a role on one line: only the paths wrap (long paths cost lines, not digests) */
+  #provenance .hash { font-size: 4.6pt; white-space: nowrap; word-break: normal; }
+  #provenance td:first-child { white-space: nowrap; }
 }
 """
 
@@ -124,8 +128,10 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[str]], cls: str = "") 
     return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>'
 
 
-def _kv(rows: Iterable[Tuple[str, str]]) -> str:
-    return '<table class="kv"><tbody>' + "".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in rows) + \
+def _kv(rows: Iterable[Tuple[str, ...]]) -> str:
+    """A key-value table of already-escaped cells; a row's optional third item is its class."""
+    return '<table class="kv"><tbody>' + "".join(
+        f"<tr{' class=' + repr(r[2]) if len(r) > 2 else ''}><th>{r[0]}</th><td>{r[1]}</td></tr>" for r in rows) + \
         "</tbody></table>"
 
 
@@ -181,7 +187,8 @@ def _material_section(m: dict) -> str:
     if comp:
         facts.append(("compensation", esc(compensation_text(comp))))
     if m.get("material_file"):
-        facts.append(("file", f"<code>{esc(m['material_file'])}</code>"))
+        # printed, the path is left to the provenance table (it lists the file with its SHA-256)
+        facts.append(("file", f"<code>{esc(m['material_file'])}</code>", "screen-only"))
     if not m.get("plots"):
         facts.append(("plots", "no fit plots: " + esc(m.get("plots_note") or "the per-pixel table needs the scan, "
                                                      "the region mask and the light")))
