@@ -130,9 +130,11 @@ def _table(header: Sequence[str], rows: Iterable[Sequence[str]], cls: str = "") 
 
 def _kv(rows: Iterable[Tuple[str, ...]]) -> str:
     """A key-value table of already-escaped cells; a row's optional third item is its class."""
-    return '<table class="kv"><tbody>' + "".join(
-        f"<tr{' class=' + repr(r[2]) if len(r) > 2 else ''}><th>{r[0]}</th><td>{r[1]}</td></tr>" for r in rows) + \
-        "</tbody></table>"
+    out = []
+    for row in rows:
+        cls = f' class="{esc(row[2])}"' if len(row) > 2 else ""
+        out.append(f"<tr{cls}><th>{row[0]}</th><td>{row[1]}</td></tr>")
+    return '<table class="kv"><tbody>' + "".join(out) + "</tbody></table>"
 
 
 def _figure(svgs: dict, name: str) -> str:
