@@ -150,7 +150,8 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
         assert np.all(e_comp < 0.01) and np.all(e_comp < e_plain), (obj, comp[rid].Rd)
         entry = w.session.compensation_of(rid)
         # the loop's iteration 0 is the detection-only fit; the panel's plain fit also carries its budget's
-        # corrections (the normals' errors-in-variables bias, core/method/fit_budget.py), a few 1e-5 here
+        # corrections (the normals' errors-in-variables and smoothing bias, core/method/fit_budget.py), below
+        # 1e-3 here
         np.testing.assert_allclose(entry["initial"]["Rd"], plain[rid].Rd, rtol=1e-3)
     assert rec.summary["surroundings"]["source"].startswith("none")      # nothing else in the room
     # the results text: detection only -> compensated, the loop's figures and the limits
@@ -158,7 +159,8 @@ def test_compensation_switch_plot_overlay_cancel_errors_save(qtbot, window, corn
     qtbot.wait(100)
     text = w.fit_panel.results.toPlainText()
     assert "detection only → compensated" in text and "detection on before compensation" in text
-    ini, fin = plain[ids[0]].Rd, comp[ids[0]].Rd
+    # the detection-only column is the loop's iteration 0 (within 1e-3 of the plain fit, checked above)
+    ini, fin = w.session.compensation_of(ids[0])["initial"]["Rd"], comp[ids[0]].Rd
     assert (f"[{', '.join(f'{x:.3f}' for x in ini)}] → [{', '.join(f'{x:.3f}' for x in fin)}]") in text
     assert f"{loop['iterations']} iterations" in text and "converged" in text
     # the honest state, word for word as the CLI and the JSON have it (issue 12)
