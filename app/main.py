@@ -28,14 +28,17 @@ def prepare_process() -> None:
     sys.setswitchinterval(0.001)
 
 
-def settle_startup() -> None:
+def settle_startup(window=None) -> None:
     """Once the main window is built: move what start-up made out of the cyclic collector's reach.
 
     Everything built so far (Qt wrappers, VTK, pyqtgraph) lives as long as the window, so a full
     collection triggered by a worker's allocations would walk it and hold the GIL (and the GUI)
-    for tens of milliseconds.
+    for tens of milliseconds.  The 3D view of ``window`` is built after start
+    (widgets/deferred_surface_view.py); its VTK wrappers are moved out of reach too, when it is built.
     """
     gc.freeze()
+    if window is not None:
+        window.surface_view.built.connect(gc.freeze)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,7 +120,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     app.setApplicationName("ReflectLab")
     app.setOrganizationName("ReflectLab")
     window = create_window(args, bench=bench)
-    settle_startup()
+    settle_startup(window)
     window.show()
     return app.exec()
 

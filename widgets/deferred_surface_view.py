@@ -36,6 +36,8 @@ class DeferredSurfaceView(QWidget):
 
     pointPicked = Signal(int, int, object)
     selectionEdited = Signal(object, str)
+    #: the real view is built (process-wide settings that follow from it are the application's, app/main.py)
+    built = Signal()
     _imported = Signal()
 
     def __init__(self, parent: Optional[QWidget] = None) -> None:
@@ -103,11 +105,7 @@ class DeferredSurfaceView(QWidget):
             self._placeholder.deleteLater()
             self._layout.addWidget(real)
             self._real = real
-            # as the window does for what it built at start: keep the VTK wrappers out of the
-            # cyclic collector's reach (a full collection would hold the GIL for tens of ms)
-            import gc
-
-            gc.freeze()
+            self.built.emit()
             # The interactor must not take the keyboard from where the user is (its key handling
             # would swallow the window's single-key tool shortcuts).
             # (Its native GL window, created now, also takes the window's activation on X11.)

@@ -42,7 +42,7 @@ def test_child_process_bench_speaks_the_protocol_and_the_lab_channel():
 def test_placing_an_object_does_not_stall_the_gui(qtbot, app_settings, tmp_path):
     bench = ProcessBench(scene="calib_cylinders", size=(320, 240), quality="fast", scan_seconds=0.2)
     w = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "a", confirm_close=False)
-    settle_startup()   # as the workstation's start does
+    settle_startup(w)   # as the workstation's start does
     qtbot.addWidget(w)
     w.show()
     qtbot.waitExposed(w)
@@ -73,7 +73,7 @@ def test_the_child_starts_without_waiting_and_the_window_connects_when_it_is_rea
     bench = start_bench(args)
     assert isinstance(bench, ProcessBench)
     w = create_window(args, confirm_close=False, bench=bench)
-    settle_startup()
+    settle_startup(w)
     qtbot.addWidget(w)
     w.show()
     qtbot.waitUntil(lambda: w.device_panel.controller.identity is not None, timeout=60000)

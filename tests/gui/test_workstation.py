@@ -123,7 +123,7 @@ class StallMeter:
 def lab_window(qtbot, app_settings, tmp_path):
     bench = VirtualBench(scene="calib_cylinders", scan_source=scan_source_for(**SOURCE), scan_seconds=0.3)
     window = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "autosave", confirm_close=False)
-    settle_startup()   # as the workstation's start does (the stall figures are measured on this window)
+    settle_startup(window)   # as the workstation's start does (the stall figures are measured on this window)
     qtbot.addWidget(window)
     window.resize(1500, 950)
     window.show()
@@ -303,7 +303,7 @@ def test_closing_mid_transfer_exits_within_5_s(qtbot, app_settings, tmp_path):
     bench = VirtualBench(scene="paper_pair", scan_source=scan_source_for(320, 240, bounces=0, samples=1),
                          scan_seconds=0.2)
     w = MainWindow(bench=bench, settings=app_settings, autosave_dir=tmp_path / "a", confirm_close=False)
-    settle_startup()
+    settle_startup(w)
     qtbot.addWidget(w)
     w.show()
     connect(qtbot, w)
