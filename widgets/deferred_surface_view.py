@@ -68,15 +68,18 @@ class DeferredSurfaceView(QWidget):
         :attr:`extra_modules` are imported in the same thread afterwards (modules the first
         fit would otherwise import in its worker, holding the GIL away from the GUI).
         """
-        if self._thread is not None or self._real is not None:
-            return
+        if self._thread is not None or self._real is not None or self._closed:
+            return      # (a window closed before its start-up timer fired builds no view)
 
         def work():
             try:
                 _import_vtk_modules(tuple(self.extra_modules))
             except BaseException as exc:  # shown when the view is needed
                 self._import_error = exc
-            self._imported.emit()
+            try:
+                self._imported.emit()
+            except RuntimeError:
+                pass    # the widget was deleted while the modules were imported: there is no view to build
 
         self._thread = threading.Thread(target=work, name="import-vtk", daemon=True)
         self._thread.start()
@@ -131,8 +134,14 @@ class DeferredSurfaceView(QWidget):
         return getattr(self.view(), name)
 
     def close(self) -> bool:
-        """Release the view's VTK context (if it was built) and close."""
+        """Release the view's VTK context (if it was built) and close.
+
+        A window closed within its first second waits here for the VTK import to end (bounded), so
+        that no thread of the window outlives it.
+        """
         self._closed = True
+        if self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=60.0)
         if self._real is not None:
             self._real.close()
         return super().close()
