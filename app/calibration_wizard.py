@@ -263,9 +263,11 @@ class CalibrationWizard(QWizard):
         for i, page in enumerate(self.pages):
             self.setPage(i, page)
         self.resize(1200, 820)
-        self.device.failed.connect(self._on_failed)
-        self.device.busyChanged.connect(self._on_busy)
-        self.device.identityChanged.connect(self._on_identity)
+        #: the device's signals this wizard listens to, until it finishes (then disconnected, once)
+        self._device_links = [(self.device.failed, self._on_failed), (self.device.busyChanged, self._on_busy),
+                              (self.device.identityChanged, self._on_identity)]
+        for sig, slot in self._device_links:
+            sig.connect(slot)
         self._previous_sink = getattr(window, "scan_sink", None)
         window.scan_sink = self._sink
         self.finished.connect(self._on_finished)
@@ -364,11 +366,13 @@ class CalibrationWizard(QWizard):
     def _on_finished(self, _result: int) -> None:
         if getattr(self.main, "scan_sink", None) == self._sink:
             self.main.scan_sink = self._previous_sink
-        for sig, slot in ((self.device.failed, self._on_failed),
-                          (self.device.busyChanged, self._on_busy), (self.device.identityChanged, self._on_identity)):
+        # finished can come twice (Finish, then the window's close): disconnect once, since PySide warns on
+        # disconnecting a slot that is no longer connected
+        links, self._device_links = self._device_links, []
+        for sig, slot in links:
             try:
                 sig.disconnect(slot)
-            except (RuntimeError, TypeError):
+            except (RuntimeError, TypeError):   # the device model already gone
                 pass
         for page in self.pages:
             if page.task is not None:

@@ -10,6 +10,7 @@ Every wait polls a condition with a long bound (the tests share two cores with o
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -133,7 +134,13 @@ def scan_plate(qtbot, wiz, page, k):
                              f"{wiz.main.log_view.toPlainText()[-1500:]}") from None
 
 
-def walk_whole_wizard(qtbot, w, path: Path):
+def _mark(marks, label: str) -> None:
+    """Record when (wall clock and this process's CPU, seconds) the walk reached ``label``, if asked to."""
+    if marks is not None:
+        marks.append((label, time.perf_counter(), time.process_time()))
+
+
+def walk_whole_wizard(qtbot, w, path: Path, marks: list | None = None):
     """The whole wizard on the workstation ``w`` (connected or not), as a user walks it, saving to ``path``.
 
     Checks on the way: the cylinders' fits, an endpoint re-picked by clicks in the 3D view, the light
@@ -141,10 +148,13 @@ def walk_whole_wizard(qtbot, w, path: Path):
     (640x480 scans), the plate distances proposed until the range is covered, Back keeping what was done,
     the summary, the saved file and what the workstation took from it.
 
+    ``marks``, if a list, receives ``(step, wall s, CPU s)`` as each step ends (benchmarks/bench_wizard.py).
+
     Returns
     -------
     the wizard's state (after Finish: the wizard is closed).
     """
+    _mark(marks, "start")
     wiz = open_wizard(qtbot, w)
     # 1. connect; with the workstation connected at start the wizard opens on the next step, and Back shows it
     assert wiz.pages[0].port_edit.text() == w.bench.address   # the virtual digitizer's port is filled in
@@ -157,6 +167,7 @@ def walk_whole_wizard(qtbot, w, path: Path):
     else:
         connect(qtbot, wiz)
     qtbot.waitUntil(lambda: "VD-910" in wiz.pages[0].identity_label.text(), timeout=60000)
+    _mark(marks, "connected")
     img = save_page(wiz, "wizard_1_connect.png")
     assert img.std() > 5
     next_page(qtbot, wiz)
@@ -167,6 +178,7 @@ def walk_whole_wizard(qtbot, w, path: Path):
     page = wiz.currentPage()
     click(qtbot, page.place_button)
     scan_cylinders(qtbot, wiz)
+    _mark(marks, "cylinders scanned and segmented")
     st = wiz.state
     assert len(st.segments) == 3 and not st.problems, st.problems
     assert page.table.rowCount() == 3
@@ -192,6 +204,7 @@ def walk_whole_wizard(qtbot, w, path: Path):
     assert len(w.session.regions[rid].endpoints_px) == 2
     click(qtbot, page.solve_button)
     qtbot.waitUntil(lambda: idle(wiz) and st.light_result is not None, timeout=LONG_MS)
+    _mark(marks, "light position solved (after one re-pick)")
     err_mm = np.linalg.norm(st.light_result.position_mm - TRUE_P)
     print(f"\nwizard light position {st.light_result.position_mm} mm, {err_mm:.2f} mm from the truth, "
           f"1 sigma {st.light_result.uncertainty_mm} mm")
@@ -221,6 +234,7 @@ def walk_whole_wizard(qtbot, w, path: Path):
         scan_plate(qtbot, wiz, page, k)
         qtbot.waitUntil(lambda: idle(wiz), timeout=LONG_MS)
         scanned.append(k)
+        _mark(marks, f"plate at {PLATE_MM[k]} mm scanned and sampled")
         if len(scanned) == 1:
             save_page(wiz, "wizard_3a_one_plate.png")
             # one distance: no fit yet, but its L(r) samples are plotted at once
@@ -260,6 +274,7 @@ def walk_whole_wizard(qtbot, w, path: Path):
     save_page(wiz, "wizard_4_summary.png")
     click(qtbot, wiz.button(QWizard.FinishButton))
     qtbot.waitUntil(lambda: not wiz.isVisible(), timeout=30000)
+    _mark(marks, "calibration saved, wizard closed")
     doc = json.loads(Path(path).read_text())
     assert doc["format"] == "reflectlab.calibration"
     assert len(doc["attenuation"]["r_bins_mm"]) == len(doc["attenuation"]["L_bins"]) > 50
