@@ -84,10 +84,12 @@ def main(argv=None) -> int:
     if args.lab in ("analytic", "both"):
         t0 = time.perf_counter()
         trials = []
-        for s in range(args.seeds):
+        for s in range(args.first_seed, args.first_seed + args.seeds):
             trials.append(analytic_trial(s))
+            if args.dump:
+                _dump(args.dump, {"analytic": trials})
             print(f"  analytic seed {s}: n z {trials[-1].z['n'][0]:+.2f}", flush=True)
-            if (s + 1) % 5 == 0 and s + 1 < args.seeds:
+            if (s + 1 - args.first_seed) % 5 == 0 and s + 1 - args.first_seed < args.seeds:
                 print_summary("analytic lab, so far", trials, time.perf_counter() - t0)
         print_summary("analytic lab (tests/analytic_lab.py)", trials, time.perf_counter() - t0)
     if args.lab in ("virtual", "both"):

@@ -84,3 +84,76 @@ def test_light_intervals_hold_the_truth(light_trials, parameter):
     assert s["median_abs_z"] < 1.3, s
     if parameter == "P":
         assert s["median_sigma"] < 0.5, s        # mm
+
+
+@pytest.fixture(scope="module")
+def small_fit():
+    """A fit of the analytic cylinder (160x120) with its prepared region and the light it used."""
+    from reflectlab.core.method.reflectance import FitSettings, fit_prepared
+    from reflectlab.core.method.separation import prepare_region
+
+    lab = Lab(width=160, height=120, fov_y_deg=20.0, objects=[Cyl((0, -100, -600), (0, 1, 0), 60, 200, **TRUE)],
+              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=3)
+    scan, labels, _, _ = render(lab)
+    light = drawn_light(lab, np.random.default_rng(53))
+    prep = prepare_region(scan, labels == 1, light.position_mm, light.attenuation)
+    return scan, labels == 1, light, prep, fit_prepared(prep, FitSettings())
+
+
+def test_the_lobe_carries_the_error_of_rd(small_fit):
+    # The joint highlight fit takes s = I/L - Rd cos(alpha) with Rd exact; the budget's diffuse_baseline
+    # term propagates Rd's statistical sigma through it.  Against the lobe refitted with each channel's
+    # Rd moved by its sigma (the same fit, run again), to the linearisation's accuracy.
+    from reflectlab.core.method.fit_budget import baseline_coupling
+    from reflectlab.core.method.reflectance import joint_highlight
+    from reflectlab.core.model.fit_result import HIGHLIGHT
+
+    scan, region, light, prep, fit = small_fit
+    pred = baseline_coupling(prep, fit)
+    hl = np.asarray(fit.pixels.cls) == HIGHLIGHT
+    L = prep.L[hl]
+
+    def lobe(rd):
+        s = (prep.intensity[hl] - L * rd * prep.cos_alpha[hl][:, None]) / L
+        n, rs, *_ = joint_highlight(s, L, prep.cos_beta[hl], n_start=fit.n)
+        return np.r_[rs, n]
+
+    base = lobe(np.asarray(fit.Rd, float))
+    var = np.zeros(4)
+    for c in range(3):
+        d = np.zeros(3)
+        d[c] = fit.Rd_sigma[c]
+        var += (lobe(np.asarray(fit.Rd, float) + d) - base) ** 2
+    assert np.allclose(pred[3:], np.sqrt(var), rtol=0.03), (pred, np.sqrt(var))
+    assert np.all(pred[:3] == 0) and np.all(pred[3:] > 0)
+    # and it is not negligible beside the statistical term of the lobe (about half of it here)
+    assert pred[6] > 0.2 * fit.n_sigma, (pred, fit.n_sigma)
+
+
+def test_the_normals_bootstrap_draws_from_the_data(small_fit):
+    # A constant seed made every measurement of a similar region draw the same noise fields, so the
+    # 16-replicate term's sampling error was one error shared by all of them (12-16 % low for Rs on
+    # the virtual lab's white cylinder).  Seeded from the data: the same scan gives the same budget,
+    # another scan of the same object other draws.
+    from dataclasses import replace
+
+    from reflectlab.core.method.fit_budget import data_seed, reflectance_budget
+    from reflectlab.core.method.reflectance import FitSettings, fit_prepared
+
+    scan, region, light, prep, fit = small_fit
+    a = np.arange(12.0)
+    b = a.copy()
+    b[5] = np.nextafter(b[5], 99.0)
+    assert data_seed(a) == data_seed(a.copy()) and data_seed(a) != data_seed(b)
+    st = FitSettings()
+    one = reflectance_budget(fit, scan, region, prep, light, st, fit_prepared, replicates=4)
+    again = reflectance_budget(fit, scan, region, prep, light, st, fit_prepared, replicates=4)
+    assert np.array_equal(one.sources("n")["normals"].sigma, again.sources("n")["normals"].sigma)
+    # the same points, one pixel's intensity changed by 1e-9 (relative): with the same draws the term
+    # would move by about that much; with other draws, by the sampling error of 4 replicates (tens of %)
+    bumped = replace(prep, intensity=prep.intensity.copy())
+    bumped.intensity[np.nonzero(prep.measured)[0][0]] *= 1.0 + 1e-9
+    other = reflectance_budget(fit, scan, region, bumped, light, st, fit_prepared, replicates=4)
+    s1, s2 = float(one.sources("n")["normals"].sigma), float(other.sources("n")["normals"].sigma)
+    assert abs(s2 / s1 - 1.0) > 1e-3, (s1, s2)
+    assert "diffuse_baseline" in one.sources("n") and "diffuse_baseline" in one.sources("Rs")

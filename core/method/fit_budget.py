@@ -20,6 +20,18 @@ Each source is measured on the data, not assumed (``docs/uncertainty.md``):
     mean shift from the fit is the errors-in-variables bias (noise in beta widens
     the apparent lobe: n low); it is removed from the values
     (``budget.corrections``) and its own noise added to the term.
+    The replicates' random draws are seeded from the region's data
+    (:func:`data_seed`): with a constant seed every measurement of a similar
+    region drew the same noise fields, so the term's sampling error (18 % at 16
+    replicates) and the bias correction's were the same systematic error in all of
+    them (on the virtual lab's white cylinder that draw stated Rs's term 12-16 %
+    low on every scan).
+``diffuse_baseline`` (type A)
+    The lobe is fitted to ``s = I/L - Rd cos(alpha)`` with Rd taken as exact, so
+    the Gauss-Newton covariance of (Rs, n) leaves out Rd's own statistical error,
+    which shifts the lobe's baseline.  Propagated to first order through the joint
+    highlight fit (:func:`baseline_coupling`).  Rd's other sources (normals, light)
+    are already in the lobe: their refits re-estimate Rd and then the lobe.
 ``normals_smoothing`` (type B) and the smoothing correction
     The fit's normals are smoothed over 13x13 windows, which biases them on curved
     surfaces seen obliquely (deterministically: the bootstrap cannot see it), and Rd
@@ -60,6 +72,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 from typing import Optional
+
+import hashlib
 
 import numpy as np
 
@@ -211,6 +225,60 @@ def _background_lobe_change(prep: PreparedRegion, fit) -> Optional[np.ndarray]:
     return np.concatenate([np.zeros(3), rs_bg - np.asarray(fit.Rs, float), [n_bg - float(fit.n)]])
 
 
+def data_seed(*arrays) -> int:
+    """A 64-bit seed from the bytes of ``arrays`` (the same data give the same seed).
+
+    The normals' bootstrap draws its noise fields from it, so that a result is
+    reproducible and yet the draws of two measurements are independent: their
+    16-replicate sampling errors then average out over measurements instead of
+    being one error shared by all of them.
+    """
+    h = hashlib.blake2b(digest_size=8)
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return int.from_bytes(h.digest(), "little")
+
+
+def baseline_coupling(prep: PreparedRegion, fit) -> Optional[np.ndarray]:
+    """(7,) 1-sigma of (Rd, Rs, n) that Rd's statistical error causes through the lobe's baseline.
+
+    The joint highlight fit (:func:`~reflectlab.core.method.reflectance.joint_highlight`) takes
+    ``s = I/L - Rd cos(alpha)`` with Rd exact; an error dRd of channel c shifts that channel's
+    residuals (intensity units) by ``-dRd cos(alpha) L``.  Linearised through the fit's normal
+    equations (the same J^T J, weights L^2 in s), each channel's ``fit.Rd_sigma`` moves (Rs, n) by
+    ``(J^T J)^-1 J^T dy_c``; the channels' Rd errors are independent, so the variances add.
+    On the virtual lab's white cylinder (paper_pair_alone, 320x240) this is 0.21 / 0.05 / 0.14 %
+    of Rs beside a statistical term of 0.35 / 0.17 / 0.25 %, and 0.13 in n beside 0.26; with
+    it the two match the spread of 200 refits with the intensities drawn again.
+    Rd's own entry is 0.  None when the region has fewer than 20 highlight pixels.
+    """
+    hl = np.asarray(fit.pixels.cls) == HIGHLIGHT
+    if hl.sum() < 20:
+        return None
+    B = prep.L[hl] ** 2
+    cb = np.clip(prep.cos_beta[hl], 1e-12, 1.0)
+    cl, ca = np.log(cb), prep.cos_alpha[hl]
+    rs, n = np.asarray(fit.Rs, float), float(fit.n)
+    f = cb ** n
+    g = f * cl
+    JtJ = np.zeros((4, 4))
+    for c in range(3):
+        JtJ[c, c] = (B[:, c] * f * f).sum()
+        JtJ[c, 3] = JtJ[3, c] = rs[c] * (B[:, c] * f * g).sum()
+        JtJ[3, 3] += rs[c] ** 2 * (B[:, c] * g * g).sum()
+    try:
+        inv = np.linalg.inv(JtJ)
+    except np.linalg.LinAlgError:
+        return None
+    var = np.zeros(4)
+    for c in range(3):
+        v = np.zeros(4)
+        v[c] = -(B[:, c] * f * ca).sum()
+        v[3] = -rs[c] * (B[:, c] * g * ca).sum()
+        var += (inv @ v * float(fit.Rd_sigma[c])) ** 2
+    return np.concatenate([np.zeros(3), np.sqrt(var)])
+
+
 def _attenuation(coef: np.ndarray) -> Attenuation:
     return Attenuation(coef[:, 0], coef[:, 1], coef[:, 2])
 
@@ -339,6 +407,13 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     stat = np.concatenate([fit.Rd_sigma, fit.Rs_sigma, [fit.n_sigma]])
     terms = {"statistical": (stat, "A", "fit covariance (WLS for Rd, Gauss-Newton for Rs, n), residual variance "
                                         "never below the measured sensor noise: max(1, reduced chi-square)")}
+    if highlight and settings.estimator == "default":
+        coupled = baseline_coupling(prep, fit)
+        if coupled is not None:
+            terms["diffuse_baseline"] = (coupled, "A",
+                                         "Rd's statistical error propagated into the lobe through its baseline "
+                                         "s = I/L - Rd cos(alpha), which the joint highlight fit takes as exact "
+                                         "(first order, its normal equations)")
     eye = np.asarray(scan.viewpoint_mm, float)
     meas = prep.measured
     pts = np.where(meas[:, None], scan.points_mm[prep.v, prep.u].astype(np.float64), 0.0)
@@ -393,7 +468,8 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
                                       "normals are least certain) are left out, taken as one standard uncertainty")
     correction = smoothing.copy()
     if sigma_r > 0 and replicates >= 3:
-        rng = np.random.default_rng([seed, 0xB007])
+        # seeded from the data: reproducible, but independent between measurements (data_seed)
+        rng = np.random.default_rng([seed, 0xB007, data_seed(pts[meas], prep.intensity[meas])])
         reps = []
         small = dif if nrm_c is not prep.normals else None
         for i, nrm in enumerate(normal_replicates(scan, prep, sigma_r, replicates, rng, normals=nrm_c, small=small,
