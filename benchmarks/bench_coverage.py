@@ -15,13 +15,13 @@ direct light only) and ``virtual`` (the shipped scenes of core/lab/synth.py, ren
 once with their interreflection, digitized with each seed; targets paper_pair's
 two cylinders and paper_pair_alone's white one).
 
-Measured (20 seeds; the table with all figures is in docs/uncertainty.md), with the normals'
-smoothing correction (core/method/fit_budget.py): coverage at 2 sigma of P, L, Rd, Rs, n:
-analytic 100/100/100/98/90 %; virtual paper_pair (320x240) 98/97/100/100/100 %, paper_pair_alone
-98/97/98/85/90 % (Rs: unbiased now, median z +0.2; two unlucky seeds of the points' noise, 14 and
-18: the normals' bootstrap matches the spread of refits with the points digitized again,
-``--normals-check``, and over seeds 0-99 (``--first-seed``) Rs covers 92 % and n 95 %; see the docs); the statistical term
-alone covered n in 45 % (analytic) and 0 % (paper_pair).
+Measured (the tables with all figures are in docs/uncertainty.md), with the lobe's baseline term and
+the normals' bootstrap seeded from the data (core/method/fit_budget.py): coverage at 2 sigma of P, L,
+Rd, Rs, n: analytic, seeds 0-99: 99/99/99/99/100 %; virtual paper_pair_alone (320x240), seeds 0-99:
+98/98/99/97/97 % (Rs z mean +0.03, sd 0.93-1.04; it was +0.20 and 1.12 with the constant seed);
+paper_pair (320x240), seeds 0-19: 98/97/100/100/100 %.  The statistical term alone covered n in 41 %
+(analytic) and 0 % (paper_pair).  Seeds 0-19 are a weak judge: the analytic lab's n covered 90 % there
+and 96 % over seeds 0-99 with the same code.
 
 ``--normals-check FITS`` (virtual lab) measures the normals' term itself: the first seed's
 intensities kept, its points digitized again FITS times and the whole fit redone; the spread of
@@ -29,7 +29,8 @@ Rs and n over those fits against the bootstrap on the first seed's scan with 200
 
 Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]
 [--target paper_pair|paper_pair_alone|both] [--first-seed S] [--normals-check FITS]``
-(analytic: about 10 s a seed; virtual: renders 8 scenes once, then about 40 s a seed).
+(measured on a loaded 2-core machine: analytic about 3 s a seed; virtual: renders the scenes once,
+35-180 s, then 4-5 s a seed at ``--width 320`` and about 35 s at the scenes' 640x480).
 """
 from __future__ import annotations
 
