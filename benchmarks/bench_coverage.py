@@ -23,12 +23,17 @@ paper_pair (320x240), seeds 0-19: 98/97/100/100/100 %.  The statistical term alo
 (analytic) and 0 % (paper_pair).  Seeds 0-19 are a weak judge: the analytic lab's n covered 90 % there
 and 96 % over seeds 0-99 with the same code.
 
+``--source-check intensities|light FITS`` (virtual lab) does the same for the statistical and
+lobe-baseline terms (the sensor's codes drawn again, points and true light kept) or the light's
+(the light calibrated again from other seeds' scans).
+
 ``--normals-check FITS`` (virtual lab) measures the normals' term itself: the first seed's
 intensities kept, its points digitized again FITS times and the whole fit redone; the spread of
 Rs and n over those fits against the bootstrap on the first seed's scan with 200 replicates.
 
 Run: ``python benchmarks/bench_coverage.py [--seeds 20] [--lab analytic|virtual|both]
-[--target paper_pair|paper_pair_alone|both] [--first-seed S] [--normals-check FITS]``
+[--target paper_pair|paper_pair_alone|both] [--first-seed S] [--normals-check FITS]
+[--source-check intensities|light FITS]``
 (measured on a loaded 2-core machine: analytic about 3 s a seed; virtual: renders the scenes once,
 35-180 s, then 4-5 s a seed at ``--width 320`` and about 35 s at the scenes' 640x480).
 """
@@ -41,7 +46,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from coverage_lab import VirtualLab, analytic_trial, normals_spread, summary  # noqa: E402
+from coverage_lab import SOURCE_TERMS, VirtualLab, analytic_trial, normals_spread, source_spread, summary  # noqa: E402
 
 
 def print_summary(title: str, trials, seconds: float) -> None:
@@ -80,8 +85,13 @@ def main(argv=None) -> int:
     ap.add_argument("--normals-check", type=int, default=0, metavar="FITS",
                     help="virtual lab: instead of the coverage, the normals' bootstrap (200 replicates) on the "
                          "first seed's scan against the spread of FITS fits with the points digitized again")
+    ap.add_argument("--source-check", nargs=2, default=None, metavar=("SOURCE", "FITS"),
+                    help="virtual lab: instead of the coverage, the budget's terms of SOURCE (intensities or light) "
+                         "on the first seed's scan against the spread of FITS refits with that source drawn again")
     ap.add_argument("--dump", default=None, metavar="FILE.json", help="write every trial's z and sigma")
     args = ap.parse_args(argv)
+    if args.source_check and args.source_check[0] not in SOURCE_TERMS:
+        ap.error(f"--source-check: SOURCE is one of {', '.join(SOURCE_TERMS)}, not {args.source_check[0]!r}")
     if args.lab in ("analytic", "both"):
         t0 = time.perf_counter()
         trials = []
@@ -101,6 +111,19 @@ def main(argv=None) -> int:
         targets = ("paper_pair", "paper_pair_alone") if args.target == "both" else (args.target,)
         lab = VirtualLab(targets, overrides=ov)
         print(f"  rendered {', '.join(lab.renders)} in {time.perf_counter() - t0:.0f} s", flush=True)
+        if args.source_check:
+            source, fits = args.source_check[0], int(args.source_check[1])
+            first = 2000 if source == "light" else 3000       # seeds no coverage run uses
+
+            def fmt(v):
+                return (f"Rd {', '.join(f'{100 * x:.4f}' for x in v[:3])} %; "
+                        f"Rs {', '.join(f'{100 * x:.3f}' for x in v[3:6])} %; n {v[6]:.4f}")
+            for t in targets:
+                r = source_spread(lab, t, 100 + args.first_seed, source, range(first, first + fits))
+                print(f"\n{t}, white cylinder, scan of seed {args.first_seed}, {source} drawn again:\n"
+                      f"  real ({r['fits']} refits): {fmt(r['real'])}\n"
+                      f"  stated ({' + '.join(SOURCE_TERMS[source])}): {fmt(r['stated'])}", flush=True)
+            return 0
         if args.normals_check:
             for t in targets:
                 s0 = 100 + args.first_seed

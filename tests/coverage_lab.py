@@ -267,3 +267,54 @@ def normals_spread(lab: VirtualLab, target: str, seed: int, seeds, replicates: i
         n.append(float(f.n))
     return {"Rs_real": np.std(rs, axis=0, ddof=1), "Rs_bootstrap": rs_b, "n_real": float(np.std(n, ddof=1)),
             "n_bootstrap": n_b, "fits": len(rs)}
+
+
+#: The budget's terms that each re-drawn source of :func:`source_spread` corresponds to.
+SOURCE_TERMS = {"intensities": ("statistical", "diffuse_baseline"), "light": ("light_position", "attenuation")}
+
+
+def source_spread(lab: VirtualLab, target: str, seed: int, source: str, draws, obj: str = "white_cylinder") -> dict:
+    """One source of the budget against the spread of refits with that source drawn again (issue 12).
+
+    The target's scan of ``seed`` is kept and one source drawn again per refit (plain fits, the
+    budget off):
+
+    * ``"intensities"``: the sensor's codes of each seed of ``draws`` with the points of ``seed``,
+      the true light; against the budget's ``statistical`` and ``diffuse_baseline`` terms;
+    * ``"light"``: the light calibrated from the scans of each seed of ``draws``; against the
+      ``light_position`` and ``attenuation`` terms (of the light calibrated with ``seed``).
+
+    The stated terms are those of one fit with its budget on the kept scan.  The real spread's
+    relative sampling error is about 1/sqrt(2 (len(draws) - 1)).
+
+    Returns
+    -------
+    dict: ``real`` and ``stated`` (7,): 1-sigma of Rd (3), Rs (3) relative to the truth and n
+    absolute; ``fits`` (the number of refits).
+    """
+    lt = lab.truth(lab.CALIB)["light"]
+    m = next(o for o in lab.truth(target)["objects"] if o["name"] == obj)["material"]
+    truth = np.concatenate([np.asarray(m["Rd"], float), np.asarray(m["Rs"], float), [1.0]])
+    region = lab.masks(target, 3)[obj]
+    scan = lab.scan(target, seed)
+    if source == "intensities":
+        att = Attenuation(*(np.asarray(lt["attenuation"][k], float) for k in ("kq", "kl", "kc")))
+        light = Light(np.asarray(lt["position_mm"], float), None, att, {})
+        variants = ((replace(scan, image=lab.scan(target, s).image), light) for s in draws)
+    elif source == "light":
+        light = lab.calibrate(seed)[0]
+        variants = ((scan, lab.calibrate(s)[0]) for s in draws)
+    else:
+        raise ValueError(f"source must be one of {sorted(SOURCE_TERMS)}, not {source!r}")
+    b = fit_reflectance(scan, region, light).budget
+    stated = np.zeros(7)
+    for term in SOURCE_TERMS[source]:
+        for sl, p in ((slice(0, 3), "Rd"), (slice(3, 6), "Rs"), (slice(6, 7), "n")):
+            src = b.sources(p).get(term)
+            if src is not None:
+                stated[sl] += np.atleast_1d(np.asarray(src.sigma, float)) ** 2
+    vals = []
+    for sc, li in variants:
+        f = fit_reflectance(sc, region, li, budget=False)
+        vals.append(np.concatenate([np.asarray(f.Rd, float), np.asarray(f.Rs, float), [float(f.n)]]))
+    return {"real": np.std(vals, axis=0, ddof=1) / truth, "stated": np.sqrt(stated) / truth, "fits": len(vals)}
