@@ -189,7 +189,7 @@ def preview_frames(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]
     rendered = mat >= 0
     if not rendered.any():
         raise FitError("no measured pixel of the scan lies in a region with a material: nothing to compare")
-    surface = SurfaceGrid(points, normals, mat, scan.viewpoint_mm)
+    surface = SurfaceGrid(points, normals, mat, scan.viewpoint_mm, setup.mesh.vertex_of_pixel)
     for f in render_progressive_points(setup.scene, surface, bounces=bounces, samples=samples,
                                        max_samples=max_samples, step=step, seed=seed, threads=threads,
                                        progress=progress, cancel=cancel):

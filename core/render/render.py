@@ -364,14 +364,15 @@ def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Mate
     Swap materials later with :meth:`ScanRenderScene.with_materials` (geometry,
     BVH and light visibility are built once per scan).
     """
-    from ..surface.grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
+    from ..surface.grid_mesh import angular_pitch, mesh_from_grid, normals_from_grid, vertex_normals
 
     valid = scan.valid()
     eye = scan.viewpoint_mm
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    pitch = angular_pitch(scan.points_mm, eye, valid)      # the mesh's and the normals' (one pass)
+    mesh = mesh_from_grid(scan.points_mm, valid, eye, pitch=pitch)
     if len(mesh.faces) == 0:
         raise GeometryError("the scan has no surface to render (no neighbouring measured pixels)")
-    gn = normals_from_grid(scan.points_mm, valid, eye)
+    gn = normals_from_grid(scan.points_mm, valid, eye, pitch=pitch)
     pv = mesh.pixel_of_vertex
     vn = vertex_normals(mesh, gn, eye)
     has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
@@ -1181,12 +1182,17 @@ class SurfaceGrid:
     normals : (H, W, 3) unit shading normals towards the eye (NaN where there is none).
     material_index : (H, W) int, index into the scene's materials (-1: renders black).
     eye_mm : (3,) the viewpoint.
+    vertex_index : (H, W) int, optional: the scene vertex whose position and normal each pixel's
+        point and normal are (-1: none), as a scan's grid mesh has one vertex per pixel.  Such a
+        pixel's shadow ray is the vertex's (:meth:`RenderScene.vertex_light_visibility`, which the
+        interreflection needs anyway), so the direct light casts no ray of its own there.
     """
 
     points_mm: np.ndarray
     normals: np.ndarray
     material_index: np.ndarray
     eye_mm: np.ndarray
+    vertex_index: Optional[np.ndarray] = None
 
 
 # Glossy receivers: the specular part of a pixel's indirect light is estimated from the
@@ -1238,9 +1244,11 @@ class _FastView:
             self.eye = np.asarray(surface.eye_mm, dtype=np.float64).reshape(3)
         self.h, self.w = h, w
         # The light's exitance table (vertex shadow rays) depends on the scene only: build it
-        # in a worker thread while the camera rays and the direct light run here.
+        # in a worker thread while the camera rays and the direct light run here -- unless the
+        # pixels are the mesh's vertices, whose shadow rays the direct light then shares (below).
+        on_vertices = surface is not None and surface.vertex_index is not None
         table_job = None
-        if self.bounces > 0 and scene._face_table is None:
+        if self.bounces > 0 and scene._face_table is None and not on_vertices:
             pool = ThreadPoolExecutor(max_workers=1)
             table_job = pool.submit(scene.face_exitance_table, cancel, 1)
             pool.shutdown(wait=False)
@@ -1255,6 +1263,8 @@ class _FastView:
                 table_job.result()
         if self.bounces == 0:
             return
+        if on_vertices:
+            scene.face_exitance_table(cancel, self.threads)
         self._receivers()
 
     # -- surface pixels and their direct light ----------------------------------------
@@ -1274,6 +1284,7 @@ class _FastView:
         for name in ("hit", "t", "face", "u", "v", "points"):
             getattr(hits, name)[cast] = getattr(part, name)
         self.hits = hits
+        self.vertex = None
         self.points = hits.points
         self.sel = np.flatnonzero(hits.hit)
         self.normals = np.full((h * w, 3), np.nan)
@@ -1297,20 +1308,35 @@ class _FastView:
         mi = np.asarray(surface.material_index, dtype=np.int64).reshape(h * w).copy()
         if mi.size and (mi.max() >= len(scene.materials) or mi.min() < -1):
             raise GeometryError("a pixel refers to a material that the render scene does not have")
-        ok = np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1) & (np.linalg.norm(
-            np.nan_to_num(nrm), axis=1) > 0.5)
+        # Only the pixels with a finite point and normal are looked at further (a scan's surface
+        # leaves most of the image empty).
+        fin = np.flatnonzero(np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1))
+        nf = nrm[fin]
+        self.sel = fin[np.sqrt(np.einsum("ij,ij->i", nf, nf)) > 0.5]
         self.hits = None
-        self.points = np.where(ok[:, None], pts, np.nan)
-        self.normals = np.where(ok[:, None], unit(np.nan_to_num(nrm)), np.nan)
+        self.points = np.full((h * w, 3), np.nan)
+        self.points[self.sel] = pts[self.sel]
+        self.normals = np.full((h * w, 3), np.nan)
+        self.normals[self.sel] = unit(nrm[self.sel])
+        ok = np.zeros(h * w, dtype=bool)
+        ok[self.sel] = True
         mi[~ok] = -1
         self.mi = mi
-        self.sel = np.flatnonzero(ok)
+        self.vertex = None
+        if surface.vertex_index is not None:
+            self.vertex = np.asarray(surface.vertex_index, dtype=np.int64).reshape(h * w)
+            if self.vertex.max(initial=-1) >= len(scene.vertices_mm):
+                raise GeometryError("a pixel refers to a vertex that the render scene does not have")
 
     def _direct(self, scene, caster, cancel) -> None:
         sel, normals, points, mi = self.sel, self.normals, self.points, self.mi
         n_px = self.h * self.w
         rd0, rs0, n0 = scene.material_rows(mi)
         direct = np.zeros((n_px, 3))
+        vertex = self.vertex
+        vis = None
+        if vertex is not None:
+            vis = scene.vertex_light_visibility(cancel=cancel, threads=self.threads)
 
         def shade(a: int, b: int) -> None:
             # The exact direct light (eq. (1) + a shadow ray) of sel[a:b]; chunks run in
@@ -1321,9 +1347,15 @@ class _FastView:
                 return
             d = _eq1(points[px], normals[px], scene.light_pos, self.eye, rd0[px], rs0[px], n0[px],
                      scene.attenuation, scene.model_rows(mi[px]))
-            lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
+            lit = np.flatnonzero((d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0))
+            if vis is not None:
+                # A pixel on a vertex: the vertex's shadow ray (same point, normal and light).
+                vx = vertex[px[lit]]
+                on = vx >= 0
+                d[lit[on][vis[vx[on]] == 0]] = 0.0
+                lit = lit[~on]
             blocked = caster.occluded(points[px[lit]], scene.light_pos, normals[px[lit]])
-            d[np.flatnonzero(lit)[blocked]] = 0.0
+            d[lit[blocked]] = 0.0
             direct[px] = d
 
         caster.map_chunks(shade, sel.size, self.threads, cancel, None, "direct light", chunk=16384)
@@ -1533,31 +1565,18 @@ class _FastView:
         slot = self.slot[gp]
         interp = slot >= 0
         est = np.zeros((self.bounces, gp.size, 3))
-        need = ~interp
         if interp.any():
             s = slot[interp]
             c, wt = self.corners[s], self.weights[s]
-            used = wt > 0
-            rcorner = self.recv_pix[c]
             rs_p = self.rs0[gp[interp]]
-            same_lobe = np.all(~used | (self.n0[rcorner] == self.n0[gp[interp]][:, None]), axis=1) \
-                & np.all(~used | (self.S_samples[c] > 0), axis=1) & (self.level[s] > 1)
             for b in range(self.bounces):
                 est[b, interp] = rs_p * np.einsum("pc,pck->pk", wt, self.S[:, b, :][c])
-            ys = self.S.sum(axis=1) @ np.full(3, 1.0 / 3.0)
-            yc = ys[c]
-            hi = np.where(used, yc, -np.inf).max(axis=1)
-            lo = np.where(used, yc, np.inf).min(axis=1)
-            rsm = rs_p.mean(axis=1)
-            px = gp[interp]
-            value = self.direct[px].mean(axis=1) + self.rd0[px].mean(axis=1) * np.einsum(
-                "ij,ij->i", wt, (self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0))[c])
-            share = est[:, interp].sum(axis=0).mean(axis=1)
-            matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
-            need[interp] = ~same_lobe | matters
         self.spec_est = est
         if not own:
             return
+        need = ~interp
+        if interp.any():
+            need[interp] = self._glossy_needs_own(gp[interp], s, est[:, interp])
         self.own |= need
         # 3. Per-pixel gathers where they matter.
         idx = np.flatnonzero(self.own)
@@ -1568,6 +1587,29 @@ class _FastView:
             tot = cnt + gs
             self.own_spec[:, idx] = (self.own_spec[:, idx] * cnt[None, :, None] + new * gs) / tot[None, :, None]
             self.own_samples[idx] = tot
+
+    def _glossy_needs_own(self, px: np.ndarray, s: np.ndarray, est: np.ndarray) -> np.ndarray:
+        """(len(px),) bool: glossy pixels (slots ``s``, interpolated estimate ``est``) that need their own gather.
+
+        Where the corners' lobes differ (or are not estimated yet), at level 1 (the pixel is its
+        own receiver), where the estimate exceeds _GLOSSY_SHARE of the pixel's value or where the
+        corners' estimates spread by more than _GLOSSY_SPREAD of it.
+        """
+        c, wt = self.corners[s], self.weights[s]
+        used = wt > 0
+        rcorner = self.recv_pix[c]
+        same_lobe = np.all(~used | (self.n0[rcorner] == self.n0[px][:, None]), axis=1) \
+            & np.all(~used | (self.S_samples[c] > 0), axis=1) & (self.level[s] > 1)
+        ys = self.S.sum(axis=1) @ np.full(3, 1.0 / 3.0)
+        yc = ys[c]
+        hi = np.where(used, yc, -np.inf).max(axis=1)
+        lo = np.where(used, yc, np.inf).min(axis=1)
+        rsm = self.rs0[px].mean(axis=1)
+        value = self.direct[px].mean(axis=1) + self.rd0[px].mean(axis=1) * np.einsum(
+            "ij,ij->i", wt, (self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0))[c])
+        share = est.sum(axis=0).mean(axis=1)
+        matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
+        return ~same_lobe | matters
 
     def add_pass(self, samples: int, pass_index: int, refine: str = "full") -> None:
         """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine.

@@ -9,6 +9,7 @@ neighbours on the same surface, which averages range noise out.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -57,15 +58,23 @@ def angular_pitch(points_mm: np.ndarray, viewpoint_mm: np.ndarray, valid: np.nda
 
 
 def _edge_ok(pa, pb, va, vb, eye, pitch, jump_ratio):
+    """Edges between valid pixels no longer than ``jump_ratio`` pitches at their range.
+
+    ``pa``, ``pb`` are the three coordinate planes of the edges' ends: the lengths are those of
+    ``np.linalg.norm`` along the last axis (the same rounding) without its strided passes.
+    """
     ok = va & vb
     with np.errstate(invalid="ignore"):
-        length = np.linalg.norm(pa - pb, axis=-1)
-        rng = np.linalg.norm(0.5 * (pa + pb) - eye, axis=-1)
+        d = [pa[c] - pb[c] for c in range(3)]
+        length = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        m = [0.5 * (pa[c] + pb[c]) - eye[c] for c in range(3)]
+        rng = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
         ok &= length <= jump_ratio * pitch * rng
     return ok
 
 
-def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_ratio: float = 10.0) -> GridMesh:
+def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_ratio: float = 10.0,
+                   pitch: Optional[float] = None) -> GridMesh:
     """Triangulate the valid pixels of a range grid.
 
     Parameters
@@ -78,6 +87,8 @@ def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_
         An edge longer than ``jump_ratio`` grid pitches at its range is a
         depth jump and gets no triangle (10 keeps surfaces up to about 84
         degrees from facing the digitizer).
+    pitch : float, optional
+        :func:`angular_pitch` of the grid, if the caller has it (computed otherwise).
 
     Returns
     -------
@@ -86,7 +97,8 @@ def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_
     eye = np.asarray(viewpoint_mm, dtype=np.float64)
     p = points_mm.astype(np.float64)
     h, w = valid.shape
-    pitch = angular_pitch(points_mm, eye, valid)
+    if pitch is None:
+        pitch = angular_pitch(points_mm, eye, valid)
     vertex_of_pixel = np.full((h, w), -1, dtype=np.int64)
     vv, uu = np.nonzero(valid)
     vertex_of_pixel[vv, uu] = np.arange(vv.size)
@@ -94,7 +106,9 @@ def mesh_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, jump_
     if not np.isfinite(pitch) or vv.size < 3:
         return GridMesh(vertices, np.zeros((0, 3), np.int64), np.stack([vv, uu], 1), vertex_of_pixel)
 
-    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+    planes = [np.ascontiguousarray(p[..., k]) for k in range(3)]
+    a, b = [q[:-1, :-1] for q in planes], [q[:-1, 1:] for q in planes]
+    c, d = [q[1:, :-1] for q in planes], [q[1:, 1:] for q in planes]
     va, vb, vc, vd = valid[:-1, :-1], valid[:-1, 1:], valid[1:, :-1], valid[1:, 1:]
     ab = _edge_ok(a, b, va, vb, eye, pitch, jump_ratio)
     ac = _edge_ok(a, c, va, vc, eye, pitch, jump_ratio)
@@ -144,7 +158,7 @@ class GridNormals:
 
 
 def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, radius_px: int = 3,
-                      jump_ratio: float = 10.0) -> GridNormals:
+                      jump_ratio: float = 10.0, pitch: Optional[float] = None) -> GridNormals:
     """Normals robust to range noise, by a plane fit over a (2r+1)^2 window.
 
     Only neighbours on the same surface count: a neighbour is used if it is
@@ -160,6 +174,8 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
         Window half-size in pixels; 3 (7x7) suits range noise of a few
         hundredths of a millimetre at a 0.3-1 mm pitch.
     jump_ratio : float
+    pitch : float, optional
+        :func:`angular_pitch` of the grid, if the caller has it (computed otherwise).
 
     Returns
     -------
@@ -167,7 +183,8 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     """
     eye = np.asarray(viewpoint_mm, dtype=np.float64)
     valid = np.asarray(valid, dtype=bool)
-    pitch = angular_pitch(points_mm, eye, valid)
+    if pitch is None:
+        pitch = angular_pitch(points_mm, eye, valid)
     H, W = valid.shape
     rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
     if rows.size == 0:
@@ -178,33 +195,55 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     valid = valid[box]
     p = np.where(valid[..., None], np.asarray(points_mm)[box].astype(np.float64), 0.0)
     h, w = valid.shape
-    rng = np.linalg.norm(p - eye, axis=2)
+    pc = [np.ascontiguousarray(p[..., c]) for c in range(3)]
+    # |p - eye| as np.linalg.norm computes it (the same rounding), one contiguous plane at a time
+    e = [pc[c] - eye[c] for c in range(3)]
+    rng = np.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     # The sums are kept per component as contiguous (h, w) planes: the same additions in the same order
     # as on (h, w, 3) and (h, w, 3, 3) arrays, but each a contiguous pass (the strided updates of the
-    # interleaved layout were most of a 640x480 scan's normals time).
+    # interleaved layout were most of a 640x480 scan's normals time).  Every temporary of the 49
+    # offsets is written into a buffer allocated once: allocating and page-faulting fresh planes
+    # cost as much as the arithmetic.
     n = np.zeros((h, w))
     s1 = [np.zeros((h, w)) for _ in range(3)]
     s2 = {ab: np.zeros((h, w)) for ab in _UPPER}
     side = [np.zeros((h, w), dtype=np.int32) for _ in range(4)]  # neighbours left, right, up, down
     r = int(radius_px)
     pad = r
-    pc = [np.ascontiguousarray(p[..., c]) for c in range(3)]
     ppc = [np.pad(c, ((pad, pad), (pad, pad))) for c in pc]
     vp = np.pad(valid, ((pad, pad), (pad, pad)))
+    # The jump limit per Chebyshev offset, (jump_ratio * pitch * rng) * k as before.
+    base = jump_ratio * pitch * rng
+    limits = {k: base * k for k in range(1, r + 1)}
+    d = [np.empty((h, w)) for _ in range(3)]
+    masked = [np.empty((h, w)) for _ in range(3)]
+    length, prod = np.empty((h, w)), np.empty((h, w))
+    use, qv = np.empty((h, w), dtype=bool), np.empty((h, w), dtype=bool)
     for dv in range(-r, r + 1):
         for du in range(-r, r + 1):
-            qv = vp[pad + dv:pad + dv + h, pad + du:pad + du + w] & valid
-            d = [ppc[c][pad + dv:pad + dv + h, pad + du:pad + du + w] - pc[c] for c in range(3)]
-            limit = jump_ratio * pitch * rng * max(abs(dv), abs(du), 1)
+            window = (slice(pad + dv, pad + dv + h), slice(pad + du, pad + du + w))
+            np.logical_and(vp[window], valid, out=qv)
+            for c in range(3):
+                np.subtract(ppc[c][window], pc[c], out=d[c])
             # |d| as np.linalg.norm computes it (the same rounding)
-            use = qv & (np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) <= limit)
-            du_ = [np.where(use, dc, 0.0) for dc in d]
+            np.multiply(d[0], d[0], out=length)
+            np.multiply(d[1], d[1], out=prod)
+            length += prod
+            np.multiply(d[2], d[2], out=prod)
+            length += prod
+            np.sqrt(length, out=length)
+            np.less_equal(length, limits[max(abs(dv), abs(du), 1)], out=use)
+            use &= qv
+            for c in range(3):
+                # d where used, else 0 (a -0.0 from d < 0 adds to the +0.0-started sums as +0.0)
+                np.multiply(d[c], use, out=masked[c])
             n += use
             for c in range(3):
-                s1[c] += du_[c]
+                s1[c] += masked[c]
             # The upper triangle of the outer product (the matrix is symmetric).
             for a, b in _UPPER:
-                s2[a, b] += du_[a] * du_[b]
+                np.multiply(masked[a], masked[b], out=prod)
+                s2[a, b] += prod
             if du < 0:
                 side[0] += use
             if du > 0:
@@ -213,15 +252,18 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
                 side[2] += use
             if dv > 0:
                 side[3] += use
-    s1 = np.stack(s1, axis=-1)
-    s2 = np.stack([np.stack([s2[min(a, b), max(a, b)] for b in range(3)], axis=-1) for a in range(3)], axis=-2)
-    side = np.stack(side, axis=-1)
+    ok = valid & (n >= 3)
+    # Only the fitted pixels' sums are gathered into (N, 3) and (N, 3, 3) (the same values as
+    # stacking whole planes first).
+    s1 = np.stack([s1[c][ok] for c in range(3)], axis=-1)
+    s2 = np.stack([np.stack([s2[min(a, b), max(a, b)][ok] for b in range(3)], axis=-1) for a in range(3)],
+                  axis=-2)
+    side_min = np.minimum(np.minimum(side[0], side[1]), np.minimum(side[2], side[3]))
     normals = np.full((h, w, 3), np.nan)
     rms = np.full((h, w), np.nan)
-    ok = valid & (n >= 3)
     cnt = n[ok][:, None, None]
-    mean = s1[ok] / cnt[:, :, 0]
-    cov = s2[ok] / cnt - mean[:, :, None] * mean[:, None, :]
+    mean = s1 / cnt[:, :, 0]
+    cov = s2 / cnt - mean[:, :, None] * mean[:, None, :]
     evals, evecs = np.linalg.eigh(cov)
     nrm = evecs[:, :, 0]
     to_eye = eye - p[ok]
@@ -230,7 +272,7 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     normals[ok] = nrm
     rms[ok] = np.sqrt(np.maximum(evals[:, 0], 0.0))
     full = (2 * r + 1) ** 2
-    reliable = ok & (n >= 0.6 * full) & (side.min(axis=2) >= 0.6 * r * (2 * r + 1))
+    reliable = ok & (n >= 0.6 * full) & (side_min >= 0.6 * r * (2 * r + 1))
     # A pixel of a degenerate (collinear) neighbourhood has no defined plane.
     deg = np.zeros((h, w), dtype=bool)
     deg[ok] = evals[:, 1] <= 1e-12
