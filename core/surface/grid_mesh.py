@@ -215,43 +215,20 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
     # The jump limit per Chebyshev offset, (jump_ratio * pitch * rng) * k as before.
     base = jump_ratio * pitch * rng
     limits = {k: base * k for k in range(1, r + 1)}
-    d = [np.empty((h, w)) for _ in range(3)]
-    masked = [np.empty((h, w)) for _ in range(3)]
-    length, prod = np.empty((h, w)), np.empty((h, w))
-    use, qv = np.empty((h, w), dtype=bool), np.empty((h, w), dtype=bool)
-    for dv in range(-r, r + 1):
-        for du in range(-r, r + 1):
-            window = (slice(pad + dv, pad + dv + h), slice(pad + du, pad + du + w))
-            np.logical_and(vp[window], valid, out=qv)
-            for c in range(3):
-                np.subtract(ppc[c][window], pc[c], out=d[c])
-            # |d| as np.linalg.norm computes it (the same rounding)
-            np.multiply(d[0], d[0], out=length)
-            np.multiply(d[1], d[1], out=prod)
-            length += prod
-            np.multiply(d[2], d[2], out=prod)
-            length += prod
-            np.sqrt(length, out=length)
-            np.less_equal(length, limits[max(abs(dv), abs(du), 1)], out=use)
-            use &= qv
-            for c in range(3):
-                # d where used, else 0 (a -0.0 from d < 0 adds to the +0.0-started sums as +0.0)
-                np.multiply(d[c], use, out=masked[c])
-            n += use
-            for c in range(3):
-                s1[c] += masked[c]
-            # The upper triangle of the outer product (the matrix is symmetric).
-            for a, b in _UPPER:
-                np.multiply(masked[a], masked[b], out=prod)
-                s2[a, b] += prod
-            if du < 0:
-                side[0] += use
-            if du > 0:
-                side[1] += use
-            if dv < 0:
-                side[2] += use
-            if dv > 0:
-                side[3] += use
+    # Bands of rows, each through all 49 offsets: a band's planes stay in the cache (whole planes
+    # went through memory 49 times); per pixel the same additions in the same order.
+    band = max(8, _BAND_VALUES // max(w, 1))
+    d = [np.empty((band, w)) for _ in range(3)]
+    masked = [np.empty((band, w)) for _ in range(3)]
+    length, prod = np.empty((band, w)), np.empty((band, w))
+    use, qv = np.empty((band, w), dtype=bool), np.empty((band, w), dtype=bool)
+    for r0 in range(0, h, band):
+        r1 = min(h, r0 + band)
+        k = r1 - r0
+        _plane_fit_band(r0, r1, r, pad, w, vp, valid[r0:r1], ppc, [c[r0:r1] for c in pc],
+                        {key: lim[r0:r1] for key, lim in limits.items()}, n[r0:r1], [c[r0:r1] for c in s1],
+                        {ab: c[r0:r1] for ab, c in s2.items()}, [c[r0:r1] for c in side],
+                        [x[:k] for x in d], [x[:k] for x in masked], length[:k], prod[:k], use[:k], qv[:k])
     ok = valid & (n >= 3)
     # Only the fitted pixels' sums are gathered into (N, 3) and (N, 3, 3) (the same values as
     # stacking whole planes first).
@@ -288,6 +265,51 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
 
 
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+#: values per row band of normals_from_grid's planes (32 rows of a 640-pixel grid: the band's
+#: working set of ~30 planes stays in the cache)
+_BAND_VALUES = 32 * 640
+
+
+def _plane_fit_band(r0, r1, r, pad, w, vp, valid, ppc, pc, limits, n, s1, s2, side, d, masked, length, prod,
+                    use, qv) -> None:
+    """Add the same-surface neighbours of rows r0:r1 to the plane-fit sums (views of the band).
+
+    ``vp``, ``ppc``: the padded validity and coordinate planes; ``valid``, ``pc``, ``limits`` and the
+    sums ``n``, ``s1``, ``s2``, ``side`` are the band's rows; the rest are the band's buffers.
+    """
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            window = (slice(pad + dv + r0, pad + dv + r1), slice(pad + du, pad + du + w))
+            np.logical_and(vp[window], valid, out=qv)
+            for c in range(3):
+                np.subtract(ppc[c][window], pc[c], out=d[c])
+            # |d| as np.linalg.norm computes it (the same rounding)
+            np.multiply(d[0], d[0], out=length)
+            np.multiply(d[1], d[1], out=prod)
+            length += prod
+            np.multiply(d[2], d[2], out=prod)
+            length += prod
+            np.sqrt(length, out=length)
+            np.less_equal(length, limits[max(abs(dv), abs(du), 1)], out=use)
+            use &= qv
+            for c in range(3):
+                # d where used, else 0 (a -0.0 from d < 0 adds to the +0.0-started sums as +0.0)
+                np.multiply(d[c], use, out=masked[c])
+            n += use
+            for c in range(3):
+                s1[c] += masked[c]
+            # The upper triangle of the outer product (the matrix is symmetric).
+            for a, b in _UPPER:
+                np.multiply(masked[a], masked[b], out=prod)
+                s2[a, b] += prod
+            if du < 0:
+                side[0] += use
+            if du > 0:
+                side[1] += use
+            if dv < 0:
+                side[2] += use
+            if dv > 0:
+                side[3] += use
 
 
 def face_ring_normals(mesh: GridMesh, viewpoint_mm) -> np.ndarray:
