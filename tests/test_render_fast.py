@@ -173,3 +173,32 @@ def test_glossy_gather_per_pixel_only_where_the_specular_share_matters():
     (strong, n), (weak, _) = counts
     # Every floor pixel is glossy; the weaker the lobe, the fewer gather it per pixel.
     assert 0 < weak < strong < n and weak < 0.4 * n
+
+
+def test_higher_orders_continue_on_a_low_discrepancy_sequence(monkeypatch):
+    """The continuation directions of the 2nd and 3rd orders are stratified (R_d, one shift per receiver).
+
+    Independent random numbers there left a receiver's higher orders with Monte Carlo noise several
+    times the first order's (on its lattice); an interpolated cell of pixels shares that noise, which
+    was the worst 5x5 block of the crevice (issue 15 item 2).
+    """
+    import reflectlab.core.render.render as render
+
+    scene = crevice_scene()
+    view = render_view(scene, CREVICE_CAM, bounces=0)
+    sel = np.flatnonzero(view.hit.ravel())
+    pts, nrm = view.points_mm.reshape(-1, 3)[sel], view.normals.reshape(-1, 3)[sel]
+    gather = render._UnitGather(scene, 3, 1, None)
+
+    def noise():
+        a, _ = gather.gather(pts, nrm, 256, 1, 0)
+        b, _ = gather.gather(pts, nrm, 256, 1, 1)
+        return np.sqrt(((a - b).mean(axis=2) ** 2).mean(axis=0)) / a.mean(axis=(0, 2))
+
+    stratified = noise()
+    monkeypatch.setattr(render, "_path_points", lambda rng, recv, *rest: rng.random((2, recv.size)))
+    independent = noise()
+    # The first order is the same lattice either way; the higher orders' noise drops by ~1.5-1.7x.
+    np.testing.assert_allclose(stratified[0], independent[0], rtol=1e-12)
+    assert stratified[1] < 0.75 * independent[1]
+    assert stratified[2] < 0.8 * independent[2]

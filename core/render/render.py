@@ -86,6 +86,7 @@ Fast views (``render_view(..., receiver_step=s)``, :func:`render_progressive`)
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -1139,11 +1140,15 @@ class _UnitGather:
         return out, moments
 
     def _continue(self, rng, sel, f, u, v, d, x, a, m, S, out) -> None:
-        """Orders 2.. : continue every path from its hit (path tracing, NEE from the face table)."""
+        """Orders 2.. : continue every path from its hit (path tracing, NEE from the face table).
+
+        The continuation directions are stratified per receiver (:func:`_path_points`).
+        """
         sc = self.scene
         front = self.table[f, 0:3]
         keep = (np.einsum("ij,ij->i", front, d) < 0) & (sc.face_material[f] >= 0)
         recv = (sel // S)[keep]
+        sample = (sel % S)[keep]
         f, u, v, d, x = f[keep].astype(np.int64), u[keep].astype(np.float64), v[keep].astype(np.float64), \
             d[keep].astype(np.float64), x[keep]
         thr = np.ones((len(f), 3))
@@ -1153,7 +1158,7 @@ class _UnitGather:
                 return
             n = sc.shading_normals(f, u, v)
             rd, rs, ne = sc.material_rows(sc.face_material[f])
-            wi, w = _sample_brdf(n, -d, rd, rs, ne, *rng.random((2, len(f))))
+            wi, w = _sample_brdf(n, -d, rd, rs, ne, *_path_points(rng, recv, sample, m, S, b, self.bounces))
             thr = thr * w
             live = thr.any(axis=1)
             origin = self.caster.lift(x[live], n[live], wi[live])
@@ -1168,8 +1173,43 @@ class _UnitGather:
             out[a:a + m, b] += _sum_by(r2, contrib, m) / S
             keep = (np.einsum("ij,ij->i", sc.face_normals[f2], wi[live][ok]) < 0) & (sc.face_material[f2] >= 0)
             recv, f = r2[keep], f2[keep]
+            sample = sample[live][ok][keep]
             u, v = hits.u[ok][keep], hits.v[ok][keep]
             d, x, thr = wi[live][ok][keep], hits.points[ok][keep], thr[live][ok][keep]
+
+
+@functools.lru_cache(maxsize=8)
+def _r_sequence(dims: int) -> np.ndarray:
+    """The generator (dims,) of Roberts' R_d sequence: ``alpha_k = g^-(k+1)``, ``g^(d+1) = g + 1``.
+
+    ``frac(i alpha + shift)`` is a low-discrepancy sequence in every dimension and every pair of
+    dimensions for any number of points (the d = 1 case is the golden ratio's).
+    """
+    g = 2.0
+    for _ in range(64):          # the fixed point iteration converges to double precision
+        g = (1.0 + g) ** (1.0 / (dims + 1))
+    return g ** -np.arange(1.0, dims + 1.0)
+
+
+def _path_points(rng, recv: np.ndarray, sample: np.ndarray, m: int, S: int, order: int, orders: int):
+    """(u1, u2) of the direction that continues each path into interreflection order ``order + 1``.
+
+    The paths of a receiver are its ``S`` lattice samples (``sample`` is each path's index
+    there): the continuation of order k takes dimensions 2(k-1), 2(k-1)+1 of an R_d sequence
+    (d = 2 x the continued orders) indexed by the sample, shifted by one random offset per
+    receiver and order (Cranley-Patterson rotation: every point is uniform, the estimate stays
+    unbiased).  Independent random numbers here left the higher orders with Monte Carlo noise
+    ~1/sqrt(S) while the first order converges faster on its lattice: at 1024 samples they
+    were four times the first order's noise at a receiver, and an interpolated cell of pixels
+    shares its corners' noise.
+    """
+    alpha = _r_sequence(2 * max(orders - 1, 1))
+    k = 2 * (order - 1)
+    shift = rng.random((m, 2))
+    i = sample.astype(np.float64) + 1.0
+    u1 = np.mod(i * alpha[k] + shift[recv, 0], 1.0)
+    u2 = np.mod(i * alpha[k + 1] + shift[recv, 1], 1.0)
+    return u1, u2
 
 
 @dataclass
