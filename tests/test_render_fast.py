@@ -202,3 +202,26 @@ def test_higher_orders_continue_on_a_low_discrepancy_sequence(monkeypatch):
     np.testing.assert_allclose(stratified[0], independent[0], rtol=1e-12)
     assert stratified[1] < 0.75 * independent[1]
     assert stratified[2] < 0.8 * independent[2]
+
+
+def test_pixels_on_the_vertices_share_the_vertex_shadow_rays():
+    """A SurfaceGrid naming each pixel's vertex: the direct light takes the vertex's light visibility."""
+    scene = crevice_scene()
+    vertices, normals = scene.vertices_mm, scene.vertex_normals
+    mat = np.full(len(vertices), -1)
+    mat[scene.faces[:, 0]] = scene.face_material
+    grid = (1, len(vertices))
+    own = SurfaceGrid(vertices.reshape(1, -1, 3), normals.reshape(1, -1, 3), mat.reshape(grid), CREVICE_CAM.eye_mm)
+    shared = SurfaceGrid(vertices.reshape(1, -1, 3), normals.reshape(1, -1, 3), mat.reshape(grid), CREVICE_CAM.eye_mm,
+                         np.arange(len(vertices)).reshape(grid))
+    a = next(render_progressive_points(scene, own, bounces=0))
+    rays_before = scene.caster.rays_cast
+    b = next(render_progressive_points(scene, shared, bounces=0))
+    # Some vertices face the light but lie in the wall's shadow: the test sees both cases.
+    assert scene.vertex_light_visibility().min() == 0 and (a.direct > 0).any()
+    np.testing.assert_array_equal(b.direct, a.direct)
+    # One shadow ray per vertex (the visibility table), none of the direct light's own.
+    assert scene.caster.rays_cast - rays_before == len(vertices)
+    with pytest.raises(ReflectLabError, match="vertex that the render scene does not have"):
+        next(render_progressive_points(scene, SurfaceGrid(own.points_mm, own.normals, own.material_index,
+                                                          own.eye_mm, np.full(grid, len(vertices)))))

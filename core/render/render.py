@@ -1158,7 +1158,7 @@ class _UnitGather:
                 return
             n = sc.shading_normals(f, u, v)
             rd, rs, ne = sc.material_rows(sc.face_material[f])
-            wi, w = _sample_brdf(n, -d, rd, rs, ne, *_path_points(rng, recv, sample, m, S, b, self.bounces))
+            wi, w = _sample_brdf(n, -d, rd, rs, ne, *_path_points(rng, recv, sample, m, b, self.bounces))
             thr = thr * w
             live = thr.any(axis=1)
             origin = self.caster.lift(x[live], n[live], wi[live])
@@ -1191,11 +1191,11 @@ def _r_sequence(dims: int) -> np.ndarray:
     return g ** -np.arange(1.0, dims + 1.0)
 
 
-def _path_points(rng, recv: np.ndarray, sample: np.ndarray, m: int, S: int, order: int, orders: int):
+def _path_points(rng, recv: np.ndarray, sample: np.ndarray, m: int, order: int, orders: int):
     """(u1, u2) of the direction that continues each path into interreflection order ``order + 1``.
 
-    The paths of a receiver are its ``S`` lattice samples (``sample`` is each path's index
-    there): the continuation of order k takes dimensions 2(k-1), 2(k-1)+1 of an R_d sequence
+    The paths of the ``m`` receivers are their lattice samples (``sample`` is each path's index
+    there, ``recv`` its receiver): the continuation of order k takes dimensions 2(k-1), 2(k-1)+1 of an R_d sequence
     (d = 2 x the continued orders) indexed by the sample, shifted by one random offset per
     receiver and order (Cranley-Patterson rotation: every point is uniform, the estimate stays
     unbiased).  Independent random numbers here left the higher orders with Monte Carlo noise
