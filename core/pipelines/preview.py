@@ -152,7 +152,8 @@ def preview_frames(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]
     bounces : orders of interreflection (0: direct light only, one frame).
     samples : gather directions per receiver in the first frame; each later frame doubles them.
     max_samples : the last frame's directions per receiver.
-    step : receiver spacing in pixels of the first frame.
+    step : receiver spacing in pixels; the first frame's is twice as coarse (a quick first look,
+        the second frame refines to ``step``).
     seed, threads, progress, cancel : see :func:`~reflectlab.core.render.render.render_progressive`.
 
     Yields
@@ -192,7 +193,7 @@ def preview_frames(scan, regions: Sequence[Tuple[Optional[np.ndarray], Material]
     surface = SurfaceGrid(points, normals, mat, scan.viewpoint_mm, setup.mesh.vertex_of_pixel)
     for f in render_progressive_points(setup.scene, surface, bounces=bounces, samples=samples,
                                        max_samples=max_samples, step=step, seed=seed, threads=threads,
-                                       progress=progress, cancel=cancel):
+                                       progress=progress, cancel=cancel, first_step=2 * int(step)):
         codes = scan.codes_of(f.total)
         metrics = preview_metrics(scan, f.total, codes, rendered)
         metrics.update({"bounces": int(bounces), "samples": int(f.samples), "receivers": int(f.receivers),

@@ -1264,7 +1264,8 @@ class _FastView:
     """
 
     def __init__(self, scene: RenderScene, camera: Optional[PinholeCamera], bounces: int, step: int, seed: int,
-                 threads: Optional[int], cancel, adaptive: bool = True, surface: Optional[SurfaceGrid] = None):
+                 threads: Optional[int], cancel, adaptive: bool = True, surface: Optional[SurfaceGrid] = None,
+                 first_step: Optional[int] = None):
         self.t0 = time.perf_counter()
         self.scene, self.camera = scene, camera
         self.bounces, self.step, self.seed, self.cancel = int(bounces), int(step), int(seed), cancel
@@ -1273,6 +1274,9 @@ class _FastView:
             raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
         if self.step < 1:
             raise ReflectLabError(f"the receiver step must be 1 pixel or more, found {step}")
+        # The first pass may interpolate from a coarser spacing (a quick first look); the
+        # refining passes start from ``step``.
+        self.first_step = self.step if first_step is None else max(int(first_step), self.step)
         self.threads = threads if threads is not None else min(2, os.cpu_count() or 1)
         caster = scene.caster
         self.rays_before = caster.rays_cast
@@ -1421,7 +1425,7 @@ class _FastView:
         self.S_samples = np.zeros(0, dtype=np.int64)
         self.corners = np.zeros((self.pix.size, 4), dtype=np.int64)
         self.weights = np.zeros((self.pix.size, 4))
-        self.level = np.full(self.pix.size, self.step, dtype=np.int64)
+        self.level = np.full(self.pix.size, self.first_step, dtype=np.int64)
         self.lost = np.zeros(self.pix.size, dtype=bool)
         self.slot = np.full(h * w, -1, dtype=np.int64)
         self.slot[self.pix] = np.arange(self.pix.size)
@@ -1434,7 +1438,7 @@ class _FastView:
         self.glossy_rays = 0
         self.gatherer = _UnitGather(scene=self.scene, bounces=self.bounces, threads=self.threads,
                                     cancel=self.cancel)
-        self._assign(np.arange(self.pix.size), self.step)
+        self._assign(np.arange(self.pix.size), self.first_step)
 
     # -- receivers -------------------------------------------------------------
     def _gather_new(self, new_pix: np.ndarray) -> None:
@@ -1667,8 +1671,16 @@ class _FastView:
         self.G = (self.G * self.samples_done + g * samples) / tot
         self.mom = (self.mom * self.samples_done + mom * samples) / tot
         self.samples_done = tot
+        if refine != "none":
+            self._to_step()
         self._refine(refine)
         self._glossy_pass(samples, pass_index, own=refine != "none")
+
+    def _to_step(self) -> None:
+        """Move the pixels still on the first pass's coarser cells to cells of ``step``."""
+        coarse = np.flatnonzero(self.level > self.step)
+        if coarse.size:
+            self._assign(coarse, self.step)
 
     def specular_terms(self) -> np.ndarray:
         """(bounces, glossy pixels, 3): per-pixel gathers where made, the receivers' estimate elsewhere."""
@@ -1728,7 +1740,8 @@ def _check_schedule(samples: int, max_samples: int):
 def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,
                        max_samples: int = 1024, step: int = 8, seed: int = 0,
                        threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
-                       cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+                       cancel: Optional[CancelToken] = None,
+                       first_step: Optional[int] = None) -> Iterator[ProgressiveFrame]:
     """Render a view progressively: a quick first frame, then refinements until ``max_samples``.
 
     The direct light is exact (eq. (1) with a shadow ray per pixel) in every
@@ -1755,20 +1768,24 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     seed, threads : see :func:`render_points`.
     progress : called with the fraction of the schedule done after each frame.
     cancel : checked between ray chunks; raises :class:`Cancelled`.
+    first_step : int, optional, the first frame's receiver spacing if coarser than ``step``
+        (a quicker first look; the second frame interpolates from ``step`` on and reuses the
+        first frame's receivers, which lie on that grid when ``first_step`` is a multiple).
 
     Yields
     ------
     ProgressiveFrame, unpackable as ``total, direct, indirect, samples_so_far``.
     """
     samples, max_samples = _check_schedule(samples, max_samples)
-    view = _FastView(scene, camera, bounces, step, seed, threads, cancel)
+    view = _FastView(scene, camera, bounces, step, seed, threads, cancel, first_step=first_step)
     yield from _progressive(view, samples, max_samples, progress)
 
 
 def render_progressive_points(scene: RenderScene, surface: SurfaceGrid, *, bounces: int = 1, samples: int = 64,
                               max_samples: int = 1024, step: int = 8, seed: int = 0,
                               threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
-                              cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+                              cancel: Optional[CancelToken] = None,
+                              first_step: Optional[int] = None) -> Iterator[ProgressiveFrame]:
     """:func:`render_progressive` of surface points given per pixel (a scan's own surface).
 
     The pixels of ``surface`` take the place of a camera's first hits: their
@@ -1777,5 +1794,5 @@ def render_progressive_points(scene: RenderScene, surface: SurfaceGrid, *, bounc
     :func:`render_progressive`.
     """
     samples, max_samples = _check_schedule(samples, max_samples)
-    view = _FastView(scene, None, bounces, step, seed, threads, cancel, surface=surface)
+    view = _FastView(scene, None, bounces, step, seed, threads, cancel, surface=surface, first_step=first_step)
     yield from _progressive(view, samples, max_samples, progress)
