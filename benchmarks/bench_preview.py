@@ -155,8 +155,8 @@ def accuracy(max_samples: int) -> None:
                     if k.startswith("_"):
                         setattr(render, k, v)
                 if patch.get("lost") is False:
-                    def no_lost(self, sub, step):
-                        assign(self, sub, step)
+                    def no_lost(self, sub, step, *args, **kwargs):
+                        assign(self, sub, step, *args, **kwargs)
                         self.lost[sub] = False
                     render._FastView._assign = no_lost
 

@@ -136,8 +136,8 @@ def test_crevice_last_frame_agrees_with_the_per_pixel_render_in_every_block(monk
     monkeypatch.setattr(render, "_NEAR_RATIO", 1e9)
     assign = render._FastView._assign
 
-    def keep_lost_corners(self, sub, step):
-        assign(self, sub, step)
+    def keep_lost_corners(self, sub, step, *args, **kwargs):
+        assign(self, sub, step, *args, **kwargs)
         self.lost[sub] = False
 
     monkeypatch.setattr(render._FastView, "_assign", keep_lost_corners)

@@ -1438,7 +1438,9 @@ class _FastView:
         self.glossy_rays = 0
         self.gatherer = _UnitGather(scene=self.scene, bounces=self.bounces, threads=self.threads,
                                     cancel=self.cancel)
-        self._assign(np.arange(self.pix.size), self.first_step)
+        # On the first pass's coarser cells a pixel without a corner falls back to ``step``'s
+        # cells (not to a receiver of its own, which the finer cells would not need).
+        self._assign(np.arange(self.pix.size), self.first_step, fallback=self.step)
 
     # -- receivers -------------------------------------------------------------
     def _gather_new(self, new_pix: np.ndarray) -> None:
@@ -1459,8 +1461,12 @@ class _FastView:
         self.S = np.concatenate([self.S, np.zeros((new_pix.size, self.bounces, 3))])
         self.S_samples = np.concatenate([self.S_samples, np.zeros(new_pix.size, dtype=np.int64)])
 
-    def _assign(self, sub: np.ndarray, step: int) -> None:
-        """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells."""
+    def _assign(self, sub: np.ndarray, step: int, fallback: Optional[int] = None) -> None:
+        """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells.
+
+        A pixel that no corner can stand for becomes its own receiver, or, given a finer
+        ``fallback`` spacing, is interpolated from the cells of that spacing instead.
+        """
         if sub.size == 0:
             return
         pix = self.pix[sub]
@@ -1475,6 +1481,10 @@ class _FastView:
         self.scene.caster.map_chunks(part, pix.size, self.threads, self.cancel, None, "receivers", chunk=32768)
         total = wts.sum(axis=1)
         lone = total <= 1e-9
+        if fallback is not None and fallback < step and lone.any():
+            self._assign(sub[lone], fallback)
+            keep = ~lone
+            sub, pix, cpix, wts, total, lone = sub[keep], pix[keep], cpix[keep], wts[keep], total[keep], lone[keep]
         if lone.any():   # pixels no corner can stand for gather themselves
             cpix[lone] = pix[lone, None]
             wts[lone] = [1.0, 0.0, 0.0, 0.0]
