@@ -80,3 +80,21 @@ def test_vertex_normals_fill_pixels_without_a_plane_fit():
     filled = (pv[:, 0] >= 10) & (pv[:, 0] < 12)
     assert np.median(err[filled]) < 1.0 and np.percentile(err[filled], 90) < 3.0
     assert np.all(np.einsum("ij,ij->i", vn, EYE - mesh.vertices_mm) > 0)
+
+
+def test_a_non_finite_point_inside_valid_counts_as_invalid():
+    """The plane fit never lets a NaN point into its sums, as centre or as neighbour (given the pitch)."""
+    from reflectlab.core.surface.grid_mesh import angular_pitch
+
+    pts, valid, _ = _cylinder_grid(noise_mm=0.02)
+    eye = EYE
+    pitch = angular_pitch(pts, eye, valid)
+    bad = np.zeros_like(valid)
+    bad[20:23, 30] = True
+    nan_pts = pts.astype(np.float64).copy()
+    nan_pts[bad] = np.nan
+    a = normals_from_grid(nan_pts, valid, eye, pitch=pitch)
+    b = normals_from_grid(nan_pts, valid & ~bad, eye, pitch=pitch)
+    for f in ("normals", "plane_rms_mm", "neighbour_count", "reliable"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert np.isfinite(a.normals[valid & ~bad]).all() and np.isnan(a.normals[bad]).all()

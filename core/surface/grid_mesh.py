@@ -192,8 +192,11 @@ def normals_from_grid(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, ra
                            np.zeros((H, W), dtype=bool))
     # Only the box of the measured pixels: outside it every window is empty (same figures, less work).
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    valid = valid[box]
-    p = np.where(valid[..., None], np.asarray(points_mm)[box].astype(np.float64), 0.0)
+    pts = np.asarray(points_mm)[box].astype(np.float64)
+    # A non-finite point never passes the jump test, as centre or as neighbour: it counts as
+    # invalid (which keeps every plane below finite, so the masked products need no np.where).
+    valid = valid[box] & np.isfinite(pts).all(axis=2)
+    p = np.where(valid[..., None], pts, 0.0)
     h, w = valid.shape
     pc = [np.ascontiguousarray(p[..., c]) for c in range(3)]
     # |p - eye| as np.linalg.norm computes it (the same rounding), one contiguous plane at a time
