@@ -136,8 +136,8 @@ def test_crevice_last_frame_agrees_with_the_per_pixel_render_in_every_block(monk
     monkeypatch.setattr(render, "_NEAR_RATIO", 1e9)
     assign = render._FastView._assign
 
-    def keep_lost_corners(self, sub, step):
-        assign(self, sub, step)
+    def keep_lost_corners(self, sub, step, *args, **kwargs):
+        assign(self, sub, step, *args, **kwargs)
         self.lost[sub] = False
 
     monkeypatch.setattr(render._FastView, "_assign", keep_lost_corners)
@@ -173,3 +173,55 @@ def test_glossy_gather_per_pixel_only_where_the_specular_share_matters():
     (strong, n), (weak, _) = counts
     # Every floor pixel is glossy; the weaker the lobe, the fewer gather it per pixel.
     assert 0 < weak < strong < n and weak < 0.4 * n
+
+
+def test_higher_orders_continue_on_a_low_discrepancy_sequence(monkeypatch):
+    """The continuation directions of the 2nd and 3rd orders are stratified (R_d, one shift per receiver).
+
+    Independent random numbers there left a receiver's higher orders with Monte Carlo noise several
+    times the first order's (on its lattice); an interpolated cell of pixels shares that noise, which
+    was the worst 5x5 block of the crevice (issue 15 item 2).
+    """
+    import reflectlab.core.render.render as render
+
+    scene = crevice_scene()
+    view = render_view(scene, CREVICE_CAM, bounces=0)
+    sel = np.flatnonzero(view.hit.ravel())
+    pts, nrm = view.points_mm.reshape(-1, 3)[sel], view.normals.reshape(-1, 3)[sel]
+    gather = render._UnitGather(scene, 3, 1, None)
+
+    def noise():
+        a, _ = gather.gather(pts, nrm, 256, 1, 0)
+        b, _ = gather.gather(pts, nrm, 256, 1, 1)
+        return np.sqrt(((a - b).mean(axis=2) ** 2).mean(axis=0)) / a.mean(axis=(0, 2))
+
+    stratified = noise()
+    monkeypatch.setattr(render, "_path_points", lambda rng, recv, *rest: rng.random((2, recv.size)))
+    independent = noise()
+    # The first order is the same lattice either way; the higher orders' noise drops by ~1.5-1.7x.
+    np.testing.assert_allclose(stratified[0], independent[0], rtol=1e-12)
+    assert stratified[1] < 0.75 * independent[1]
+    assert stratified[2] < 0.8 * independent[2]
+
+
+def test_pixels_on_the_vertices_share_the_vertex_shadow_rays():
+    """A SurfaceGrid naming each pixel's vertex: the direct light takes the vertex's light visibility."""
+    scene = crevice_scene()
+    vertices, normals = scene.vertices_mm, scene.vertex_normals
+    mat = np.full(len(vertices), -1)
+    mat[scene.faces[:, 0]] = scene.face_material
+    grid = (1, len(vertices))
+    own = SurfaceGrid(vertices.reshape(1, -1, 3), normals.reshape(1, -1, 3), mat.reshape(grid), CREVICE_CAM.eye_mm)
+    shared = SurfaceGrid(vertices.reshape(1, -1, 3), normals.reshape(1, -1, 3), mat.reshape(grid), CREVICE_CAM.eye_mm,
+                         np.arange(len(vertices)).reshape(grid))
+    a = next(render_progressive_points(scene, own, bounces=0))
+    rays_before = scene.caster.rays_cast
+    b = next(render_progressive_points(scene, shared, bounces=0))
+    # Some vertices face the light but lie in the wall's shadow: the test sees both cases.
+    assert scene.vertex_light_visibility().min() == 0 and (a.direct > 0).any()
+    np.testing.assert_array_equal(b.direct, a.direct)
+    # One shadow ray per vertex (the visibility table), none of the direct light's own.
+    assert scene.caster.rays_cast - rays_before == len(vertices)
+    with pytest.raises(ReflectLabError, match="vertex that the render scene does not have"):
+        next(render_progressive_points(scene, SurfaceGrid(own.points_mm, own.normals, own.material_index,
+                                                          own.eye_mm, np.full(grid, len(vertices)))))

@@ -86,6 +86,7 @@ Fast views (``render_view(..., receiver_step=s)``, :func:`render_progressive`)
 """
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -364,14 +365,15 @@ def scan_render_scene(scan, material_index: np.ndarray, materials: Sequence[Mate
     Swap materials later with :meth:`ScanRenderScene.with_materials` (geometry,
     BVH and light visibility are built once per scan).
     """
-    from ..surface.grid_mesh import mesh_from_grid, normals_from_grid, vertex_normals
+    from ..surface.grid_mesh import angular_pitch, mesh_from_grid, normals_from_grid, vertex_normals
 
     valid = scan.valid()
     eye = scan.viewpoint_mm
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    pitch = angular_pitch(scan.points_mm, eye, valid)      # the mesh's and the normals' (one pass)
+    mesh = mesh_from_grid(scan.points_mm, valid, eye, pitch=pitch)
     if len(mesh.faces) == 0:
         raise GeometryError("the scan has no surface to render (no neighbouring measured pixels)")
-    gn = normals_from_grid(scan.points_mm, valid, eye)
+    gn = normals_from_grid(scan.points_mm, valid, eye, pitch=pitch)
     pv = mesh.pixel_of_vertex
     vn = vertex_normals(mesh, gn, eye)
     has_normal = np.linalg.norm(np.nan_to_num(vn), axis=1) > 0.5
@@ -1138,11 +1140,15 @@ class _UnitGather:
         return out, moments
 
     def _continue(self, rng, sel, f, u, v, d, x, a, m, S, out) -> None:
-        """Orders 2.. : continue every path from its hit (path tracing, NEE from the face table)."""
+        """Orders 2.. : continue every path from its hit (path tracing, NEE from the face table).
+
+        The continuation directions are stratified per receiver (:func:`_path_points`).
+        """
         sc = self.scene
         front = self.table[f, 0:3]
         keep = (np.einsum("ij,ij->i", front, d) < 0) & (sc.face_material[f] >= 0)
         recv = (sel // S)[keep]
+        sample = (sel % S)[keep]
         f, u, v, d, x = f[keep].astype(np.int64), u[keep].astype(np.float64), v[keep].astype(np.float64), \
             d[keep].astype(np.float64), x[keep]
         thr = np.ones((len(f), 3))
@@ -1152,7 +1158,7 @@ class _UnitGather:
                 return
             n = sc.shading_normals(f, u, v)
             rd, rs, ne = sc.material_rows(sc.face_material[f])
-            wi, w = _sample_brdf(n, -d, rd, rs, ne, *rng.random((2, len(f))))
+            wi, w = _sample_brdf(n, -d, rd, rs, ne, *_path_points(rng, recv, sample, m, b, self.bounces))
             thr = thr * w
             live = thr.any(axis=1)
             origin = self.caster.lift(x[live], n[live], wi[live])
@@ -1167,8 +1173,43 @@ class _UnitGather:
             out[a:a + m, b] += _sum_by(r2, contrib, m) / S
             keep = (np.einsum("ij,ij->i", sc.face_normals[f2], wi[live][ok]) < 0) & (sc.face_material[f2] >= 0)
             recv, f = r2[keep], f2[keep]
+            sample = sample[live][ok][keep]
             u, v = hits.u[ok][keep], hits.v[ok][keep]
             d, x, thr = wi[live][ok][keep], hits.points[ok][keep], thr[live][ok][keep]
+
+
+@functools.lru_cache(maxsize=8)
+def _r_sequence(dims: int) -> np.ndarray:
+    """The generator (dims,) of Roberts' R_d sequence: ``alpha_k = g^-(k+1)``, ``g^(d+1) = g + 1``.
+
+    ``frac(i alpha + shift)`` is a low-discrepancy sequence in every dimension and every pair of
+    dimensions for any number of points (the d = 1 case is the golden ratio's).
+    """
+    g = 2.0
+    for _ in range(64):          # the fixed point iteration converges to double precision
+        g = (1.0 + g) ** (1.0 / (dims + 1))
+    return g ** -np.arange(1.0, dims + 1.0)
+
+
+def _path_points(rng, recv: np.ndarray, sample: np.ndarray, m: int, order: int, orders: int):
+    """(u1, u2) of the direction that continues each path into interreflection order ``order + 1``.
+
+    The paths of the ``m`` receivers are their lattice samples (``sample`` is each path's index
+    there, ``recv`` its receiver): the continuation of order k takes dimensions 2(k-1), 2(k-1)+1 of an R_d sequence
+    (d = 2 x the continued orders) indexed by the sample, shifted by one random offset per
+    receiver and order (Cranley-Patterson rotation: every point is uniform, the estimate stays
+    unbiased).  Independent random numbers here left the higher orders with Monte Carlo noise
+    ~1/sqrt(S) while the first order converges faster on its lattice: at 1024 samples they
+    were four times the first order's noise at a receiver, and an interpolated cell of pixels
+    shares its corners' noise.
+    """
+    alpha = _r_sequence(2 * max(orders - 1, 1))
+    k = 2 * (order - 1)
+    shift = rng.random((m, 2))
+    i = sample.astype(np.float64) + 1.0
+    u1 = np.mod(i * alpha[k] + shift[recv, 0], 1.0)
+    u2 = np.mod(i * alpha[k + 1] + shift[recv, 1], 1.0)
+    return u1, u2
 
 
 @dataclass
@@ -1181,12 +1222,17 @@ class SurfaceGrid:
     normals : (H, W, 3) unit shading normals towards the eye (NaN where there is none).
     material_index : (H, W) int, index into the scene's materials (-1: renders black).
     eye_mm : (3,) the viewpoint.
+    vertex_index : (H, W) int, optional: the scene vertex whose position and normal each pixel's
+        point and normal are (-1: none), as a scan's grid mesh has one vertex per pixel.  Such a
+        pixel's shadow ray is the vertex's (:meth:`RenderScene.vertex_light_visibility`, which the
+        interreflection needs anyway), so the direct light casts no ray of its own there.
     """
 
     points_mm: np.ndarray
     normals: np.ndarray
     material_index: np.ndarray
     eye_mm: np.ndarray
+    vertex_index: Optional[np.ndarray] = None
 
 
 # Glossy receivers: the specular part of a pixel's indirect light is estimated from the
@@ -1218,7 +1264,8 @@ class _FastView:
     """
 
     def __init__(self, scene: RenderScene, camera: Optional[PinholeCamera], bounces: int, step: int, seed: int,
-                 threads: Optional[int], cancel, adaptive: bool = True, surface: Optional[SurfaceGrid] = None):
+                 threads: Optional[int], cancel, adaptive: bool = True, surface: Optional[SurfaceGrid] = None,
+                 first_step: Optional[int] = None):
         self.t0 = time.perf_counter()
         self.scene, self.camera = scene, camera
         self.bounces, self.step, self.seed, self.cancel = int(bounces), int(step), int(seed), cancel
@@ -1227,6 +1274,9 @@ class _FastView:
             raise ReflectLabError(f"bounces must be 0 or more, found {bounces}")
         if self.step < 1:
             raise ReflectLabError(f"the receiver step must be 1 pixel or more, found {step}")
+        # The first pass may interpolate from a coarser spacing (a quick first look); the
+        # refining passes start from ``step``.
+        self.first_step = self.step if first_step is None else max(int(first_step), self.step)
         self.threads = threads if threads is not None else min(2, os.cpu_count() or 1)
         caster = scene.caster
         self.rays_before = caster.rays_cast
@@ -1238,9 +1288,11 @@ class _FastView:
             self.eye = np.asarray(surface.eye_mm, dtype=np.float64).reshape(3)
         self.h, self.w = h, w
         # The light's exitance table (vertex shadow rays) depends on the scene only: build it
-        # in a worker thread while the camera rays and the direct light run here.
+        # in a worker thread while the camera rays and the direct light run here -- unless the
+        # pixels are the mesh's vertices, whose shadow rays the direct light then shares (below).
+        on_vertices = surface is not None and surface.vertex_index is not None
         table_job = None
-        if self.bounces > 0 and scene._face_table is None:
+        if self.bounces > 0 and scene._face_table is None and not on_vertices:
             pool = ThreadPoolExecutor(max_workers=1)
             table_job = pool.submit(scene.face_exitance_table, cancel, 1)
             pool.shutdown(wait=False)
@@ -1255,6 +1307,8 @@ class _FastView:
                 table_job.result()
         if self.bounces == 0:
             return
+        if on_vertices:
+            scene.face_exitance_table(cancel, self.threads)
         self._receivers()
 
     # -- surface pixels and their direct light ----------------------------------------
@@ -1274,6 +1328,7 @@ class _FastView:
         for name in ("hit", "t", "face", "u", "v", "points"):
             getattr(hits, name)[cast] = getattr(part, name)
         self.hits = hits
+        self.vertex = None
         self.points = hits.points
         self.sel = np.flatnonzero(hits.hit)
         self.normals = np.full((h * w, 3), np.nan)
@@ -1297,20 +1352,35 @@ class _FastView:
         mi = np.asarray(surface.material_index, dtype=np.int64).reshape(h * w).copy()
         if mi.size and (mi.max() >= len(scene.materials) or mi.min() < -1):
             raise GeometryError("a pixel refers to a material that the render scene does not have")
-        ok = np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1) & (np.linalg.norm(
-            np.nan_to_num(nrm), axis=1) > 0.5)
+        # Only the pixels with a finite point and normal are looked at further (a scan's surface
+        # leaves most of the image empty).
+        fin = np.flatnonzero(np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1))
+        nf = nrm[fin]
+        self.sel = fin[np.sqrt(np.einsum("ij,ij->i", nf, nf)) > 0.5]
         self.hits = None
-        self.points = np.where(ok[:, None], pts, np.nan)
-        self.normals = np.where(ok[:, None], unit(np.nan_to_num(nrm)), np.nan)
+        self.points = np.full((h * w, 3), np.nan)
+        self.points[self.sel] = pts[self.sel]
+        self.normals = np.full((h * w, 3), np.nan)
+        self.normals[self.sel] = unit(nrm[self.sel])
+        ok = np.zeros(h * w, dtype=bool)
+        ok[self.sel] = True
         mi[~ok] = -1
         self.mi = mi
-        self.sel = np.flatnonzero(ok)
+        self.vertex = None
+        if surface.vertex_index is not None:
+            self.vertex = np.asarray(surface.vertex_index, dtype=np.int64).reshape(h * w)
+            if self.vertex.max(initial=-1) >= len(scene.vertices_mm):
+                raise GeometryError("a pixel refers to a vertex that the render scene does not have")
 
     def _direct(self, scene, caster, cancel) -> None:
         sel, normals, points, mi = self.sel, self.normals, self.points, self.mi
         n_px = self.h * self.w
         rd0, rs0, n0 = scene.material_rows(mi)
         direct = np.zeros((n_px, 3))
+        vertex = self.vertex
+        vis = None
+        if vertex is not None:
+            vis = scene.vertex_light_visibility(cancel=cancel, threads=self.threads)
 
         def shade(a: int, b: int) -> None:
             # The exact direct light (eq. (1) + a shadow ray) of sel[a:b]; chunks run in
@@ -1321,9 +1391,15 @@ class _FastView:
                 return
             d = _eq1(points[px], normals[px], scene.light_pos, self.eye, rd0[px], rs0[px], n0[px],
                      scene.attenuation, scene.model_rows(mi[px]))
-            lit = (d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0)
+            lit = np.flatnonzero((d[:, 0] != 0) | (d[:, 1] != 0) | (d[:, 2] != 0))
+            if vis is not None:
+                # A pixel on a vertex: the vertex's shadow ray (same point, normal and light).
+                vx = vertex[px[lit]]
+                on = vx >= 0
+                d[lit[on][vis[vx[on]] == 0]] = 0.0
+                lit = lit[~on]
             blocked = caster.occluded(points[px[lit]], scene.light_pos, normals[px[lit]])
-            d[np.flatnonzero(lit)[blocked]] = 0.0
+            d[lit[blocked]] = 0.0
             direct[px] = d
 
         caster.map_chunks(shade, sel.size, self.threads, cancel, None, "direct light", chunk=16384)
@@ -1349,7 +1425,7 @@ class _FastView:
         self.S_samples = np.zeros(0, dtype=np.int64)
         self.corners = np.zeros((self.pix.size, 4), dtype=np.int64)
         self.weights = np.zeros((self.pix.size, 4))
-        self.level = np.full(self.pix.size, self.step, dtype=np.int64)
+        self.level = np.full(self.pix.size, self.first_step, dtype=np.int64)
         self.lost = np.zeros(self.pix.size, dtype=bool)
         self.slot = np.full(h * w, -1, dtype=np.int64)
         self.slot[self.pix] = np.arange(self.pix.size)
@@ -1362,7 +1438,9 @@ class _FastView:
         self.glossy_rays = 0
         self.gatherer = _UnitGather(scene=self.scene, bounces=self.bounces, threads=self.threads,
                                     cancel=self.cancel)
-        self._assign(np.arange(self.pix.size), self.step)
+        # On the first pass's coarser cells a pixel without a corner falls back to ``step``'s
+        # cells (not to a receiver of its own, which the finer cells would not need).
+        self._assign(np.arange(self.pix.size), self.first_step, fallback=self.step)
 
     # -- receivers -------------------------------------------------------------
     def _gather_new(self, new_pix: np.ndarray) -> None:
@@ -1383,8 +1461,12 @@ class _FastView:
         self.S = np.concatenate([self.S, np.zeros((new_pix.size, self.bounces, 3))])
         self.S_samples = np.concatenate([self.S_samples, np.zeros(new_pix.size, dtype=np.int64)])
 
-    def _assign(self, sub: np.ndarray, step: int) -> None:
-        """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells."""
+    def _assign(self, sub: np.ndarray, step: int, fallback: Optional[int] = None) -> None:
+        """Interpolate pixels ``self.pix[sub]`` from the corners of their ``step`` cells.
+
+        A pixel that no corner can stand for becomes its own receiver, or, given a finer
+        ``fallback`` spacing, is interpolated from the cells of that spacing instead.
+        """
         if sub.size == 0:
             return
         pix = self.pix[sub]
@@ -1399,6 +1481,10 @@ class _FastView:
         self.scene.caster.map_chunks(part, pix.size, self.threads, self.cancel, None, "receivers", chunk=32768)
         total = wts.sum(axis=1)
         lone = total <= 1e-9
+        if fallback is not None and fallback < step and lone.any():
+            self._assign(sub[lone], fallback)
+            keep = ~lone
+            sub, pix, cpix, wts, total, lone = sub[keep], pix[keep], cpix[keep], wts[keep], total[keep], lone[keep]
         if lone.any():   # pixels no corner can stand for gather themselves
             cpix[lone] = pix[lone, None]
             wts[lone] = [1.0, 0.0, 0.0, 0.0]
@@ -1533,31 +1619,18 @@ class _FastView:
         slot = self.slot[gp]
         interp = slot >= 0
         est = np.zeros((self.bounces, gp.size, 3))
-        need = ~interp
         if interp.any():
             s = slot[interp]
             c, wt = self.corners[s], self.weights[s]
-            used = wt > 0
-            rcorner = self.recv_pix[c]
             rs_p = self.rs0[gp[interp]]
-            same_lobe = np.all(~used | (self.n0[rcorner] == self.n0[gp[interp]][:, None]), axis=1) \
-                & np.all(~used | (self.S_samples[c] > 0), axis=1) & (self.level[s] > 1)
             for b in range(self.bounces):
                 est[b, interp] = rs_p * np.einsum("pc,pck->pk", wt, self.S[:, b, :][c])
-            ys = self.S.sum(axis=1) @ np.full(3, 1.0 / 3.0)
-            yc = ys[c]
-            hi = np.where(used, yc, -np.inf).max(axis=1)
-            lo = np.where(used, yc, np.inf).min(axis=1)
-            rsm = rs_p.mean(axis=1)
-            px = gp[interp]
-            value = self.direct[px].mean(axis=1) + self.rd0[px].mean(axis=1) * np.einsum(
-                "ij,ij->i", wt, (self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0))[c])
-            share = est[:, interp].sum(axis=0).mean(axis=1)
-            matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
-            need[interp] = ~same_lobe | matters
         self.spec_est = est
         if not own:
             return
+        need = ~interp
+        if interp.any():
+            need[interp] = self._glossy_needs_own(gp[interp], s, est[:, interp])
         self.own |= need
         # 3. Per-pixel gathers where they matter.
         idx = np.flatnonzero(self.own)
@@ -1568,6 +1641,29 @@ class _FastView:
             tot = cnt + gs
             self.own_spec[:, idx] = (self.own_spec[:, idx] * cnt[None, :, None] + new * gs) / tot[None, :, None]
             self.own_samples[idx] = tot
+
+    def _glossy_needs_own(self, px: np.ndarray, s: np.ndarray, est: np.ndarray) -> np.ndarray:
+        """(len(px),) bool: glossy pixels (slots ``s``, interpolated estimate ``est``) that need their own gather.
+
+        Where the corners' lobes differ (or are not estimated yet), at level 1 (the pixel is its
+        own receiver), where the estimate exceeds _GLOSSY_SHARE of the pixel's value or where the
+        corners' estimates spread by more than _GLOSSY_SPREAD of it.
+        """
+        c, wt = self.corners[s], self.weights[s]
+        used = wt > 0
+        rcorner = self.recv_pix[c]
+        same_lobe = np.all(~used | (self.n0[rcorner] == self.n0[px][:, None]), axis=1) \
+            & np.all(~used | (self.S_samples[c] > 0), axis=1) & (self.level[s] > 1)
+        ys = self.S.sum(axis=1) @ np.full(3, 1.0 / 3.0)
+        yc = ys[c]
+        hi = np.where(used, yc, -np.inf).max(axis=1)
+        lo = np.where(used, yc, np.inf).min(axis=1)
+        rsm = self.rs0[px].mean(axis=1)
+        value = self.direct[px].mean(axis=1) + self.rd0[px].mean(axis=1) * np.einsum(
+            "ij,ij->i", wt, (self.G.sum(axis=1) @ np.full(3, 1.0 / 3.0))[c])
+        share = est.sum(axis=0).mean(axis=1)
+        matters = (share > _GLOSSY_SHARE * value) | (rsm * (hi - lo) > _GLOSSY_SPREAD * value)
+        return ~same_lobe | matters
 
     def add_pass(self, samples: int, pass_index: int, refine: str = "full") -> None:
         """Gather ``samples`` more directions at every receiver, merge them (sample-weighted), refine.
@@ -1585,8 +1681,16 @@ class _FastView:
         self.G = (self.G * self.samples_done + g * samples) / tot
         self.mom = (self.mom * self.samples_done + mom * samples) / tot
         self.samples_done = tot
+        if refine != "none":
+            self._to_step()
         self._refine(refine)
         self._glossy_pass(samples, pass_index, own=refine != "none")
+
+    def _to_step(self) -> None:
+        """Move the pixels still on the first pass's coarser cells to cells of ``step``."""
+        coarse = np.flatnonzero(self.level > self.step)
+        if coarse.size:
+            self._assign(coarse, self.step)
 
     def specular_terms(self) -> np.ndarray:
         """(bounces, glossy pixels, 3): per-pixel gathers where made, the receivers' estimate elsewhere."""
@@ -1646,7 +1750,8 @@ def _check_schedule(samples: int, max_samples: int):
 def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: int = 1, samples: int = 64,
                        max_samples: int = 1024, step: int = 8, seed: int = 0,
                        threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
-                       cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+                       cancel: Optional[CancelToken] = None,
+                       first_step: Optional[int] = None) -> Iterator[ProgressiveFrame]:
     """Render a view progressively: a quick first frame, then refinements until ``max_samples``.
 
     The direct light is exact (eq. (1) with a shadow ray per pixel) in every
@@ -1673,20 +1778,24 @@ def render_progressive(scene: RenderScene, camera: PinholeCamera, *, bounces: in
     seed, threads : see :func:`render_points`.
     progress : called with the fraction of the schedule done after each frame.
     cancel : checked between ray chunks; raises :class:`Cancelled`.
+    first_step : int, optional, the first frame's receiver spacing if coarser than ``step``
+        (a quicker first look; the second frame interpolates from ``step`` on and reuses the
+        first frame's receivers, which lie on that grid when ``first_step`` is a multiple).
 
     Yields
     ------
     ProgressiveFrame, unpackable as ``total, direct, indirect, samples_so_far``.
     """
     samples, max_samples = _check_schedule(samples, max_samples)
-    view = _FastView(scene, camera, bounces, step, seed, threads, cancel)
+    view = _FastView(scene, camera, bounces, step, seed, threads, cancel, first_step=first_step)
     yield from _progressive(view, samples, max_samples, progress)
 
 
 def render_progressive_points(scene: RenderScene, surface: SurfaceGrid, *, bounces: int = 1, samples: int = 64,
                               max_samples: int = 1024, step: int = 8, seed: int = 0,
                               threads: Optional[int] = None, progress: Optional[ProgressFn] = None,
-                              cancel: Optional[CancelToken] = None) -> Iterator[ProgressiveFrame]:
+                              cancel: Optional[CancelToken] = None,
+                              first_step: Optional[int] = None) -> Iterator[ProgressiveFrame]:
     """:func:`render_progressive` of surface points given per pixel (a scan's own surface).
 
     The pixels of ``surface`` take the place of a camera's first hits: their
@@ -1695,5 +1804,5 @@ def render_progressive_points(scene: RenderScene, surface: SurfaceGrid, *, bounc
     :func:`render_progressive`.
     """
     samples, max_samples = _check_schedule(samples, max_samples)
-    view = _FastView(scene, None, bounces, step, seed, threads, cancel, surface=surface)
+    view = _FastView(scene, None, bounces, step, seed, threads, cancel, surface=surface, first_step=first_step)
     yield from _progressive(view, samples, max_samples, progress)
