@@ -859,7 +859,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     samples = int(cs.samples)
     if samples % groups:
         samples += groups - samples % groups          # every group gets the same number of directions
-    trace_state = {"records": [], "scene": None, "render_s": 0.0, "rays": 0, "traces": 0}
+    trace_state = {"records": [], "scene": None, "render_s": 0.0, "rays": 0, "traces": 0, "memo": {}}
 
     def trace_new(fits_now, lo: int, hi: int):
         """Trace the receivers [lo, hi) of ``parts`` on the scene with the current materials."""
@@ -885,15 +885,16 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if cs.trace == "every_iteration" or not trace_state["records"]:
             spans = [(lo, hi) for _rec, lo, hi in trace_state["records"]] or [(0, sum(len(p[0]) for p in parts))]
             trace_state["records"] = [(trace_new(fits_now, lo, hi), lo, hi) for lo, hi in spans]
+            trace_state["memo"].clear()             # new paths: the kept evaluations are of the old ones
         mats = materials_of(fits_now)
         rd = np.array([m.Rd for m in mats]).reshape(-1, 3)
         rs = np.array([m.Rs for m in mats]).reshape(-1, 3)
         ne = np.array([m.n for m in mats], dtype=np.float64)
-        out = [rec.evaluate(rd, rs, ne, receiver_n=lobe_exponents(fits_now, lo, hi), per_group=per_group)
+        out = [_evaluate_once(trace_state["memo"], rec, rd, rs, ne, lobe_exponents(fits_now, lo, hi), per_group)
                for rec, lo, hi in trace_state["records"]]
         if per_group:
             return np.vstack([o[0] for o in out]), np.vstack([o[1] for o in out])
-        return np.vstack(out)
+        return np.vstack([o[0] for o in out])
 
     def receiver_values(i: int, G: np.ndarray, fit: ReflectanceFit, level: str) -> np.ndarray:
         a, b = layout[("d", level, i)]
@@ -1159,6 +1160,33 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     out.traces = trace_state["traces"]
     out.samples_used = samples
     return out
+
+
+#: Evaluations of the traced paths kept per loop (:func:`_evaluate_once`): the latest materials' only matter.
+EVALUATIONS_KEPT = 4
+
+
+def _evaluate_once(memo: dict, rec, rd: np.ndarray, rs: np.ndarray, ne: np.ndarray, receiver_n: np.ndarray,
+                   per_group: bool):
+    """``rec.evaluate`` for these materials, (full, per group or None), computed once per materials.
+
+    The loop asks for the same evaluation more than once: the refinement's gather and the
+    first iteration's see the same materials on the coarse receivers, and the budget at
+    iteration ``BUDGET_AT`` and the next iteration see the same on all of them.  The paths
+    do not change between iterations (``trace="once"``), and evaluating them is most of an
+    iteration's work, so an evaluation is kept (``memo``, keyed by the record and the exact
+    bytes of the materials; a per-group one serves a plain request too: the same sums).
+    """
+    key = (id(rec), rd.tobytes(), rs.tobytes(), ne.tobytes(), np.asarray(receiver_n, np.float64).tobytes())
+    got = memo.get(key)
+    if got is None or (per_group and got[1] is None):
+        res = rec.evaluate(rd, rs, ne, receiver_n=receiver_n, per_group=per_group)
+        got = res if per_group else (res, None)
+        memo.pop(key, None)
+        memo[key] = got
+        while len(memo) > EVALUATIONS_KEPT:
+            memo.pop(next(iter(memo)))
+    return got
 
 
 def _checked_vertex_normals(mesh, vn: np.ndarray, eye, max_angle_deg: float = 20.0) -> np.ndarray:

@@ -275,48 +275,78 @@ def _normals_from_cov(cov: np.ndarray, to_eye: np.ndarray):
     return nrm, evals[:, 1] > 1e-12
 
 
+#: Pixels of :func:`_exact_normals` handled together: its per-offset arrays stay in the cache.
+EXACT_NORMALS_BLOCK = 8192
+#: The distinct entries of a symmetric 3x3 matrix, in the order :func:`_exact_normals` sums them.
+_SYM_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
 def _exact_normals(p, ok, lv, lu, rng, pitch, r, jump_ratio, eye_local):
-    """Neighbour-by-neighbour plane fit (the rule of ``normals_from_grid``)."""
+    """Neighbour-by-neighbour plane fit (the rule of ``normals_from_grid``).
+
+    The sums over each pixel's (2r+1)^2 neighbours are accumulated one offset at a time over
+    blocks of pixels, coordinate by coordinate (no (pixels, neighbours, 3) arrays and no batched
+    3x3 products: a third of the time, the same normals).
+    """
     ch, cw = ok.shape
     n_pix = lv.size
-    pc = p[lv, lu]
-    dv, du = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-    dv, du = dv.ravel(), du.ravel()
-    scale = jump_ratio * pitch * np.maximum(np.maximum(np.abs(dv), np.abs(du)), 1)
-    p_flat, ok_flat = p.reshape(-1, 3), ok.reshape(-1)
+    normals = np.full((n_pix, 3), np.nan)
+    reliable = np.zeros(n_pix, dtype=bool)
+    if n_pix == 0:
+        return normals, reliable
+    pT = np.ascontiguousarray(p.reshape(-1, 3).T)          # (3, H W): one contiguous row per coordinate
+    ok_flat = ok.reshape(-1)
+    for i0 in range(0, n_pix, EXACT_NORMALS_BLOCK):
+        sl = slice(i0, i0 + EXACT_NORMALS_BLOCK)
+        normals[sl], reliable[sl] = _exact_normals_block(pT, ok_flat, ch, cw, lv[sl], lu[sl], rng[sl], pitch, r,
+                                                         jump_ratio, eye_local)
+    return normals, reliable
+
+
+def _exact_normals_block(pT, ok_flat, ch, cw, lv, lu, rng, pitch, r, jump_ratio, eye_local):
+    """:func:`_exact_normals` of one block of pixels; ``pT`` (3, H W) the crop's points."""
+    n_pix = lv.size
+    pc = pT[:, lv * cw + lu]
     cnt = np.zeros(n_pix)
-    s1 = np.zeros((n_pix, 3))
-    s2 = np.zeros((n_pix, 3, 3))
-    side = np.zeros((n_pix, 4), dtype=np.int64)
-    step = max(1, (1 << 20) // dv.size)          # all (2r+1)^2 neighbours of a block of pixels at once
-    ones = np.ones(dv.size)
-    for i0 in range(0, n_pix, step):
-        sl = slice(i0, i0 + step)
-        qv, qu = lv[sl, None] + dv, lu[sl, None] + du
-        inside = (qv >= 0) & (qv < ch) & (qu >= 0) & (qu < cw)
-        flat = np.clip(qv, 0, ch - 1) * cw + np.clip(qu, 0, cw - 1)
-        d = p_flat[flat] - pc[sl, None, :]
-        dist = np.sqrt(np.einsum("pkj,pkj->pk", d, d))
-        use = inside & ok_flat[flat] & (dist <= rng[sl, None] * scale)
-        d *= use[..., None]
-        cnt[sl] = use.sum(axis=1)
-        s1[sl] = ones @ d
-        s2[sl] = np.matmul(d.transpose(0, 2, 1), d)
-        side[sl, 0] = use[:, du < 0].sum(axis=1)
-        side[sl, 1] = use[:, du > 0].sum(axis=1)
-        side[sl, 2] = use[:, dv < 0].sum(axis=1)
-        side[sl, 3] = use[:, dv > 0].sum(axis=1)
+    s1 = np.zeros((3, n_pix))
+    s2 = np.zeros((len(_SYM_PAIRS), n_pix))
+    side = np.zeros((4, n_pix))                 # neighbours used left, right, above, below
+    for dv in range(-r, r + 1):
+        qv = lv + dv
+        in_v = (qv >= 0) & (qv < ch)
+        rows = np.clip(qv, 0, ch - 1) * cw
+        for du in range(-r, r + 1):
+            qu = lu + du
+            flat = rows + np.clip(qu, 0, cw - 1)
+            d = np.take(pT, flat, axis=1)
+            d -= pc
+            dist = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            use = (in_v & (qu >= 0) & (qu < cw) & ok_flat[flat]
+                   & (dist <= rng * (jump_ratio * pitch * max(abs(dv), abs(du), 1))))
+            w = use.astype(np.float64)
+            d *= w
+            cnt += w
+            s1 += d
+            for k, (i, j) in enumerate(_SYM_PAIRS):
+                s2[k] += d[i] * d[j]
+            if du:
+                side[0 if du < 0 else 1] += w
+            if dv:
+                side[2 if dv < 0 else 3] += w
     normals = np.full((n_pix, 3), np.nan)
     reliable = np.zeros(n_pix, dtype=bool)
     good = cnt >= 3
     if good.any():
-        c = cnt[good][:, None, None]
-        mean = s1[good] / c[:, :, 0]
-        cov = s2[good] / c - mean[:, :, None] * mean[:, None, :]
-        nrm, nondeg = _normals_from_cov(cov, eye_local - pc[good])
+        c = cnt[good]
+        mean = s1[:, good] / c
+        cov = np.empty((c.size, 3, 3))
+        for k, (i, j) in enumerate(_SYM_PAIRS):
+            cov[:, i, j] = s2[k, good] / c - mean[i] * mean[j]
+            cov[:, j, i] = cov[:, i, j]
+        nrm, nondeg = _normals_from_cov(cov, eye_local - pc[:, good].T)
         normals[good] = nrm
         full = (2 * r + 1) ** 2
-        rel = (cnt[good] >= 0.6 * full) & (side[good].min(axis=1) >= 0.6 * r * (2 * r + 1)) & nondeg
+        rel = (c >= 0.6 * full) & (side[:, good].min(axis=0) >= 0.6 * r * (2 * r + 1)) & nondeg
         reliable[good] = rel
     return normals, reliable
 
