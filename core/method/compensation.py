@@ -156,6 +156,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import List, Optional, Sequence, Union
@@ -167,7 +168,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import FitError, FormatError
-from ..surface.grid_mesh import GridNormals, angular_pitch, face_ring_normals, mesh_from_grid, vertex_normals
+from ..surface.grid_mesh import GridNormals, face_ring_normals, mesh_from_grid, vertex_normals
 from ..io.imageio import write_png
 from ..io.jsonio import atomic_write_bytes, atomic_write_json, read_document
 from ..model.light_model import Light
@@ -180,7 +181,7 @@ from ..model.fit_result import FitSettings, ReflectanceFit
 from ..render.render import render_scene_from_grid
 from ..model.scan import Scan
 from ..io.scan_io import npy_bytes
-from .separation import PreparedRegion, prepare_region, region_normals, shadowed_pixels, wls_rd
+from .separation import PreparedRegion, ScanNormals, prepare_region, scan_normals, shadowed_pixels, wls_rd
 from ..model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE
 from ..model.uncertainty import UncertaintyBudget
 
@@ -643,23 +644,33 @@ def region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) ->
 
 
 def _initial_fits(scan: Scan, label: np.ndarray, light: Light, sts: Sequence[FitSettings], names: Sequence[str],
-                  progress, cancel):
-    """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used)."""
+                  progress, cancel, normals: Optional[ScanNormals] = None):
+    """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used).
+
+    ``normals``: the scan's normals, when computed already (:func:`~reflectlab.core.method.separation.scan_normals`);
+    then the regions are prepared and fitted side by side (:func:`_per_region`; the progress moves
+    per region done, not within one).
+    """
     att = light.require_attenuation()
     n_reg = len(sts)
-    preps, fits, dets = [], [], []
-    for i in range(n_reg):
+
+    def initial(i: int, part=None):
         check(cancel)
-        part = sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)
         try:
-            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel)
+            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel,
+                                  scan_normals=normals)
             fit, det = _fit(prep, sts[i], None, cancel)
         except FitError as exc:
             raise FitError(f"region {names[i]!r}: {exc}") from None
         fit.light_position_mm = np.asarray(light.position_mm, float)
-        preps.append(prep)
-        fits.append(fit)
-        dets.append(det)
+        return prep, fit, det
+
+    if normals is None:
+        out = [initial(i, sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)) for i in range(n_reg)]
+    else:
+        out = _per_region(initial, n_reg)
+        report(progress, 0.15, f"{n_reg} region{'s' if n_reg != 1 else ''} fitted without compensation")
+    preps, fits, dets = (list(x) for x in zip(*out))
     return preps, fits, dets
 
 
@@ -710,8 +721,13 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     h, w = scan.shape
     label = region_labels(regions, names, (h, w))
 
-    # -- iteration 0: the fits without compensation
-    preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel)
+    # -- iteration 0: the fits without compensation (the compensation needs the whole scan's normals: the
+    # regions take theirs from them)
+    snormals = None
+    if compensate:
+        report(progress, 0.0, "normals")
+        snormals = scan_normals(scan)
+    preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel, snormals)
     initial = list(fits)
     phases = {"initial fits": time.perf_counter() - t_start}
     history = [_history_entry(0, None, fits, dets, [])]
@@ -734,14 +750,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     # -- the scan's mesh, its normals, and the material of every surface
     report(progress, 0.16, "scan mesh")
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
-    valid = scan.valid()
-    pitch = angular_pitch(scan.points_mm, eye, valid)
+    valid, pitch = snormals.valid, snormals.pitch
     vv, uu = np.nonzero(valid)
-    nrm_pix, rel_pix = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=pitch)
-    normals = np.full((h, w, 3), np.nan)
-    normals[vv, uu] = nrm_pix
-    reliable = np.zeros((h, w), dtype=bool)
-    reliable[vv, uu] = rel_pix
+    normals, reliable = snormals.normals, snormals.reliable
     mesh = mesh_from_grid(scan.points_mm, valid, eye)
     if mesh.faces.shape[0] == 0:
         raise FitError("the scan has no triangles to trace interreflection on: it needs neighbouring measured "
@@ -1002,8 +1013,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         old = [_params(f, st) for f, st in zip(fits, sts)]
         old_sig = [loop_sigmas(i, f) for i, f in enumerate(fits)]
         old_s = sur.params()
-        new_fits, new_dets = [], []
-        for i, prep in enumerate(preps):
+        def refit(i: int, it: int = it, G: np.ndarray = G):
+            """Region i's compensated refit of this iteration: (fit, detection used)."""
+            prep = preps[i]
             ind_pix[i] = region_field(i, G, fits[i])
             if cs.detection_iterations <= 0 and cs.explained_return and it <= RETURN_SETTLE \
                     and names[i] not in returned_all:
@@ -1027,8 +1039,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             except FitError as exc:
                 raise FitError(f"region {names[i]!r}, compensation iteration {it}: {exc}") from None
             fit.light_position_mm = np.asarray(light.position_mm, float)
-            new_fits.append(fit)
-            new_dets.append(det)
+            return fit, det
+        # the regions' refits depend on this iteration's G and the last fits only: side by side
+        new_fits, new_dets = (list(x) for x in zip(*_per_region(refit, n_reg)))
         sur.update(sur_gather(G))
         change = max([_relative_change(_params(f, st), o) for f, st, o in zip(new_fits, sts, old)]
                      + [_relative_change(sur.params(), old_s, SURROUNDINGS_RD_SCALE)])
@@ -1089,6 +1102,19 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     report(progress, 0.92, "uncertainty of the compensated fit")
     if budget_state["terms"] is None:
         budget_state["terms"] = compute_budgets(fits)
+    full_budgets = [None] * n_reg
+    if cs.full_budget:
+        # the sources a plain fit measures (core/method/fit_budget.py) on the compensated intensities: the
+        # normals' bootstrap, the light position and L(r) propagated (about 20 refits per region);
+        # the detection's terms do not apply (the compensated fit does not detect)
+        from .fit_budget import reflectance_budget
+
+        def full_budget(i: int):
+            check(cancel)
+            comp_prep = replace(preps[i], intensity=preps[i].intensity - ind_pix[i])
+            return reflectance_budget(fits[i], scan, label == i, comp_prep, light, sts[i], fit_prepared,
+                                      cancel=cancel)
+        full_budgets = _per_region(full_budget, n_reg)
     budgets, budget_info = [], []
     for i, (b, info) in enumerate(budget_state["terms"]):
         # the statistical term of the final fit (the others were evaluated at iteration BUDGET_AT or now)
@@ -1096,15 +1122,8 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if sts[i].highlight:
             b.add("Rs", "statistical", fits[i].Rs_sigma, "A", "joint highlight fit of the compensated highlight")
             b.add("n", "statistical", fits[i].n_sigma, "A", "joint highlight fit of the compensated highlight")
-        if cs.full_budget:
-            # the sources a plain fit measures (core/method/fit_budget.py) on the compensated intensities: the
-            # normals' bootstrap, the light position and L(r) propagated (about 20 refits per region);
-            # the detection's terms do not apply (the compensated fit does not detect)
-            from .fit_budget import reflectance_budget
-
-            check(cancel)
-            comp_prep = replace(preps[i], intensity=preps[i].intensity - ind_pix[i])
-            fb = reflectance_budget(fits[i], scan, label == i, comp_prep, light, sts[i], fit_prepared, cancel=cancel)
+        fb = full_budgets[i]
+        if fb is not None:
             for k in ("Rd", "Rs", "n"):
                 if k not in fb:
                     continue
@@ -1160,6 +1179,25 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     out.traces = trace_state["traces"]
     out.samples_used = samples
     return out
+
+
+#: Most worker threads the regions' independent work runs in (:func:`_per_region`): numpy releases the
+#: GIL in its array loops, so two regions' refits overlap on a 2-core machine.
+REGION_THREADS = 2
+
+
+def _per_region(fn, n: int) -> list:
+    """``[fn(0), ..., fn(n - 1)]``, the regions in up to ``REGION_THREADS`` worker threads.
+
+    Each region's work depends on its own inputs and seeds only, so the results are the serial
+    loop's; the first region (in order) whose work failed raises its error.
+    """
+    workers = min(REGION_THREADS, n, os.cpu_count() or 1)
+    if workers <= 1:
+        return [fn(i) for i in range(n)]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(fn, i) for i in range(n)]
+        return [f.result() for f in futures]
 
 
 #: Evaluations of the traced paths kept per loop (:func:`_evaluate_once`): the latest materials' only matter.

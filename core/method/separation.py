@@ -470,8 +470,42 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
 
 
 # --------------------------------------------------------------------------- preparation
+@dataclass
+class ScanNormals:
+    """:func:`region_normals` of every measured pixel of a scan (:func:`scan_normals`).
+
+    Attributes
+    ----------
+    normals : (H, W, 3), unit, facing the viewpoint; NaN where unmeasured or undefined.
+    reliable : (H, W) bool
+    pitch : float, the grid's angular pitch (:func:`~reflectlab.core.surface.grid_mesh.angular_pitch`).
+    valid : (H, W) bool, ``scan.valid()``.
+    """
+
+    normals: np.ndarray
+    reliable: np.ndarray
+    pitch: float
+    valid: np.ndarray
+
+
+def scan_normals(scan: Scan) -> ScanNormals:
+    """The normals of every measured pixel of ``scan``, by :func:`region_normals`."""
+    h, w = scan.shape
+    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
+    valid = scan.valid()
+    pitch = angular_pitch(scan.points_mm, eye, valid)
+    vv, uu = np.nonzero(valid)
+    nrm, rel = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=pitch)
+    normals = np.full((h, w, 3), np.nan)
+    normals[vv, uu] = nrm
+    reliable = np.zeros((h, w), dtype=bool)
+    reliable[vv, uu] = rel
+    return ScanNormals(normals, reliable, float(pitch), valid)
+
+
 def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuation: Attenuation,
-                   shadows: bool = True, progress=None, cancel=None) -> PreparedRegion:
+                   shadows: bool = True, progress=None, cancel=None,
+                   scan_normals: Optional["ScanNormals"] = None) -> PreparedRegion:
     """Per-pixel geometry, intensities and L(r) of a region of a scan.
 
     Parameters
@@ -482,6 +516,10 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     attenuation : Attenuation
     shadows : bool
         Run the shadow test against the scan's mesh (default True).
+    scan_normals : ScanNormals, optional
+        :func:`scan_normals` of this scan, when the caller needs the whole scan's normals
+        anyway (the interreflection compensation): the region's are read from it instead of
+        computed again (the same estimator, per pixel).
 
     Raises
     ------
@@ -505,12 +543,17 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     check(cancel)
     report(progress, 0.05, "normals")
     eye = scan.viewpoint_mm
-    pitch = angular_pitch(scan.points_mm, eye, valid)
     normals = np.full((v.size, 3), np.nan)
     reliable = np.zeros(v.size, dtype=bool)
-    nm, rl = region_normals(scan.points_mm, valid, eye, v[measured], u[measured], pitch=pitch)
-    normals[measured] = nm
-    reliable[measured] = rl
+    if scan_normals is not None:
+        pitch = scan_normals.pitch
+        normals[measured] = scan_normals.normals[v[measured], u[measured]]
+        reliable[measured] = scan_normals.reliable[v[measured], u[measured]]
+    else:
+        pitch = angular_pitch(scan.points_mm, eye, valid)
+        nm, rl = region_normals(scan.points_mm, valid, eye, v[measured], u[measured], pitch=pitch)
+        normals[measured] = nm
+        reliable[measured] = rl
     pts = np.where(measured[:, None], scan.points_mm[v, u].astype(np.float64), 0.0)
     light = np.asarray(light_position_mm, dtype=np.float64).reshape(3)
     nrm0 = np.where(np.isfinite(normals), normals, 0.0)
