@@ -643,6 +643,30 @@ def region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) ->
     return label
 
 
+def _scan_geometry(scan: Scan, snormals: ScanNormals):
+    """The scan's mesh for tracing: (mesh, its vertex normals, (H, W, 3) per-pixel vertex normals, ray offset mm).
+
+    Every vertex has a normal (the face normals where the grid's fit has none, e.g. at silhouettes);
+    the rays' offset from the surface comes from the range noise (5 sigma) and the pitch.
+    """
+    h, w = scan.shape
+    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
+    valid, pitch = snormals.valid, snormals.pitch
+    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    if mesh.faces.shape[0] == 0:
+        raise FitError("the scan has no triangles to trace interreflection on: it needs neighbouring measured "
+                       "pixels")
+    vnormals = _checked_vertex_normals(
+        mesh, vertex_normals(mesh, GridNormals(snormals.normals, None, None, snormals.reliable), eye), eye)
+    vv, uu = np.nonzero(valid)
+    rng_mm = np.linalg.norm(scan.points_mm[vv, uu].astype(np.float64) - eye, axis=1)
+    noise = _range_noise_mm(scan.points_mm, valid)
+    epsilon = float(max(5.0 * noise, 0.5 * pitch * float(np.median(rng_mm)), 0.05))
+    full_normals = np.zeros((h, w, 3))
+    full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
+    return mesh, vnormals, full_normals, epsilon
+
+
 def _initial_fits(scan: Scan, label: np.ndarray, light: Light, sts: Sequence[FitSettings], names: Sequence[str],
                   progress, cancel, normals: Optional[ScanNormals] = None):
     """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used).
@@ -723,11 +747,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
 
     # -- iteration 0: the fits without compensation (the compensation needs the whole scan's normals: the
     # regions take theirs from them)
-    snormals = None
-    if compensate:
-        report(progress, 0.0, "normals")
-        snormals = scan_normals(scan)
-    preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel, snormals)
+    snormals = geometry = None
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        if compensate:
+            report(progress, 0.0, "normals")
+            snormals = scan_normals(scan)
+            # the scan's mesh and its vertex normals depend on the scan alone: built beside the fits
+            geometry = pool.submit(_scan_geometry, scan, snormals)
+        preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel, snormals)
     initial = list(fits)
     phases = {"initial fits": time.perf_counter() - t_start}
     history = [_history_entry(0, None, fits, dets, [])]
@@ -751,25 +778,13 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     report(progress, 0.16, "scan mesh")
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
     valid, pitch = snormals.valid, snormals.pitch
-    vv, uu = np.nonzero(valid)
     normals, reliable = snormals.normals, snormals.reliable
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
-    if mesh.faces.shape[0] == 0:
-        raise FitError("the scan has no triangles to trace interreflection on: it needs neighbouring measured "
-                       "pixels")
-    vnormals = _checked_vertex_normals(mesh, vertex_normals(mesh, GridNormals(normals, None, None, reliable), eye),
-                                       eye)
-    rng_mm = np.linalg.norm(scan.points_mm[vv, uu].astype(np.float64) - eye, axis=1)
-    noise = _range_noise_mm(scan.points_mm, valid)
-    epsilon = float(max(5.0 * noise, 0.5 * pitch * float(np.median(rng_mm)), 0.05))
+    mesh, vnormals, full_normals, epsilon = geometry.result()
 
     region_any = label >= 0
     mat_label = label.copy()
     rim_pixels = 0
     foreign_pixels = 0
-    # every vertex has a normal (face normals where the grid's fit has none, e.g. at silhouettes)
-    full_normals = np.zeros((h, w, 3))
-    full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
     vr, ur = np.nonzero(region_any)
     m = int(cs.rim_px) + 1
     box = (slice(max(int(vr.min()) - m, 0), int(vr.max()) + m + 1),
@@ -958,14 +973,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                 sur.stated = Material(np.zeros(3), np.zeros(3), 1.0, sur.stated.name)
             G_bare = gather(fits_now)
             sur.rd, sur.stated = saved
-        out = []
-        for i, prep in enumerate(preps):
-            out.append(_compensated_budget(
-                prep, sts[i], fits_now[i], ind_pix[i],
+
+        def region_budget(i: int):
+            return _compensated_budget(
+                preps[i], sts[i], fits_now[i], ind_pix[i],
                 [region_field(i, G_groups[:, k], fits_now[i]) for k in range(groups)] if groups > 1 else [],
                 region_field(i, G_full, fits_now[i]),
-                None if G_bare is None else region_field(i, G_bare, fits_now[i])))
-        return out
+                None if G_bare is None else region_field(i, G_bare, fits_now[i]))
+        return _per_region(region_budget, n_reg)
 
     budget_state: dict = {"terms": None}
 

@@ -137,6 +137,19 @@ def with_geometry(prep: PreparedRegion, points_mm: np.ndarray, normals: np.ndarr
                    cos_view=cos_view, L=attenuation.L(geo.r_mm))
 
 
+def with_normals(prep: PreparedRegion, normals: np.ndarray, geo, L: np.ndarray) -> PreparedRegion:
+    """:func:`with_geometry` for other normals at the same points, light and attenuation.
+
+    ``geo`` (:func:`~reflectlab.core.surface.phong.shading_geometry` of those points, light and
+    eye) and ``L`` (L(r) there) do not depend on the normals: only the normals' dot products
+    with l, h and v are new -- the same values as :func:`with_geometry`'s, without recomputing
+    the directions and L(r) for every bootstrap replicate.
+    """
+    nrm0 = np.where(np.isfinite(normals), normals, 0.0)
+    return replace(prep, normals=normals, r_mm=geo.r_mm, cos_alpha=np.einsum("ij,ij->i", nrm0, geo.l),
+                   cos_beta=np.einsum("ij,ij->i", nrm0, geo.h), cos_view=np.einsum("ij,ij->i", nrm0, geo.v), L=L)
+
+
 def _spread(base: np.ndarray, reps: list) -> np.ndarray:
     good = [r for r in reps if r is not None]
     if len(good) < max(3, len(reps) // 2):
@@ -343,6 +356,9 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     meas = prep.measured
     pts = np.where(meas[:, None], scan.points_mm[prep.v, prep.u].astype(np.float64), 0.0)
     att = light.require_attenuation()
+    # the directions to the light and the eye and L(r), shared by every refit with other normals only
+    geo0 = shading_geometry(pts, np.zeros_like(pts), np.asarray(light.position_mm, float), eye)
+    L0 = att.L(geo0.r_mm)
 
     # -- normals: parametric bootstrap at the measured range noise
     report(progress, 0.0, "uncertainty: normals")
@@ -369,18 +385,18 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
     smoothing = np.zeros_like(base)
     if dif.sum() >= settings.min_diffuse:
         nrm4 = diffuse_normals(scan, prep, dif, DIFFUSE_NORMALS_RADIUS_PX)
-        res = _refit(with_geometry(frozen, pts, nrm4, light.position_mm, att, eye), fixed, fit_fn)
+        res = _refit(with_normals(frozen, nrm4, geo0, L0), fixed, fit_fn)
         if res is not None:
             nrm_c, base_c, smoothing = nrm4, res, res - base_frozen
             nrm3 = diffuse_normals(scan, prep, dif, DIFFUSE_NORMALS_RADIUS_PX - 1)
-            res3 = _refit(with_geometry(frozen, pts, nrm3, light.position_mm, att, eye), fixed, fit_fn)
+            res3 = _refit(with_normals(frozen, nrm3, geo0, L0), fixed, fit_fn)
             terms["normals_smoothing"] = (np.abs(res3 - base_c) if res3 is not None else np.abs(smoothing), "B",
                                           f"the diffuse-only pixels' normals taken from a "
                                           f"{2 * DIFFUSE_NORMALS_RADIUS_PX + 1}x{2 * DIFFUSE_NORMALS_RADIUS_PX + 1} "
                                           "window instead of the fit's 13x13 (the change is removed from the "
                                           "values as the normals' smoothing bias); the change with a window "
                                           "smaller still, taken as one standard uncertainty of what remains")
-    corrected = with_geometry(frozen, pts, nrm_c, light.position_mm, att, eye)
+    corrected = with_normals(frozen, nrm_c, geo0, L0)
     # -- normals model: what the smaller window leaves of the obliquity's bias; the change when the
     # diffuse-only pixels are limited to those facing the digitizer (N.v >= FRONTAL_COS_VIEW)
     frontal = corrected.reliable & ((cls != DIFFUSE) | (corrected.cos_view >= FRONTAL_COS_VIEW))
@@ -399,7 +415,7 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
         for i, nrm in enumerate(normal_replicates(scan, prep, sigma_r, replicates, rng, normals=nrm_c, small=small,
                                                   small_radius_px=DIFFUSE_NORMALS_RADIUS_PX)):
             check(cancel)
-            reps.append(_refit(with_geometry(frozen, pts, nrm, light.position_mm, att, eye), fixed, fit_fn))
+            reps.append(_refit(with_normals(frozen, nrm, geo0, L0), fixed, fit_fn))
             report(progress, 0.6 * (i + 1) / replicates, "uncertainty: normals")
         spread = _spread(base_c, reps)
         good = [r for r in reps if r is not None]
