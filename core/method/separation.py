@@ -178,6 +178,11 @@ def sg_tangents(p: np.ndarray, radius_px: int):
     return res[0], res[1]
 
 
+def _norms(x: np.ndarray) -> np.ndarray:
+    """|x| along the last axis, as sqrt(x . x) by einsum (a third of ``np.linalg.norm``'s time)."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
 def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np.ndarray, u: np.ndarray,
                    radius_px: int = 3, jump_ratio: float = 10.0, pitch: Optional[float] = None,
                    smooth_radius_px: int = 6):
@@ -230,11 +235,11 @@ def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np
     ch, cw = ok.shape
     lv, lu = v - v0, u - u0
     pc = p[lv, lu]
-    rng = np.linalg.norm(pc + ref - eye, axis=1)
+    rng = _norms(pc + ref - eye)
 
     # -- smooth path: full, jump-free windows
-    eh = np.where(ok[:, 1:] & ok[:, :-1], np.linalg.norm(p[:, 1:] - p[:, :-1], axis=2), np.inf)
-    ev = np.where(ok[1:, :] & ok[:-1, :], np.linalg.norm(p[1:] - p[:-1], axis=2), np.inf)
+    eh = np.where(ok[:, 1:] & ok[:, :-1], _norms(p[:, 1:] - p[:, :-1]), np.inf)
+    ev = np.where(ok[1:, :] & ok[:-1, :], _norms(p[1:] - p[:-1]), np.inf)
     m = np.zeros((ch, cw))
     m[:, :-1] = np.maximum(m[:, :-1], eh)
     m[:, 1:] = np.maximum(m[:, 1:], eh)
@@ -453,11 +458,11 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
         return out
     scene, origin = built
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
-    rng = np.linalg.norm(points_mm - eye, axis=1)
+    rng = _norms(points_mm - eye)
     eps = np.maximum(2.0 * pitch * rng, 0.05)
     start = points_mm + normals * eps[:, None]
     to_l = light - start
-    dist = np.linalg.norm(to_l, axis=1)
+    dist = _norms(to_l)
     dirs = to_l / np.maximum(dist, 1e-12)[:, None]
     chunk = 200_000
     for i in range(0, n_pts, chunk):

@@ -59,8 +59,11 @@ def angular_pitch(points_mm: np.ndarray, viewpoint_mm: np.ndarray, valid: np.nda
 def _edge_ok(pa, pb, va, vb, eye, pitch, jump_ratio):
     ok = va & vb
     with np.errstate(invalid="ignore"):
-        length = np.linalg.norm(pa - pb, axis=-1)
-        rng = np.linalg.norm(0.5 * (pa + pb) - eye, axis=-1)
+        # |x| as sqrt(x . x) by einsum: a third of np.linalg.norm's time over a whole grid
+        d = pa - pb
+        length = np.sqrt(np.einsum("...i,...i->...", d, d))
+        m = 0.5 * (pa + pb) - eye
+        rng = np.sqrt(np.einsum("...i,...i->...", m, m))
         ok &= length <= jump_ratio * pitch * rng
     return ok
 
