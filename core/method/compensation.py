@@ -897,6 +897,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                                                           att, epsilon)
         else:
             trace_state["scene"] = trace_state["scene"].with_materials(mats)
+        # the light's visibility at every vertex (kept by the scene; the same result on any number of
+        # threads): cast on both cores, as the paths are, rather than on one before them
+        trace_state["scene"].vertex_light_visibility(cancel=cancel, threads=min(2, os.cpu_count() or 1))
         pts = np.vstack([p[0] for p in parts])[lo:hi]
         nrm = np.vstack([p[1] for p in parts])[lo:hi]
         rec = trace_paths(trace_state["scene"], pts, nrm, eye, lobe_n=lobe_exponents(fits_now, lo, hi),
