@@ -1031,6 +1031,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         old = [_params(f, st) for f, st in zip(fits, sts)]
         old_sig = [loop_sigmas(i, f) for i, f in enumerate(fits)]
         old_s = sur.params()
+
         def refit(i: int, it: int = it, G: np.ndarray = G):
             """Region i's compensated refit of this iteration: (fit, detection used)."""
             prep = preps[i]
