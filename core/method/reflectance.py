@@ -277,11 +277,16 @@ def paper_highlight_binned(s: np.ndarray, cos_beta: np.ndarray, s_sigma: np.ndar
     return n, rs, info
 
 
-def _profiles(logn: np.ndarray, cl: np.ndarray, A: np.ndarray, B: np.ndarray, c0: np.ndarray):
-    """Profiled SSE and Rs for each log n: Rs_k = sum(A f)/sum(B f^2), A = L^2 s, B = L^2."""
+def _profiles(logn: np.ndarray, cl: np.ndarray, At: np.ndarray, Bt: np.ndarray, c0: np.ndarray):
+    """Profiled SSE and Rs for each log n: Rs_k = sum(A f)/sum(B f^2), A = L^2 s, B = L^2.
+
+    ``At``, ``Bt``: A and B channel-major, (3, K).  The sums are einsum's, not a matrix product:
+    OpenBLAS runs a (n, K) x (K, 3) product on all cores and its helper thread then spins for a
+    while, which on a 2-core machine takes the core the compensation's other threads need.
+    """
     F = np.exp(np.exp(np.asarray(logn, dtype=np.float64))[:, None] * cl[None, :])
-    num = F @ A
-    den = np.maximum((F * F) @ B, 1e-300)
+    num = np.einsum("gk,ck->gc", F, At)
+    den = np.maximum(np.einsum("gk,ck->gc", F * F, Bt), 1e-300)
     sse = c0.sum() - (num * num / den).sum(axis=1)
     return sse, num / den
 
@@ -294,6 +299,8 @@ GRID_PIXELS = 8192
 def _bracketed_logn(cl, A, B, c0, grid, stride):
     """log n minimising the profiled SSE: ``grid`` (on every ``stride``-th pixel), then bounded refinement.
 
+    ``A``, ``B`` channel-major (3, K), as :func:`_profiles` takes them.
+
     Returns (log n, index of the grid minimum).  With a subsample, a refinement that ends on
     its bracket's edge (the subsample's grid minimum one step off) is repeated on all pixels.
     """
@@ -301,7 +308,7 @@ def _bracketed_logn(cl, A, B, c0, grid, stride):
 
     if stride > 1:
         sub = slice(None, None, stride)
-        vals, _ = _profiles(grid, cl[sub], A[sub], B[sub], (A[sub] * A[sub] / B[sub]).sum(axis=0))
+        vals, _ = _profiles(grid, cl[sub], A[:, sub], B[:, sub], (A[:, sub] * A[:, sub] / B[:, sub]).sum(axis=1))
     else:
         vals, _ = _profiles(grid, cl, A, B, c0)
     j = int(np.argmin(vals))
@@ -337,19 +344,20 @@ def joint_highlight(s: np.ndarray, L: np.ndarray, cos_beta: np.ndarray, noise_si
     B = L * L
     A = B * s
     c0 = (A * s).sum(axis=0)
+    At, Bt = np.ascontiguousarray(A.T), np.ascontiguousarray(B.T)
     g_lo, g_hi = np.log(N_RANGE[0]), np.log(N_RANGE[1])
     stride = max(1, -(-s.shape[0] // GRID_PIXELS))
     logn = None
     if n_start is not None and np.isfinite(n_start) and n_start > 0:
         g0 = float(np.clip(np.log(n_start), g_lo, g_hi))
         grid = np.unique(np.clip(g0 + np.linspace(-0.4, 0.4, 9), g_lo, g_hi))
-        logn, j = _bracketed_logn(cl, A, B, c0, grid, stride)
+        logn, j = _bracketed_logn(cl, At, Bt, c0, grid, stride)
         if (j == 0 and grid[0] > g_lo) or (j == grid.size - 1 and grid[-1] < g_hi):
             logn = None                       # the minimum lies beyond the local grid: search it all
     if logn is None:
-        logn, j = _bracketed_logn(cl, A, B, c0, np.linspace(g_lo, g_hi, 60), stride)
+        logn, j = _bracketed_logn(cl, At, Bt, c0, np.linspace(g_lo, g_hi, 60), stride)
     n = float(np.exp(logn))
-    sse_arr, rs_arr = _profiles([logn], cl, A, B, c0)
+    sse_arr, rs_arr = _profiles([logn], cl, At, Bt, c0)
     sse, rs = max(float(sse_arr[0]), 0.0), rs_arr[0]
     f = cb ** n
     m = s.shape[0]

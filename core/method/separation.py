@@ -626,7 +626,9 @@ def _masked_rd_t(aI: np.ndarray, aa: np.ndarray, keep: Optional[np.ndarray]) -> 
     if keep is None:
         return aI.sum(axis=1) / np.maximum(aa.sum(axis=1), 1e-300)
     w = keep.astype(np.float64)
-    return (aI @ w) / np.maximum(aa @ w, 1e-300)
+    # einsum, not a matrix product: OpenBLAS runs (3, M) x (M,) on all cores, and its spinning helper
+    # thread then takes the core the compensation's other threads need
+    return np.einsum("cm,m->c", aI, w) / np.maximum(np.einsum("cm,m->c", aa, w), 1e-300)
 
 
 def _negative_rms(x: np.ndarray, keep: Optional[np.ndarray] = None) -> float:
