@@ -156,6 +156,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import List, Optional, Sequence, Union
@@ -167,7 +168,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import FitError, FormatError
-from ..surface.grid_mesh import GridNormals, angular_pitch, face_ring_normals, mesh_from_grid, vertex_normals
+from ..surface.grid_mesh import GridNormals, face_ring_normals, mesh_from_grid, vertex_normals
 from ..io.imageio import write_png
 from ..io.jsonio import atomic_write_bytes, atomic_write_json, read_document
 from ..model.light_model import Light
@@ -180,7 +181,7 @@ from ..model.fit_result import FitSettings, ReflectanceFit
 from ..render.render import render_scene_from_grid
 from ..model.scan import Scan
 from ..io.scan_io import npy_bytes
-from .separation import PreparedRegion, prepare_region, region_normals, shadowed_pixels, wls_rd
+from .separation import PreparedRegion, ScanNormals, prepare_region, scan_normals, shadowed_pixels, wls_rd
 from ..model.fit_result import DIFFUSE, HIGHLIGHT, INTERREFLECTION, UNUSABLE
 from ..model.uncertainty import UncertaintyBudget
 
@@ -642,24 +643,58 @@ def region_labels(regions: Sequence[np.ndarray], names: Sequence[str], shape) ->
     return label
 
 
+def _scan_geometry(scan: Scan, snormals: ScanNormals):
+    """The scan's mesh for tracing: (mesh, its vertex normals, (H, W, 3) per-pixel vertex normals, ray offset mm).
+
+    Every vertex has a normal (the face normals where the grid's fit has none, e.g. at silhouettes);
+    the rays' offset from the surface comes from the range noise (5 sigma) and the pitch.
+    """
+    h, w = scan.shape
+    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
+    valid, pitch = snormals.valid, snormals.pitch
+    mesh = mesh_from_grid(scan.points_mm, valid, eye)
+    if mesh.faces.shape[0] == 0:
+        raise FitError("the scan has no triangles to trace interreflection on: it needs neighbouring measured "
+                       "pixels")
+    vnormals = _checked_vertex_normals(
+        mesh, vertex_normals(mesh, GridNormals(snormals.normals, None, None, snormals.reliable), eye), eye)
+    vv, uu = np.nonzero(valid)
+    rng_mm = np.linalg.norm(scan.points_mm[vv, uu].astype(np.float64) - eye, axis=1)
+    noise = _range_noise_mm(scan.points_mm, valid)
+    epsilon = float(max(5.0 * noise, 0.5 * pitch * float(np.median(rng_mm)), 0.05))
+    full_normals = np.zeros((h, w, 3))
+    full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
+    return mesh, vnormals, full_normals, epsilon
+
+
 def _initial_fits(scan: Scan, label: np.ndarray, light: Light, sts: Sequence[FitSettings], names: Sequence[str],
-                  progress, cancel):
-    """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used)."""
+                  progress, cancel, normals: Optional[ScanNormals] = None):
+    """Iteration 0: each region prepared and fitted without compensation; (preps, fits, detection used).
+
+    ``normals``: the scan's normals, when computed already (:func:`~reflectlab.core.method.separation.scan_normals`);
+    then the regions are prepared and fitted side by side (:func:`_per_region`; the progress moves
+    per region done, not within one).
+    """
     att = light.require_attenuation()
     n_reg = len(sts)
-    preps, fits, dets = [], [], []
-    for i in range(n_reg):
+
+    def initial(i: int, part=None):
         check(cancel)
-        part = sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)
         try:
-            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel)
+            prep = prepare_region(scan, label == i, light.position_mm, att, progress=part, cancel=cancel,
+                                  scan_normals=normals)
             fit, det = _fit(prep, sts[i], None, cancel)
         except FitError as exc:
             raise FitError(f"region {names[i]!r}: {exc}") from None
         fit.light_position_mm = np.asarray(light.position_mm, float)
-        preps.append(prep)
-        fits.append(fit)
-        dets.append(det)
+        return prep, fit, det
+
+    if normals is None:
+        out = [initial(i, sub_progress(progress, 0.15 * i / n_reg, 0.15 * (i + 1) / n_reg)) for i in range(n_reg)]
+    else:
+        out = _per_region(initial, n_reg)
+        report(progress, 0.15, f"{n_reg} region{'s' if n_reg != 1 else ''} fitted without compensation")
+    preps, fits, dets = (list(x) for x in zip(*out))
     return preps, fits, dets
 
 
@@ -710,8 +745,16 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     h, w = scan.shape
     label = region_labels(regions, names, (h, w))
 
-    # -- iteration 0: the fits without compensation
-    preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel)
+    # -- iteration 0: the fits without compensation (the compensation needs the whole scan's normals: the
+    # regions take theirs from them)
+    snormals = geometry = None
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        if compensate:
+            report(progress, 0.0, "normals")
+            snormals = scan_normals(scan)
+            # the scan's mesh and its vertex normals depend on the scan alone: built beside the fits
+            geometry = pool.submit(_scan_geometry, scan, snormals)
+        preps, fits, dets = _initial_fits(scan, label, light, sts, names, progress, cancel, snormals)
     initial = list(fits)
     phases = {"initial fits": time.perf_counter() - t_start}
     history = [_history_entry(0, None, fits, dets, [])]
@@ -734,31 +777,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     # -- the scan's mesh, its normals, and the material of every surface
     report(progress, 0.16, "scan mesh")
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
-    valid = scan.valid()
-    pitch = angular_pitch(scan.points_mm, eye, valid)
-    vv, uu = np.nonzero(valid)
-    nrm_pix, rel_pix = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=pitch)
-    normals = np.full((h, w, 3), np.nan)
-    normals[vv, uu] = nrm_pix
-    reliable = np.zeros((h, w), dtype=bool)
-    reliable[vv, uu] = rel_pix
-    mesh = mesh_from_grid(scan.points_mm, valid, eye)
-    if mesh.faces.shape[0] == 0:
-        raise FitError("the scan has no triangles to trace interreflection on: it needs neighbouring measured "
-                       "pixels")
-    vnormals = _checked_vertex_normals(mesh, vertex_normals(mesh, GridNormals(normals, None, None, reliable), eye),
-                                       eye)
-    rng_mm = np.linalg.norm(scan.points_mm[vv, uu].astype(np.float64) - eye, axis=1)
-    noise = _range_noise_mm(scan.points_mm, valid)
-    epsilon = float(max(5.0 * noise, 0.5 * pitch * float(np.median(rng_mm)), 0.05))
+    valid, pitch = snormals.valid, snormals.pitch
+    normals, reliable = snormals.normals, snormals.reliable
+    mesh, vnormals, full_normals, epsilon = geometry.result()
 
     region_any = label >= 0
     mat_label = label.copy()
     rim_pixels = 0
     foreign_pixels = 0
-    # every vertex has a normal (face normals where the grid's fit has none, e.g. at silhouettes)
-    full_normals = np.zeros((h, w, 3))
-    full_normals[mesh.pixel_of_vertex[:, 0], mesh.pixel_of_vertex[:, 1]] = vnormals
     vr, ur = np.nonzero(region_any)
     m = int(cs.rim_px) + 1
     box = (slice(max(int(vr.min()) - m, 0), int(vr.max()) + m + 1),
@@ -859,7 +885,7 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     samples = int(cs.samples)
     if samples % groups:
         samples += groups - samples % groups          # every group gets the same number of directions
-    trace_state = {"records": [], "scene": None, "render_s": 0.0, "rays": 0, "traces": 0}
+    trace_state = {"records": [], "scene": None, "render_s": 0.0, "rays": 0, "traces": 0, "memo": {}}
 
     def trace_new(fits_now, lo: int, hi: int):
         """Trace the receivers [lo, hi) of ``parts`` on the scene with the current materials."""
@@ -871,6 +897,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                                                           att, epsilon)
         else:
             trace_state["scene"] = trace_state["scene"].with_materials(mats)
+        # the light's visibility at every vertex (kept by the scene; the same result on any number of
+        # threads): cast on both cores, as the paths are, rather than on one before them
+        trace_state["scene"].vertex_light_visibility(cancel=cancel, threads=min(2, os.cpu_count() or 1))
         pts = np.vstack([p[0] for p in parts])[lo:hi]
         nrm = np.vstack([p[1] for p in parts])[lo:hi]
         rec = trace_paths(trace_state["scene"], pts, nrm, eye, lobe_n=lobe_exponents(fits_now, lo, hi),
@@ -885,15 +914,16 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if cs.trace == "every_iteration" or not trace_state["records"]:
             spans = [(lo, hi) for _rec, lo, hi in trace_state["records"]] or [(0, sum(len(p[0]) for p in parts))]
             trace_state["records"] = [(trace_new(fits_now, lo, hi), lo, hi) for lo, hi in spans]
+            trace_state["memo"].clear()             # new paths: the kept evaluations are of the old ones
         mats = materials_of(fits_now)
         rd = np.array([m.Rd for m in mats]).reshape(-1, 3)
         rs = np.array([m.Rs for m in mats]).reshape(-1, 3)
         ne = np.array([m.n for m in mats], dtype=np.float64)
-        out = [rec.evaluate(rd, rs, ne, receiver_n=lobe_exponents(fits_now, lo, hi), per_group=per_group)
+        out = [_evaluate_once(trace_state["memo"], rec, rd, rs, ne, lobe_exponents(fits_now, lo, hi), per_group)
                for rec, lo, hi in trace_state["records"]]
         if per_group:
             return np.vstack([o[0] for o in out]), np.vstack([o[1] for o in out])
-        return np.vstack(out)
+        return np.vstack([o[0] for o in out])
 
     def receiver_values(i: int, G: np.ndarray, fit: ReflectanceFit, level: str) -> np.ndarray:
         a, b = layout[("d", level, i)]
@@ -946,14 +976,14 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
                 sur.stated = Material(np.zeros(3), np.zeros(3), 1.0, sur.stated.name)
             G_bare = gather(fits_now)
             sur.rd, sur.stated = saved
-        out = []
-        for i, prep in enumerate(preps):
-            out.append(_compensated_budget(
-                prep, sts[i], fits_now[i], ind_pix[i],
+
+        def region_budget(i: int):
+            return _compensated_budget(
+                preps[i], sts[i], fits_now[i], ind_pix[i],
                 [region_field(i, G_groups[:, k], fits_now[i]) for k in range(groups)] if groups > 1 else [],
                 region_field(i, G_full, fits_now[i]),
-                None if G_bare is None else region_field(i, G_bare, fits_now[i])))
-        return out
+                None if G_bare is None else region_field(i, G_bare, fits_now[i]))
+        return _per_region(region_budget, n_reg)
 
     budget_state: dict = {"terms": None}
 
@@ -1001,8 +1031,10 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         old = [_params(f, st) for f, st in zip(fits, sts)]
         old_sig = [loop_sigmas(i, f) for i, f in enumerate(fits)]
         old_s = sur.params()
-        new_fits, new_dets = [], []
-        for i, prep in enumerate(preps):
+
+        def refit(i: int, it: int = it, G: np.ndarray = G):
+            """Region i's compensated refit of this iteration: (fit, detection used)."""
+            prep = preps[i]
             ind_pix[i] = region_field(i, G, fits[i])
             if cs.detection_iterations <= 0 and cs.explained_return and it <= RETURN_SETTLE \
                     and names[i] not in returned_all:
@@ -1026,8 +1058,9 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
             except FitError as exc:
                 raise FitError(f"region {names[i]!r}, compensation iteration {it}: {exc}") from None
             fit.light_position_mm = np.asarray(light.position_mm, float)
-            new_fits.append(fit)
-            new_dets.append(det)
+            return fit, det
+        # the regions' refits depend on this iteration's G and the last fits only: side by side
+        new_fits, new_dets = (list(x) for x in zip(*_per_region(refit, n_reg)))
         sur.update(sur_gather(G))
         change = max([_relative_change(_params(f, st), o) for f, st, o in zip(new_fits, sts, old)]
                      + [_relative_change(sur.params(), old_s, SURROUNDINGS_RD_SCALE)])
@@ -1088,6 +1121,19 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     report(progress, 0.92, "uncertainty of the compensated fit")
     if budget_state["terms"] is None:
         budget_state["terms"] = compute_budgets(fits)
+    full_budgets = [None] * n_reg
+    if cs.full_budget:
+        # the sources a plain fit measures (core/method/fit_budget.py) on the compensated intensities: the
+        # normals' bootstrap, the light position and L(r) propagated (about 20 refits per region);
+        # the detection's terms do not apply (the compensated fit does not detect)
+        from .fit_budget import reflectance_budget
+
+        def full_budget(i: int):
+            check(cancel)
+            comp_prep = replace(preps[i], intensity=preps[i].intensity - ind_pix[i])
+            return reflectance_budget(fits[i], scan, label == i, comp_prep, light, sts[i], fit_prepared,
+                                      cancel=cancel)
+        full_budgets = _per_region(full_budget, n_reg)
     budgets, budget_info = [], []
     for i, (b, info) in enumerate(budget_state["terms"]):
         # the statistical term of the final fit (the others were evaluated at iteration BUDGET_AT or now)
@@ -1095,20 +1141,16 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
         if sts[i].highlight:
             b.add("Rs", "statistical", fits[i].Rs_sigma, "A", "joint highlight fit of the compensated highlight")
             b.add("n", "statistical", fits[i].n_sigma, "A", "joint highlight fit of the compensated highlight")
-        if cs.full_budget:
-            # the sources a plain fit measures (core/method/fit_budget.py) on the compensated intensities: the
-            # normals' bootstrap, the light position and L(r) propagated (about 20 refits per region);
-            # the detection's terms do not apply (the compensated fit does not detect)
-            from .fit_budget import reflectance_budget
-
-            check(cancel)
-            comp_prep = replace(preps[i], intensity=preps[i].intensity - ind_pix[i])
-            fb = reflectance_budget(fits[i], scan, label == i, comp_prep, light, sts[i], fit_prepared, cancel=cancel)
+        fb = full_budgets[i]
+        if fb is not None:
             for k in ("Rd", "Rs", "n"):
                 if k not in fb:
                     continue
                 for name, src in fb.sources(k).items():
-                    if name in ("normals", "light_position", "attenuation"):
+                    # every source of the plain budget but its statistical term (the compensated fit's own is
+                    # above) and the detection's terms (the compensated fit does not detect): the normals'
+                    # (bootstrap, smoothing, model), the lobe's baseline, the light position and L(r)
+                    if name not in ("statistical", "detection", "interreflection"):
                         b.add(k, name, src.sigma, src.kind, src.method)
             corr = getattr(fb, "corrections", {}) or {}
             info["full_budget_corrections"] = {k: {n: np.asarray(v).tolist() for n, v in c.items()}
@@ -1159,6 +1201,52 @@ def fit_regions(scan: Scan, regions: Sequence[np.ndarray], light: Light,
     out.traces = trace_state["traces"]
     out.samples_used = samples
     return out
+
+
+#: Most worker threads the regions' independent work runs in (:func:`_per_region`): numpy releases the
+#: GIL in its array loops, so two regions' refits overlap on a 2-core machine.
+REGION_THREADS = 2
+
+
+def _per_region(fn, n: int) -> list:
+    """``[fn(0), ..., fn(n - 1)]``, the regions in up to ``REGION_THREADS`` worker threads.
+
+    Each region's work depends on its own inputs and seeds only, so the results are the serial
+    loop's; the first region (in order) whose work failed raises its error.
+    """
+    workers = min(REGION_THREADS, n, os.cpu_count() or 1)
+    if workers <= 1:
+        return [fn(i) for i in range(n)]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(fn, i) for i in range(n)]
+        return [f.result() for f in futures]
+
+
+#: Evaluations of the traced paths kept per loop (:func:`_evaluate_once`): the latest materials' only matter.
+EVALUATIONS_KEPT = 4
+
+
+def _evaluate_once(memo: dict, rec, rd: np.ndarray, rs: np.ndarray, ne: np.ndarray, receiver_n: np.ndarray,
+                   per_group: bool):
+    """``rec.evaluate`` for these materials, (full, per group or None), computed once per materials.
+
+    The loop asks for the same evaluation more than once: the refinement's gather and the
+    first iteration's see the same materials on the coarse receivers, and the budget at
+    iteration ``BUDGET_AT`` and the next iteration see the same on all of them.  The paths
+    do not change between iterations (``trace="once"``), and evaluating them is most of an
+    iteration's work, so an evaluation is kept (``memo``, keyed by the record and the exact
+    bytes of the materials; a per-group one serves a plain request too: the same sums).
+    """
+    key = (id(rec), rd.tobytes(), rs.tobytes(), ne.tobytes(), np.asarray(receiver_n, np.float64).tobytes())
+    got = memo.get(key)
+    if got is None or (per_group and got[1] is None):
+        res = rec.evaluate(rd, rs, ne, receiver_n=receiver_n, per_group=per_group)
+        got = res if per_group else (res, None)
+        memo.pop(key, None)
+        memo[key] = got
+        while len(memo) > EVALUATIONS_KEPT:
+            memo.pop(next(iter(memo)))
+    return got
 
 
 def _checked_vertex_normals(mesh, vn: np.ndarray, eye, max_angle_deg: float = 20.0) -> np.ndarray:

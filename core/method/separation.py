@@ -178,6 +178,11 @@ def sg_tangents(p: np.ndarray, radius_px: int):
     return res[0], res[1]
 
 
+def _norms(x: np.ndarray) -> np.ndarray:
+    """|x| along the last axis, as sqrt(x . x) by einsum (a third of ``np.linalg.norm``'s time)."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
 def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np.ndarray, u: np.ndarray,
                    radius_px: int = 3, jump_ratio: float = 10.0, pitch: Optional[float] = None,
                    smooth_radius_px: int = 6):
@@ -230,11 +235,11 @@ def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np
     ch, cw = ok.shape
     lv, lu = v - v0, u - u0
     pc = p[lv, lu]
-    rng = np.linalg.norm(pc + ref - eye, axis=1)
+    rng = _norms(pc + ref - eye)
 
     # -- smooth path: full, jump-free windows
-    eh = np.where(ok[:, 1:] & ok[:, :-1], np.linalg.norm(p[:, 1:] - p[:, :-1], axis=2), np.inf)
-    ev = np.where(ok[1:, :] & ok[:-1, :], np.linalg.norm(p[1:] - p[:-1], axis=2), np.inf)
+    eh = np.where(ok[:, 1:] & ok[:, :-1], _norms(p[:, 1:] - p[:, :-1]), np.inf)
+    ev = np.where(ok[1:, :] & ok[:-1, :], _norms(p[1:] - p[:-1]), np.inf)
     m = np.zeros((ch, cw))
     m[:, :-1] = np.maximum(m[:, :-1], eh)
     m[:, 1:] = np.maximum(m[:, 1:], eh)
@@ -275,48 +280,78 @@ def _normals_from_cov(cov: np.ndarray, to_eye: np.ndarray):
     return nrm, evals[:, 1] > 1e-12
 
 
+#: Pixels of :func:`_exact_normals` handled together: its per-offset arrays stay in the cache.
+EXACT_NORMALS_BLOCK = 8192
+#: The distinct entries of a symmetric 3x3 matrix, in the order :func:`_exact_normals` sums them.
+_SYM_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
 def _exact_normals(p, ok, lv, lu, rng, pitch, r, jump_ratio, eye_local):
-    """Neighbour-by-neighbour plane fit (the rule of ``normals_from_grid``)."""
+    """Neighbour-by-neighbour plane fit (the rule of ``normals_from_grid``).
+
+    The sums over each pixel's (2r+1)^2 neighbours are accumulated one offset at a time over
+    blocks of pixels, coordinate by coordinate (no (pixels, neighbours, 3) arrays and no batched
+    3x3 products: a third of the time, the same normals).
+    """
     ch, cw = ok.shape
     n_pix = lv.size
-    pc = p[lv, lu]
-    dv, du = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-    dv, du = dv.ravel(), du.ravel()
-    scale = jump_ratio * pitch * np.maximum(np.maximum(np.abs(dv), np.abs(du)), 1)
-    p_flat, ok_flat = p.reshape(-1, 3), ok.reshape(-1)
+    normals = np.full((n_pix, 3), np.nan)
+    reliable = np.zeros(n_pix, dtype=bool)
+    if n_pix == 0:
+        return normals, reliable
+    pT = np.ascontiguousarray(p.reshape(-1, 3).T)          # (3, H W): one contiguous row per coordinate
+    ok_flat = ok.reshape(-1)
+    for i0 in range(0, n_pix, EXACT_NORMALS_BLOCK):
+        sl = slice(i0, i0 + EXACT_NORMALS_BLOCK)
+        normals[sl], reliable[sl] = _exact_normals_block(pT, ok_flat, ch, cw, lv[sl], lu[sl], rng[sl], pitch, r,
+                                                         jump_ratio, eye_local)
+    return normals, reliable
+
+
+def _exact_normals_block(pT, ok_flat, ch, cw, lv, lu, rng, pitch, r, jump_ratio, eye_local):
+    """:func:`_exact_normals` of one block of pixels; ``pT`` (3, H W) the crop's points."""
+    n_pix = lv.size
+    pc = pT[:, lv * cw + lu]
     cnt = np.zeros(n_pix)
-    s1 = np.zeros((n_pix, 3))
-    s2 = np.zeros((n_pix, 3, 3))
-    side = np.zeros((n_pix, 4), dtype=np.int64)
-    step = max(1, (1 << 20) // dv.size)          # all (2r+1)^2 neighbours of a block of pixels at once
-    ones = np.ones(dv.size)
-    for i0 in range(0, n_pix, step):
-        sl = slice(i0, i0 + step)
-        qv, qu = lv[sl, None] + dv, lu[sl, None] + du
-        inside = (qv >= 0) & (qv < ch) & (qu >= 0) & (qu < cw)
-        flat = np.clip(qv, 0, ch - 1) * cw + np.clip(qu, 0, cw - 1)
-        d = p_flat[flat] - pc[sl, None, :]
-        dist = np.sqrt(np.einsum("pkj,pkj->pk", d, d))
-        use = inside & ok_flat[flat] & (dist <= rng[sl, None] * scale)
-        d *= use[..., None]
-        cnt[sl] = use.sum(axis=1)
-        s1[sl] = ones @ d
-        s2[sl] = np.matmul(d.transpose(0, 2, 1), d)
-        side[sl, 0] = use[:, du < 0].sum(axis=1)
-        side[sl, 1] = use[:, du > 0].sum(axis=1)
-        side[sl, 2] = use[:, dv < 0].sum(axis=1)
-        side[sl, 3] = use[:, dv > 0].sum(axis=1)
+    s1 = np.zeros((3, n_pix))
+    s2 = np.zeros((len(_SYM_PAIRS), n_pix))
+    side = np.zeros((4, n_pix))                 # neighbours used left, right, above, below
+    for dv in range(-r, r + 1):
+        qv = lv + dv
+        in_v = (qv >= 0) & (qv < ch)
+        rows = np.clip(qv, 0, ch - 1) * cw
+        for du in range(-r, r + 1):
+            qu = lu + du
+            flat = rows + np.clip(qu, 0, cw - 1)
+            d = np.take(pT, flat, axis=1)
+            d -= pc
+            dist = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            use = (in_v & (qu >= 0) & (qu < cw) & ok_flat[flat]
+                   & (dist <= rng * (jump_ratio * pitch * max(abs(dv), abs(du), 1))))
+            w = use.astype(np.float64)
+            d *= w
+            cnt += w
+            s1 += d
+            for k, (i, j) in enumerate(_SYM_PAIRS):
+                s2[k] += d[i] * d[j]
+            if du:
+                side[0 if du < 0 else 1] += w
+            if dv:
+                side[2 if dv < 0 else 3] += w
     normals = np.full((n_pix, 3), np.nan)
     reliable = np.zeros(n_pix, dtype=bool)
     good = cnt >= 3
     if good.any():
-        c = cnt[good][:, None, None]
-        mean = s1[good] / c[:, :, 0]
-        cov = s2[good] / c - mean[:, :, None] * mean[:, None, :]
-        nrm, nondeg = _normals_from_cov(cov, eye_local - pc[good])
+        c = cnt[good]
+        mean = s1[:, good] / c
+        cov = np.empty((c.size, 3, 3))
+        for k, (i, j) in enumerate(_SYM_PAIRS):
+            cov[:, i, j] = s2[k, good] / c - mean[i] * mean[j]
+            cov[:, j, i] = cov[:, i, j]
+        nrm, nondeg = _normals_from_cov(cov, eye_local - pc[:, good].T)
         normals[good] = nrm
         full = (2 * r + 1) ** 2
-        rel = (cnt[good] >= 0.6 * full) & (side[good].min(axis=1) >= 0.6 * r * (2 * r + 1)) & nondeg
+        rel = (c >= 0.6 * full) & (side[:, good].min(axis=0) >= 0.6 * r * (2 * r + 1)) & nondeg
         reliable[good] = rel
     return normals, reliable
 
@@ -423,11 +458,11 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
         return out
     scene, origin = built
     eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
-    rng = np.linalg.norm(points_mm - eye, axis=1)
+    rng = _norms(points_mm - eye)
     eps = np.maximum(2.0 * pitch * rng, 0.05)
     start = points_mm + normals * eps[:, None]
     to_l = light - start
-    dist = np.linalg.norm(to_l, axis=1)
+    dist = _norms(to_l)
     dirs = to_l / np.maximum(dist, 1e-12)[:, None]
     chunk = 200_000
     for i in range(0, n_pts, chunk):
@@ -440,8 +475,42 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
 
 
 # --------------------------------------------------------------------------- preparation
+@dataclass
+class ScanNormals:
+    """:func:`region_normals` of every measured pixel of a scan (:func:`scan_normals`).
+
+    Attributes
+    ----------
+    normals : (H, W, 3), unit, facing the viewpoint; NaN where unmeasured or undefined.
+    reliable : (H, W) bool
+    pitch : float, the grid's angular pitch (:func:`~reflectlab.core.surface.grid_mesh.angular_pitch`).
+    valid : (H, W) bool, ``scan.valid()``.
+    """
+
+    normals: np.ndarray
+    reliable: np.ndarray
+    pitch: float
+    valid: np.ndarray
+
+
+def scan_normals(scan: Scan) -> ScanNormals:
+    """The normals of every measured pixel of ``scan``, by :func:`region_normals`."""
+    h, w = scan.shape
+    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
+    valid = scan.valid()
+    pitch = angular_pitch(scan.points_mm, eye, valid)
+    vv, uu = np.nonzero(valid)
+    nrm, rel = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=pitch)
+    normals = np.full((h, w, 3), np.nan)
+    normals[vv, uu] = nrm
+    reliable = np.zeros((h, w), dtype=bool)
+    reliable[vv, uu] = rel
+    return ScanNormals(normals, reliable, float(pitch), valid)
+
+
 def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuation: Attenuation,
-                   shadows: bool = True, progress=None, cancel=None) -> PreparedRegion:
+                   shadows: bool = True, progress=None, cancel=None,
+                   scan_normals: Optional["ScanNormals"] = None) -> PreparedRegion:
     """Per-pixel geometry, intensities and L(r) of a region of a scan.
 
     Parameters
@@ -452,6 +521,10 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     attenuation : Attenuation
     shadows : bool
         Run the shadow test against the scan's mesh (default True).
+    scan_normals : ScanNormals, optional
+        :func:`scan_normals` of this scan, when the caller needs the whole scan's normals
+        anyway (the interreflection compensation): the region's are read from it instead of
+        computed again (the same estimator, per pixel).
 
     Raises
     ------
@@ -475,12 +548,17 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     check(cancel)
     report(progress, 0.05, "normals")
     eye = scan.viewpoint_mm
-    pitch = angular_pitch(scan.points_mm, eye, valid)
     normals = np.full((v.size, 3), np.nan)
     reliable = np.zeros(v.size, dtype=bool)
-    nm, rl = region_normals(scan.points_mm, valid, eye, v[measured], u[measured], pitch=pitch)
-    normals[measured] = nm
-    reliable[measured] = rl
+    if scan_normals is not None:
+        pitch = scan_normals.pitch
+        normals[measured] = scan_normals.normals[v[measured], u[measured]]
+        reliable[measured] = scan_normals.reliable[v[measured], u[measured]]
+    else:
+        pitch = angular_pitch(scan.points_mm, eye, valid)
+        nm, rl = region_normals(scan.points_mm, valid, eye, v[measured], u[measured], pitch=pitch)
+        normals[measured] = nm
+        reliable[measured] = rl
     pts = np.where(measured[:, None], scan.points_mm[v, u].astype(np.float64), 0.0)
     light = np.asarray(light_position_mm, dtype=np.float64).reshape(3)
     nrm0 = np.where(np.isfinite(normals), normals, 0.0)
@@ -548,7 +626,9 @@ def _masked_rd_t(aI: np.ndarray, aa: np.ndarray, keep: Optional[np.ndarray]) -> 
     if keep is None:
         return aI.sum(axis=1) / np.maximum(aa.sum(axis=1), 1e-300)
     w = keep.astype(np.float64)
-    return (aI @ w) / np.maximum(aa @ w, 1e-300)
+    # einsum, not a matrix product: OpenBLAS runs (3, M) x (M,) on all cores, and its spinning helper
+    # thread then takes the core the compensation's other threads need
+    return np.einsum("cm,m->c", aI, w) / np.maximum(np.einsum("cm,m->c", aa, w), 1e-300)
 
 
 def _negative_rms(x: np.ndarray, keep: Optional[np.ndarray] = None) -> float:
