@@ -572,10 +572,14 @@ def reflectance_budget(fit, scan, region: np.ndarray, prep: PreparedRegion, ligh
             if change is not None:
                 # Rs: the neighbours' light reaches every channel; the per-channel change of one
                 # background fit is a noisy measure of it (one channel can come out near zero), so
-                # each channel takes the RMS relative change of the three
-                rs = np.maximum(np.abs(np.asarray(fit.Rs, float)), 1e-300)
-                rel = np.sqrt(np.mean((change[3:6] / rs) ** 2))
-                sig[3:6] = np.maximum(sig[3:6], rel * rs / np.sqrt(3.0))
+                # each channel takes the RMS relative change of the three -- of those whose Rs stands clear
+                # of zero (over twice its statistical sigma): a channel with (nearly) no lobe has no
+                # meaningful relative change (and dividing by it overflowed) and keeps its own change
+                rs = np.abs(np.asarray(fit.Rs, float))
+                clear = rs > 2.0 * np.abs(stat[3:6])
+                if clear.any():
+                    rel = np.sqrt(np.mean((change[3:6][clear] / rs[clear]) ** 2))
+                    sig[3:6] = np.maximum(sig[3:6], rel * rs / np.sqrt(3.0))
             sig[:3] = settings.min_relative_excess * np.abs(np.asarray(fit.Rd, float)) / np.sqrt(3.0)
             terms["interreflection"] = (sig, "B",
                                         "residual interreflection: for Rd, contamination below the detection's "
