@@ -181,7 +181,8 @@ def compressed_section(baud: int, scan_dirs, size) -> int:
         scans = []
         for name in ("calib_cylinders", "plate_3", "paper_pair"):
             t = time.monotonic()
-            scans.append((name, render(str(scene_path(name)))))
+            # the scan source gives a capture (re-digitizable at other exposures): its scan at the defaults
+            scans.append((name, render(str(scene_path(name))).scan))
             print(f"   (rendered {name} {size[0]}x{size[1]} in {time.monotonic() - t:.0f} s)", flush=True)
     print(f"\n4. compressed transfer at {baud} baud:")
     goal_ok = True
