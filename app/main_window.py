@@ -194,6 +194,8 @@ class MainWindow(SessionActions, CalibrationActions, FitActions, ExportActions, 
         self.active_region: Optional[int] = None
         self.tool = "none"
         self._meshes: dict = {}
+        #: Object scans whose own geometry a worker has prepared (or is preparing) for their fits
+        self._geometry_prepared: set = set()
         self._surface_scan: Optional[str] = None  # the scan whose mesh the 3D view holds
         self._surface_overlay = (None, None)  # the region mask and class map the 3D view shows
         self._closed = False
@@ -762,6 +764,7 @@ class MainWindow(SessionActions, CalibrationActions, FitActions, ExportActions, 
         self._update_heatmap()
         if name in self._meshes:
             self._show_mesh(name)
+            self._prepare_geometry(name)
         else:
             if self._surface_scan is not None:
                 self.surface_view.clear()
@@ -776,6 +779,38 @@ class MainWindow(SessionActions, CalibrationActions, FitActions, ExportActions, 
         self._meshes[name] = result
         if name == self.current_scan and not self._closed:
             self._show_mesh(name)
+        if not self._closed:
+            self._prepare_geometry(name)
+
+    def _prepare_geometry(self, name: str) -> None:
+        """Prepare an object scan's own part of its regions' fits in a worker, once per scan shown.
+
+        What the fit of any region needs from the scan alone -- every pixel's normal, the angular
+        pitch, the shadow test's mesh and BVH (``core.method.separation.prepare_scan``, about
+        0.13 s CPU at 640x480) -- is kept by the scan's content, so each fit of a region of it, and
+        each refit, then pays for the region only (issue 15 item 5).  Started after the scan's 3D
+        mesh, so that the view is not delayed.  Cancelled with the other tasks (the Cancel button,
+        closing the window); a cancelled or failed preparation costs nothing but time, as the
+        first fit computes what it needs itself, and is tried again the next time the scan is shown.
+        """
+        rec = self.session.scans.get(name)
+        if rec is None or rec.kind != "object" or name in self._geometry_prepared or self.tasks.closing:
+            return
+        from ..core.method.separation import prepare_scan
+
+        scan = rec.scan
+        self._geometry_prepared.add(name)
+
+        def work(ctx):
+            prepare_scan(scan, cancel=ctx.cancel)
+
+        def not_done(message=None, n=name):
+            self._geometry_prepared.discard(n)
+            if message:
+                self.log(f"the scan's geometry was not prepared ({message}); its first fit computes it",
+                         level="warn")
+
+        self._run("scan geometry", work, lambda _result: None, on_error=not_done, on_cancel=not_done)
 
     def _show_mesh(self, name: str) -> None:
         vertices, faces, rgb, pv, shape = self._meshes[name]

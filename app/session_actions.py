@@ -40,6 +40,7 @@ class SessionActions:
         self._connect_session()
         self.undo_stack.clear()
         self._meshes.clear()
+        self._geometry_prepared.clear()      # another session's scans under the same names
         if self._surface_scan is not None:
             self.surface_view.clear()
             self._surface_scan = None

@@ -185,7 +185,7 @@ def _norms(x: np.ndarray) -> np.ndarray:
 
 def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np.ndarray, u: np.ndarray,
                    radius_px: int = 3, jump_ratio: float = 10.0, pitch: Optional[float] = None,
-                   smooth_radius_px: int = 6):
+                   smooth_radius_px: int = 6, ref_mm=None):
     """Per-pixel normals at the pixels (v, u) only: curvature-unbiased where possible.
 
     Two estimators:
@@ -210,6 +210,12 @@ def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np
     Whole-image ``normals_from_grid`` costs about a second at 640x480; this
     costs tens of milliseconds for 1e5 pixels.
 
+    ``ref_mm``: the point the coordinates are taken relative to (float64 arithmetic on
+    differences to it); by default the mean of the measured points around the pixels.  A
+    normal's value depends on it only by rounding, but a caller that fills one scan's normals
+    a few regions at a time (:class:`ScanGeometry`) passes the same point every time, so that
+    each pixel's normal is the same whichever region asked for it first.
+
     Returns
     -------
     normals : (N, 3), unit, facing the viewpoint, NaN where undefined
@@ -230,7 +236,10 @@ def region_normals(points_mm: np.ndarray, valid: np.ndarray, viewpoint_mm, v: np
     v0, v1 = max(int(v.min()) - mr, 0), min(int(v.max()) + mr + 1, h)
     u0, u1 = max(int(u.min()) - mr, 0), min(int(u.max()) + mr + 1, w)
     ok = valid[v0:v1, u0:u1] & np.isfinite(points_mm[v0:v1, u0:u1]).all(axis=2)
-    ref = np.nanmean(points_mm[v0:v1, u0:u1][ok], axis=0).astype(np.float64) if ok.any() else np.zeros(3)
+    if ref_mm is not None:
+        ref = np.asarray(ref_mm, dtype=np.float64).reshape(3)
+    else:
+        ref = np.nanmean(points_mm[v0:v1, u0:u1][ok], axis=0).astype(np.float64) if ok.any() else np.zeros(3)
     p = np.where(ok[..., None], points_mm[v0:v1, u0:u1].astype(np.float64) - ref, 0.0)
     ch, cw = ok.shape
     lv, lu = v - v0, u - u0
@@ -367,11 +376,27 @@ _SHADOW_SCENES_KEPT = 4
 _SHADOW_LOCK = threading.Lock()
 
 
-def _shadow_scene(grid_points: np.ndarray, grid_valid: np.ndarray, viewpoint_mm):
-    """(Embree scene, origin) of the mesh of a strided grid cut, or None when it has no triangle; cached."""
+def _build_shadow_scene(grid_points: np.ndarray, grid_valid: np.ndarray, viewpoint_mm):
+    """(Embree scene, origin) of the mesh of a grid, or None when it has no triangle (not cached)."""
     from embreex import rtcore_scene
     from embreex.mesh_construction import TriangleMesh
 
+    eye = np.asarray(viewpoint_mm, dtype=np.float64).reshape(3)
+    mesh = mesh_from_grid(np.ascontiguousarray(grid_points), np.ascontiguousarray(grid_valid, dtype=bool), eye)
+    if mesh.faces.shape[0] == 0:
+        return None
+    origin = mesh.vertices_mm.min(axis=0)
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene=scene, vertices=(mesh.vertices_mm - origin).astype(np.float32),
+                 indices=mesh.faces.astype(np.int32))
+    # commit (build the BVH) here, before the scene is shared: a query is read-only after it
+    scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32),
+              dists=np.array([1e-3], np.float32), query="OCCLUDED")
+    return scene, origin
+
+
+def _shadow_scene(grid_points: np.ndarray, grid_valid: np.ndarray, viewpoint_mm):
+    """(Embree scene, origin) of the mesh of a strided grid cut, or None when it has no triangle; cached."""
     pts = np.ascontiguousarray(grid_points)
     ok = np.ascontiguousarray(grid_valid, dtype=bool)
     eye = np.asarray(viewpoint_mm, dtype=np.float64).reshape(3)
@@ -384,18 +409,7 @@ def _shadow_scene(grid_points: np.ndarray, grid_valid: np.ndarray, viewpoint_mm)
         if hit is not None:
             _SHADOW_SCENES.move_to_end(key)
             return hit
-    mesh = mesh_from_grid(pts, ok, eye)
-    if mesh.faces.shape[0] == 0:
-        entry = None
-    else:
-        origin = mesh.vertices_mm.min(axis=0)
-        scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(scene=scene, vertices=(mesh.vertices_mm - origin).astype(np.float32),
-                     indices=mesh.faces.astype(np.int32))
-        # commit (build the BVH) here, before the scene is shared: a query is read-only after it
-        scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32),
-                  dists=np.array([1e-3], np.float32), query="OCCLUDED")
-        entry = (scene, origin)
+    entry = _build_shadow_scene(pts, ok, eye)
     with _SHADOW_LOCK:
         _SHADOW_SCENES[key] = entry
         _SHADOW_SCENES.move_to_end(key)
@@ -457,7 +471,14 @@ def shadowed_pixels(scan: Scan, points_mm: np.ndarray, normals: np.ndarray, ligh
     if built is None:
         return out
     scene, origin = built
-    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
+    return _occluded(scene, origin, points_mm, normals, light, scan.viewpoint_mm, pitch, cancel)
+
+
+def _occluded(scene, origin, points_mm, normals, light, viewpoint_mm, pitch, cancel=None) -> np.ndarray:
+    """The shadow rays of :func:`shadowed_pixels` against a built scene: (N,) bool, blocked."""
+    eye = np.asarray(viewpoint_mm, dtype=np.float64)
+    n_pts = points_mm.shape[0]
+    out = np.zeros(n_pts, dtype=bool)
     rng = _norms(points_mm - eye)
     eps = np.maximum(2.0 * pitch * rng, 0.05)
     start = points_mm + normals * eps[:, None]
@@ -493,19 +514,250 @@ class ScanNormals:
     valid: np.ndarray
 
 
-def scan_normals(scan: Scan) -> ScanNormals:
-    """The normals of every measured pixel of ``scan``, by :func:`region_normals`."""
-    h, w = scan.shape
-    eye = np.asarray(scan.viewpoint_mm, dtype=np.float64)
-    valid = scan.valid()
-    pitch = angular_pitch(scan.points_mm, eye, valid)
-    vv, uu = np.nonzero(valid)
-    nrm, rel = region_normals(scan.points_mm, valid, eye, vv, uu, pitch=pitch)
-    normals = np.full((h, w, 3), np.nan)
-    normals[vv, uu] = nrm
-    reliable = np.zeros((h, w), dtype=bool)
-    reliable[vv, uu] = rel
-    return ScanNormals(normals, reliable, float(pitch), valid)
+def scan_normals(scan: Scan, cancel=None) -> ScanNormals:
+    """The normals of every measured pixel of ``scan``, by :func:`region_normals` (kept: :func:`scan_geometry`).
+
+    The same values as :func:`region_normals` over all measured pixels at once; those a fit of a
+    region of the scan computed already are not computed again, and the next fit reads these.
+    """
+    return scan_geometry(scan).all_normals(scan, cancel=cancel)
+
+
+# --------------------------------------------------------------------------- the scan's own geometry
+def scan_digest(scan: Scan) -> bytes:
+    """A digest of everything a scan's geometry is computed from: its points, mask and viewpoint.
+
+    SHA-1 for speed (1.7 ms for a 640x480 grid, blake2b 2.6 ms), not for security: the key of a
+    cache within one process, where a collision would need someone to aim for it.
+    """
+    h = hashlib.sha1()
+    pts = np.ascontiguousarray(scan.points_mm)
+    h.update(np.array(pts.shape + (pts.dtype.num,), np.int64).tobytes())
+    h.update(memoryview(pts).cast("B"))
+    if scan.mask is not None:
+        h.update(b"mask")
+        h.update(np.ascontiguousarray(scan.mask, dtype=bool).view(np.uint8).tobytes())
+    h.update(np.asarray(scan.viewpoint_mm, dtype=np.float64).tobytes())
+    return h.digest()
+
+
+#: The light positions whose per-pixel shadow flags a :class:`ScanGeometry` keeps (a session's light
+#: rarely changes; two, so that a recalibrated light and the previous one do not evict each other).
+SHADOW_MAPS_KEPT = 2
+
+
+class ScanGeometry:
+    """What the fit of any region of one scan needs from the scan alone, computed once and kept.
+
+    The region's fit depends on the scan through its measured mask, its angular pitch, the
+    normals (each pixel's from its own neighbourhood), the shadow test's mesh of the whole
+    scan and, for one light position, each pixel's shadow flag.  None of these depends on the
+    region, so the second and every later region of a scan, and every refit, read them
+    instead of computing them again.  Normals and shadow flags are filled per pixel as regions
+    ask for them (the first region pays for its own pixels only) or all at once by
+    :meth:`prepare` (a workstation does it in a worker when the scan arrives).
+
+    Get one with :func:`scan_geometry` (a bounded cache keyed by :func:`scan_digest`); the
+    object never holds the scan itself, and every method that needs the points takes a scan
+    whose digest is this one's.  Thread-safe: results are computed outside the lock and
+    written under it (two threads computing the same pixel write the same value).
+
+    Attributes
+    ----------
+    key : bytes, :func:`scan_digest` of the scan.
+    shape : (H, W)
+    valid : (H, W) bool, ``scan.valid()`` (read-only).
+    pitch : float, :func:`~reflectlab.core.surface.grid_mesh.angular_pitch` of the grid.
+    ref_mm : (3,) float64, the mean measured point: the fixed reference of the normals.
+    """
+
+    #: The shadow test's mesh is built on every ``SHADOW_STRIDE_PX``-th row and column from the
+    #: grid's first (see :func:`shadowed_pixels` for why a stride of 2 costs no accuracy).
+    SHADOW_STRIDE_PX = 2
+
+    def __init__(self, scan: Scan, key: bytes):
+        self.key = key
+        self.shape = tuple(scan.shape)
+        self.eye = np.asarray(scan.viewpoint_mm, dtype=np.float64).reshape(3).copy()
+        self.valid = scan.valid()
+        self.valid.setflags(write=False)
+        self.pitch = float(angular_pitch(scan.points_mm, self.eye, self.valid))
+        # the same reference as region_normals' default over the whole scan, so that the whole
+        # scan's normals (scan_normals, the compensation's) are exactly those computed before
+        self.ref_mm = (np.nanmean(scan.points_mm[self.valid], axis=0).astype(np.float64) if self.valid.any()
+                       else np.zeros(3))
+        h, w = self.shape
+        self._normals = np.full((h, w, 3), np.nan)
+        self._reliable = np.zeros((h, w), dtype=bool)
+        self._has_normal = np.zeros((h, w), dtype=bool)
+        self._scene = None
+        self._scene_built = False
+        self._shadow_maps: "OrderedDict[bytes, tuple]" = OrderedDict()
+        self._lock = threading.Lock()
+        self._scene_lock = threading.Lock()      # one build of the scene, the other threads wait for it
+
+    def _check(self, scan: Scan) -> None:
+        if tuple(scan.shape) != self.shape:
+            raise ValueError(f"a {scan.shape} scan is not the {self.shape} scan of this geometry")
+
+    # -- normals
+    def normals_at(self, scan: Scan, v: np.ndarray, u: np.ndarray):
+        """:func:`region_normals` at measured pixels (v, u), computed for those not asked before.
+
+        Returns
+        -------
+        normals : (N, 3), reliable : (N,) bool
+        """
+        self._check(scan)
+        v = np.asarray(v)
+        u = np.asarray(u)
+        with self._lock:
+            miss = ~self._has_normal[v, u]
+        if miss.any():
+            vm, um = v[miss], u[miss]
+            nm, rl = region_normals(scan.points_mm, self.valid, self.eye, vm, um, pitch=self.pitch,
+                                    ref_mm=self.ref_mm)
+            with self._lock:
+                self._normals[vm, um] = nm
+                self._reliable[vm, um] = rl
+                self._has_normal[vm, um] = True
+        with self._lock:
+            return self._normals[v, u], self._reliable[v, u]
+
+    def all_normals(self, scan: Scan, cancel=None, rows_per_pass: int = 96) -> ScanNormals:
+        """The normals of every measured pixel (:func:`scan_normals`), computed in bands of rows.
+
+        The bands let a worker be cancelled between them; each band's normals are the same as
+        the whole scan's at once (fixed reference, full windows: see ``region_normals``).
+        """
+        self._fill_normals(scan, cancel, rows_per_pass)
+        with self._lock:
+            return ScanNormals(self._normals.copy(), self._reliable.copy(), self.pitch, np.array(self.valid))
+
+    def _fill_normals(self, scan: Scan, cancel=None, rows_per_pass: int = 96) -> None:
+        self._check(scan)
+        h, w = self.shape
+        step = max(int(rows_per_pass), 1)
+        for r0 in range(0, h, step):
+            check(cancel)
+            with self._lock:
+                todo = self.valid[r0:r0 + step] & ~self._has_normal[r0:r0 + step]
+            vv, uu = np.nonzero(todo)
+            if vv.size:
+                self.normals_at(scan, vv + r0, uu)
+
+    # -- the shadow test
+    def shadow_scene(self, scan: Scan):
+        """(Embree scene, origin) of the whole scan's strided grid mesh, or None without a triangle; built once."""
+        self._check(scan)
+        with self._scene_lock:
+            if not self._scene_built:
+                st = self.SHADOW_STRIDE_PX
+                self._scene = _build_shadow_scene(scan.points_mm[::st, ::st], self.valid[::st, ::st], self.eye)
+                self._scene_built = True
+            return self._scene
+
+    def shadowed_at(self, scan: Scan, v: np.ndarray, u: np.ndarray, points_mm: np.ndarray, normals: np.ndarray,
+                    light_mm, cancel=None, keep_light: bool = True) -> np.ndarray:
+        """Whether the segment from each point (pixel (v, u)) to the light hits the scan's mesh.
+
+        The rays of :func:`shadowed_pixels` (start 2 pitches off the surface along the normal), cast
+        against the whole scan's mesh.  With ``keep_light`` the flags are kept per pixel for this
+        light position and served to the next region: ``normals`` must then be this geometry's
+        (:meth:`normals_at`), on which the rays depend; other normals pass ``keep_light=False``.
+
+        The mesh is the whole scan's on rows and columns 0, 2, 4, ... rather than the region's box
+        cut from its own first row and column (:func:`shadowed_pixels`): a pixel's flag no longer
+        depends on the region it was selected in, and one mesh serves every region.  A shadow
+        edge may move by a pixel where the strided grid is offset by one against the old cut.
+        """
+        light = np.asarray(light_mm, dtype=np.float64).reshape(3)
+        v = np.asarray(v)
+        u = np.asarray(u)
+        n = v.size
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        lkey = light.tobytes()
+        with self._lock:
+            entry = self._shadow_maps.get(lkey) if keep_light else None
+            if entry is not None:
+                self._shadow_maps.move_to_end(lkey)
+                miss = ~entry[1][v, u]
+            else:
+                miss = np.ones(n, dtype=bool)
+        out = np.zeros(n, dtype=bool)
+        if entry is not None and not miss.all():
+            with self._lock:
+                out[~miss] = entry[0][v[~miss], u[~miss]]
+        if miss.any():
+            out[miss] = self._cast(scan, points_mm[miss], normals[miss], light, cancel)
+            if keep_light:
+                with self._lock:
+                    entry = self._shadow_maps.get(lkey)
+                    if entry is None:
+                        entry = (np.zeros(self.shape, bool), np.zeros(self.shape, bool))
+                        self._shadow_maps[lkey] = entry
+                        while len(self._shadow_maps) > SHADOW_MAPS_KEPT:
+                            self._shadow_maps.popitem(last=False)
+                    entry[0][v[miss], u[miss]] = out[miss]
+                    entry[1][v[miss], u[miss]] = True
+        return out
+
+    def _cast(self, scan: Scan, points_mm: np.ndarray, normals: np.ndarray, light: np.ndarray, cancel) -> np.ndarray:
+        out = np.zeros(points_mm.shape[0], dtype=bool)
+        built = self.shadow_scene(scan)
+        if built is None or out.size == 0:
+            return out
+        scene, origin = built
+        return _occluded(scene, origin, points_mm, normals, light, self.eye, self.pitch, cancel)
+
+    def prepare(self, scan: Scan, cancel=None) -> None:
+        """Compute everything that depends on the scan alone: every measured pixel's normal and the shadow scene."""
+        self._fill_normals(scan, cancel=cancel)
+        check(cancel)
+        self.shadow_scene(scan)
+
+
+#: The last few scans' geometries, by :func:`scan_digest`: about 10 MB each at 640x480 (the normals
+#: in float64, the masks, the shadow maps, Embree's scene of about 75k triangles).
+_SCAN_GEOMETRIES: "OrderedDict[bytes, ScanGeometry]" = OrderedDict()
+SCAN_GEOMETRIES_KEPT = 3
+_GEOMETRY_LOCK = threading.Lock()
+
+
+def scan_geometry(scan: Scan) -> ScanGeometry:
+    """The kept :class:`ScanGeometry` of ``scan`` (by content), created on first use."""
+    key = scan_digest(scan)
+    with _GEOMETRY_LOCK:
+        geo = _SCAN_GEOMETRIES.get(key)
+        if geo is not None:
+            _SCAN_GEOMETRIES.move_to_end(key)
+            return geo
+    geo = ScanGeometry(scan, key)
+    with _GEOMETRY_LOCK:
+        # another thread may have created it meanwhile: keep the first, so both share its work
+        geo = _SCAN_GEOMETRIES.setdefault(key, geo)
+        _SCAN_GEOMETRIES.move_to_end(key)
+        while len(_SCAN_GEOMETRIES) > SCAN_GEOMETRIES_KEPT:
+            _SCAN_GEOMETRIES.popitem(last=False)
+    return geo
+
+
+def prepare_scan(scan: Scan, cancel=None) -> ScanGeometry:
+    """Compute and keep the scan-only part of every region's fit (:meth:`ScanGeometry.prepare`).
+
+    For a workstation to call in a worker when a scan arrives or is opened: the fit of a region
+    of it then pays for the region's own work only.  Raises ``Cancelled`` through ``cancel``.
+    """
+    geo = scan_geometry(scan)
+    geo.prepare(scan, cancel=cancel)
+    return geo
+
+
+def forget_scan_geometries() -> None:
+    """Drop the kept :class:`ScanGeometry` objects (the next fit of a region computes its scan's again)."""
+    with _GEOMETRY_LOCK:
+        _SCAN_GEOMETRIES.clear()
 
 
 def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuation: Attenuation,
@@ -526,6 +778,11 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
         anyway (the interreflection compensation): the region's are read from it instead of
         computed again (the same estimator, per pixel).
 
+    The scan's own part (its mask, angular pitch, the normals, the shadow test's mesh of the whole
+    scan and each pixel's shadow flag for this light) is kept by :func:`scan_geometry`, so another
+    region of the same scan, or a refit, computes only what is new; :func:`prepare_scan` computes
+    it ahead, when the scan arrives.
+
     Raises
     ------
     FitError
@@ -540,7 +797,10 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     v, u = np.nonzero(region)
     if v.size == 0:
         raise FitError("the region mask selects no pixel: select the region of uniform reflectance to measure")
-    valid = scan.valid()
+    # the scan's own geometry (mask, pitch, normals, the shadow test's mesh, this light's shadow
+    # flags): kept across regions and refits of this scan
+    sgeo = scan_geometry(scan)
+    valid = sgeo.valid
     measured = valid[v, u]
     if not measured.any():
         raise FitError(f"the region's {v.size} pixels hold no measured 3D point: select a part of the object "
@@ -555,8 +815,8 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
         normals[measured] = scan_normals.normals[v[measured], u[measured]]
         reliable[measured] = scan_normals.reliable[v[measured], u[measured]]
     else:
-        pitch = angular_pitch(scan.points_mm, eye, valid)
-        nm, rl = region_normals(scan.points_mm, valid, eye, v[measured], u[measured], pitch=pitch)
+        pitch = sgeo.pitch
+        nm, rl = sgeo.normals_at(scan, v[measured], u[measured])
         normals[measured] = nm
         reliable[measured] = rl
     pts = np.where(measured[:, None], scan.points_mm[v, u].astype(np.float64), 0.0)
@@ -569,15 +829,17 @@ def prepare_region(scan: Scan, region: np.ndarray, light_position_mm, attenuatio
     shadowed = np.zeros(v.size, dtype=bool)
     if shadows:
         lit_side = measured & reliable & (geo.cos_alpha > 0)
-        shadowed[lit_side] = shadowed_pixels(scan, pts[lit_side], nrm0[lit_side], light, pitch, cancel=cancel,
-                                             valid=valid)
+        # a caller's own normals (scan_normals=) give other rays than the geometry's: not kept
+        shadowed[lit_side] = sgeo.shadowed_at(scan, v[lit_side], u[lit_side], pts[lit_side], nrm0[lit_side], light,
+                                             cancel=cancel, keep_light=scan_normals is None)
     report(progress, 0.9, "intensities")
     intensity = scan.intensity()[v, u] if v.size > 0.25 * h * w else _intensity_at(scan, v, u)
-    saturated = scan.saturated()[v, u]
+    # the region's pixels only (Scan.saturated() compares the whole image: 3 ms at 640x480)
+    clipped = scan.image[v, u] >= scan.meta.saturation_level
+    saturated = clipped.any(axis=1) if clipped.ndim == 2 else clipped
     L = attenuation.L(geo.r_mm)
     floor = 1.0 / (scan.codes_per_unit * float(scan.meta.exposure) * np.sqrt(12.0))
     report(progress, 1.0, "region prepared")
-    clipped = scan.saturated_channels()[v, u]
     return PreparedRegion((h, w), v, u, measured, reliable, normals, geo.r_mm, geo.cos_alpha, geo.cos_beta,
                           cos_view, shadowed, intensity, saturated, L, float(floor), scan.meta.scan_id,
                           clipped, float(scan.saturation_intensity()))
