@@ -3,7 +3,10 @@ detection (METHOD §5.1).
 
 :func:`prepare_region` does the costly, settings-independent part once (normals,
 angles of eq. (1), L(r), the shadow test); a GUI keeps the returned
-:class:`PreparedRegion` and refits with other thresholds in milliseconds.
+:class:`PreparedRegion` and refits with other thresholds in milliseconds.  What of that
+depends on the scan alone (its mask, pitch, normals, the shadow test's mesh and one light's
+shadow flags) is kept per scan by :class:`ScanGeometry` (:func:`scan_geometry`,
+:func:`prepare_scan`), so another region of the same scan pays for its own pixels only.
 
 Pixel classes (the class map, ``uint8``)
 ---------------------------------------
