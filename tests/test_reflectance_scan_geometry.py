@@ -165,3 +165,19 @@ def test_fits_agree_cold_and_kept():
     prepare_scan(scan)
     again = fit_prepared(prepare_region(scan, labels == 1, light.position_mm, light.attenuation), st)
     assert np.array_equal(cold.Rd, again.Rd) and np.array_equal(cold.Rs, again.Rs) and cold.n == again.n
+
+
+def test_the_detections_one_partition_statistics_equal_numpys():
+    # _median and _clean_level's quartile read two neighbouring order statistics from a partition at
+    # one position (numpy's at two positions took 8x as long); the values must be numpy's exactly
+    rng = np.random.default_rng(7)
+    for n in list(range(1, 40)) + [1000, 1001, 24_601, 49_216]:
+        for x in (rng.normal(size=n), np.round(rng.normal(size=n), 1)):      # with ties too
+            assert sep._median(x) == np.median(x)
+            centre, spread = sep._clean_level(x)
+            q25 = np.percentile(x, 25)
+            low = np.sort(x)[:min(int(np.floor(0.25 * (n - 1))) + 1, n - 1)]
+            below = q25 - low[low < q25]
+            s_ref = np.median(below) / 0.476 if below.size >= 5 else 0.0
+            assert spread == pytest.approx(s_ref, rel=1e-12, abs=1e-15)
+            assert centre == pytest.approx(q25 + 0.674 * s_ref, rel=1e-12, abs=1e-15)

@@ -92,7 +92,7 @@ from ..model.fit_result import (DIFFUSE, ESTIMATORS, HIGHLIGHT, INTERREFLECTION,
 from ..model.light_model import Light
 from ..progress import check, report, sub_progress
 from ..model.scan import Scan
-from .separation import PreparedRegion, base_classes, detect_interreflection, prepare_region, wls_rd
+from .separation import PreparedRegion, _median, base_classes, detect_interreflection, prepare_region, wls_rd
 
 N_RANGE = (1.0, 2000.0)
 
@@ -813,7 +813,7 @@ def _fit_prepared(prep: PreparedRegion, st: FitSettings, cancel=None, lobe: bool
     y = I / L
     cos_rms = np.sqrt(np.mean((y - rd * ca[:, None]) ** 2, axis=0))
     # the lobe's share of the signal at beta_t, where the separation puts the diffuse-only pixels
-    ca_t = float(np.median(prep.cos_alpha[kept]))
+    ca_t = _median(prep.cos_alpha[kept])       # np.median's value, from one partition
     tail_share = np.asarray(rs) * np.cos(np.radians(beta_t)) ** n / np.maximum(np.asarray(rd) * ca_t, 1e-300)
 
     if st.estimator == "default" and st.highlight and lobe:

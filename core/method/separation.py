@@ -906,13 +906,18 @@ def _negative_rms(x: np.ndarray, keep: Optional[np.ndarray] = None) -> float:
 
 def _median(x: np.ndarray) -> float:
     """``np.median`` of a finite 1-D array (the same value: the middle one, or the mean of the two
-    middle ones), from one partition and without its general-purpose overhead."""
+    middle ones), from one partition and without its general-purpose overhead.
+
+    The lower middle value of an even count is the largest below the upper one, read after a
+    partition at the upper one: numpy's partition at two positions (as ``np.median`` does it) took
+    8x as long at 25k values (0.22 against 0.027 ms).
+    """
     n = x.size
     k = n // 2
+    part = np.partition(x, k)
     if n % 2:
-        return float(np.partition(x, k)[k])
-    part = np.partition(x, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2.0)
+        return float(part[k])
+    return float((part[:k].max() + part[k]) / 2.0)
 
 
 def _clean_level(x: np.ndarray):
@@ -923,13 +928,18 @@ def _clean_level(x: np.ndarray):
     distribution the 25th percentile is centre - 0.674 sigma and the values
     below it lie a median 0.476 sigma under it.
     """
-    # np.percentile(x, 25) (linear interpolation) from one partition, whose lower part holds
-    # every value below it
+    # np.percentile(x, 25) (linear interpolation) from one partition at lo, whose lower part holds
+    # every value below it; the next order statistic is the smallest above lo (one partition at
+    # a single position: 8x faster than numpy's at two)
     pos = 0.25 * (x.size - 1)
     lo = int(np.floor(pos))
     hi = min(lo + 1, x.size - 1)
-    part = np.partition(x, (lo, hi)) if hi != lo else np.partition(x, lo)
-    q25 = float(part[lo] + (pos - lo) * (part[hi] - part[lo])) if hi != lo else float(part[lo])
+    part = np.partition(x, lo)
+    if hi != lo:
+        x_hi = part[hi:].min()
+        q25 = float(part[lo] + (pos - lo) * (x_hi - part[lo]))
+    else:
+        q25 = float(part[lo])
     low = part[:hi]
     below = q25 - low[low < q25]
     sigma = _median(below) / 0.476 if below.size >= 5 else 0.0
