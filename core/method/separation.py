@@ -374,6 +374,8 @@ def _exact_normals_block(pT, ok_flat, ch, cw, lv, lu, rng, pitch, r, jump_ratio,
 #: another region whose box cuts the same grid, skips the mesh and the Embree build -- about 0.15 s
 #: of a 1e5-pixel region, most of it embreex copying the triangles one by one.  Content-keyed, so a
 #: scan changed in place (or a new scan in the same memory) can never be served a stale scene.
+#: These are :func:`shadowed_pixels`' box cuts (the compensation's shadow tests); a region's fit
+#: (:func:`prepare_region`) casts against the whole scan's scene of its :class:`ScanGeometry`.
 _SHADOW_SCENES: "OrderedDict[bytes, tuple]" = OrderedDict()
 _SHADOW_SCENES_KEPT = 4
 _SHADOW_LOCK = threading.Lock()
