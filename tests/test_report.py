@@ -390,7 +390,8 @@ def test_the_uncertainty_budget_is_shown_when_the_material_has_one(lab, tmp_path
     expected = f"{share:.2f}" if share < 0.995 else f"{share:.1f}"
     row = next(r for r in rows if r.startswith("light position"))
     assert row.split()[2:4] == ["B", expected], row
-    assert len({len(r) for r in rows[1:-1]}) == 1              # aligned columns
+    end = next(i for i, r in enumerate(rows) if r.startswith("combined"))
+    assert len({len(r) for r in rows[1:end + 1]}) == 1         # aligned columns, the heads to the combined row
     back = json.loads((tmp_path / "r" / "report.json").read_text())
     assert back["materials"][0]["uncertainty_budget"] == doc["uncertainty_budget"]
     # without a budget the page has no budget table

@@ -196,23 +196,27 @@ def compact_budget_lines(materials: Sequence[dict]) -> List[str]:
         for sname, src in (pdoc.get("sources") or {}).items():
             sources.setdefault(sname, src.get("type", ""))
     cw = 7
+    # the source column as wide as its longest name (normals_smoothing, diffuse_baseline), within reason
+    nw = min(max([16] + [len(n) for n in sources]), 20)
     groups: List[Tuple[str, int]] = []
     for name, *_ in cols:
         if groups and groups[-1][0] == name:
             groups[-1] = (name, groups[-1][1] + 1)
         else:
             groups.append((name, 1))
-    head1 = " " * 19 + "".join(f"{name[:cw * k - 1]:>{cw * k}}" for name, k in groups)
-    head2 = f"{'source':<16} {'':2}" + "".join(f"{p:>{cw}}" for _, p, _, _ in cols)
+    head1 = " " * (nw + 3) + "".join(f"{name[:cw * k - 1]:>{cw * k}}" for name, k in groups)
+    head2 = f"{'source':<{nw}} {'':2}" + "".join(f"{p:>{cw}}" for _, p, _, _ in cols)
     out = ["1σ per source in % of the value", head1, head2]
     for sname, kind in sources.items():
         cells = [_pct(_relative_pct(((pdoc.get("sources") or {}).get(sname) or {}).get("sigma"), value))
                  for _, _, value, pdoc in cols]
-        out.append(f"{sname[:16]:<16} {kind:2}" + "".join(f"{c:>{cw}}" for c in cells))
-    out.append(f"{'combined':<16} {'':2}" + "".join(f"{_pct(_relative_pct(pdoc.get('combined'), value)):>{cw}}"
+        out.append(f"{sname[:nw]:<{nw}} {kind:2}" + "".join(f"{c:>{cw}}" for c in cells))
+    out.append(f"{'combined':<{nw}} {'':2}" + "".join(f"{_pct(_relative_pct(pdoc.get('combined'), value)):>{cw}}"
                                                   for _, _, value, pdoc in cols))
     k = (materials[0].get("uncertainty_budget") or {}).get("coverage_factor")
-    out.append("max of R, G, B; A statistical, B other" + (f"; k = {k:g}" if k else ""))
+    out.append("max of R, G, B; A statistical, B other")
+    if k:
+        out.append(f"intervals: k = {k:g}")   # its own line: the table's column is narrow
     return out
 
 
