@@ -123,6 +123,12 @@ def main(argv=None) -> int:
                 print(f"\n{t}, white cylinder, scan of seed {args.first_seed}, {source} drawn again:\n"
                       f"  real ({r['fits']} refits): {fmt(r['real'])}\n"
                       f"  stated ({' + '.join(SOURCE_TERMS[source])}): {fmt(r['stated'])}", flush=True)
+                if "stated_rms" in r:
+                    print(f"  stated by each drawn calibration, RMS: {fmt(r['stated_rms'])}\n"
+                          f"  ({r['lobe_calibrations']} of the {r['fits']} calibrations detected a lobe on a plate)\n"
+                          f"  the budget's refits (classes frozen) under the same lights: {fmt(r['frozen'])}\n"
+                          f"  their paired difference from the real refits: {fmt(r['frozen_minus_real'])}",
+                          flush=True)
             return 0
         if args.normals_check:
             for t in targets:

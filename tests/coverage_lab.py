@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import zlib
+
 import numpy as np
 from scipy import ndimage
 
@@ -158,6 +160,20 @@ def analytic_trial(seed: int, cyl_size=(320, 240), plate_size=(160, 120), target
 
 
 # ----------------------------------------------------------------------------- virtual lab
+def scan_seed(name: str, seed: int) -> int:
+    """The digitizer's seed for scene ``name`` in trial ``seed``: each scene its own noise.
+
+    ``digitize`` draws its noise from the seed alone, so with one seed for every scene of a
+    trial the cylinders', the five plates' and the target's scans (all of one size) carried the
+    *same* range and sensor noise fields: the light position's error, the attenuation's and the
+    target's were correlated, which a lab's separate scans are not, and which the budget (whose
+    sources are independent) cannot hold.  On the white cylinder of ``paper_pair_alone`` the
+    spread of n over 40 calibrations was 0.063 with the shared fields and 0.054 with separate
+    ones (docs/uncertainty.md).  Distinct for seeds below 2^20.
+    """
+    return ((zlib.crc32(name.encode()) & 0x7FF) << 20) + int(seed)
+
+
 class VirtualLab:
     """The shipped scenes rendered once (``overrides`` e.g. a smaller digitizer), digitized per seed."""
 
@@ -177,10 +193,11 @@ class VirtualLab:
         self.targets = targets
 
     def scan(self, name, seed):
+        """The render of scene ``name`` digitized with the noise of ``seed`` (:func:`scan_seed`)."""
         from reflectlab.core.lab.synth import digitize
 
         scene, res = self.renders[name]
-        pts, codes = digitize(res.view, scene.digitizer, seed)
+        pts, codes = digitize(res.view, scene.digitizer, scan_seed(name, seed))
         return replace(res.scan, points_mm=pts, image=codes)
 
     def masks(self, name, erode_px):
@@ -290,7 +307,13 @@ def source_spread(lab: VirtualLab, target: str, seed: int, source: str, draws, o
     Returns
     -------
     dict: ``real`` and ``stated`` (7,): 1-sigma of Rd (3), Rs (3) relative to the truth and n
-    absolute; ``fits`` (the number of refits).
+    absolute; ``fits`` (the number of refits).  For ``"light"`` also ``stated_rms`` (7,), the
+    root-mean-square of the terms each drawn calibration states on the kept scan (one
+    calibration's term is one sample of it), ``lobe_calibrations`` (how many of the drawn
+    calibrations detected a lobe on a plate: the calibration's own pixel selection, which
+    follows P), ``frozen`` (7,), the spread of the budget's kind of refit under the same drawn
+    lights (the kept fit's interreflection flags frozen, detection off; the classes by beta made
+    again), and ``frozen_minus_real`` (7,), the spread of its paired difference from the real refit.
     """
     lt = lab.truth(lab.CALIB)["light"]
     m = next(o for o in lab.truth(target)["objects"] if o["name"] == obj)["material"]
@@ -306,15 +329,49 @@ def source_spread(lab: VirtualLab, target: str, seed: int, source: str, draws, o
         variants = ((scan, lab.calibrate(s)[0]) for s in draws)
     else:
         raise ValueError(f"source must be one of {sorted(SOURCE_TERMS)}, not {source!r}")
-    b = fit_reflectance(scan, region, light).budget
-    stated = np.zeros(7)
-    for term in SOURCE_TERMS[source]:
-        for sl, p in ((slice(0, 3), "Rd"), (slice(3, 6), "Rs"), (slice(6, 7), "n")):
-            src = b.sources(p).get(term)
-            if src is not None:
-                stated[sl] += np.atleast_1d(np.asarray(src.sigma, float)) ** 2
-    vals = []
+    def stated_of(b):
+        var = np.zeros(7)
+        for term in SOURCE_TERMS[source]:
+            for sl, p in ((slice(0, 3), "Rd"), (slice(3, 6), "Rs"), (slice(6, 7), "n")):
+                src = b.sources(p).get(term)
+                if src is not None:
+                    var[sl] += np.atleast_1d(np.asarray(src.sigma, float)) ** 2
+        return var
+
+    kept = fit_reflectance(scan, region, light)
+    stated = stated_of(kept.budget)
+    vals, each, frozen_vals = [], [], []
+    lobes = 0
+    if source == "light":
+        # the budget's kind of refit under the same drawn lights: the kept fit's interreflection flags
+        # frozen, detection off, the normals and the points kept (fit_budget.frozen_region); the
+        # highlight/diffuse split by beta_t is made again in each, as in the budget
+        from reflectlab.core.method.fit_budget import frozen_region, with_geometry
+        from reflectlab.core.method.reflectance import FitSettings, fit_prepared
+        from reflectlab.core.method.separation import prepare_region
+
+        st = FitSettings()
+        prep = prepare_region(scan, region, light.position_mm, light.attenuation)
+        plain = fit_prepared(prep, st)
+        frozen = frozen_region(prep, plain)
+        eye = np.asarray(scan.viewpoint_mm, float)
+        pts = np.where(prep.measured[:, None], scan.points_mm[prep.v, prep.u].astype(np.float64), 0.0)
+        fixed = replace(st, interreflection_detection=False)
     for sc, li in variants:
         f = fit_reflectance(sc, region, li, budget=False)
         vals.append(np.concatenate([np.asarray(f.Rd, float), np.asarray(f.Rs, float), [float(f.n)]]))
-    return {"real": np.std(vals, axis=0, ddof=1) / truth, "stated": np.sqrt(stated) / truth, "fits": len(vals)}
+        if source == "light":
+            g = fit_prepared(with_geometry(frozen, pts, prep.normals, li.position_mm, li.attenuation, eye), fixed)
+            frozen_vals.append(np.concatenate([np.asarray(g.Rd, float), np.asarray(g.Rs, float), [float(g.n)]]))
+            # the term as each drawn calibration states it (on the same scan): it depends on where
+            # that calibration's P lies, so one calibration's term is a sample of it
+            each.append(stated_of(fit_reflectance(sc, region, li).budget))
+            per_scan = (((li.document or {}).get("attenuation") or {}).get("counts") or {}).get("per_scan") or []
+            lobes += any(bool((c.get("lobe") or {}).get("detected")) for c in per_scan)
+    out = {"real": np.std(vals, axis=0, ddof=1) / truth, "stated": np.sqrt(stated) / truth, "fits": len(vals)}
+    if each:
+        out["stated_rms"] = np.sqrt(np.mean(each, axis=0)) / truth
+        out["lobe_calibrations"] = lobes
+        out["frozen"] = np.std(frozen_vals, axis=0, ddof=1) / truth
+        out["frozen_minus_real"] = np.std(np.subtract(frozen_vals, vals), axis=0, ddof=1) / truth
+    return out

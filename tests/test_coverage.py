@@ -157,3 +157,16 @@ def test_the_normals_bootstrap_draws_from_the_data(small_fit):
     s1, s2 = float(one.sources("n")["normals"].sigma), float(other.sources("n")["normals"].sigma)
     assert abs(s2 / s1 - 1.0) > 1e-3, (s1, s2)
     assert "diffuse_baseline" in one.sources("n") and "diffuse_baseline" in one.sources("Rs")
+
+
+
+def test_the_virtual_lab_digitizes_each_scene_with_its_own_noise():
+    # digitize draws its noise from the seed alone: with one seed for a trial's scenes (all 320x240) the
+    # cylinders', the plates' and the target's scans carried the same noise fields, so the light's and the
+    # target's errors were correlated (the light check's real spread of n: 0.063 shared, 0.045 separate)
+    from coverage_lab import VirtualLab, scan_seed
+
+    names = (VirtualLab.CALIB, *VirtualLab.PLATES, "paper_pair", "paper_pair_alone")
+    seeds = {scan_seed(n, s) for n in names for s in (0, 1, 100, 2039, 3199)}
+    assert len(seeds) == len(names) * 5
+    assert scan_seed("plate_1", 7) == scan_seed("plate_1", 7)
