@@ -49,6 +49,11 @@ Each source is measured on the data, not assumed (``docs/uncertainty.md``):
     the attenuation with it by d(kq, kl, kc)/dP when ``light-color`` recorded
     it), the angles and L(r) recomputed with the same normals, the region
     refitted; the term is the root-sum-square of the changes (first order).
+    The refits split the pixels by beta_t again (the highlight follows P) but keep
+    the fit's interreflection flags (:func:`frozen_region`): under the same 120
+    drawn calibrations of the virtual lab such refits spread n by 0.047 where
+    real refits (everything redone) spread it by 0.045, paired difference 0.004
+    (docs/uncertainty.md, "The light's term, measured again").
 ``attenuation`` (type A, propagated)
     The same with the attenuation coefficients moved along the principal axes
     of each channel's statistical (kq, kl, kc) covariance (all channels at once,
