@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from analytic_lab import Cyl, Lab, render  # noqa: E402
+from analytic_lab import render, white_cylinder_lab  # noqa: E402
 from timing import best_cpu_of, load_average  # noqa: E402
 
 from reflectlab.core.model.light_model import Attenuation, Light  # noqa: E402
@@ -48,10 +48,7 @@ TARGET_S = 0.1
 
 def scene():
     """The scan, two 1e5-pixel regions of its cylinder (the second half over the first) and the light."""
-    lab = Lab(width=640, height=480, fov_y_deg=20.0,
-              objects=[Cyl((0, -110, -600), (0, 1, 0), 80, 220, Rd=(0.81, 0.84, 0.88),
-                           Rs=(0.084, 0.192, 0.112), n=103)],
-              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=1)
+    lab = white_cylinder_lab(640, 480, seed=1)
     scan, labels, _, _ = render(lab)
     v, u = np.nonzero(labels == 1)
     region = np.zeros(labels.shape, bool)

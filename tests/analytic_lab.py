@@ -61,6 +61,18 @@ class Lab:
         return 1.0 / (np.asarray(self.kq) * r * r + np.asarray(self.kl) * r + np.asarray(self.kc))
 
 
+def white_cylinder_lab(width: int, height: int, seed: int) -> Lab:
+    """The paper's white cylinder alone, upright 600 mm in front of the digitizer, with sensor and range noise.
+
+    The scene of the fit's speed benchmark (benchmarks/bench_fit.py) and of the GUI tests that need a large
+    region to fit (tests/gui/test_close_mid_fit.py, test_scan_geometry_gui.py).
+    """
+    return Lab(width=width, height=height, fov_y_deg=20.0,
+               objects=[Cyl((0, -110, -600), (0, 1, 0), 80, 220, Rd=(0.81, 0.84, 0.88),
+                            Rs=(0.084, 0.192, 0.112), n=103)],
+               exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=seed)
+
+
 def _norm(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from analytic_lab import Cyl, Lab, render
+from analytic_lab import render, white_cylinder_lab
 from reflectlab.app.main_window import MainWindow
 from reflectlab.core.method import separation
 from reflectlab.core.model.light_model import Attenuation, Light
@@ -21,10 +21,7 @@ from reflectlab.core.model.light_model import Attenuation, Light
 
 @pytest.fixture(scope="module")
 def small_scan():
-    lab = Lab(width=240, height=180, fov_y_deg=20.0,
-              objects=[Cyl((0, -110, -600), (0, 1, 0), 80, 220, Rd=(0.81, 0.84, 0.88),
-                           Rs=(0.084, 0.192, 0.112), n=103)],
-              exposure=2.5, range_noise_mm=0.05, intensity_noise=0.002, seed=3)
+    lab = white_cylinder_lab(240, 180, seed=3)
     scan, labels, _, _ = render(lab)
     light = Light(np.array(lab.light, float), None, Attenuation(lab.kq, lab.kl, lab.kc))
     return scan, labels == 1, light
