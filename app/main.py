@@ -119,6 +119,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     app = QApplication.instance() or QApplication(sys.argv[:1])
     app.setApplicationName("ReflectLab")
     app.setOrganizationName("ReflectLab")
+    from .gui_thread_gc import GuiThreadCollector
+
+    GuiThreadCollector(parent=app)   # garbage with Qt objects in it is never collected in a worker thread
     window = create_window(args, bench=bench)
     settle_startup(window)
     window.show()

@@ -96,6 +96,20 @@ def no_leftovers():
         pytest.fail("the test left things behind:\n  " + "\n  ".join(problems), pytrace=False)
 
 
+@pytest.fixture(autouse=True)
+def gui_thread_gc(no_leftovers, qapp):
+    """The cyclic collector in the GUI thread only, as the workstation runs it (app/gui_thread_gc.py).
+
+    Requests ``no_leftovers`` so that its timer is stopped before that fixture looks for active ones.
+    """
+    from reflectlab.app.gui_thread_gc import GuiThreadCollector
+
+    collector = GuiThreadCollector()
+    yield collector
+    collector.stop()
+    collector.deleteLater()
+
+
 @pytest.fixture
 def app_settings(tmp_path):
     from reflectlab.app.settings import AppSettings
