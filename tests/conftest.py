@@ -1,6 +1,7 @@
 """Shared fixtures: small scans and temporary scan folders."""
 from __future__ import annotations
 
+import gc
 import sys
 from pathlib import Path
 
@@ -10,6 +11,20 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))  # for analytic_lab
 
 from reflectlab.core.model.scan import Scan, ScanMeta  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def garbage_collected_in_the_main_thread():
+    """Each module's garbage collected in the main thread when the module ends.
+
+    The whole suite runs in one process, the GUI tests first: garbage a module leaves (its module
+    fixtures' windows, VTK and Qt objects in reference cycles) would otherwise wait for the next
+    automatic collection, which may start in a worker thread of a later module (a render's, a fit's)
+    and destroy Qt or VTK objects there -- the hazard app/gui_thread_gc.py keeps out of the
+    workstation (a CI run aborted in tests/test_report.py's fixture after tests/test_render_fast.py).
+    """
+    yield
+    gc.collect()
 
 
 @pytest.fixture
