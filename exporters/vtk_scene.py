@@ -195,6 +195,13 @@ def write_scene_parts(path, light: Light, parts: Sequence[tuple]) -> Path:
     return path
 
 
+def _light_from_doc(ldoc: dict) -> Light:
+    """The light of a scene file's ``reflectlab_light`` document (position and per-channel L(r))."""
+    ch = ldoc["channels"]
+    att = Attenuation(*[[float(ch[c][k]) for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
+    return Light(np.asarray(ldoc["position_mm"], float), None, att)
+
+
 def load_scene_parts(path):
     """The light and the (material, mesh) parts of a scene file written by :func:`write_scene_parts`."""
     pv = _pyvista()
@@ -211,9 +218,10 @@ def load_scene_parts(path):
     except (KeyError, IndexError, ValueError) as exc:
         raise FormatError(f"{path} is not a ReflectLab VTK scene ({exc})") from None
     materials = [material_from_dict(d, str(path)) for d in mdocs]
-    ch = ldoc["channels"]
-    att = Attenuation(*[[ch[c][k] for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
-    light = Light(np.asarray(ldoc["position_mm"], float), None, att)
+    try:
+        light = _light_from_doc(ldoc)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"{path} is not a ReflectLab VTK scene ({exc})") from None
     faces = np.asarray(poly.faces).reshape(-1, 4)[:, 1:]
     index = (np.asarray(poly.cell_data["reflectlab_material_index"]) if "reflectlab_material_index" in poly.cell_data
              else np.zeros(len(faces), int))
@@ -240,9 +248,7 @@ def load_scene(path, **kwargs):
         mdoc = parse_json(str(poly.field_data["reflectlab_material"][0]).encode("utf-8", "replace"), str(path))
         ldoc = parse_json(str(poly.field_data["reflectlab_light"][0]).encode("utf-8", "replace"), str(path))
         material = material_from_dict(mdoc, str(path))
-        ch = ldoc["channels"]
-        att = Attenuation(*[[float(ch[c][k]) for c in ("red", "green", "blue")] for k in ("kq", "kl", "kc")])
-        light = Light(np.asarray(ldoc["position_mm"], float), None, att)
+        light = _light_from_doc(ldoc)
     except (KeyError, IndexError, ValueError, TypeError) as exc:
         raise FormatError(f"{path} is not a ReflectLab VTK scene ({type(exc).__name__}: {str(exc)[:80]})") from None
     faces = np.asarray(poly.faces).reshape(-1, 4)[:, 1:]
