@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import gc
 import io
 import math
 from typing import Optional, Sequence
@@ -80,11 +81,30 @@ def new_figure(width_in: float, height_in: float) -> Figure:
     return fig
 
 
+@contextlib.contextmanager
+def collector_paused():
+    """Python's cyclic collector held off while matplotlib lays out and draws (and given back after).
+
+    Constrained layout builds kiwisolver constraints, and kiwisolver's C++ allocates Python objects
+    while it holds raw pointers to others: a collection starting there (any allocation may start one)
+    frees the previous layouts' solver objects under it. Seen twice in CI, both times in this layout
+    (``kiwisolver::make_terms``): once the process aborted, once the collection destroyed Qt objects
+    in a worker and hung. A report's drawing makes no lasting cycles, so nothing piles up meanwhile.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def figure_bytes(fig: Figure, fmt: str = "svg") -> bytes:
     """The figure as SVG or PDF bytes (no creation date, so the same figure gives the same bytes)."""
     buf = io.BytesIO()
     meta = {"Date": None} if fmt == "svg" else {"CreationDate": None}
-    with matplotlib.rc_context(RC):
+    with matplotlib.rc_context(RC), collector_paused():
         fig.savefig(buf, format=fmt, metadata=meta, dpi=RASTER_DPI)
     return buf.getvalue()
 

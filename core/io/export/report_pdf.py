@@ -402,7 +402,8 @@ def page_figures(doc: dict, figures):
 def report_pdf(doc: dict, figures) -> bytes:
     """The PDF bytes of the report: the A4 portrait page(s) of the blocks of :func:`report_blocks`."""
     buf = io.BytesIO()
-    with matplotlib.rc_context(rf.RC), rf.vector_points():  # the style must be in force while drawing
+    # the style must be in force while drawing; the collector is held off in the layout (rf.collector_paused)
+    with matplotlib.rc_context(rf.RC), rf.vector_points(), rf.collector_paused():
         with PdfPages(buf, metadata={"Title": doc["title"], "Creator": "ReflectLab", "CreationDate": None}) as pdf:
             for fig in page_figures(doc, figures):
                 pdf.savefig(fig, dpi=rf.RASTER_DPI)
